@@ -1,0 +1,46 @@
+"""Forward kinematics over a ``parents`` array.
+
+Joints are ordered so that every parent precedes its children (``parents[0] == -1``). The loops
+run over joints only; frames and batches are vectorised. Names: ``lrot``/``lpos`` local
+rotations (..., J, 4) in (w, x, y, z) and local positions (..., J, 3) (offsets, or position
+channels where a joint has them); ``grot``/``gpos`` the same in world space.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from motion import quat
+
+Array = np.ndarray
+
+
+def fk(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Array]:
+    """Local -> global. lrot (..., J, 4), lpos (..., J, 3) -> grot (..., J, 4), gpos (..., J, 3)."""
+    grot = [lrot[..., 0, :]]
+    gpos = [lpos[..., 0, :]]
+    for j in range(1, len(parents)):
+        p = parents[j]
+        gpos.append(quat.mul_vec(grot[p], lpos[..., j, :]) + gpos[p])
+        grot.append(quat.mul(grot[p], lrot[..., j, :]))
+    return np.stack(grot, axis=-2), np.stack(gpos, axis=-2)
+
+
+def fk_rot(lrot: Array, parents: Array | list[int]) -> Array:
+    """Global rotations only: lrot (..., J, 4) -> grot (..., J, 4)."""
+    grot = [lrot[..., 0, :]]
+    for j in range(1, len(parents)):
+        grot.append(quat.mul(grot[parents[j]], lrot[..., j, :]))
+    return np.stack(grot, axis=-2)
+
+
+def ik_rot(grot: Array, parents: Array | list[int]) -> Array:
+    """Global -> local rotations: grot (..., J, 4) -> lrot (..., J, 4)."""
+    lrot = grot.copy()
+    for j in range(1, len(parents)):
+        lrot[..., j, :] = quat.inv_mul(grot[..., parents[j], :], grot[..., j, :])
+    return lrot
+
+
+def children_of(parents: Array | list[int], j: int) -> list[int]:
+    return [i for i, p in enumerate(parents) if p == j]

@@ -1,0 +1,196 @@
+"""Quaternion maths as free functions over numpy arrays.
+
+Every quaternion array has shape (..., 4) with components in (w, x, y, z) order; batch axes
+come first and broadcast. Vectors have shape (..., 3). Rotations are active: ``mul_vec(q, v)``
+rotates ``v`` by ``q``, and ``mul(a, b)`` applies ``b`` first, then ``a``.
+
+Euler angles go through :class:`scipy.spatial.transform.Rotation` so that every rotation order
+is handled the same, tested way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+Array = np.ndarray
+
+_EPS = 1e-8
+
+
+def eye(shape: tuple[int, ...] = (), dtype: type = np.float64) -> Array:
+    """Identity quaternions of shape (*shape, 4)."""
+    q = np.zeros((*shape, 4), dtype=dtype)
+    q[..., 0] = 1.0
+    return q
+
+
+def normalize(q: Array, eps: float = _EPS) -> Array:
+    """Unit quaternions (..., 4); zero-length inputs stay (near) zero instead of dividing by 0."""
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), eps)
+
+
+def conj(q: Array) -> Array:
+    return np.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
+
+
+def inv(q: Array) -> Array:
+    """Inverse of unit quaternions (the conjugate)."""
+    return conj(q)
+
+
+def mul(a: Array, b: Array) -> Array:
+    """Hamilton product a * b, shapes (..., 4) broadcast."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def inv_mul(a: Array, b: Array) -> Array:
+    """inv(a) * b."""
+    return mul(inv(a), b)
+
+
+def mul_inv(a: Array, b: Array) -> Array:
+    """a * inv(b)."""
+    return mul(a, inv(b))
+
+
+def mul_vec(q: Array, v: Array) -> Array:
+    """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def inv_mul_vec(q: Array, v: Array) -> Array:
+    """Rotate vectors v by inv(q)."""
+    return mul_vec(inv(q), v)
+
+
+def dot(a: Array, b: Array) -> Array:
+    return np.sum(a * b, axis=-1)
+
+
+def abs(q: Array) -> Array:  # noqa: A001 - the quaternion-sign canonical form, as in quat.py
+    """Quaternions with non-negative w (the same rotation)."""
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def unroll(q: Array, axis: int = 0) -> Array:
+    """Sign continuity along ``axis`` (time): flip each quaternion to the hemisphere of its
+    predecessor, so that consecutive frames never jump between q and -q."""
+    q = np.moveaxis(np.array(q, dtype=np.float64, copy=True), axis, 0)
+    for i in range(1, len(q)):
+        d = dot(q[i], q[i - 1])
+        q[i] = np.where(d[..., None] < 0.0, -q[i], q[i])
+    return np.moveaxis(q, 0, axis)
+
+
+def align(q: Array, ref: Array) -> Array:
+    """Flip q (..., 4) into the hemisphere of ref (broadcastable)."""
+    return np.where(dot(q, ref)[..., None] < 0.0, -q, q)
+
+
+def lerp(a: Array, b: Array, t: Array | float) -> Array:
+    t = np.asarray(t)
+    return a * (1.0 - t) + b * t
+
+
+def nlerp(a: Array, b: Array, t: Array | float, eps: float = _EPS) -> Array:
+    return normalize(lerp(a, align(b, a), t), eps=eps)
+
+
+def slerp(a: Array, b: Array, t: Array | float, eps: float = 1e-6) -> Array:
+    """Spherical interpolation along the shorter arc; t broadcasts against (...,) and may carry
+    a trailing axis of 1. Falls back to nlerp where the arc is shorter than ``eps``."""
+    t = np.asarray(t, dtype=np.float64)
+    b = align(b, a)
+    d = np.clip(dot(a, b), -1.0, 1.0)[..., None]
+    omega = np.arccos(d)
+    s = np.sin(omega)
+    small = s < eps
+    s_safe = np.where(small, 1.0, s)
+    wa = np.where(small, 1.0 - t, np.sin((1.0 - t) * omega) / s_safe)
+    wb = np.where(small, t, np.sin(t * omega) / s_safe)
+    return normalize(wa * a + wb * b)
+
+
+def from_angle_axis(angle: Array, axis: Array, eps: float = _EPS) -> Array:
+    """angle (...,) radians, axis (..., 3) -> (..., 4)."""
+    angle = np.asarray(angle)[..., None]
+    axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), eps)
+    return np.concatenate([np.cos(angle / 2.0), np.sin(angle / 2.0) * axis], axis=-1)
+
+
+def to_angle_axis(q: Array, eps: float = _EPS) -> tuple[Array, Array]:
+    """(..., 4) -> angle (...,) in [0, pi], axis (..., 3)."""
+    q = abs(normalize(q))
+    s = np.linalg.norm(q[..., 1:], axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 0])
+    axis = q[..., 1:] / np.maximum(s, eps)[..., None]
+    return angle, axis
+
+
+def between(v0: Array, v1: Array, eps: float = _EPS) -> Array:
+    """Shortest rotation taking direction v0 (..., 3) onto v1 (..., 3)."""
+    v0 = v0 / np.maximum(np.linalg.norm(v0, axis=-1, keepdims=True), eps)
+    v1 = v1 / np.maximum(np.linalg.norm(v1, axis=-1, keepdims=True), eps)
+    c = np.cross(v0, v1)
+    w = 1.0 + np.sum(v0 * v1, axis=-1, keepdims=True)
+    q = np.concatenate([w, c], axis=-1)
+    # Opposite vectors: any axis orthogonal to v0 works.
+    opposite = w[..., 0] < eps
+    if np.any(opposite):
+        ortho = np.cross(v0, np.array([1.0, 0.0, 0.0]))
+        bad = np.linalg.norm(ortho, axis=-1) < 1e-3
+        ortho = np.where(bad[..., None], np.cross(v0, np.array([0.0, 1.0, 0.0])), ortho)
+        q = np.where(opposite[..., None], np.concatenate([np.zeros_like(w), ortho], axis=-1), q)
+    return normalize(q, eps=eps)
+
+
+def _to_scipy(q: Array) -> Array:
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def _from_scipy(xyzw: Array) -> Array:
+    return np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1)
+
+
+def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
+    """Intrinsic Euler angles (..., 3), one angle per letter of ``order`` (e.g. "ZXY", the BVH
+    channel order, applied left to right as rotations about the moving axes) -> (..., 4)."""
+    angles = np.asarray(angles, dtype=np.float64)
+    shape = angles.shape[:-1]
+    r = Rotation.from_euler(order.upper(), angles.reshape(-1, 3), degrees=degrees)
+    return _from_scipy(r.as_quat()).reshape(*shape, 4)
+
+
+def to_euler(q: Array, order: str, degrees: bool = True) -> Array:
+    """(..., 4) -> intrinsic Euler angles (..., 3) in ``order``."""
+    q = np.asarray(q, dtype=np.float64)
+    shape = q.shape[:-1]
+    r = Rotation.from_quat(_to_scipy(normalize(q)).reshape(-1, 4))
+    return r.as_euler(order.upper(), degrees=degrees).reshape(*shape, 3)
+
+
+def to_matrix(q: Array) -> Array:
+    """(..., 4) -> rotation matrices (..., 3, 3)."""
+    q = np.asarray(q, dtype=np.float64)
+    shape = q.shape[:-1]
+    return Rotation.from_quat(_to_scipy(normalize(q)).reshape(-1, 4)).as_matrix().reshape(*shape, 3, 3)
+
+
+def from_matrix(m: Array) -> Array:
+    m = np.asarray(m, dtype=np.float64)
+    shape = m.shape[:-2]
+    return _from_scipy(Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()).reshape(*shape, 4)
