@@ -88,11 +88,17 @@ def abs(q: Array) -> Array:  # noqa: A001 - the quaternion-sign canonical form, 
 
 def unroll(q: Array, axis: int = 0) -> Array:
     """Sign continuity along ``axis`` (time): flip each quaternion to the hemisphere of its
-    predecessor, so that consecutive frames never jump between q and -q."""
+    predecessor, so that consecutive frames never jump between q and -q.
+
+    Vectorised: flipping frame i flips its dot product with both neighbours, so the sign that
+    frame i needs is the running product of the signs of the consecutive dot products (a loop
+    over frames costs ~10 us a frame, which the BVH reader cannot afford)."""
     q = np.moveaxis(np.array(q, dtype=np.float64, copy=True), axis, 0)
-    for i in range(1, len(q)):
-        d = dot(q[i], q[i - 1])
-        q[i] = np.where(d[..., None] < 0.0, -q[i], q[i])
+    if len(q) < 2:
+        return np.moveaxis(q, 0, axis)
+    d = dot(q[1:], q[:-1])
+    sign = np.cumprod(np.where(d < 0.0, -1.0, 1.0), axis=0)
+    q[1:] *= sign[..., None]
     return np.moveaxis(q, 0, axis)
 
 
@@ -166,13 +172,34 @@ def _from_scipy(xyzw: Array) -> Array:
     return np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1)
 
 
+_AXES = {"X": 1, "Y": 2, "Z": 3}
+
+
 def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
-    """Intrinsic Euler angles (..., 3), one angle per letter of ``order`` (e.g. "ZXY", the BVH
-    channel order, applied left to right as rotations about the moving axes) -> (..., 4)."""
+    """Intrinsic Euler angles (..., len(order)), one angle per letter of ``order`` (e.g. "ZXY",
+    the BVH channel order, applied left to right as rotations about the moving axes) -> (..., 4).
+
+    ``order`` has 1 to 3 letters from X, Y, Z (case-insensitive, always intrinsic). The result
+    equals ``Rotation.from_euler(order.upper(), ...)`` (tested against scipy), but is composed
+    here as q = q_1 * q_2 * q_3 of single-axis quaternions: scipy 1.17's ``from_euler`` costs
+    ~2 us a rotation, which alone would exceed the BVH reader's time budget.
+    """
     angles = np.asarray(angles, dtype=np.float64)
-    shape = angles.shape[:-1]
-    r = Rotation.from_euler(order.upper(), angles.reshape(-1, 3), degrees=degrees)
-    return _from_scipy(r.as_quat()).reshape(*shape, 4)
+    order = order.upper()
+    if not 1 <= len(order) <= 3 or any(c not in _AXES for c in order):
+        raise ValueError(f"bad Euler order {order!r}")
+    if angles.shape[-1:] != (len(order),):
+        raise ValueError(f"angles must have shape (..., {len(order)}), got {angles.shape}")
+    half = np.radians(angles) * 0.5 if degrees else angles * 0.5
+    c, s = np.cos(half), np.sin(half)
+    out = None
+    for i, letter in enumerate(order):
+        qi = np.zeros((*angles.shape[:-1], 4))
+        qi[..., 0] = c[..., i]
+        qi[..., _AXES[letter]] = s[..., i]
+        out = qi if out is None else mul(out, qi)
+    assert out is not None
+    return out
 
 
 def to_euler(q: Array, order: str, degrees: bool = True) -> Array:

@@ -1,0 +1,543 @@
+"""BVH reading and writing.
+
+``read_bvh(source, limits) -> Motion`` and ``write_bvh(m) -> str``. The :class:`Motion` has
+``lrot`` (F, J, 4) unit quaternions (w, x, y, z), sign-unrolled in time, ``lpos`` (F, J, 3),
+``offsets`` (J, 3), ``parents`` (J,), ``channels`` (J,) tuples of channel names in file order,
+``end_sites`` {joint index: (3,) offset} and ``frame_time`` seconds.
+
+Conventions:
+
+* Joints are numbered in file order (depth-first, parents before children).
+* A joint's rotation channels, read left to right, are an intrinsic Euler rotation in that order
+  ("Zrotation Xrotation Yrotation" -> order "ZXY", R = Rz Rx Ry); any order, and any subset of
+  the three axes, is accepted.
+* Position channels *replace* the joint's OFFSET (as Blender reads BVH): ``lpos`` is the
+  OFFSET with the animated axes overwritten. Joints without position channels keep the OFFSET.
+* Channels may come in any order (rotations before positions is fine); 0 to 6 per joint.
+* ``Frames:`` may be followed by tabs or spaces; CRLF, CR and LF line ends; scientific notation.
+
+Every problem with the input raises :class:`BVHError` (a ``ValueError``) with ``.line`` (the
+1-based line number, or None) and a plain message; nothing else escapes for bad content. Sizes
+are bounded by :class:`BVHLimits`. The motion block is parsed with ``np.loadtxt`` (C speed);
+only when that fails is the block re-read line by line to say exactly what is wrong.
+
+The writer keeps the joint order, each joint's channel layout and the frame time. Euler angles
+are written in scipy's canonical ranges (first and last angle in [-180, 180], middle in
+[-90, 90] for Tait-Bryan orders), so input angles in those ranges (all of the Bandai data) are
+reproduced exactly; others come back as the same rotation with different numbers.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from motion import quat
+from motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
+
+Array = np.ndarray
+
+__all__ = ["BVHError", "BVHLimits", "read_bvh", "read_bvh_file", "parse_bvh", "write_bvh"]
+
+
+class BVHError(ValueError):
+    """A malformed or unsupported BVH. ``line`` is the 1-based line number, or None."""
+
+    def __init__(self, message: str, line: int | None = None) -> None:
+        self.message = message
+        self.line = line
+        super().__init__(f"line {line}: {message}" if line is not None else message)
+
+
+@dataclass(frozen=True)
+class BVHLimits:
+    """Upper bounds that protect a service from hostile or runaway input."""
+
+    max_joints: int = 256
+    max_frames: int = 100_000
+    max_bytes: int = 256 * 1024 * 1024
+
+
+DEFAULT_LIMITS = BVHLimits()
+
+# Canonical spelling of each channel name, looked up case-insensitively.
+_CHANNELS = {c.lower(): c for c in (*POSITION_CHANNELS, *ROTATION_CHANNELS)}
+_AXIS = {"X": 0, "Y": 1, "Z": 2}
+_KEYWORDS = {"{", "}", "JOINT", "End", "OFFSET", "CHANNELS", "ROOT", "MOTION"}
+_TOKEN = re.compile(r"[{}]|[^\s{}]+")
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\Z")
+_NONFINITE = re.compile(r"[+-]?(?:nan|inf|infinity)\Z", re.IGNORECASE)
+_MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
+_FRAMES = re.compile(r"\s*Frames\s*:\s*(\S*)\s*\Z")
+_FRAME_TIME = re.compile(r"\s*Frame\s+Time\s*:\s*(\S*)\s*\Z")
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def read_bvh(source: str | os.PathLike[str] | bytes, limits: BVHLimits | None = None) -> Motion:
+    """Read a BVH from text, bytes or a path.
+
+    ``bytes`` are the file's content; an ``os.PathLike`` is a file to read; a ``str`` is BVH text
+    when it starts with ``HIERARCHY`` (after whitespace) or contains a line break, else a path.
+    """
+    if isinstance(source, bytes | bytearray | memoryview):
+        return parse_bvh(bytes(source), limits)
+    if isinstance(source, os.PathLike):
+        return read_bvh_file(source, limits)
+    if isinstance(source, str):
+        if source.lstrip().startswith("HIERARCHY") or "\n" in source or "\r" in source:
+            return parse_bvh(source, limits)
+        if not os.path.isfile(source):
+            raise BVHError("input is neither BVH text (which starts with HIERARCHY) nor an existing file")
+        return read_bvh_file(source, limits)
+    raise TypeError(f"read_bvh expects str, bytes or a path, not {type(source).__name__}")
+
+
+def read_bvh_file(path: str | os.PathLike[str], limits: BVHLimits | None = None) -> Motion:
+    """Read a BVH file. I/O problems raise ``OSError``; bad content raises :class:`BVHError`."""
+    limits = limits or DEFAULT_LIMITS
+    size = os.path.getsize(path)
+    if size > limits.max_bytes:
+        raise BVHError(f"file is {size} bytes, more than the limit of {limits.max_bytes}")
+    with open(path, "rb") as f:
+        data = f.read(limits.max_bytes + 1)
+    return parse_bvh(data, limits)
+
+
+def parse_bvh(text: str | bytes, limits: BVHLimits | None = None) -> Motion:
+    """Parse BVH content (text, or bytes decoded as UTF-8)."""
+    limits = limits or DEFAULT_LIMITS
+    text = _decode(text, limits)
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+
+    m = _MOTION.search(text)
+    header = text if m is None else text[: m.start()]
+    skel = _parse_hierarchy(header, limits, eof_line=header.count("\n") + 1)
+    if m is None:
+        raise BVHError("no MOTION section (truncated file?)", header.count("\n") + 1)
+    motion_line = header.count("\n") + 1
+
+    pos = m.end()
+    frames_line, frames_text, pos = _next_line(text, pos, motion_line)
+    if frames_text is None:
+        raise BVHError("missing 'Frames:' line after MOTION (truncated file?)", motion_line)
+    mf = _FRAMES.match(frames_text)
+    if mf is None:
+        raise BVHError(f"expected 'Frames: N', found {_clip(frames_text)!r}", frames_line)
+    if not mf.group(1).isdigit():
+        raise BVHError(f"frame count {_clip(mf.group(1))!r} is not a non-negative integer", frames_line)
+    num_frames = int(mf.group(1))
+    if num_frames == 0:
+        raise BVHError("the file has zero frames", frames_line)
+    if num_frames > limits.max_frames:
+        raise BVHError(f"{num_frames} frames, more than the limit of {limits.max_frames}", frames_line)
+
+    ft_line, ft_text, pos = _next_line(text, pos, frames_line)
+    if ft_text is None:
+        raise BVHError("missing 'Frame Time:' line (truncated file?)", frames_line)
+    mt = _FRAME_TIME.match(ft_text)
+    if mt is None:
+        raise BVHError(f"expected 'Frame Time: seconds', found {_clip(ft_text)!r}", ft_line)
+    frame_time = _number(mt.group(1), ft_line, "frame time")
+    if frame_time <= 0.0:
+        raise BVHError(f"frame time must be positive, got {mt.group(1)}", ft_line)
+
+    num_channels = sum(len(c) for c in skel.channels)
+    if num_channels == 0:
+        raise BVHError("the hierarchy declares no channels, so there is no motion to read", motion_line)
+    values = _parse_values(text[pos:], ft_line + 1, num_frames, num_channels)
+    return _build_motion(skel, values, frame_time)
+
+
+def _decode(text: str | bytes, limits: BVHLimits) -> str:
+    if isinstance(text, bytes):
+        if len(text) > limits.max_bytes:
+            raise BVHError(f"input is {len(text)} bytes, more than the limit of {limits.max_bytes}")
+        try:
+            text = text.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            line = text.count(b"\n", 0, exc.start) + 1
+            raise BVHError(f"not a text file: invalid UTF-8 at byte {exc.start}", line) from None
+    elif len(text) > limits.max_bytes:
+        raise BVHError(f"input is {len(text)} characters, more than the limit of {limits.max_bytes}")
+    elif text.startswith("\ufeff"):
+        text = text[1:]
+    nul = text.find("\x00")
+    if nul >= 0:
+        raise BVHError("not a text file: it contains NUL bytes", text.count("\n", 0, nul) + 1)
+    return text
+
+
+def _clip(s: str, n: int = 40) -> str:
+    return s if len(s) <= n else s[:n] + "..."
+
+
+def _number(tok: str, line: int, what: str) -> float:
+    if _NUMBER.match(tok):
+        return float(tok)
+    if _NONFINITE.match(tok):
+        raise BVHError(f"{what} is {tok}; NaN and infinity are not allowed", line)
+    raise BVHError(f"{what}: {_clip(tok)!r} is not a number", line)
+
+
+def _next_line(text: str, pos: int, line: int) -> tuple[int, str | None, int]:
+    """The next non-blank line after ``pos`` (which sits at the end of line ``line``):
+    (its line number, its text or None at end of input, the position after it)."""
+    while True:
+        nl = text.find("\n", pos)
+        if nl < 0:
+            return line, None, len(text)
+        start = nl + 1
+        line += 1
+        end = text.find("\n", start)
+        end = len(text) if end < 0 else end
+        s = text[start:end]
+        if s.strip():
+            return line, s, end
+        pos = end
+        if end == len(text):
+            return line, None, end
+
+
+@dataclass
+class _Skeleton:
+    names: list[str]
+    parents: list[int]
+    offsets: list[tuple[float, float, float]]
+    channels: list[tuple[str, ...]]
+    end_sites: dict[int, Array]
+
+
+class _Tokens:
+    def __init__(self, header: str, eof_line: int) -> None:
+        self.toks: list[tuple[str, int]] = []
+        for i, line in enumerate(header.split("\n"), start=1):
+            self.toks.extend((t, i) for t in _TOKEN.findall(line))
+        self.i = 0
+        self.eof_line = eof_line
+
+    def peek(self) -> tuple[str, int] | None:
+        return self.toks[self.i] if self.i < len(self.toks) else None
+
+    def next(self, expected: str) -> tuple[str, int]:
+        if self.i >= len(self.toks):
+            raise BVHError(f"unexpected end of the hierarchy: expected {expected} (truncated file?)", self.eof_line)
+        tok = self.toks[self.i]
+        self.i += 1
+        return tok
+
+    def expect(self, word: str) -> int:
+        tok, line = self.next(repr(word))
+        if tok != word:
+            raise BVHError(f"expected {word!r}, found {_clip(tok)!r}", line)
+        return line
+
+    def rest_of_line(self, line: int) -> list[str]:
+        """The remaining tokens on ``line`` up to (not including) a brace."""
+        out = []
+        while self.i < len(self.toks) and self.toks[self.i][1] == line and self.toks[self.i][0] not in "{}":
+            out.append(self.toks[self.i][0])
+            self.i += 1
+        return out
+
+
+def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton:
+    toks = _Tokens(header, eof_line)
+    first = toks.peek()
+    if first is None or first[0] != "HIERARCHY":
+        found = "nothing" if first is None else repr(_clip(first[0]))
+        raise BVHError(f"not a BVH file: expected 'HIERARCHY' at the start, found {found}", 1 if first is None else first[1])
+    toks.next("HIERARCHY")
+    kw, line = toks.next("'ROOT'")
+    if kw != "ROOT":
+        raise BVHError(f"expected 'ROOT', found {_clip(kw)!r}", line)
+
+    skel = _Skeleton([], [], [], [], {})
+    seen: dict[str, int] = {}
+    # Stack of open joints: (joint index, line of its '{', has OFFSET, has CHANNELS).
+    stack: list[list[int]] = []
+
+    def open_joint(kw_line: int, parent: int) -> None:
+        name_toks = toks.rest_of_line(kw_line)
+        if not name_toks:
+            raise BVHError("joint without a name", kw_line)
+        name = " ".join(name_toks)
+        if name in _KEYWORDS:
+            raise BVHError(f"joint named {name!r}, a BVH keyword (missing name?)", kw_line)
+        if name in seen:
+            raise BVHError(f"duplicate joint name {name!r} (first on line {seen[name]})", kw_line)
+        if len(skel.names) >= limits.max_joints:
+            raise BVHError(f"more than {limits.max_joints} joints (the limit)", kw_line)
+        brace_line = toks.expect("{")
+        seen[name] = kw_line
+        skel.names.append(name)
+        skel.parents.append(parent)
+        skel.offsets.append((0.0, 0.0, 0.0))
+        skel.channels.append(())
+        stack.append([len(skel.names) - 1, brace_line, 0, 0])
+
+    open_joint(line, -1)
+    while stack:
+        top = stack[-1]
+        j = top[0]
+        tok, line = toks.next(f"'}}' to close joint {skel.names[j]!r} (opened on line {top[1]})")
+        if tok == "OFFSET":
+            if top[2]:
+                raise BVHError(f"second OFFSET in joint {skel.names[j]!r}", line)
+            skel.offsets[j] = _offset(toks, line)
+            top[2] = 1
+        elif tok == "CHANNELS":
+            if top[3]:
+                raise BVHError(f"second CHANNELS in joint {skel.names[j]!r}", line)
+            skel.channels[j] = _channel_list(toks, line, skel.names[j])
+            top[3] = 1
+        elif tok == "JOINT":
+            if not top[2]:
+                raise BVHError(f"joint {skel.names[j]!r} has no OFFSET before its children", line)
+            open_joint(line, j)
+        elif tok == "End":
+            toks.rest_of_line(line)  # "Site"
+            toks.expect("{")
+            site: tuple[float, float, float] | None = None
+            while True:
+                t, ln = toks.next(f"'}}' to close the End Site of {skel.names[j]!r}")
+                if t == "}":
+                    break
+                if t != "OFFSET" or site is not None:
+                    raise BVHError(f"unexpected {_clip(t)!r} in an End Site (only one OFFSET is allowed)", ln)
+                site = _offset(toks, ln)
+            if site is None:
+                raise BVHError(f"End Site of {skel.names[j]!r} has no OFFSET", ln)
+            if j in skel.end_sites:
+                raise BVHError(f"joint {skel.names[j]!r} has more than one End Site", line)
+            skel.end_sites[j] = np.array(site, dtype=np.float64)
+        elif tok == "}":
+            if not top[2]:
+                raise BVHError(f"joint {skel.names[j]!r} has no OFFSET", line)
+            stack.pop()
+        else:
+            raise BVHError(f"unexpected {_clip(tok)!r} in joint {skel.names[j]!r}", line)
+
+    extra = toks.peek()
+    if extra is not None:
+        if extra[0] == "ROOT":
+            raise BVHError("more than one ROOT hierarchy is not supported", extra[1])
+        if extra[0] == "}":
+            raise BVHError("unbalanced braces: '}' without a matching '{'", extra[1])
+        raise BVHError(f"unexpected {_clip(extra[0])!r} after the hierarchy", extra[1])
+    return skel
+
+
+def _offset(toks: _Tokens, line: int) -> tuple[float, float, float]:
+    vals = []
+    for _ in range(3):
+        tok, ln = toks.next("three OFFSET numbers")
+        if ln != line and not _NUMBER.match(tok):
+            raise BVHError(f"OFFSET needs 3 numbers, found {len(vals)}", line)
+        vals.append(_number(tok, ln, "OFFSET value"))
+    return vals[0], vals[1], vals[2]
+
+
+def _channel_list(toks: _Tokens, line: int, joint: str) -> tuple[str, ...]:
+    tok, ln = toks.next("the channel count")
+    if not tok.isdigit():
+        raise BVHError(f"CHANNELS count {_clip(tok)!r} is not an integer", ln)
+    n = int(tok)
+    if n > 6:
+        raise BVHError(f"joint {joint!r} declares {n} channels; at most 6 are supported", ln)
+    names: list[str] = []
+    for k in range(n):
+        t, ln = toks.next(f"{n} channel names")
+        if t in _KEYWORDS:
+            raise BVHError(f"CHANNELS declares {n} channels but lists {k}", line)
+        c = _CHANNELS.get(t.lower())
+        if c is None:
+            raise BVHError(f"unknown channel name {_clip(t)!r}", ln)
+        if c in names:
+            raise BVHError(f"channel {c} appears twice in joint {joint!r}", ln)
+        names.append(c)
+    return tuple(names)
+
+
+def _parse_values(block: str, first_line: int, num_frames: int, num_channels: int) -> Array:
+    """The (F, C) motion values. ``first_line`` is the line number of ``block``'s first line."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data" is reported below
+            values = np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
+        values = None
+    if (
+        values is None
+        or values.shape != (num_frames, num_channels)
+        or not np.isfinite(values).all()
+    ):
+        _diagnose_values(block, first_line, num_frames, num_channels)
+        # The fast path and the diagnosis disagree only for exotic numbers loadtxt refuses.
+        raise BVHError("the motion block could not be parsed", first_line)
+    return values
+
+
+def _diagnose_values(block: str, first_line: int, num_frames: int, num_channels: int) -> None:
+    """Re-read the motion block line by line and raise a BVHError at the first problem."""
+    row = 0
+    last = first_line
+    lines = block.split("\n")
+    for i, line in enumerate(lines):
+        toks = line.split()
+        if not toks:
+            continue
+        ln = first_line + i
+        last = ln
+        if row >= num_frames:
+            raise BVHError(f"more motion lines than 'Frames: {num_frames}'", ln)
+        if len(toks) != num_channels:
+            few = "too few" if len(toks) < num_channels else "too many"
+            hint = " (truncated file?)" if len(toks) < num_channels and not any(t.split() for t in lines[i + 1 :]) else ""
+            raise BVHError(
+                f"{few} values: expected {num_channels} (one per channel), found {len(toks)}{hint}", ln
+            )
+        for k, t in enumerate(toks):
+            if not _NUMBER.match(t):
+                _number(t, ln, f"value {k + 1}")
+        row += 1
+    if row < num_frames:
+        raise BVHError(f"'Frames: {num_frames}' but only {row} motion lines (truncated file?)", last)
+
+
+def _build_motion(skel: _Skeleton, values: Array, frame_time: float) -> Motion:
+    num_frames = values.shape[0]
+    num_joints = len(skel.names)
+    offsets = np.array(skel.offsets, dtype=np.float64).reshape(num_joints, 3)
+
+    pos_src: list[int] = []
+    pos_dst: list[int] = []
+    rot_groups: dict[str, tuple[list[int], list[list[int]]]] = {}
+    col = 0
+    for j, chans in enumerate(skel.channels):
+        order = ""
+        rot_cols: list[int] = []
+        for c in chans:
+            if c in POSITION_CHANNELS:
+                pos_src.append(col)
+                pos_dst.append(3 * j + _AXIS[c[0]])
+            else:
+                order += c[0]
+                rot_cols.append(col)
+            col += 1
+        if order:
+            js, cols = rot_groups.setdefault(order, ([], []))
+            js.append(j)
+            cols.append(rot_cols)
+
+    lpos = np.repeat(offsets[None], num_frames, axis=0)
+    if pos_src:
+        lpos.reshape(num_frames, num_joints * 3)[:, pos_dst] = values[:, pos_src]
+    lrot = quat.eye((num_frames, num_joints))
+    for order, (js, cols) in rot_groups.items():
+        lrot[:, js] = quat.from_euler(values[:, np.array(cols)], order)
+    lrot = quat.unroll(lrot, axis=0)
+    return Motion(
+        names=skel.names,
+        parents=np.array(skel.parents, dtype=np.int64),
+        offsets=offsets,
+        lrot=lrot,
+        lpos=lpos,
+        frame_time=frame_time,
+        channels=list(skel.channels),
+        end_sites=skel.end_sites,
+    )
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+DEFAULT_ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
+DEFAULT_JOINT_CHANNELS = ("Zrotation", "Xrotation", "Yrotation")
+
+
+def default_channels(m: Motion, tol: float = 1e-6) -> list[tuple[str, ...]]:
+    """A layout for a Motion without one: 6 channels (positions, then ZXY rotations) for the
+    root and for every joint whose ``lpos`` ever differs from its OFFSET, 3 for the others."""
+    moving = np.abs(m.lpos - m.offsets[None]).max(axis=0).max(axis=-1) > tol if m.num_frames else np.zeros(m.num_joints, bool)
+    return [DEFAULT_ROOT_CHANNELS if j == 0 or moving[j] else DEFAULT_JOINT_CHANNELS for j in range(m.num_joints)]
+
+
+def write_bvh(m: Motion, precision: int = 6) -> str:
+    """A BVH text for ``m``: its joint order (depth-first, children in index order, which is the
+    file order of anything :func:`read_bvh` returned), channel layout and frame time."""
+    parents = [int(p) for p in m.parents]
+    num_joints = len(parents)
+    if num_joints == 0 or parents[0] != -1 or any(p < 0 for p in parents[1:]):
+        raise ValueError("a Motion needs exactly one root, joint 0")
+    channels = list(m.channels) if m.channels else default_channels(m)
+    children: list[list[int]] = [[] for _ in range(num_joints)]
+    for j, p in enumerate(parents[1:], start=1):
+        children[p].append(j)
+
+    fmt = f"{{:.{precision}f}}"
+
+    def vec(v: Array) -> str:
+        return " ".join(fmt.format(float(x)) for x in v)
+
+    out = ["HIERARCHY"]
+    order: list[int] = []
+
+    def emit(j: int, depth: int) -> None:
+        ind = "\t" * depth
+        order.append(j)
+        out.append(f"{ind}{'ROOT' if depth == 0 else 'JOINT'} {m.names[j]}")
+        out.append(f"{ind}{{")
+        out.append(f"{ind}\tOFFSET {vec(m.offsets[j])}")
+        out.append(f"{ind}\tCHANNELS {len(channels[j])}" + "".join(" " + c for c in channels[j]))
+        for c in children[j]:
+            emit(c, depth + 1)
+        if j in m.end_sites:
+            out.append(f"{ind}\tEnd Site")
+            out.append(f"{ind}\t{{")
+            out.append(f"{ind}\t\tOFFSET {vec(np.asarray(m.end_sites[j]))}")
+            out.append(f"{ind}\t}}")
+        out.append(f"{ind}}}")
+
+    # Recursion depth is the hierarchy depth, bounded by BVHLimits.max_joints on read.
+    emit(0, 0)
+    if len(order) != num_joints:
+        raise ValueError("the parents array does not describe one tree")
+
+    # Columns in written order; Euler angles per rotation order, all frames at once.
+    num_frames = m.num_frames
+    cols: list[Array] = []
+    euler: dict[int, Array] = {}
+    groups: dict[str, list[int]] = {}
+    for j in order:
+        rot = "".join(c[0] for c in channels[j] if c in ROTATION_CHANNELS)
+        if rot:
+            groups.setdefault(rot, []).append(j)
+    for rot, js in groups.items():
+        # Partial rotation layouts: decompose with the missing axes last, keep the first angles.
+        full = rot + "".join(a for a in "XYZ" if a not in rot)
+        angles = quat.to_euler(m.lrot[:, js], full)
+        for k, j in enumerate(js):
+            euler[j] = angles[:, k, : len(rot)]
+    for j in order:
+        r = 0
+        for c in channels[j]:
+            if c in POSITION_CHANNELS:
+                cols.append(m.lpos[:, j, _AXIS[c[0]]])
+            else:
+                cols.append(euler[j][:, r])
+                r += 1
+    data = np.stack(cols, axis=1) if cols else np.zeros((num_frames, 0))
+    out.append("MOTION")
+    out.append(f"Frames: {num_frames}")
+    out.append(f"Frame Time: {m.frame_time:.10g}")
+    row = " ".join([f"%.{precision}f"] * data.shape[1])
+    out.extend(row % tuple(r) for r in data.tolist())
+    return "\n".join(out) + "\n"
