@@ -1,0 +1,188 @@
+"""``dmin evaluate``: the quality benchmark (and the AIN evaluation) from the command line.
+
+onnxruntime and matplotlib are imported inside :func:`run` only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shlex
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="quality benchmark (LaFAN1 protocol) on the test split",
+        description="L2Q, L2P, NPSS, foot skate and seam jump per method and gap length, on 65-frame "
+        "test windows every 40 frames. Baselines: zero-velocity and Interp; --model adds DMIN "
+        "(and DMIN+IK with --ik); --ain evaluates the gap-length network.",
+    )
+    p.add_argument(
+        "--cache", default=os.environ.get("DMIN_CACHE"), help="dataset cache .npz (default: $DMIN_CACHE)"
+    )
+    p.add_argument("--gaps", default="5,15,30,45", help="comma-separated gap lengths (default 5,15,30,45)")
+    p.add_argument("--model", help="dmin-generator.onnx: adds the DMIN method")
+    p.add_argument("--ik", action="store_true", help="with --model: also DMIN+IK (ik.fix.fix_legs)")
+    p.add_argument("--ain", help="dmin-ain.onnx: evaluate the gap-length classifier")
+    p.add_argument("--out", help="directory for benchmark.md and benchmark.json")
+    p.add_argument("--plots", help="directory for the figures")
+    p.add_argument("--stats", help="training-statistics .npz to read or write (default: OUT/train_stats.npz)")
+    p.add_argument("--max-windows", type=int, help="evaluate at most N test windows (evenly spread)")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--skip-benchmark", action="store_true", help="only the AIN evaluation")
+    p.set_defaults(func=run)
+
+
+def _load_cache(path: str) -> Any:
+    from motion.dataset import load_cache
+
+    return load_cache(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    from evaluation import ain as ain_eval
+    from evaluation import benchmark as bm
+    from evaluation.baselines import BASELINES
+
+    if not args.cache:
+        sys.stderr.write("dmin evaluate: give --cache FILE or set DMIN_CACHE\n")
+        return 2
+    try:
+        gaps = [int(g) for g in str(args.gaps).split(",") if g.strip()]
+    except ValueError:
+        sys.stderr.write(f"dmin evaluate: bad --gaps {args.gaps!r}\n")
+        return 2
+    if any(g < 1 or 2 * bm.CONTEXT + g > bm.WINDOW for g in gaps):
+        sys.stderr.write(f"dmin evaluate: gaps must lie in 1..{bm.WINDOW - 2 * bm.CONTEXT}\n")
+        return 2
+    if args.ik and not args.model:
+        sys.stderr.write("dmin evaluate: --ik needs --model\n")
+        return 2
+    t0 = time.time()
+    progress = not args.no_progress
+    cache = _load_cache(args.cache)
+    names = [str(n) for n in cache.names]
+    parents = np.asarray(cache.parents)
+    roles = bm.find_roles(names)
+    report: dict[str, Any] = {
+        "command": "dmin " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        if sys.argv[1:2] == ["evaluate"]
+        else None,
+        "cache": os.path.abspath(args.cache),
+    }
+    md_parts: list[str] = []
+
+    sessions: dict[str, Any] = {}
+    if args.model or args.ain:
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        providers = [
+            p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in ort.get_available_providers()
+        ]
+        if args.model:
+            sessions["model"] = ort.InferenceSession(args.model, opts, providers=providers)
+        if args.ain:
+            sessions["ain"] = ort.InferenceSession(args.ain, opts, providers=providers)
+
+    if not args.skip_benchmark:
+        from evaluation import models
+
+        methods: dict[str, bm.Method] = dict(BASELINES)
+        if args.model:
+            layout = models.layout_of(sessions["model"])
+            models.check_skeleton(layout, names, parents)
+            methods["DMIN"] = models.make_generator_method(sessions["model"], layout)
+            if args.ik:
+                methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout)
+        stats_path = args.stats or (os.path.join(args.out, "train_stats.npz") if args.out else None)
+        stats = bm.load_or_compute_stats(cache, roles, stats_path, bm.cache_fingerprint(args.cache), progress)
+        windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows)
+        n_clips = len(np.unique(windows.clip))
+        sys.stdout.write(
+            f"test windows: {len(windows)} (from {n_clips} clips; {bm.WINDOW} frames every {bm.STRIDE})\n"
+        )
+        if len(windows) == 0:
+            sys.stderr.write("dmin evaluate: no test window\n")
+            return 1
+        results = bm.evaluate(windows, gaps, methods, parents, roles, stats, args.batch_size, progress)
+        table = bm.results_table(results, list(methods))
+        report.update(
+            n_windows=len(windows),
+            n_clips=n_clips,
+            gaps=gaps,
+            methods=[bm.GROUND_TRUTH, *methods],
+            results=table,
+            protocol={"window": bm.WINDOW, "stride": bm.STRIDE, "context": bm.CONTEXT, "split": "test"},
+            contact_height_cm={names[j]: float(h) for j, h in zip(roles.feet, stats.contact, strict=True)},
+            train_windows=stats.n_windows,
+        )
+        md_parts.append(f"{len(windows)} test windows from {n_clips} clips.\n")
+        md_parts.append(bm.markdown(table, gaps))
+        if args.plots:
+            _plots(args.plots, table, gaps, windows, methods, results, parents, roles, names)
+
+    if args.ain:
+        from evaluation import models
+
+        ain_sess = sessions["ain"]
+        classes = models.ain_classes(ain_sess)
+        ain_layout = models.layout_of(ain_sess)
+        models.check_skeleton(ain_layout, names, parents)
+        data = ain_eval.extract_ain_windows(cache, classes, roles)
+        predictors = {
+            "AIN": ain_eval.onnx_predictor(ain_sess, ain_layout),
+            "distance/speed heuristic": ain_eval.heuristic_predictor(parents, classes),
+        }
+        ain_res = ain_eval.evaluate_ain(data, predictors, classes)
+        report["ain"] = {"classes": classes, "results": ain_res}
+        md_parts.append("**AIN (gap-length classes " + ", ".join(map(str, classes)) + ")**\n")
+        md_parts.append(ain_eval.ain_markdown(ain_res, classes))
+
+    md = "\n".join(md_parts)
+    sys.stdout.write(md + "\n")
+    report["seconds"] = round(time.time() - t0, 1)
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "benchmark.md"), "w") as f:
+            f.write(md + "\n")
+        with open(os.path.join(args.out, "benchmark.json"), "w") as f:
+            json.dump(report, f, indent=2)
+        log.info("wrote %s/benchmark.md and benchmark.json", args.out)
+    return 0
+
+
+def _plots(out_dir, table, gaps, windows, methods, results, parents, roles, names) -> None:  # noqa: ANN001
+    """Figures; the example transition is drawn at the longest gap evaluated."""
+    from evaluation import benchmark as bm
+    from evaluation import plots
+
+    g = max(gaps)
+    res = results[g]
+    w = plots.example_window(res.l2q, "Interp" if "Interp" in res.l2q else next(iter(res.l2q)))
+    length = 2 * bm.CONTEXT + g
+    gt_r = windows.lrot[w : w + 1, :length]
+    gt_p = windows.lpos[w : w + 1, :length]
+    sl = slice(bm.CONTEXT, bm.CONTEXT + g)
+    in_r, in_p = bm.hide_gap(gt_r, gt_p, sl)
+    examples = {bm.GROUND_TRUTH: (gt_r[0], gt_p[0])}
+    for name in ("Interp", "DMIN", "DMIN+IK"):
+        if name in methods:
+            fr, fp = methods[name](in_r, in_p, sl)
+            examples[name] = (
+                np.concatenate([gt_r[0, : sl.start], fr[0], gt_r[0, sl.stop :]]),
+                np.concatenate([gt_p[0, : sl.start], fp[0], gt_p[0, sl.stop :]]),
+            )
+    paths = plots.write_plots(out_dir, table, gaps, examples, parents, roles, names, g)
+    log.info("plots: %s", ", ".join(paths))

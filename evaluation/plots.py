@@ -1,0 +1,151 @@
+"""Benchmark figures (matplotlib, imported inside each function with the Agg backend):
+
+- ``metrics.png``: each metric against gap length, one line per method;
+- ``rotation_curves.png``: the (w, x, y, z) curves of one arm joint's local rotation over a
+  transition for ground truth and the methods (the paper's Fig. 6);
+- ``poses.png``: side-view stick figures of a transition, one strip per method (Fig. 5).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import numpy as np
+
+from evaluation.benchmark import CONTEXT, GROUND_TRUTH, GT_METRICS, METRICS, Roles
+from motion.kinematics import fk
+
+Array = np.ndarray
+
+
+def _plt():  # noqa: ANN202 - matplotlib's pyplot module
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_metrics(table: Mapping[str, Mapping[str, Mapping[str, float]]], gaps: list[int], path: str) -> str:
+    """table {method: {str(gap): {metric: value}}} -> a figure with one panel per metric."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3.5))
+    for ax, metric in zip(axes, METRICS, strict=True):
+        for method, by_gap in table.items():
+            if method == GROUND_TRUTH and metric not in GT_METRICS:
+                continue
+            ys = [by_gap.get(str(g), {}).get(metric, np.nan) for g in gaps]
+            ax.plot(gaps, ys, marker="o", label=method, linestyle="--" if method == GROUND_TRUTH else "-")
+        ax.set_title(metric)
+        ax.set_xlabel("gap (frames)")
+        ax.set_xticks(gaps)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_rotation_curves(
+    frames: Mapping[str, Array], joint: int, joint_name: str, gap: int, path: str
+) -> str:
+    """frames {method: lrot (F, J, 4)} of one window (ground truth first) -> the local rotation
+    components of ``joint`` over the window, gap frames shaded."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5), sharex=True)
+    s, e = CONTEXT, CONTEXT + gap
+    for k, comp in enumerate("wxyz"):
+        ax = axes[k]
+        ax.axvspan(s - 0.5, e - 0.5, color="0.9")
+        for method, lrot in frames.items():
+            ax.plot(
+                np.arange(len(lrot)),
+                lrot[:, joint, k],
+                label=method,
+                linewidth=2 if method == GROUND_TRUTH else 1.2,
+                color="k" if method == GROUND_TRUTH else None,
+            )
+        ax.set_title(f"{joint_name} local {comp}")
+        ax.set_xlabel("frame")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_pose_strip(
+    frames: Mapping[str, tuple[Array, Array]], parents: Array, gap: int, path: str, every: int = 3
+) -> str:
+    """frames {method: (lrot (F, J, 4), lpos (F, J, 3))} of one canonical window -> one row of
+    side-view stick figures per method (x forward, y up), every ``every``-th frame, context poses
+    dark and generated poses red, each pose shifted right by its frame index so that the strip
+    reads in time even when the character stands still."""
+    plt = _plt()
+    rows = len(frames)
+    fig, axes = plt.subplots(rows, 1, figsize=(16, 2.6 * rows), squeeze=False)
+    s, e = CONTEXT, CONTEXT + gap
+    for ax, (method, (lrot, lpos)) in zip(axes[:, 0], frames.items(), strict=True):
+        _, g = fk(lrot, lpos, parents)
+        shift = 0.0
+        picks = sorted(set(range(0, len(g), every)) | {s - 1, e})
+        span = max(float(np.ptp(g[..., 0])) / max(len(picks), 1), 30.0)
+        for t in picks:
+            gen = s <= t < e
+            color = "tab:red" if gen and method != GROUND_TRUTH else "0.15"
+            x = g[t, :, 0] - g[t, :, 0].mean() + shift
+            for j, p in enumerate(parents):
+                if p >= 0:
+                    ax.plot([x[p], x[j]], [g[t, p, 1], g[t, j, 1]], color=color, linewidth=1.2)
+            shift += span
+        ax.set_aspect("equal")
+        ax.set_title(
+            f"{method} (gap {gap}; red: generated frames)"
+            if method != GROUND_TRUTH
+            else f"{method} (gap {gap})"
+        )
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def example_window(l2q_by_method: Mapping[str, Array], method: str = "Interp") -> int:
+    """The window to draw: the one where ``method`` is at its 90th-percentile L2Q, a clear but
+    not pathological transition."""
+    v = np.asarray(l2q_by_method[method])
+    order = np.argsort(v)
+    return int(order[int(0.9 * (len(v) - 1))])
+
+
+def write_plots(
+    out_dir: str,
+    table: Mapping[str, Mapping[str, Mapping[str, float]]],
+    gaps: list[int],
+    examples: Mapping[str, tuple[Array, Array]],
+    parents: Array,
+    roles: Roles,
+    joint_names: list[str],
+    example_gap: int,
+) -> list[str]:
+    """All three figures into ``out_dir``; examples {method: (lrot, lpos)} of one window of
+    10 + example_gap + 10 frames, ground truth first."""
+    os.makedirs(out_dir, exist_ok=True)
+    paths = [plot_metrics(table, gaps, os.path.join(out_dir, "metrics.png"))]
+    if examples:
+        paths.append(
+            plot_rotation_curves(
+                {m: r for m, (r, _) in examples.items()},
+                roles.arm,
+                joint_names[roles.arm],
+                example_gap,
+                os.path.join(out_dir, "rotation_curves.png"),
+            )
+        )
+        paths.append(plot_pose_strip(examples, parents, example_gap, os.path.join(out_dir, "poses.png")))
+    return paths
