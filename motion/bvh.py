@@ -152,7 +152,8 @@ def parse_bvh(text: str | bytes, limits: BVHLimits | None = None) -> Motion:
     num_channels = sum(len(c) for c in skel.channels)
     if num_channels == 0:
         raise BVHError("the hierarchy declares no channels, so there is no motion to read", motion_line)
-    values = _parse_values(text[pos:], ft_line + 1, num_frames, num_channels)
+    # ``pos`` sits on the newline that ends the Frame Time line; the block starts after it.
+    values = _parse_values(text[pos + 1 :], ft_line + 1, num_frames, num_channels)
     return _build_motion(skel, values, frame_time)
 
 
@@ -166,7 +167,8 @@ def _decode(text: str | bytes, limits: BVHLimits) -> str:
             line = text.count(b"\n", 0, exc.start) + 1
             raise BVHError(f"not a text file: invalid UTF-8 at byte {exc.start}", line) from None
     elif len(text) > limits.max_bytes:
-        raise BVHError(f"input is {len(text)} characters, more than the limit of {limits.max_bytes}")
+        # Characters, not encoded bytes: encoding megabytes only to count them is not worth it.
+        raise BVHError(f"input is {len(text)} characters, more than the limit of {limits.max_bytes} bytes")
     elif text.startswith("\ufeff"):
         text = text[1:]
     nul = text.find("\x00")
@@ -523,7 +525,10 @@ def write_bvh(m: Motion, precision: int = 6) -> str:
     for rot, js in groups.items():
         # Partial rotation layouts: decompose with the missing axes last, keep the first angles.
         full = rot + "".join(a for a in "XYZ" if a not in rot)
-        angles = quat.to_euler(m.lrot[:, js], full)
+        with warnings.catch_warnings():
+            # Gimbal lock: scipy zeroes the last angle, which still encodes the same rotation.
+            warnings.simplefilter("ignore", UserWarning)
+            angles = quat.to_euler(m.lrot[:, js], full)
         for k, j in enumerate(js):
             euler[j] = angles[:, k, : len(rot)]
     for j in order:
