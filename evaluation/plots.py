@@ -32,12 +32,22 @@ def plot_metrics(table: Mapping[str, Mapping[str, Mapping[str, float]]], gaps: l
     """table {method: {str(gap): {metric: value}}} -> a figure with one panel per metric."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3.5))
+    # One colour per method across all panels (ground truth is missing from some panels, so the
+    # default colour cycle would shift).
+    colors = {m: ("k" if m == GROUND_TRUTH else f"C{i}") for i, m in enumerate(table)}
     for ax, metric in zip(axes, METRICS, strict=True):
         for method, by_gap in table.items():
             if method == GROUND_TRUTH and metric not in GT_METRICS:
                 continue
             ys = [by_gap.get(str(g), {}).get(metric, np.nan) for g in gaps]
-            ax.plot(gaps, ys, marker="o", label=method, linestyle="--" if method == GROUND_TRUTH else "-")
+            ax.plot(
+                gaps,
+                ys,
+                marker="o",
+                label=method,
+                color=colors[method],
+                linestyle="--" if method == GROUND_TRUTH else "-",
+            )
         ax.set_title(metric)
         ax.set_xlabel("gap (frames)")
         ax.set_xticks(gaps)
@@ -78,28 +88,44 @@ def plot_rotation_curves(
     return path
 
 
+def _subtree(parents: Array, root: int) -> list[int]:
+    """``root`` and its descendants (parents precede children)."""
+    keep = {root}
+    for j, p in enumerate(parents):
+        if p in keep:
+            keep.add(j)
+    return sorted(keep)
+
+
 def plot_pose_strip(
-    frames: Mapping[str, tuple[Array, Array]], parents: Array, gap: int, path: str, every: int = 3
+    frames: Mapping[str, tuple[Array, Array]],
+    parents: Array,
+    gap: int,
+    path: str,
+    root: int = 0,
+    every: int = 3,
 ) -> str:
     """frames {method: (lrot (F, J, 4), lpos (F, J, 3))} of one canonical window -> one row of
     side-view stick figures per method (x forward, y up), every ``every``-th frame, context poses
     dark and generated poses red, each pose shifted right by its frame index so that the strip
-    reads in time even when the character stands still."""
+    reads in time even when the character stands still. Only the ``root`` joint's subtree is drawn
+    (a static hierarchy root such as Bandai's joint_Root would add a bone to the floor)."""
     plt = _plt()
     rows = len(frames)
     fig, axes = plt.subplots(rows, 1, figsize=(16, 2.6 * rows), squeeze=False)
     s, e = CONTEXT, CONTEXT + gap
+    drawn = set(_subtree(parents, root))
     for ax, (method, (lrot, lpos)) in zip(axes[:, 0], frames.items(), strict=True):
         _, g = fk(lrot, lpos, parents)
         shift = 0.0
         picks = sorted(set(range(0, len(g), every)) | {s - 1, e})
-        span = max(float(np.ptp(g[..., 0])) / max(len(picks), 1), 30.0)
+        span = 35.0  # cm between poses: about a body depth, so that side views do not overlap much
         for t in picks:
             gen = s <= t < e
             color = "tab:red" if gen and method != GROUND_TRUTH else "0.15"
-            x = g[t, :, 0] - g[t, :, 0].mean() + shift
+            x = g[t, :, 0] - g[t, root, 0] + shift
             for j, p in enumerate(parents):
-                if p >= 0:
+                if p >= 0 and p in drawn and j in drawn:
                     ax.plot([x[p], x[j]], [g[t, p, 1], g[t, j, 1]], color=color, linewidth=1.2)
             shift += span
         ax.set_aspect("equal")
@@ -147,5 +173,9 @@ def write_plots(
                 os.path.join(out_dir, "rotation_curves.png"),
             )
         )
-        paths.append(plot_pose_strip(examples, parents, example_gap, os.path.join(out_dir, "poses.png")))
+        paths.append(
+            plot_pose_strip(
+                examples, parents, example_gap, os.path.join(out_dir, "poses.png"), root=roles.root
+            )
+        )
     return paths
