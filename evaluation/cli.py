@@ -76,9 +76,8 @@ def run(args: argparse.Namespace) -> int:
     parents = np.asarray(cache.parents)
     roles = bm.find_roles(names)
     report: dict[str, Any] = {
-        "command": "dmin " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-        if sys.argv[1:2] == ["evaluate"]
-        else None,
+        # The process's own command line (the console script's argv), for reproducing a run.
+        "command": shlex.join(["dmin", *sys.argv[1:]]),
         "cache": os.path.abspath(args.cache),
     }
     md_parts: list[str] = []
