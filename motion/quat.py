@@ -64,12 +64,20 @@ def mul_inv(a: Array, b: Array) -> Array:
     return mul(a, inv(b))
 
 
+def cross(a: Array, b: Array) -> Array:
+    """Cross product over the last axis (..., 3); np.cross's axis juggling costs more than the
+    maths on the small arrays FK loops over."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def mul_vec(q: Array, v: Array) -> Array:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * cross(u, v)
+    return v + w * t + cross(u, t)
 
 
 def inv_mul_vec(q: Array, v: Array) -> Array:
@@ -179,10 +187,11 @@ def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
     """Intrinsic Euler angles (..., len(order)), one angle per letter of ``order`` (e.g. "ZXY",
     the BVH channel order, applied left to right as rotations about the moving axes) -> (..., 4).
 
-    ``order`` has 1 to 3 letters from X, Y, Z (case-insensitive, always intrinsic). The result
-    equals ``Rotation.from_euler(order.upper(), ...)`` (tested against scipy), but is composed
-    here as q = q_1 * q_2 * q_3 of single-axis quaternions: scipy 1.17's ``from_euler`` costs
-    ~2 us a rotation, which alone would exceed the BVH reader's time budget.
+    ``order`` has 1 to 3 letters from X, Y, Z (case-insensitive, always intrinsic; repeated
+    letters as in "ZXZ" work too). The result equals ``Rotation.from_euler(order.upper(), ...)``
+    (tested against scipy), but is composed here as q = q_1 * q_2 * q_3 of single-axis
+    quaternions: scipy 1.17's ``from_euler`` costs ~2 us a rotation, which alone would exceed
+    the BVH reader's time budget.
     """
     angles = np.asarray(angles, dtype=np.float64)
     order = order.upper()
@@ -190,16 +199,32 @@ def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
         raise ValueError(f"bad Euler order {order!r}")
     if angles.shape[-1:] != (len(order),):
         raise ValueError(f"angles must have shape (..., {len(order)}), got {angles.shape}")
-    half = np.radians(angles) * 0.5 if degrees else angles * 0.5
-    c, s = np.cos(half), np.sin(half)
-    out = None
-    for i, letter in enumerate(order):
-        qi = np.zeros((*angles.shape[:-1], 4))
-        qi[..., 0] = c[..., i]
-        qi[..., _AXES[letter]] = s[..., i]
-        out = qi if out is None else mul(out, qi)
-    assert out is not None
-    return out
+    half = angles * (np.pi / 360.0) if degrees else angles * 0.5
+    s = np.sin(half)
+    if half.size and np.abs(half).max() <= np.pi / 2:
+        # cos >= 0 here, and (1 - s)(1 + s) keeps c^2 + s^2 == 1 to rounding: this halves the
+        # cost of the trigonometry, the bulk of this function.
+        c = np.sqrt((1.0 - s) * (1.0 + s))
+    else:
+        c = np.cos(half)
+    w = c[..., 0]
+    zero = np.zeros_like(w)
+    comps = [w, zero, zero, zero]
+    comps[_AXES[order[0]]] = s[..., 0]
+    for i, letter in enumerate(order[1:], start=1):
+        comps = _mul_axis(comps, c[..., i], s[..., i], letter)
+    return np.stack(comps, axis=-1)
+
+
+def _mul_axis(q: list[Array], c: Array, s: Array, axis: str) -> list[Array]:
+    """q * (c, s * e_axis): the Hamilton product with a single-axis quaternion, written out so
+    that the zero components cost nothing."""
+    w, x, y, z = q
+    if axis == "X":
+        return [w * c - x * s, w * s + x * c, y * c + z * s, z * c - y * s]
+    if axis == "Y":
+        return [w * c - y * s, x * c - z * s, w * s + y * c, x * s + z * c]
+    return [w * c - z * s, x * c + y * s, y * c - x * s, w * s + z * c]
 
 
 def to_euler(q: Array, order: str, degrees: bool = True) -> Array:

@@ -1,0 +1,88 @@
+"""``dmin train generator|ain``: argument parsing only; torch is imported by the command."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import fields
+
+_LOSSES = ("mask", "overlap", "smooth", "bpe", "ssim", "grot", "adv", "pos")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the generator or AIN (needs the train extra)")
+    tsub = p.add_subparsers(dest="what", required=True)
+
+    g = tsub.add_parser("generator", help="train the DMIN generator + PatchGAN")
+    _common(g, steps=12000, batch=32, out="runs/generator")
+    g.add_argument("--lr", type=float, default=5e-4)
+    g.add_argument("--lr-step", type=int, default=10000, help="halve the learning rate every N batches")
+    g.add_argument("--d-lr", type=float, default=2e-5)
+    g.add_argument("--val-every", type=int, default=1000)
+    g.add_argument("--max-minutes", type=float, default=0.0, help="stop with a checkpoint after this wall time")
+    g.add_argument("--channels", type=int, default=64)
+    g.add_argument("--levels", type=int, default=4)
+    g.add_argument("--growth", type=float, default=1.5)
+    g.add_argument("--max-channels", type=int, default=128)
+    g.add_argument("--no-adain", action="store_true", help="ablation: without the AdaIN branch")
+    g.add_argument("--relu", action="store_true", help="ablation: ReLU instead of Swish in the residual blocks")
+    g.add_argument("--unet", action="store_true", help="ablation: u-net merges (concat) instead of the hourglass")
+    g.add_argument("--no-gan", action="store_true", help="ablation: without the discriminator")
+    for name in _LOSSES:
+        g.add_argument(f"--w-{name}", type=float, default=None, help=f"weight of the {name} loss (0 disables it)")
+    g.set_defaults(func=_run_generator)
+
+    a = tsub.add_parser("ain", help="train AIN, the gap-length classifier")
+    _common(a, steps=6000, batch=64, out="runs/ain")
+    a.add_argument("--lr", type=float, default=1e-4)
+    a.add_argument("--val-every", type=int, default=500)
+    a.add_argument("--classes", default="5,25,45,65,85", help="gap classes in frames")
+    a.set_defaults(func=_run_ain)
+
+
+def _common(p: argparse.ArgumentParser, steps: int, batch: int, out: str) -> None:
+    p.add_argument("--cache", required=True, help="dataset cache from `dmin data prepare`")
+    p.add_argument("--out", default=out, help="run folder (checkpoints, log.csv)")
+    p.add_argument("--steps", type=int, default=steps)
+    p.add_argument("--batch", type=int, default=batch, help="global batch size")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--no-resume", action="store_true", help="start over even if the run folder has a checkpoint")
+
+
+def _run_generator(args: argparse.Namespace) -> int:
+    from training.losses import LossWeights
+    from training.model import GeneratorConfig
+    from training.train import TrainConfig, train_generator
+
+    weights = LossWeights()
+    for name in _LOSSES:
+        v = getattr(args, f"w_{name}")
+        if v is not None:
+            setattr(weights, name, v)
+    cfg = TrainConfig(
+        cache=args.cache, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, lr_step=args.lr_step,
+        d_lr=args.d_lr, gan=not args.no_gan, max_minutes=args.max_minutes, val_every=args.val_every, seed=args.seed, threads=args.threads,
+        device=args.device, resume=not args.no_resume, weights=weights,
+    )  # fmt: skip
+    mc = GeneratorConfig(
+        channels=args.channels, levels=args.levels, growth=args.growth, max_channels=args.max_channels,
+        adain=not args.no_adain, swish=not args.relu, arch="unet" if args.unet else "hourglass",
+    )  # fmt: skip
+    train_generator(cfg, mc)
+    return 0
+
+
+def _run_ain(args: argparse.Namespace) -> int:
+    from training.model import AINConfig
+    from training.train import AINTrainConfig, train_ain
+
+    cfg = AINTrainConfig(
+        cache=args.cache, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, val_every=args.val_every,
+        seed=args.seed, threads=args.threads, device=args.device, resume=not args.no_resume,
+    )  # fmt: skip
+    train_ain(cfg, AINConfig(classes=tuple(int(c) for c in args.classes.split(","))))
+    return 0
+
+
+__all__ = ["register", "fields"]

@@ -1,0 +1,142 @@
+"""DMIN losses (paper section 3.2) plus torch forward kinematics.
+
+Image-space losses work on the normalised image (every column z-scored), so that rotations and
+positions weigh alike. Rows: ``gap`` (B, T) marks the frames to complete.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+@dataclass
+class LossWeights:
+    """Defaults are the paper's (mask 6, overlap 1, smooth 6, BPE 1, SSIM 6, grot 6, and the
+    GAN terms 1e-4 / 1), read as: the adversarial term in the generator's objective weighs 1e-4,
+    the discriminator's own loss 1. ``pos`` (world joint positions through FK, z-scored) is our
+    addition: the benchmark's L2P measures exactly that, and the paper's losses only reach it
+    indirectly."""
+
+    mask: float = 6.0
+    overlap: float = 1.0
+    smooth: float = 6.0
+    bpe: float = 1.0
+    ssim: float = 6.0
+    grot: float = 6.0
+    adv: float = 1e-4
+    disc: float = 1.0
+    pos: float = 6.0
+    overlap_frames: int = 3
+    bpe_frames: int = 2
+
+
+def qmul(a: Tensor, b: Tensor) -> Tensor:
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        dim=-1,
+    )
+
+
+def qrot(q: Tensor, v: Tensor) -> Tensor:
+    u = q[..., 1:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + q[..., :1] * t + torch.cross(u, t, dim=-1)
+
+
+def fk_image(img: Tensor, ref_lpos: Tensor, parents: list[int], root: int) -> tuple[Tensor, Tensor]:
+    """World rotations and positions of a raw image.
+
+    img (B, T, D), ref_lpos (B, J, 3) -> grot (B, T, J, 4), gpos (B, T, J, 3). The root joint's
+    world position is the image's root column; every other joint uses ref_lpos.
+    """
+    B, T, _ = img.shape
+    J = len(parents)
+    lrot = img[..., : 4 * J].reshape(B, T, J, 4)
+    root_pos = img[..., 4 * J : 4 * J + 3]
+    lpos = ref_lpos[:, None].expand(B, T, J, 3)
+    grot: list[Tensor] = [lrot[:, :, 0]]
+    gpos: list[Tensor] = [root_pos if root == 0 else lpos[:, :, 0]]
+    for j in range(1, J):
+        p = parents[j]
+        grot.append(qmul(grot[p], lrot[:, :, j]))
+        gpos.append(root_pos if j == root else qrot(grot[p], lpos[:, :, j]) + gpos[p])
+    return torch.stack(grot, dim=2), torch.stack(gpos, dim=2)
+
+
+def _rows_near(gap: Tensor, k: int, inside: bool) -> Tensor:
+    """Rows within k of the gap boundary: inside the gap (BPE band) or outside it (overlap)."""
+    dil = F.max_pool1d(gap[:, None], 2 * k + 1, stride=1, padding=k)[:, 0]
+    if inside:
+        ero = -F.max_pool1d(-gap[:, None], 2 * k + 1, stride=1, padding=k)[:, 0]
+        return gap - ero
+    return dil - gap
+
+
+def _l1_rows(a: Tensor, b: Tensor, rows: Tensor) -> Tensor:
+    """Mean |a - b| over the selected rows (B, T) and all columns."""
+    w = rows[..., None]
+    return ((a - b).abs() * w).sum() / (w.sum() * a.shape[-1]).clamp_min(1.0)
+
+
+def ssim_loss(a: Tensor, b: Tensor, rows: Tensor, window: int = 7, c1: float = 0.01, c2: float = 0.03) -> Tensor:
+    """1 - SSIM along time (box window per column) averaged over the selected rows.
+    a, b (B, T, D) normalised images; c1, c2 play SSIM's (K L)^2 for z-scored data."""
+    x, y = a.transpose(1, 2), b.transpose(1, 2)  # (B, D, T)
+    pool = lambda t: F.avg_pool1d(t, window, stride=1, padding=window // 2, count_include_pad=False)  # noqa: E731
+    mx, my = pool(x), pool(y)
+    vx = pool(x * x) - mx * mx
+    vy = pool(y * y) - my * my
+    cxy = pool(x * y) - mx * my
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    w = rows[:, None, :]
+    return 1.0 - (s * w).sum() / (w.sum() * s.shape[1]).clamp_min(1.0)
+
+
+def reconstruction_losses(
+    out: Tensor,
+    raw_z: Tensor,
+    target: Tensor,
+    target_z: Tensor,
+    gap: Tensor,
+    ref_lpos: Tensor,
+    parents: list[int],
+    root: int,
+    pos_std: Tensor,
+    w: LossWeights,
+) -> dict[str, Tensor]:
+    """Every non-adversarial loss term (unweighted) in a dict; ``total`` is the weighted sum.
+
+    out (B, T, D) composited raw output, raw_z (B, T, D) the network's normalised output before
+    compositing, target/target_z the ground truth raw/normalised, pos_std (J, 3).
+    """
+    J = len(parents)
+    terms: dict[str, Tensor] = {}
+    out_z = torch.where(gap[..., None] > 0.5, raw_z, target_z)
+    terms["mask"] = _l1_rows(out_z, target_z, gap)
+    terms["overlap"] = _l1_rows(raw_z, target_z, _rows_near(gap, w.overlap_frames, inside=False))
+    terms["bpe"] = _l1_rows(out_z, target_z, _rows_near(gap, w.bpe_frames, inside=True))
+    q = out[..., : 4 * J]
+    # Frame-to-frame change of the quaternions over the gap and its two seams.
+    seam = F.max_pool1d(gap[:, None], 3, stride=1, padding=1)[:, 0]
+    dq = (q[:, 1:] - q[:, :-1]).abs().mean(-1)
+    rows = seam[:, 1:] * seam[:, :-1]
+    terms["smooth"] = (dq * rows).sum() / rows.sum().clamp_min(1.0)
+    terms["ssim"] = ssim_loss(out_z, target_z, gap)
+    grot_p, gpos_p = fk_image(out, ref_lpos, parents, root)
+    grot_t, gpos_t = fk_image(target, ref_lpos, parents, root)
+    g4 = gap[..., None, None]
+    terms["grot"] = ((grot_p - grot_t).abs() * g4).sum() / (g4.sum() * J * 4).clamp_min(1.0)
+    terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * g4).sum() / (g4.sum() * J * 3).clamp_min(1.0)
+    terms["total"] = sum((getattr(w, k) * terms[k] for k in ("mask", "overlap", "bpe", "smooth", "ssim", "grot", "pos")), torch.zeros(()))
+    return terms

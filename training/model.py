@@ -1,0 +1,245 @@
+"""DMIN generator, PatchGAN discriminator and AIN, in torch.
+
+The motion image (rows = frames, columns = the features of :mod:`motion.image`) is convolved
+along time with every column as an input channel: a 2D convolution whose kernel spans the whole
+feature axis. Column adjacency in the image is arbitrary (joint order), so sliding a small
+kernel across it buys nothing but cost; on the 2-core CPU budget this is what lets the
+hourglass be wide and deep enough to win.
+
+Generator = encoder (conv + ResBlock) -> multi-scale hourglass (ResBlocks with Swish, residual
+merges across scales) -> decoder, plus the AdaIN branch (three Conv-ReLU embeddings of the
+motion before and after the gap, AdaIN(E1, E2), Conv-ReLU-nearest-upsampling decoder) whose
+output is concatenated before the last layer. The graph first fills the gap with linear
+interpolation between the two keys, and the network predicts a correction on top: known
+frames are copied through exactly and quaternions are normalised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass
+class GeneratorConfig:
+    width: int = 115  # D, image columns
+    num_joints: int = 22
+    canvas: int = 112
+    channels: int = 96  # hourglass width at full resolution
+    levels: int = 4  # down-sampling steps (canvas must be divisible by 2**levels)
+    growth: float = 1.5  # channel growth per level
+    max_channels: int = 192
+    blocks: int = 1  # ResBlocks per level and branch
+    adain: bool = True
+    adain_channels: int = 32
+    swish: bool = True
+    arch: str = "hourglass"  # or "unet"
+
+
+@dataclass
+class AINConfig:
+    width: int = 115
+    context: int = 20  # rows: 10 before + 10 after
+    channels: int = 64
+    classes: tuple[int, ...] = (5, 25, 45, 65, 85)
+
+
+def _act(swish: bool) -> nn.Module:
+    return nn.SiLU() if swish else nn.ReLU()
+
+
+class ResBlock(nn.Module):
+    def __init__(self, c: int, swish: bool) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv1d(c, c, 3, padding=1)
+        self.conv2 = nn.Conv1d(c, c, 3, padding=1)
+        self.act = _act(swish)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.conv2(self.act(self.conv1(self.act(x))))
+
+
+class Hourglass(nn.Module):
+    """One scale: a skip branch at this resolution plus a down-process-up branch; merged by
+    addition (hourglass) or concatenation + conv (u-net)."""
+
+    def __init__(self, depth: int, c: int, cfg: GeneratorConfig) -> None:
+        super().__init__()
+        c2 = min(int(round(c * cfg.growth)), cfg.max_channels)
+        self.unet = cfg.arch == "unet"
+        self.skip = nn.Sequential(*[ResBlock(c, cfg.swish) for _ in range(cfg.blocks)]) if not self.unet else nn.Identity()
+        self.down = nn.Conv1d(c, c2, 4, stride=2, padding=1)
+        self.pre = nn.Sequential(*[ResBlock(c2, cfg.swish) for _ in range(cfg.blocks)])
+        self.inner: nn.Module = Hourglass(depth - 1, c2, cfg) if depth > 1 else nn.Sequential(
+            *[ResBlock(c2, cfg.swish) for _ in range(cfg.blocks)]
+        )
+        self.post = nn.Sequential(*[ResBlock(c2, cfg.swish) for _ in range(cfg.blocks)])
+        self.up = nn.Conv1d(c2, c, 3, padding=1)
+        self.merge = nn.Conv1d(2 * c, c, 1) if self.unet else None
+
+    def forward(self, x: Tensor) -> Tensor:
+        low = self.post(self.inner(self.pre(self.down(x))))
+        low = self.up(F.interpolate(low, scale_factor=2.0, mode="nearest"))
+        if self.merge is not None:
+            return self.merge(torch.cat([x, low], dim=1))
+        return self.skip(x) + low
+
+
+def _masked_stats(f: Tensor, w: Tensor, eps: float = 1e-5) -> tuple[Tensor, Tensor]:
+    """Channel mean/std of f (B, C, L) over positions weighted by w (B, 1, L)."""
+    tot = w.sum(-1, keepdim=True).clamp_min(eps)
+    mu = (f * w).sum(-1, keepdim=True) / tot
+    var = (((f - mu) ** 2) * w).sum(-1, keepdim=True) / tot
+    return mu, torch.sqrt(var + eps)
+
+
+class AdaINBranch(nn.Module):
+    def __init__(self, cin: int, cfg: GeneratorConfig) -> None:
+        super().__init__()
+        c = cfg.adain_channels
+        self.embed = nn.Sequential(
+            nn.Conv1d(cin, c, 4, stride=2, padding=1), nn.ReLU(),
+            nn.Conv1d(c, c, 4, stride=2, padding=1), nn.ReLU(),
+            nn.Conv1d(c, c, 4, stride=2, padding=1), nn.ReLU(),
+        )  # fmt: skip
+        self.decode = nn.Sequential(
+            nn.Conv1d(c, c, 3, padding=1), nn.ReLU(), nn.Upsample(scale_factor=2.0, mode="nearest"),
+            nn.Conv1d(c, c, 3, padding=1), nn.ReLU(), nn.Upsample(scale_factor=2.0, mode="nearest"),
+            nn.Conv1d(c, c, 3, padding=1), nn.ReLU(), nn.Upsample(scale_factor=2.0, mode="nearest"),
+        )  # fmt: skip
+
+    def forward(self, x: Tensor, before: Tensor, after: Tensor) -> Tensor:
+        """x (B, Cin, T); before/after (B, 1, T) region weights -> (B, c, T)."""
+        e = self.embed(x)  # (B, c, T/8)
+        w1 = F.avg_pool1d(before, 8)
+        w2 = F.avg_pool1d(after, 8)
+        mu1, s1 = _masked_stats(e, w1)
+        mu2, s2 = _masked_stats(e, w2)
+        return self.decode(s2 * (e - mu1) / s1 + mu2)
+
+
+class Generator(nn.Module):
+    def __init__(self, cfg: GeneratorConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d, c = cfg.width, cfg.channels
+        cin = d + 2  # normalised image + gap mask + context mask
+        self.register_buffer("mean", torch.zeros(d))
+        self.register_buffer("std", torch.ones(d))
+        self.encoder = nn.Sequential(nn.Conv1d(cin, c, 3, padding=1), _act(cfg.swish), ResBlock(c, cfg.swish))
+        self.hourglass = Hourglass(cfg.levels, c, cfg)
+        self.decoder = ResBlock(c, cfg.swish)
+        self.adain = AdaINBranch(cin, cfg) if cfg.adain else None
+        self.out = nn.Conv1d(c + (cfg.adain_channels if cfg.adain else 0), d, 3, padding=1)
+        # Start as the interpolation baseline: the network only learns the correction.
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def set_normalisation(self, mean: Tensor, std: Tensor) -> None:
+        self.mean.copy_(mean)
+        self.std.copy_(std)
+
+    def interpolate(self, motion: Tensor, gap: Tensor) -> Tensor:
+        """Fill the gap rows of motion (B, T, D) linearly between the keys around it."""
+        B, T, D = motion.shape
+        j = self.cfg.num_joints
+        nxt = F.pad(gap[:, 1:], (0, 1))  # gap[t + 1]
+        prv = F.pad(gap[:, :-1], (1, 0))  # gap[t - 1]
+        key_a = ((1.0 - gap) * nxt).unsqueeze(-1)  # the row just before the gap
+        key_b = ((1.0 - gap) * prv).unsqueeze(-1)  # the row just after it
+        xa = (motion * key_a).sum(1, keepdim=True)  # (B, 1, D)
+        xb = (motion * key_b).sum(1, keepdim=True)
+        qa = xa[..., : 4 * j].reshape(B, 1, j, 4)
+        qb = xb[..., : 4 * j].reshape(B, 1, j, 4)
+        sign = torch.where((qa * qb).sum(-1, keepdim=True) < 0.0, -1.0, 1.0)
+        xb = torch.cat([(qb * sign).reshape(B, 1, 4 * j), xb[..., 4 * j :]], dim=-1)
+        k = torch.cumsum(gap, dim=1) * gap
+        n = gap.sum(1, keepdim=True)
+        alpha = (k / (n + 1.0)).unsqueeze(-1)
+        lerp = xa + (xb - xa) * alpha
+        g = gap.unsqueeze(-1)
+        return motion * (1.0 - g) + lerp * g
+
+    def forward_raw(self, motion: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """motion (B, T, D) raw image, mask (B, T, 2) -> (composited output (B, T, D) raw,
+        network output before compositing (B, T, D) normalised)."""
+        B, T, D = motion.shape
+        j = self.cfg.num_joints
+        gap, known = mask[..., 0], mask[..., 1]
+        filled = self.interpolate(motion, gap)
+        z = (filled - self.mean) / self.std
+        x = torch.cat([z, mask], dim=-1).transpose(1, 2)  # (B, D + 2, T)
+        h = self.decoder(self.hourglass(self.encoder(x)))  # (B, C, T)
+        if self.adain is not None:
+            started = (torch.cumsum(gap, dim=1) > 0).to(gap.dtype)
+            before = (known * (1.0 - started)).unsqueeze(1)
+            after = (known * started).unsqueeze(1)
+            h = torch.cat([h, self.adain(x, before, after)], dim=1)
+        raw_z = z + self.out(h).transpose(1, 2)  # (B, T, D)
+        raw = raw_z * self.std + self.mean
+        q = raw[..., : 4 * j].reshape(B, T, j, 4)
+        q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-6)
+        raw = torch.cat([q.reshape(B, T, 4 * j), raw[..., 4 * j :]], dim=-1)
+        g = gap.unsqueeze(-1)
+        return filled * (1.0 - g) + raw * g, raw_z
+
+    def forward(self, motion: Tensor, mask: Tensor, raw: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """motion (B, T, D), mask (B, T, 2) -> (B, T, D); with raw=True also the network's
+        normalised output before compositing (training goes through here so that
+        DistributedDataParallel sees the call)."""
+        out = self.forward_raw(motion, mask)
+        return out if raw else out[0]
+
+
+class Discriminator(nn.Module):
+    """Fully convolutional PatchGAN over time: one real/fake logit per patch of frames."""
+
+    def __init__(self, width: int, channels: int = 64) -> None:
+        super().__init__()
+        c = channels
+        self.net = nn.Sequential(
+            nn.Conv1d(width + 1, c, 4, stride=2, padding=1), nn.LeakyReLU(0.2),
+            nn.Conv1d(c, 2 * c, 4, stride=2, padding=1), nn.BatchNorm1d(2 * c), nn.LeakyReLU(0.2),
+            nn.Conv1d(2 * c, 4 * c, 4, stride=2, padding=1), nn.BatchNorm1d(4 * c), nn.LeakyReLU(0.2),
+            nn.Conv1d(4 * c, 1, 3, padding=1),
+        )  # fmt: skip
+
+    def forward(self, z: Tensor, gap: Tensor) -> Tensor:
+        """z (B, T, D) normalised image, gap (B, T) -> logits (B, 1, T/8)."""
+        return self.net(torch.cat([z, gap.unsqueeze(-1)], dim=-1).transpose(1, 2))
+
+
+class AIN(nn.Module):
+    """Three conv-bn-relu blocks and a fully connected layer: gap-length class from context."""
+
+    def __init__(self, cfg: AINConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.channels
+        self.register_buffer("mean", torch.zeros(cfg.width))
+        self.register_buffer("std", torch.ones(cfg.width))
+        self.features = nn.Sequential(
+            nn.Conv1d(cfg.width, c, 3, padding=1), nn.BatchNorm1d(c), nn.ReLU(),
+            nn.Conv1d(c, 2 * c, 3, stride=2, padding=1), nn.BatchNorm1d(2 * c), nn.ReLU(),
+            nn.Conv1d(2 * c, 2 * c, 3, stride=2, padding=1), nn.BatchNorm1d(2 * c), nn.ReLU(),
+        )  # fmt: skip
+        length = (cfg.context + 1) // 2
+        length = (length + 1) // 2
+        self.fc = nn.Linear(2 * c * length, len(cfg.classes))
+
+    def set_normalisation(self, mean: Tensor, std: Tensor) -> None:
+        self.mean.copy_(mean)
+        self.std.copy_(std)
+
+    def forward(self, context: Tensor) -> Tensor:
+        """context (B, 20, D) raw image rows -> logits (B, K)."""
+        B, L, D = context.shape
+        z = ((context - self.mean) / self.std).transpose(1, 2)  # (B, D, L)
+        return self.fc(self.features(z).reshape(B, -1))
+
+
+def config_dict(cfg: GeneratorConfig | AINConfig) -> dict:
+    return asdict(cfg)

@@ -1,0 +1,396 @@
+"""Training loops for the generator (with its PatchGAN) and AIN.
+
+Flat on purpose: config dataclasses, a pure learning-rate function, validation under no_grad,
+an explicit checkpoint dict (configs + weights + optimiser state + step) from which the model
+is rebuilt alone. Runs as one process or under ``torchrun --nproc_per_node=N``
+(DistributedDataParallel, gloo on CPU, NCCL on GPUs).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from motion.dataset import load_cache
+from motion.image import Layout
+from training.data import Batch, WindowSampler, cut_window, fixed_windows, normalisation
+from training.losses import LossWeights, fk_image, reconstruction_losses
+from training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainConfig:
+    cache: str = ""
+    out: str = "runs/generator"
+    steps: int = 12000
+    batch: int = 32  # global batch, split across processes
+    lr: float = 5e-4
+    lr_step: int = 10000  # halve the learning rate every lr_step batches (the paper's schedule)
+    lr_gamma: float = 0.5
+    warmup: int = 200
+    d_lr: float = 2e-5
+    weight_decay: float = 1e-5
+    gan: bool = True
+    val_every: int = 1000
+    val_windows: int = 256
+    seed: int = 0
+    threads: int = 0  # torch threads per process; 0 = cores / processes
+    device: str = "auto"
+    resume: bool = True
+    max_minutes: float = 0.0  # safety net: stop (with a checkpoint) after this wall time; 0 = off
+    weights: LossWeights = field(default_factory=LossWeights)
+
+
+@dataclass
+class AINTrainConfig:
+    cache: str = ""
+    out: str = "runs/ain"
+    steps: int = 6000
+    batch: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-5
+    val_every: int = 500
+    val_windows: int = 1000
+    seed: int = 0
+    threads: int = 0
+    device: str = "auto"
+    resume: bool = True
+
+
+def learning_rate(step: int, base: float, warmup: int, every: int, gamma: float) -> float:
+    """Linear warm-up, then the paper's step decay (x gamma every ``every`` batches)."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    return base * gamma ** (step // every)
+
+
+# ---------------------------------------------------------------------------- process setup
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup(device: str, threads: int) -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    use_cuda = torch.cuda.is_available() if device == "auto" else device.startswith("cuda")
+    if use_cuda:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        dev = torch.device("cuda", local)
+        torch.cuda.set_device(dev)
+    else:
+        dev = torch.device("cpu")
+        torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) // world))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if use_cuda else "gloo")
+    return Dist(rank, world, dev)
+
+
+def teardown() -> None:
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def _samplers(cache_path: str, layout_kw: dict | None = None, seed: int = 0) -> tuple[Layout, WindowSampler, WindowSampler]:
+    cache = load_cache(cache_path)
+    layout = Layout.from_skeleton(list(cache.names), cache.parents, cache.offsets, **(layout_kw or {}))
+    train = cache.split == 0
+    val = cache.split == 1
+    tr = WindowSampler(cache.lrot, cache.lpos, cache.clip_start[train], cache.clip_len[train], layout, seed=seed)
+    va = WindowSampler(cache.lrot, cache.lpos, cache.clip_start[val], cache.clip_len[val], layout, seed=12345)
+    return layout, tr, va
+
+
+def _to(b: Batch, dev: torch.device) -> tuple[torch.Tensor, ...]:
+    return tuple(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(dev) for x in (b.motion, b.target, b.mask, b.ref_lpos))
+
+
+def position_std(sampler: WindowSampler, windows: int = 512) -> np.ndarray:
+    """Std (J, 3) of world joint positions of canonical windows, floored at 1 cm."""
+    b = sampler.sample(windows)
+    with torch.no_grad():
+        t = torch.from_numpy(b.target)
+        _, gpos = fk_image(t, torch.from_numpy(b.ref_lpos.astype(np.float32)), sampler.layout.parents, sampler.layout.root)
+    return np.maximum(gpos.reshape(-1, gpos.shape[2], 3).std(0).numpy(), 1.0).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- generator
+
+
+def load_generator(path: str | Path, map_location: str = "cpu") -> tuple[Generator, Layout, dict]:
+    """Rebuild the generator from a checkpoint alone."""
+    ck = torch.load(path, map_location=map_location, weights_only=False)
+    model = Generator(GeneratorConfig(**ck["model_config"]))
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, Layout.from_json(ck["layout"]), ck
+
+
+@torch.no_grad()
+def validate(g: Generator, val: tuple[torch.Tensor, ...], layout: Layout, pos_std: torch.Tensor, w: LossWeights) -> dict[str, float]:
+    """Validation losses of the model, and of the interpolation it starts from."""
+    g.eval()
+    motion, target, mask, ref = val
+    out, raw_z = g.forward_raw(motion, mask)
+    tz = (target - g.mean) / g.std
+    terms = reconstruction_losses(out, raw_z, target, tz, mask[..., 0], ref, layout.parents, layout.root, pos_std, w)
+    interp = g.interpolate(motion, mask[..., 0])
+    iz = (interp - g.mean) / g.std
+    base = reconstruction_losses(interp, iz, target, tz, mask[..., 0], ref, layout.parents, layout.root, pos_std, w)
+    g.train()
+    res = {f"val_{k}": float(v) for k, v in terms.items()}
+    res.update({f"interp_{k}": float(base[k]) for k in ("mask", "pos", "grot")})
+    return res
+
+
+def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
+    d = setup(cfg.device, cfg.threads)
+    torch.manual_seed(cfg.seed + d.rank)
+    out = Path(cfg.out)
+    layout, tr, va = _samplers(cfg.cache, {"canvas": model_cfg.canvas}, seed=cfg.seed + 1000 * d.rank)
+    model_cfg.width, model_cfg.num_joints = layout.width, layout.num_joints
+    g = Generator(model_cfg).to(d.device)
+    disc = Discriminator(layout.width).to(d.device)
+    opt_g = torch.optim.Adam(g.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt_d = torch.optim.Adam(disc.parameters(), lr=cfg.d_lr, betas=(0.5, 0.999))
+    step, best = 0, math.inf
+    ck_path = out / "last.pt"
+    if cfg.resume and ck_path.exists():
+        ck = torch.load(ck_path, map_location=d.device, weights_only=False)
+        g.load_state_dict(ck["model"])
+        disc.load_state_dict(ck["disc"])
+        opt_g.load_state_dict(ck["opt_g"])
+        opt_d.load_state_dict(ck["opt_d"])
+        step, best = ck["step"], ck["best_val"]
+        pos_std_np = ck["pos_std"]
+        log.info("resumed from %s at step %d", ck_path, step)
+    else:
+        mean, std = normalisation(tr)
+        g.set_normalisation(torch.from_numpy(mean), torch.from_numpy(std))
+        pos_std_np = position_std(tr)
+    if d.world > 1:
+        # Every rank must start from rank 0's normalisation and weights.
+        for t in [*g.state_dict().values(), *disc.state_dict().values()]:
+            dist.broadcast(t, 0)
+    pos_std = torch.from_numpy(pos_std_np).to(d.device)
+    gm: nn.Module = nn.parallel.DistributedDataParallel(g) if d.world > 1 else g
+    dm: nn.Module = nn.parallel.DistributedDataParallel(disc) if d.world > 1 else disc
+    val = tuple(x.to(d.device) for x in _to(fixed_windows(va, cfg.val_windows), d.device))
+    w = cfg.weights
+    per_rank = max(1, cfg.batch // d.world)
+
+    def checkpoint(path: Path) -> None:
+        torch.save(
+            {
+                "model_config": asdict(model_cfg),
+                "train_config": asdict(cfg),
+                "layout": layout.to_json(),
+                "model": g.state_dict(),
+                "disc": disc.state_dict(),
+                "opt_g": opt_g.state_dict(),
+                "opt_d": opt_d.state_dict(),
+                "pos_std": pos_std_np,
+                "step": step,
+                "best_val": best,
+                "wall_s": wall + time.perf_counter() - t0,
+            },
+            path,
+        )
+
+    wall = 0.0
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+        if cfg.resume and ck_path.exists():
+            wall = float(torch.load(ck_path, map_location="cpu", weights_only=False).get("wall_s", 0.0))
+    log_file = (out / "log.csv").open("a", newline="") if d.main else None
+    writer = None
+    t0 = time.perf_counter()
+    bar = tqdm(total=cfg.steps, initial=step, desc="train generator", disable=not d.main, dynamic_ncols=True)
+    g.train()
+    while step < cfg.steps:
+        lr = learning_rate(step, cfg.lr, cfg.warmup, cfg.lr_step, cfg.lr_gamma)
+        for pg in opt_g.param_groups:
+            pg["lr"] = lr
+        motion, target, mask, ref = _to(tr.sample(per_rank), d.device)
+        gap = mask[..., 0]
+        out_img, raw_z = gm(motion, mask, raw=True)
+        tz = (target - g.mean) / g.std
+        terms = reconstruction_losses(out_img, raw_z, target, tz, gap, ref, layout.parents, layout.root, pos_std, w)
+        loss = terms["total"]
+        fake_z = (out_img - g.mean) / g.std
+        if cfg.gan:
+            # D is frozen for the generator's pass so that only G collects gradients here.
+            disc.requires_grad_(False)
+            logits = disc(fake_z, gap)
+            disc.requires_grad_(True)
+            adv = F.binary_cross_entropy_with_logits(logits, torch.ones_like(logits))
+            loss = loss + w.adv * adv
+            terms["adv"] = adv
+        opt_g.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(g.parameters(), 1.0)
+        opt_g.step()
+        if cfg.gan:
+            # One pass over real and fake together: DDP allows one forward per backward.
+            logits_d = dm(torch.cat([tz, fake_z.detach()]), torch.cat([gap, gap]))
+            labels = torch.cat([torch.ones_like(logits_d[: len(tz)]), torch.zeros_like(logits_d[len(tz) :])])
+            d_loss = w.disc * F.binary_cross_entropy_with_logits(logits_d, labels)
+            opt_d.zero_grad(set_to_none=True)
+            d_loss.backward()
+            opt_d.step()
+            terms["disc"] = d_loss
+        step += 1
+        bar.update(1)
+        if d.main and step % 20 == 0:
+            bar.set_postfix(loss=f"{float(terms['total'].detach()):.3f}", pos=f"{float(terms['pos'].detach()):.3f}", lr=f"{lr:.1e}")
+        out_of_time = cfg.max_minutes > 0 and (time.perf_counter() - t0) > 60.0 * cfg.max_minutes
+        if d.main and (step % cfg.val_every == 0 or step == cfg.steps or out_of_time):
+            row = {"step": step, "lr": lr, "wall_s": round(wall + time.perf_counter() - t0, 1)}
+            row.update({k: round(float(v.detach()), 5) for k, v in terms.items()})
+            row.update({k: round(v, 5) for k, v in validate(g, val, layout, pos_std, w).items()})
+            if writer is None and log_file is not None:
+                writer = csv.DictWriter(log_file, fieldnames=list(row))
+                if log_file.tell() == 0:
+                    writer.writeheader()
+            if writer is not None and log_file is not None:
+                writer.writerow({k: row.get(k) for k in writer.fieldnames})
+                log_file.flush()
+            log.info("step %d val_pos %.4f (interp %.4f) val_mask %.4f", step, row["val_pos"], row["interp_pos"], row["val_mask"])
+            score = row["val_pos"] + row["val_mask"]
+            if score < best:
+                best = score
+                checkpoint(out / "best.pt")
+            checkpoint(ck_path)
+        if out_of_time:
+            log.warning("stopping at step %d: --max-minutes %.0f reached", step, cfg.max_minutes)
+            break
+    bar.close()
+    if log_file is not None:
+        log_file.close()
+    teardown()
+    return out / "best.pt"
+
+
+# ---------------------------------------------------------------------------- AIN
+
+
+def ain_batch(sampler: WindowSampler, classes: tuple[int, ...], size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Real gaps cut from the data: context (B, 2C, D) and the class index (B,) of the gap."""
+    labels = sampler.rng.integers(0, len(classes), size=size)
+    ctx = []
+    for k in labels:
+        n = classes[int(k)]
+        s, need = sampler.draw(n)
+        canvas, _, mask, _ = cut_window(sampler.lrot[s : s + need], sampler.lpos[s : s + need], 0, n, sampler.layout)
+        ctx.append(canvas[mask[:, 1] > 0.5])
+    return np.stack(ctx).astype(np.float32), labels
+
+
+def load_ain(path: str | Path, map_location: str = "cpu") -> tuple[AIN, Layout, dict]:
+    ck = torch.load(path, map_location=map_location, weights_only=False)
+    mc = dict(ck["model_config"])
+    mc["classes"] = tuple(mc["classes"])
+    model = AIN(AINConfig(**mc))
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, Layout.from_json(ck["layout"]), ck
+
+
+def train_ain(cfg: AINTrainConfig, model_cfg: AINConfig) -> Path:
+    d = setup(cfg.device, cfg.threads)
+    torch.manual_seed(cfg.seed + d.rank)
+    out = Path(cfg.out)
+    layout, tr, va = _samplers(cfg.cache, seed=cfg.seed + 1000 * d.rank)
+    model_cfg.width = layout.width
+    model_cfg.context = 2 * layout.context
+    model = AIN(model_cfg).to(d.device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step, best = 0, math.inf
+    ck_path = out / "last.pt"
+    if cfg.resume and ck_path.exists():
+        ck = torch.load(ck_path, map_location=d.device, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step, best = ck["step"], ck["best_val"]
+    else:
+        x, _ = ain_batch(tr, model_cfg.classes, 2048)
+        flat = x.reshape(-1, x.shape[-1])
+        q = 4 * layout.num_joints
+        std = flat.std(0)
+        std[:q] = np.maximum(std[:q], 0.05)
+        std[q:] = np.maximum(std[q:], 2.0)
+        model.set_normalisation(torch.from_numpy(flat.mean(0)), torch.from_numpy(std))
+    if d.world > 1:
+        for t in model.state_dict().values():
+            dist.broadcast(t, 0)
+    mm: nn.Module = nn.parallel.DistributedDataParallel(model) if d.world > 1 else model
+    vx, vy = ain_batch(va, model_cfg.classes, cfg.val_windows)
+    vx_t, vy_t = torch.from_numpy(vx).to(d.device), torch.from_numpy(vy).to(d.device)
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+    log_file = (out / "log.csv").open("a", newline="") if d.main else None
+    t0 = time.perf_counter()
+    per_rank = max(1, cfg.batch // d.world)
+    bar = tqdm(total=cfg.steps, initial=step, desc="train AIN", disable=not d.main, dynamic_ncols=True)
+    model.train()
+    while step < cfg.steps:
+        x, y = ain_batch(tr, model_cfg.classes, per_rank)
+        logits = mm(torch.from_numpy(x).to(d.device))
+        loss = F.cross_entropy(logits, torch.from_numpy(y).to(d.device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update(1)
+        if d.main and (step % cfg.val_every == 0 or step == cfg.steps):
+            model.eval()
+            with torch.no_grad():
+                vl = model(vx_t)
+                vloss = float(F.cross_entropy(vl, vy_t))
+                acc = float((vl.argmax(-1) == vy_t).float().mean())
+            model.train()
+            bar.set_postfix(loss=f"{float(loss):.3f}", val_acc=f"{acc:.3f}")
+            if log_file is not None:
+                log_file.write(f"{step},{float(loss):.5f},{vloss:.5f},{acc:.4f},{time.perf_counter() - t0:.1f}\n")
+                log_file.flush()
+            ck = {
+                "model_config": asdict(model_cfg),
+                "train_config": asdict(cfg),
+                "layout": layout.to_json(),
+                "model": model.state_dict(),
+                "opt": opt.state_dict(),
+                "step": step,
+                "best_val": min(best, vloss),
+                "val_accuracy": acc,
+            }
+            if vloss < best:
+                best = vloss
+                torch.save(ck, out / "best.pt")
+            torch.save(ck, ck_path)
+    bar.close()
+    if log_file is not None:
+        log_file.close()
+    teardown()
+    return out / "best.pt"
