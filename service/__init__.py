@@ -1,0 +1,3 @@
+"""DMIN-serve: the HTTP service (FastAPI + onnxruntime; never torch)."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,167 @@
+"""Request clips -> :class:`motion.clip.Motion`, and the checks that pair them with the model.
+
+Everything here raises :class:`service.errors.APIError` (422) naming the problem, so that the
+route, the batch route and the CLI report client mistakes the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from motion.bvh import BVHError, BVHLimits, read_bvh
+from motion.clip import Motion
+from motion.image import Layout
+from service.errors import APIError
+from service.schemas import BVHClip
+
+Array = np.ndarray
+
+# Relative tolerance for "the same frame rate" and "the same skeleton".
+_FPS_RTOL = 1e-3
+_OFFSET_ATOL = 1e-3
+
+
+@dataclass(frozen=True)
+class ClipLimits:
+    max_frames: int = 20_000
+    max_joints: int = 512
+    max_bytes: int = 16 * 1024 * 1024
+
+    def bvh(self) -> BVHLimits:
+        return BVHLimits(max_joints=self.max_joints, max_frames=self.max_frames, max_bytes=self.max_bytes)
+
+
+def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: ClipLimits) -> Motion:
+    """A request clip (BVH text or the JSON clip form) -> Motion; ``which`` names it in errors."""
+    if isinstance(clip, Motion):
+        m = clip
+    elif isinstance(clip, BVHClip):
+        try:
+            m = read_bvh(clip.bvh, limits.bvh()) if clip.bvh.strip() else _empty(which)
+        except BVHError as exc:
+            raise APIError(422, "invalid_bvh", f"{which}: {exc}", {"clip": which, "line": exc.line, "reason": exc.message}) from None
+    elif isinstance(clip, dict):
+        m = _from_json_form(clip, which)
+    else:  # pragma: no cover - pydantic rules this out
+        raise APIError(422, "invalid_clip", f"{which}: not a clip")
+    if m.num_frames < 1:
+        raise APIError(422, "empty_clip", f"{which}: the clip has no frames", {"clip": which})
+    if m.num_frames > limits.max_frames:
+        raise APIError(422, "too_many_frames", f"{which}: {m.num_frames} frames, more than the limit of {limits.max_frames}",
+                       {"clip": which, "frames": m.num_frames, "limit": limits.max_frames})
+    if m.num_joints > limits.max_joints:
+        raise APIError(422, "too_many_joints", f"{which}: {m.num_joints} joints, more than the limit of {limits.max_joints}",
+                       {"clip": which, "joints": m.num_joints, "limit": limits.max_joints})
+    return m
+
+
+def _empty(which: str) -> Motion:
+    raise APIError(422, "invalid_bvh", f"{which}: the BVH text is empty", {"clip": which})
+
+
+def _from_json_form(obj: dict[str, Any], which: str) -> Motion:
+    try:
+        from motion import clipjson
+    except ModuleNotFoundError:  # the JSON clip form ships with motion.clipjson
+        raise APIError(422, "unsupported_clip_form", f"{which}: the JSON clip form is not available in this build") from None
+    try:
+        return clipjson.from_json(obj)
+    except clipjson.ClipError as exc:
+        raise APIError(422, "invalid_clip", f"{which}: {exc}", {"clip": which}) from None
+
+
+def check_pair(before: Motion, after: Motion) -> None:
+    """``before`` and ``after`` must share one skeleton and one frame rate."""
+    if before.names != after.names or not np.array_equal(before.parents, after.parents):
+        b, a = set(before.names), set(after.names)
+        raise APIError(422, "skeleton_mismatch", "before and after use different skeletons",
+                       {"only_in_before": sorted(b - a), "only_in_after": sorted(a - b),
+                        "same_names_other_hierarchy": b == a})
+    if not np.allclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4):
+        raise APIError(422, "skeleton_mismatch", "before and after have the same joints but different bone offsets",
+                       {"joints": [before.names[j] for j in np.flatnonzero(
+                           ~np.isclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4).all(axis=1))]})
+    if not np.isclose(before.frame_time, after.frame_time, rtol=_FPS_RTOL, atol=0):
+        raise APIError(422, "frame_rate_mismatch",
+                       f"before is {before.fps:.4g} fps and after is {after.fps:.4g} fps; they must match",
+                       {"before_fps": before.fps, "after_fps": after.fps})
+
+
+@dataclass(frozen=True)
+class Match:
+    """How a client clip maps onto the model's skeleton.
+
+    order: (J,) for each model joint, the index of the clip joint that plays it; scale: the
+    factor that takes the clip's lengths to the model's (by leg length).
+    """
+
+    order: Array
+    scale: float
+
+    @property
+    def inverse(self) -> Array:
+        inv = np.empty_like(self.order)
+        inv[self.order] = np.arange(len(self.order))
+        return inv
+
+
+def match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) -> Match:
+    """Match a clip to the model's joints by name (after ``joint_map``) and hierarchy."""
+    names = [joint_map.get(n, n) for n in m.names] if joint_map else list(m.names)
+    if joint_map:
+        unknown = sorted(set(joint_map) - set(m.names))
+        if unknown:
+            raise APIError(422, "invalid_joint_map", f"joint_map renames joints the clip does not have: {unknown[:10]}",
+                           {"unknown": unknown})
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise APIError(422, "invalid_joint_map", f"joint_map maps several joints onto {dup[:10]}", {"duplicates": dup})
+    model = list(layout.names)
+    missing = [n for n in model if n not in set(names)]
+    extra = [n for n in names if n not in set(model)]
+    if missing or extra:
+        raise APIError(
+            422,
+            "skeleton_mismatch",
+            f"the clip's skeleton does not match the model's: {len(missing)} missing joint(s), {len(extra)} extra "
+            "(rename with joint_map, or use method 'slerp', which works on any skeleton)",
+            {"missing": missing, "extra": extra},
+        )
+    index = {n: i for i, n in enumerate(names)}
+    order = np.array([index[n] for n in model], dtype=np.int64)
+    # The hierarchy must agree too: the parent of each model joint must be the same joint.
+    inv = np.empty_like(order)
+    inv[order] = np.arange(len(order))
+    bad = []
+    for k, j in enumerate(order):
+        p = int(m.parents[j])
+        mapped = -1 if p < 0 else int(inv[p])
+        if mapped != layout.parents[k]:
+            bad.append(model[k])
+    if bad:
+        raise APIError(422, "hierarchy_mismatch", f"joints with another parent than in the model: {bad[:10]}",
+                       {"joints": bad})
+    return Match(order=order, scale=_leg_scale(m, order, layout))
+
+
+def _leg_length(offsets: Array, legs: tuple[tuple[int, ...], ...]) -> float:
+    """Mean length of the two legs: hip -> knee -> foot (toes are too short to matter)."""
+    total = 0.0
+    for chain in legs:
+        total += float(np.linalg.norm(offsets[chain[1]]) + np.linalg.norm(offsets[chain[2]]))
+    return total / len(legs)
+
+
+def _leg_scale(m: Motion, order: Array, layout: Layout) -> float:
+    # Bone lengths from the clip's rest offsets; position channels on non-root joints (Bandai has
+    # them on every joint) equal the offsets, so either is fine.
+    clip_len = _leg_length(np.asarray(m.offsets)[order], layout.legs)
+    model_len = _leg_length(np.asarray(layout.offsets), layout.legs)
+    if clip_len < 1e-6 or model_len < 1e-6:
+        raise APIError(422, "degenerate_skeleton", "the legs have zero length; cannot scale the clip to the model")
+    s = model_len / clip_len
+    # Exactly 1 for the model's own skeleton, so that its clips go through untouched.
+    return 1.0 if abs(s - 1.0) < 1e-4 else s

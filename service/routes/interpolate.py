@@ -1,0 +1,128 @@
+"""POST /interpolate (JSON or multipart) and POST /interpolate/batch."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+
+from service.body import is_json, load_json, media_type, parse_model, read_interpolate_form, validate
+from service.deps import Authorized, PipelineDep, SettingsDep, State
+from service.errors import APIError, ErrorResponse, request_id_of
+from service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, ItemError, Timing
+
+log = logging.getLogger(__name__)
+
+router = APIRouter(tags=["interpolate"], dependencies=[Authorized])
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorResponse} for code in (400, 401, 413, 415, 422, 500, 503)
+}
+
+_FORM_SCHEMA = {
+    "type": "object",
+    "required": ["before", "after"],
+    "properties": {
+        "before": {"type": "string", "format": "binary", "description": "BVH file before the gap"},
+        "after": {"type": "string", "format": "binary", "description": "BVH file after the gap"},
+        "frames": {"type": "integer", "minimum": 1},
+        "method": {"type": "string", "enum": ["dmin", "slerp"], "default": "dmin"},
+        "ik": {"type": "boolean", "default": True},
+        "output": {"type": "string", "enum": ["json", "bvh"], "default": "json"},
+        "include_context": {"type": "boolean", "default": False},
+        "joint_map": {"type": "string", "description": "JSON object {clip joint name: model joint name}"},
+    },
+}
+
+
+def _count(state: Any, resp: InterpolateResponse) -> None:
+    state.metrics.transitions.labels(resp.method, resp.frames_source).inc()
+
+
+@router.post(
+    "/interpolate",
+    response_model=InterpolateResponse,
+    responses=_ERRORS,
+    summary="Generate the transition between two clips",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"$ref": "#/components/schemas/InterpolateRequest"}},
+                "multipart/form-data": {"schema": _FORM_SCHEMA},
+            },
+        }
+    },
+)
+async def interpolate(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> InterpolateResponse:
+    """The transition starts after the last frame of `before` and ends before the first frame of
+    `after` (neither key frame is repeated). Send JSON, or multipart/form-data with files
+    `before` and `after` (`curl -F before=@a.bvh -F after=@b.bvh`) and the options as fields."""
+    mt = media_type(request)
+    if mt == "multipart/form-data":
+        req = await read_interpolate_form(request, InterpolateRequest, settings.max_json_depth, settings.max_body_bytes)
+    elif is_json(mt):
+        req = parse_model(await request.body(), InterpolateRequest, settings.max_json_depth)
+    else:
+        raise APIError(415, "unsupported_media_type", f"send application/json or multipart/form-data, not {mt!r}")
+    # CPU work off the event loop: /health and other requests keep being served meanwhile.
+    resp = await run_in_threadpool(pipeline.interpolate, req)
+    _count(state, resp)
+    return resp
+
+
+@router.post(
+    "/interpolate/batch",
+    response_model=BatchResponse,
+    responses=_ERRORS,
+    summary="Many transitions through one batched forward pass",
+    openapi_extra={
+        "requestBody": {"required": True, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/BatchRequest"}}}}
+    },
+)
+async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> BatchResponse:
+    """`{"items": [<interpolate body>, ...]}` -> `{"results": [...]}` in the same order. An item
+    that fails (bad clip, unknown skeleton...) gets `{"error": {...}}` in its slot; the others
+    still run."""
+    if not is_json(media_type(request)):
+        raise APIError(415, "unsupported_media_type", "send application/json")
+    obj = load_json(await request.body(), settings.max_json_depth)
+    if not isinstance(obj, dict) or set(obj) != {"items"} or not isinstance(obj["items"], list):
+        raise APIError(422, "validation_error", 'the batch body is {"items": [<interpolate body>, ...]}',
+                       [{"loc": ["body", "items"], "msg": "a list of interpolate bodies is required", "type": "missing"}])
+    raw = obj["items"]
+    if not raw:
+        raise APIError(422, "validation_error", "items is empty", [{"loc": ["body", "items"], "msg": "empty", "type": "too_short"}])
+    if len(raw) > settings.max_batch_items:
+        raise APIError(422, "too_many_items", f"{len(raw)} items, more than the limit of {settings.max_batch_items} "
+                       "(DMIN_MAX_BATCH_ITEMS)", {"items": len(raw), "limit": settings.max_batch_items})
+    reqs: list[InterpolateRequest | APIError] = []
+    for i, item in enumerate(raw):
+        try:
+            reqs.append(validate(item, InterpolateRequest, ("body", "items", str(i))))
+        except APIError as exc:
+            reqs.append(exc)
+    valid = [r for r in reqs if isinstance(r, InterpolateRequest)]
+
+    def run() -> tuple[list[Any], float]:
+        import time
+
+        t0 = time.perf_counter()
+        out = pipeline.interpolate_batch(valid) if valid else []
+        return out, 1000.0 * (time.perf_counter() - t0)
+
+    outs, total = await run_in_threadpool(run)
+    it = iter(outs)
+    rid = request_id_of(request)
+    results: list[InterpolateResponse | ItemError] = []
+    for r in reqs:
+        o = next(it) if isinstance(r, InterpolateRequest) else r
+        if isinstance(o, APIError):
+            state.metrics.errors.labels(o.code).inc()
+            results.append(ItemError.model_validate(o.content(rid)))
+        else:
+            _count(state, o)
+            results.append(o)
+    return BatchResponse(results=results, timing_ms=Timing(total=round(total, 3)))

@@ -1,0 +1,30 @@
+"""POST /predict-length: the AIN's choice of transition length."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+
+from service.body import is_json, media_type, parse_model
+from service.deps import Authorized, PipelineDep, SettingsDep
+from service.errors import APIError, ErrorResponse
+from service.schemas import LengthRequest, LengthResponse
+
+router = APIRouter(tags=["interpolate"], dependencies=[Authorized])
+
+
+@router.post(
+    "/predict-length",
+    response_model=LengthResponse,
+    responses={c: {"model": ErrorResponse} for c in (400, 401, 413, 415, 422, 500, 503)},
+    summary="How many frames the transition should have",
+    openapi_extra={
+        "requestBody": {"required": True, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/LengthRequest"}}}}
+    },
+)
+async def predict_length(request: Request, pipeline: PipelineDep, settings: SettingsDep) -> LengthResponse:
+    """`{"before", "after"}` -> the most probable length and the probability of each class."""
+    if not is_json(media_type(request)):
+        raise APIError(415, "unsupported_media_type", "send application/json")
+    req = parse_model(await request.body(), LengthRequest, settings.max_json_depth)
+    return await run_in_threadpool(pipeline.predict_length, req.before, req.after, req.joint_map)

@@ -1,0 +1,66 @@
+"""Service settings: one pydantic-settings class read from ``DMIN_*`` environment variables.
+
+Every limit that protects the process from a hostile or careless client lives here, with its
+default, so that docs/service.md and ``GET /model`` can show the values in force.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+EXAMPLES_DIR = Path(__file__).resolve().parent / "examples"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DMIN_", extra="ignore", frozen=True)
+
+    # Models: the package ships a pair; point these at your own export to serve it instead.
+    generator_path: Path = Field(MODELS_DIR / "dmin-generator.onnx", description="generator ONNX file")
+    ain_path: Path = Field(MODELS_DIR / "dmin-ain.onnx", description="AIN (gap length) ONNX file")
+    # One intra-op thread per session: the service gets its throughput from concurrent requests
+    # (onnxruntime releases the GIL), and more threads per call only fight over the same cores.
+    ort_intra_op_threads: int = Field(1, ge=0, le=64, description="onnxruntime intra-op threads (0: ORT default)")
+    ort_inter_op_threads: int = Field(1, ge=0, le=64, description="onnxruntime inter-op threads (0: ORT default)")
+    warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
+
+    # Limits (each violation is a 4xx naming the limit).
+    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="request body size (413 above)")
+    max_json_depth: int = Field(32, ge=4, le=512, description="nesting depth of a JSON body")
+    max_frames: int = Field(20_000, ge=2, description="frames per clip")
+    max_joints: int = Field(512, ge=1, description="joints per skeleton")
+    max_gap: int | None = Field(None, ge=1, description="gap length; never more than the model's max_gap")
+    max_batch_items: int = Field(64, ge=1, description="items in one /interpolate/batch request")
+    max_benchmark_runs: int = Field(200, ge=1, description="bound on GET /benchmark?runs=N")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    api_token: SecretStr | None = Field(None, description="when set, every route but /health and /ready needs it")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="comma-separated allowed origins; empty: CORS closed"
+    )
+    log_level: str = "info"
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, v: object) -> object:
+        # A comma-separated env var is friendlier than the JSON list pydantic-settings expects.
+        if isinstance(v, str):
+            return [o.strip() for o in v.split(",") if o.strip()]
+        return v
+
+    @field_validator("api_token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, v: object) -> object:
+        # DMIN_API_TOKEN= (empty) must not turn auth on with an empty secret.
+        return None if isinstance(v, str) and not v.strip() else v
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

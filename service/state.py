@@ -1,0 +1,60 @@
+"""What the app holds for its lifetime: settings, metrics, the engine and the pipeline."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+from dataclasses import dataclass, field
+
+from service.clips import ClipLimits
+from service.engine import Engine
+from service.metrics import Metrics
+from service.pipeline import Pipeline
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServiceState:
+    settings: Settings
+    metrics: Metrics = field(default_factory=Metrics)
+    engine: Engine | None = None
+    pipeline: Pipeline | None = None
+    load_error: str | None = None
+    # GET /benchmark runs one at a time so that it cannot crowd out live requests.
+    benchmark_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    warmup_thread: threading.Thread | None = None
+
+    def limits(self) -> ClipLimits:
+        s = self.settings
+        return ClipLimits(max_frames=s.max_frames, max_joints=s.max_joints, max_bytes=s.max_body_bytes)
+
+    def load(self) -> None:
+        """Create the onnxruntime sessions (once) and the pipeline around them."""
+        s = self.settings
+        m = self.metrics
+        self.engine = Engine(
+            s.generator_path,
+            s.ain_path,
+            intra_threads=s.ort_intra_op_threads,
+            inter_threads=s.ort_inter_op_threads,
+            on_generator=lambda sec, b: m.generator.labels(m.batch_label(b)).observe(sec),
+            on_ain=lambda sec: m.ain.observe(sec),
+        )
+        self.pipeline = Pipeline(self.engine, self.limits(), s.max_gap,
+                                 on_stage=lambda stage, sec: m.stage.labels(stage).observe(sec))
+
+    def warm_up(self) -> None:
+        assert self.engine is not None
+        try:
+            self.engine.warm_up()
+            log.info("warm-up done; ready")
+        except Exception as exc:  # reported by /ready; the process keeps serving /health
+            self.load_error = f"warm-up failed: {exc}"
+            log.exception("warm-up failed")
+
+    @property
+    def ready(self) -> bool:
+        return self.engine is not None and self.engine.ready and self.load_error is None

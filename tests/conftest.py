@@ -1,0 +1,103 @@
+"""Shared fixtures: paths to the bundled data, a free loopback port, and an ONNX model pair.
+
+The model pair is the lead's small random-weights export in tests/fixtures/models/ when it is
+there; otherwise a stand-in with the same I/O and metadata contract (docs/design.md) is built
+with the ``onnx`` package: an identity generator (it returns its input canvas, whose gap rows
+hold the last context frame) and a linear AIN. Both are only for plumbing tests.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+BANDAI_DIR = FIXTURES / "bandai"
+MODEL_DIRS = (FIXTURES / "models", ROOT / "service" / "models")
+GENERATOR = "dmin-generator.onnx"
+AIN = "dmin-ain.onnx"
+
+
+@pytest.fixture(scope="session")
+def bandai_dir() -> Path:
+    if not any(BANDAI_DIR.glob("*.bvh")):
+        pytest.skip("no Bandai fixtures in tests/fixtures/bandai")
+    return BANDAI_DIR
+
+
+@pytest.fixture
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _stand_in_pair(folder: Path, skeleton_bvh: Path) -> tuple[Path, Path]:
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    from motion.bvh import read_bvh
+    from motion.image import Layout
+
+    m = read_bvh(skeleton_bvh)
+    layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
+    d = layout.width
+    meta = {
+        "dmin.layout": layout.to_json(),
+        "dmin.model_version": "stand-in-0",
+        "dmin.training_data": "none (test stand-in)",
+        "dmin.license": "test only",
+        "dmin.config": json.dumps({"fps": 1.0 / m.frame_time}),
+    }
+
+    def save(graph: object, path: Path, extra: dict[str, str]) -> None:
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+        model.ir_version = 8
+        for k, v in {**meta, **extra}.items():
+            p = model.metadata_props.add()
+            p.key, p.value = k, v
+        onnx.checker.check_model(model)
+        onnx.save(model, str(path))
+
+    motion = helper.make_tensor_value_info("motion", TensorProto.FLOAT, ["B", layout.canvas, d])
+    mask = helper.make_tensor_value_info("mask", TensorProto.FLOAT, ["B", layout.canvas, 2])
+    out = helper.make_tensor_value_info("motion_out", TensorProto.FLOAT, ["B", layout.canvas, d])
+    # motion_out = motion + 0 * mean(mask): keeps the mask input alive in the graph.
+    nodes = [
+        helper.make_node("ReduceMean", ["mask"], ["msum"], keepdims=1, axes=[2]),
+        helper.make_node("Mul", ["msum", "zero"], ["mzero"]),
+        helper.make_node("Add", ["motion", "mzero"], ["motion_out"]),
+    ]
+    zero = numpy_helper.from_array(np.zeros((1,), np.float32), "zero")
+    gen = helper.make_graph(nodes, "standin_generator", [motion, mask], [out], [zero])
+    classes = [5, 25, 45, 65, 85]
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.normal(0, 0.05, (d, len(classes))).astype(np.float32), "w")
+    ctx = helper.make_tensor_value_info("context", TensorProto.FLOAT, ["B", 2 * layout.context, d])
+    probs = helper.make_tensor_value_info("probabilities", TensorProto.FLOAT, ["B", len(classes)])
+    ain = helper.make_graph(
+        [helper.make_node("ReduceMean", ["context"], ["mean"], keepdims=0, axes=[1]),
+         helper.make_node("MatMul", ["mean", "w"], ["logits"]),
+         helper.make_node("Softmax", ["logits"], ["probabilities"], axis=-1)],
+        "standin_ain", [ctx], [probs], [w])
+    g_path, a_path = folder / GENERATOR, folder / AIN
+    save(gen, g_path, {})
+    save(ain, a_path, {"dmin.classes": json.dumps(classes)})
+    return g_path, a_path
+
+
+@pytest.fixture(scope="session")
+def onnx_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(generator, AIN) ONNX paths: the shipped or test export, else a generated stand-in."""
+    for d in MODEL_DIRS:
+        if (d / GENERATOR).is_file() and (d / AIN).is_file():
+            return d / GENERATOR, d / AIN
+    bvhs = sorted(BANDAI_DIR.glob("*.bvh")) or sorted((ROOT / "service" / "examples").glob("*.bvh"))
+    if not bvhs:
+        pytest.skip("no BVH to take a skeleton from")
+    return _stand_in_pair(tmp_path_factory.mktemp("models"), bvhs[0])
