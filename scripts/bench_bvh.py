@@ -1,0 +1,70 @@
+"""Benchmark the BVH reader: a 273-frame Bandai clip and a ~4 MB BVH (the same clip's frames tiled).
+
+    python scripts/bench_bvh.py [--clip PATH] [--runs 50] [--mb 4]
+
+Times ``motion.bvh.read_bvh`` on the text already in memory (``time.perf_counter``, median and
+best of ``--runs`` runs after one warm-up), and the writer once per run on the same clip. The
+default clip is ``dataset-2_walk_normal_001.bvh`` (273 frames) from the Bandai data folder when
+it exists, else the committed fixture ``dataset-2_walk_normal_010.bvh`` (240 frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+from motion.bvh import read_bvh, write_bvh
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path("/work/data/Bandai-Namco-Research-Motiondataset-2/data/dataset-2_walk_normal_001.bvh")
+FIXTURE = ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_walk_normal_010.bvh"
+
+
+def tiled(text: str, target_bytes: int) -> str:
+    """The clip with its frame lines repeated until the file is at least ``target_bytes``."""
+    i = text.index("Frame Time")
+    i = text.index("\n", i) + 1
+    header, block = text[:i], text[i:]
+    if not block.endswith("\n"):
+        block += "\n"
+    lines = block.count("\n")
+    reps = max(1, -(-(target_bytes - len(header)) // len(block)))
+    header = header.replace(header[header.index("Frames:") : header.index("\n", header.index("Frames:"))], f"Frames:\t{lines * reps}")
+    return header + block * reps
+
+
+def bench(fn, runs: int) -> tuple[float, float]:
+    fn()  # warm-up: imports, caches
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts) * 1e3, min(ts) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clip", type=Path, default=DATA if DATA.exists() else FIXTURE)
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--mb", type=float, default=4.0, help="size of the large BVH in MB (10^6 bytes)")
+    args = ap.parse_args()
+
+    text = args.clip.read_text()
+    m = read_bvh(text)
+    med, best = bench(lambda: read_bvh(text), args.runs)
+    print(f"read  {args.clip.name}: {m.num_frames} frames, {len(text) / 1e6:.2f} MB: median {med:.2f} ms, best {best:.2f} ms")
+
+    big = tiled(text, int(args.mb * 1e6))
+    mb = read_bvh(big)
+    med, best = bench(lambda: read_bvh(big), max(5, args.runs // 5))
+    print(f"read  tiled: {mb.num_frames} frames, {len(big) / 1e6:.2f} MB: median {med:.2f} ms, best {best:.2f} ms")
+
+    med, best = bench(lambda: write_bvh(m), max(5, args.runs // 5))
+    print(f"write {args.clip.name}: median {med:.2f} ms, best {best:.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
