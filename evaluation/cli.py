@@ -34,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", help="dmin-generator.onnx: adds the DMIN method")
     p.add_argument("--ik", action="store_true", help="with --model: also DMIN+IK (ik.fix.fix_legs)")
     p.add_argument("--ain", help="dmin-ain.onnx: evaluate the gap-length classifier")
+    p.add_argument(
+        "--ain-baseline",
+        action="store_true",
+        help="evaluate the gap-length heuristic alone (classes 5,25,45,65,85) when there is no --ain model",
+    )
     p.add_argument("--out", help="directory for benchmark.md and benchmark.json")
     p.add_argument("--plots", help="directory for the figures")
     p.add_argument("--stats", help="training-statistics .npz to read or write (default: OUT/train_stats.npz)")
@@ -132,18 +137,20 @@ def run(args: argparse.Namespace) -> int:
         if args.plots:
             _plots(args.plots, table, gaps, windows, methods, results, parents, roles, names)
 
-    if args.ain:
+    if args.ain or args.ain_baseline:
         from evaluation import models
 
-        ain_sess = sessions["ain"]
-        classes = models.ain_classes(ain_sess)
-        ain_layout = models.layout_of(ain_sess)
-        models.check_skeleton(ain_layout, names, parents)
+        predictors: dict[str, ain_eval.Predictor] = {}
+        classes = list(ain_eval.DEFAULT_CLASSES)
+        if args.ain:
+            ain_sess = sessions["ain"]
+            classes = models.ain_classes(ain_sess)
+            ain_layout = models.layout_of(ain_sess)
+            models.check_skeleton(ain_layout, names, parents)
+            predictors["AIN"] = ain_eval.onnx_predictor(ain_sess, ain_layout)
+        predictors["distance/speed heuristic"] = ain_eval.heuristic_predictor(parents, classes)
         data = ain_eval.extract_ain_windows(cache, classes, roles)
-        predictors = {
-            "AIN": ain_eval.onnx_predictor(ain_sess, ain_layout),
-            "distance/speed heuristic": ain_eval.heuristic_predictor(parents, classes),
-        }
+        sys.stdout.write(f"AIN windows: {len(data.label)}\n")
         ain_res = ain_eval.evaluate_ain(data, predictors, classes)
         report["ain"] = {"classes": classes, "results": ain_res}
         md_parts.append("**AIN (gap-length classes " + ", ".join(map(str, classes)) + ")**\n")

@@ -129,5 +129,7 @@ def ain_classes(session: Any) -> list[int]:
     meta = read_metadata(session)
     if "dmin.classes" in meta:
         return [int(c) for c in json.loads(meta["dmin.classes"])]
-    log.warning("the AIN has no dmin.classes metadata; assuming [5, 25, 45, 65, 85]")
-    return [5, 25, 45, 65, 85]
+    from evaluation.ain import DEFAULT_CLASSES
+
+    log.warning("the AIN has no dmin.classes metadata; assuming %s", list(DEFAULT_CLASSES))
+    return list(DEFAULT_CLASSES)

@@ -426,6 +426,7 @@ def _args(**kw) -> argparse.Namespace:  # noqa: ANN003
         batch_size=64,
         no_progress=True,
         skip_benchmark=False,
+        ain_baseline=False,
     )
     base.update(kw)
     return argparse.Namespace(**base)
@@ -452,6 +453,18 @@ def test_cli_baselines(tmp_path, monkeypatch, capsys) -> None:  # noqa: ANN001
         "poses.png",
     }
     assert "test windows:" in capsys.readouterr().out
+
+
+def test_cli_ain_baseline_only(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    from evaluation import cli
+
+    cache = _bandai_like_cache()
+    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    out = tmp_path / "out"
+    assert cli.run(_args(cache="unused", out=str(out), skip_benchmark=True, ain_baseline=True)) == 0
+    rep = json.loads((out / "benchmark.json").read_text())
+    assert "results" not in rep and rep["ain"]["classes"] == [5, 25, 45, 65, 85]
+    assert set(rep["ain"]["results"]) == {"distance/speed heuristic"}
 
 
 def test_cli_requires_cache(monkeypatch) -> None:  # noqa: ANN001
