@@ -91,13 +91,26 @@ def heuristic_predictor(parents: Array, classes: list[int], context: int = CONTE
     return predict
 
 
-def onnx_predictor(session: object, layout: object, batch_size: int = 256) -> Predictor:
-    """The AIN (an onnxruntime session) as a predictor; its input is the motion image of the
-    context frames, (B, 2C, D)."""
-    from motion.image import encode
+def onnx_predictor(
+    session: object, layout: object, batch_size: int = 256, context: int = CONTEXT
+) -> Predictor:
+    """The AIN (an onnxruntime session) as a predictor. Its input is the motion image of the
+    context frames, (B, 2C, D), built per window by ``motion.image.make_window`` and
+    ``context_image`` exactly as the service builds it."""
+    from motion.image import context_image, make_window
 
     def predict(lrot: Array, lpos: Array) -> Array:
-        img = encode(lrot, lpos, layout).astype(np.float32)
+        c = context
+        # The gap length only places the block on the canvas; the context rows do not depend
+        # on it (the AIN is not told the gap), so any n that fits will do.
+        img = np.stack(
+            [
+                context_image(
+                    make_window(lrot[b, :c], lpos[b, :c], lrot[b, c:], lpos[b, c:], 1, layout), layout
+                )
+                for b in range(len(lrot))
+            ]
+        ).astype(np.float32)
         out = []
         for i in range(0, len(img), batch_size):
             (p,) = session.run(["probabilities"], {"context": img[i : i + batch_size]})  # type: ignore[attr-defined]

@@ -14,7 +14,6 @@ import numpy as np
 
 from evaluation.benchmark import Method
 from motion import quat
-from motion.canonical import apply, canonicalize
 
 Array = np.ndarray
 
@@ -42,26 +41,6 @@ def check_skeleton(layout: Any, names: list[str], parents: Array) -> None:
         raise ValueError("the model's skeleton (dmin.layout) differs from the cache's")
 
 
-def context_images(lrot: Array, lpos: Array, gap: slice, layout: Any) -> tuple[Array, Array, Any]:
-    """The canonicalised context rows of a batch of windows.
-
-    lrot (B, F, J, 4), lpos (B, F, J, 3), gap -> image (B, 2C, D) (C = layout.context frames
-    before the gap, then C after), the canonical local positions (B, 2C, J, 3) and the transform
-    clip -> canonical frame (batched :class:`motion.canonical.Rigid`). Same steps as
-    ``motion.image.make_window``, batched.
-    """
-    from motion.image import encode
-
-    c = layout.context
-    s, e = gap.start, gap.stop
-    if s < c or lrot.shape[1] - e < c:
-        raise ValueError(f"the generator needs {c} context frames on each side of the gap")
-    r = np.concatenate([lrot[:, s - c : s], lrot[:, e : e + c]], axis=1)
-    p = np.concatenate([lpos[:, s - c : s], lpos[:, e : e + c]], axis=1)
-    r_c, p_c, xf = canonicalize(r, p, np.asarray(layout.parents), c - 1, layout.root, layout.hips)
-    return encode(r_c, p_c, layout), p_c, xf
-
-
 def make_generator_method(session: Any, layout: Any, batch_size: int = 64) -> Method:
     """The "DMIN" method: the generator filling the gap through the motion-image canvas."""
     method, _ = _generator(session, layout, batch_size)
@@ -70,36 +49,42 @@ def make_generator_method(session: Any, layout: Any, batch_size: int = 64) -> Me
 
 def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]:
     """The generator as a method, plus a variant that also returns the predicted world positions
-    of the leg joints (B, n, 8, 3), in the windows' frame (the IK targets)."""
-    from motion.image import decode, place
+    of the leg joints (B, n, 8, 3), in the windows' frame (the IK targets).
+
+    Each window goes through ``motion.image.make_window`` and ``read_transition``, the very
+    functions the service uses, so the benchmark scores what a request would get; only the
+    network runs batched.
+    """
+    from motion.image import make_window, read_transition
 
     def run(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array, Array]:
         c = layout.context
-        n = gap.stop - gap.start
-        img, p_c, xf = context_images(lrot, lpos, gap, layout)
-        canv, masks, spans = [], [], set()
-        for b in range(len(img)):
-            cv, mk, span = place(img[b, :c], img[b, c:], n, layout.canvas)
-            canv.append(cv)
-            masks.append(mk)
-            spans.add(span)
-        ((gs, ge),) = spans  # the same gap length gives the same placement for every window
-        canv_a = np.stack(canv).astype(np.float32)
-        mask_a = np.stack(masks).astype(np.float32)
-        outs = []
-        for i in range(0, len(canv_a), batch_size):
-            (out,) = session.run(
-                ["motion_out"], {"motion": canv_a[i : i + batch_size], "mask": mask_a[i : i + batch_size]}
+        s, e = gap.start, gap.stop
+        n = e - s
+        if s < c or lrot.shape[1] - e < c:
+            raise ValueError(f"the generator needs {c} context frames on each side of the gap")
+        wins = [
+            make_window(
+                lrot[b, s - c : s], lpos[b, s - c : s], lrot[b, e : e + c], lpos[b, e : e + c], n, layout
             )
-            outs.append(out[:, gs:ge])
-        gen = np.concatenate(outs, axis=0)
-        r, p, legs = decode(gen, layout, p_c[:, c - 1])
-        inv = xf.inverse()
-        r, p = apply(r, p, inv)
-        legs = quat.mul_vec(inv.rot[:, None, None, :], legs) + inv.pos[:, None, None, :]
+            for b in range(len(lrot))
+        ]
+        canv = np.stack([w.canvas for w in wins]).astype(np.float32)
+        mask = np.stack([w.mask for w in wins]).astype(np.float32)
+        outs = []
+        for i in range(0, len(canv), batch_size):
+            (out,) = session.run(
+                ["motion_out"], {"motion": canv[i : i + batch_size], "mask": mask[i : i + batch_size]}
+            )
+            outs.append(out)
+        out_all = np.concatenate(outs, axis=0)
+        rs, ps, legs = zip(
+            *(read_transition(w, o, layout) for w, o in zip(wins, out_all, strict=True)), strict=True
+        )
+        r = np.stack(rs)
         # Unroll from the last context frame so the filled track continues its hemisphere.
-        r = quat.unroll(np.concatenate([lrot[:, gap.start - 1 : gap.start], r], axis=1), axis=1)[:, 1:]
-        return r, p, legs
+        r = quat.unroll(np.concatenate([lrot[:, s - 1 : s], r], axis=1), axis=1)[:, 1:]
+        return r, np.stack(ps), np.stack(legs)
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
         r, p, _ = run(lrot, lpos, gap)
@@ -118,8 +103,12 @@ def make_ik_method(session: Any, layout: Any, batch_size: int = 64) -> Method:
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
         r, p, legs = run(lrot, lpos, gap)
-        r = fix.fix_legs(r, p, parents, layout.legs, legs)
-        return np.asarray(r), p
+        # One transition at a time, as the service calls it: lrot (n, J, 4), lpos (n, J, 3),
+        # legs (n, 8, 3) world targets of layout.leg_joints.
+        r = np.stack(
+            [np.asarray(fix.fix_legs(r[b], p[b], parents, layout.legs, legs[b])) for b in range(len(r))]
+        )
+        return r, p
 
     return method
 
