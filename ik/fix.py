@@ -1,0 +1,250 @@
+"""The leg fix for a generated transition (paper section 3.4): the upper body keeps the
+generator's rotations; each leg is re-solved with CCD so that its foot and toes reach the
+generator's predicted positions, with feet that are planted at a seam held where the context
+left them.
+
+Targets, per leg and per foot joint (foot, then toes), over the n transition frames:
+
+* contacts (height + horizontal speed, :mod:`ik.contacts`) are computed on the context frames
+  before, the predicted positions and the context frames after, as one sequence, so that the
+  speeds at the seams see both sides;
+* if the joint is in contact at the last frame before the gap, it stays at that frame's position
+  for the leading run of transition frames in which the *predicted* joint is in contact;
+  likewise, at the first frame after, for the trailing run;
+* after a leading run (before a trailing one) the target eases from the planted position to the
+  prediction over ``blend`` frames (smoothstep), so that lifting a foot does not pop;
+* a joint in contact over the whole transition slides from the before-seam position to the
+  after-seam one if both seams are in contact, and otherwise is released over the last (first)
+  ``blend`` frames, so that the transition still meets the context;
+* elsewhere the target is the prediction.
+
+Then :func:`ik.ccd.ccd` on both legs at once, knees as hinges: hip and knee bring the foot to
+its target, the foot turns the toes to theirs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ik import _mat
+from ik.ccd import _bases, _local_matrices, ccd
+from ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, TOE_HEIGHT, contacts
+
+Array = np.ndarray
+
+BANDAI_LEGS = (
+    ("UpperLeg_L", "LowerLeg_L", "Foot_L", "Toes_L"),
+    ("UpperLeg_R", "LowerLeg_R", "Foot_R", "Toes_R"),
+)
+
+BLEND = 4
+"""Frames over which a target eases between a planted position and the prediction (133 ms at
+30 fps): long enough to hide the switch, short enough to keep the predicted lift-off timing."""
+
+
+@dataclass(frozen=True)
+class LegChains:
+    """Leg chains as joint indices: each (upper leg, lower leg, foot, toes), left leg first.
+
+    ``joints`` (all chains' joints in order, 8 for two legs) is also the order of the leg-joint
+    positions of the motion image and of the ``targets_gpos`` of :func:`fix_legs`.
+    """
+
+    chains: tuple[tuple[int, int, int, int], ...]
+    names: tuple[str, ...] = ("left", "right")
+
+    def __post_init__(self) -> None:
+        chains = tuple(tuple(int(j) for j in c) for c in self.chains)
+        if not chains or any(len(c) != 4 for c in chains):
+            raise ValueError("each leg chain is (upper leg, lower leg, foot, toes)")
+        if len(self.names) != len(chains):
+            raise ValueError("one name per leg chain")
+        object.__setattr__(self, "chains", chains)
+        object.__setattr__(self, "names", tuple(self.names))
+
+    @classmethod
+    def from_names(cls, joint_names: Sequence[str], legs: Sequence[Sequence[str]] = BANDAI_LEGS) -> LegChains:
+        """Look the chains up by joint name (Bandai names by default)."""
+        names = list(joint_names)
+        try:
+            chains = tuple(tuple(names.index(n) for n in leg) for leg in legs)
+        except ValueError as e:
+            raise ValueError(f"leg joint not in the skeleton: {e}") from None
+        return cls(chains, ("left", "right")[: len(chains)] if len(chains) <= 2 else tuple(map(str, range(len(chains)))))
+
+    @classmethod
+    def coerce(cls, legs: LegChains | Sequence[Sequence[int]]) -> LegChains:
+        """A LegChains, or plain chains such as ``Layout.legs`` ((4 ints), (4 ints))."""
+        if isinstance(legs, LegChains):
+            return legs
+        chains = tuple(tuple(int(j) for j in c) for c in legs)
+        names = ("left", "right") if len(chains) == 2 else tuple(str(i) for i in range(len(chains)))
+        return cls(chains, names)
+
+    @property
+    def joints(self) -> tuple[int, ...]:
+        return tuple(j for c in self.chains for j in c)
+
+    @property
+    def knees(self) -> tuple[int, ...]:
+        return tuple(c[1] for c in self.chains)
+
+    @property
+    def feet(self) -> tuple[int, ...]:
+        return tuple(c[2] for c in self.chains)
+
+    @property
+    def toes(self) -> tuple[int, ...]:
+        return tuple(c[3] for c in self.chains)
+
+
+def joint_positions(lrot: Array, lpos: Array, parents: Array | Sequence[int], joints: Sequence[int]) -> Array:
+    """World positions (..., F, len(joints), 3) of some joints, from lrot (..., F, J, 4) and
+    lpos (..., F, J, 3); only the joints and their ancestors are evaluated, which is much
+    cheaper than a full :func:`motion.kinematics.fk` for a leg or two.
+    """
+    lrot = np.asarray(lrot, dtype=np.float64)
+    lpos = np.broadcast_to(np.asarray(lpos, dtype=np.float64), lrot.shape[:-1] + (3,))
+    parents = np.asarray(parents, dtype=np.int64)
+    joints = [int(j) for j in joints]
+    # Treat every joint as a one-joint chain: its parent's world frame is the chain base.
+    mats, col = _local_matrices(lrot, parents, np.asarray(joints)[:, None])
+    g, p = _bases(mats, col, lpos, parents, np.asarray(joints), lrot.shape[:-2] + (len(joints),))
+    return p + _mat.apply(g, lpos[..., joints, :])
+
+
+def fix_legs(
+    lrot: Array,
+    lpos: Array,
+    parents: Array | Sequence[int],
+    legs: LegChains | Sequence[Sequence[int]],
+    targets_gpos: Array,
+    before_gpos: Array | None = None,
+    after_gpos: Array | None = None,
+    *,
+    foot_height: float = FOOT_HEIGHT,
+    toe_height: float = TOE_HEIGHT,
+    speed: float = CONTACT_SPEED,
+    up: int = 1,
+    blend: int = BLEND,
+    iterations: int = 10,
+    tolerance: float = 0.01,
+) -> tuple[Array, dict]:
+    """Re-solve the legs of a generated transition toward the predicted foot and toe positions.
+
+    lrot: (..., n, J, 4), lpos: (..., n, J, 3): the generated transition frames (any leading
+        batch axes; lpos broadcastable).
+    parents: (J,). legs: :class:`LegChains` or plain chains ((hip, knee, foot, toes), ...).
+    targets_gpos: (..., n, 4 L, 3): the generator's predicted world positions of the leg joints
+        in ``legs.joints`` order (the motion image's leg columns); only the feet and toes are
+        used. The same world frame as forward kinematics of lrot/lpos.
+    before_gpos: (..., kb, 4 L, 3): world positions of the leg joints in the last kb >= 1
+        context frames before the gap (two or more give the seam a real speed), or None: no
+        planting at the start. after_gpos: (..., ka, 4 L, 3): the first ka context frames after
+        the gap, or None. :func:`joint_positions` computes them from context frames.
+    foot_height, toe_height, speed, up: contact thresholds (:mod:`ik.contacts`).
+    blend: frames of easing at the ends of a planted run.
+    iterations, tolerance: for :func:`ik.ccd.ccd` (tolerance in cm).
+
+    Returns (lrot_new (..., n, J, 4), info) with info:
+        ``mean_error``, ``max_error``: foot and toe distance to target after IK (cm), over all
+        frames, legs and batch; ``mean_error_before``, ``max_error_before``: the same before;
+        ``planted_error``: mean foot/toe error over the fully planted frames (0 if none),
+        ``planted_frames``: how many (joint, frame) pairs were fully planted;
+        ``iterations``: CCD sweeps used; ``targets`` (..., n, L, 2, 3) the foot and toe targets;
+        ``planted`` (..., n, L, 2) in [0, 1], the weight of the planted position in each target;
+        ``contacts`` (..., n, L, 2) the predicted contacts; ``ccd``: the :func:`ik.ccd.ccd` info.
+    """
+    legs = LegChains.coerce(legs)
+    nl = len(legs.chains)
+    lrot = np.asarray(lrot, dtype=np.float64)
+    n = lrot.shape[-3]
+    pred = np.asarray(targets_gpos, dtype=np.float64)
+    if pred.shape[-3:] != (n, 4 * nl, 3):
+        raise ValueError(f"targets_gpos must be (..., {n}, {4 * nl}, 3), got {pred.shape}")
+    batch = np.broadcast_shapes(lrot.shape[:-3], pred.shape[:-3])
+
+    def feet_of(x: Array | None) -> Array:
+        # (..., k, 4 L, 3) -> the foot and toe joints as (..., L, 2, k, 3), frames next to last.
+        if x is None:
+            return np.zeros(batch + (nl, 2, 0, 3))
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim < 3 or x.shape[-2:] != (4 * nl, 3):
+            raise ValueError(f"context positions must be (..., k, {4 * nl}, 3), got {x.shape}")
+        x = x.reshape(x.shape[:-2] + (nl, 4, 3))[..., 2:, :]
+        x = np.moveaxis(x, -4, -2)
+        return np.broadcast_to(x, batch + x.shape[-4:])
+
+    p_pred, p_before, p_after = feet_of(pred), feet_of(before_gpos), feet_of(after_gpos)
+    kb, ka = p_before.shape[-2], p_after.shape[-2]
+    seq = np.concatenate([p_before, p_pred, p_after], axis=-2)
+    thresholds = np.array([[foot_height], [toe_height]])  # (2, 1): foot row, toes row
+    c = contacts(seq, thresholds, speed, up)  # (..., L, 2, kb + n + ka)
+    c_pred = c[..., kb : kb + n]
+    seam_b = c[..., kb - 1] if kb else np.zeros(c.shape[:-1], dtype=bool)
+    seam_a = c[..., kb + n] if ka else np.zeros(c.shape[:-1], dtype=bool)
+
+    lead = np.cumprod(c_pred, axis=-1).sum(axis=-1)  # leading contact run, (..., L, 2)
+    trail = np.cumprod(c_pred[..., ::-1], axis=-1).sum(axis=-1)
+    wb = _plant_weights(lead, seam_b, seam_a, n, blend)
+    wa = _plant_weights(trail, seam_a, seam_b, n, blend)[..., ::-1]
+    total = wb + wa
+    over = np.maximum(total, 1.0)  # overlapping easing zones of a short gap: share the weight
+    wb, wa, total = wb / over, wa / over, total / over
+    plant_b = p_before[..., -1:, :] if kb else 0.0
+    plant_a = p_after[..., :1, :] if ka else 0.0
+    tgt = (1.0 - total)[..., None] * p_pred + wb[..., None] * plant_b + wa[..., None] * plant_a
+    tgt = np.moveaxis(tgt, -2, -4)  # (..., n, L, 2, 3)
+
+    chains = [list(ch) for ch in legs.chains]
+    targets = {}
+    for i, ch in enumerate(legs.chains):
+        targets[ch[2]] = tgt[..., i, 0, :]
+        targets[ch[3]] = tgt[..., i, 1, :]
+    out, cinfo = ccd(lrot, lpos, parents, chains, targets, iterations, tolerance, hinges=legs.knees)
+
+    err = np.stack([np.stack([cinfo["error"][ch[2]], cinfo["error"][ch[3]]], -1) for ch in legs.chains], -2)
+    planted = np.moveaxis(total, -1, -3)  # (..., n, L, 2)
+    full = planted >= 1.0 - 1e-9
+    feet = [j for ch in legs.chains for j in ch[2:]]
+    info = {
+        "mean_error": float(np.mean(err)) if err.size else 0.0,
+        "max_error": float(np.max(err)) if err.size else 0.0,
+        "mean_error_before": float(np.mean([cinfo["mean_before"][j] for j in feet])),
+        "max_error_before": float(np.max([cinfo["max_before"][j] for j in feet])),
+        "planted_error": float(err[np.broadcast_to(full, err.shape)].mean()) if np.any(full) else 0.0,
+        "planted_frames": int(np.sum(full)),
+        "iterations": cinfo["iterations"],
+        "targets": tgt,
+        "planted": planted,
+        "contacts": np.moveaxis(c_pred, -1, -3),
+        "ccd": cinfo,
+    }
+    return out, info
+
+
+def _smoothstep(x: Array) -> Array:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _plant_weights(run: Array, seam: Array, other_seam: Array, n: int, blend: int) -> Array:
+    """Weight (..., n) of a seam's planted position in the targets, counting frames away from
+    that seam (index 0 is next to it).
+
+    run (...,): the predicted contact run length from the seam; seam (...,): in contact at the
+    seam; other_seam: in contact at the opposite seam (only matters when the run spans all n).
+    """
+    k = np.arange(n)
+    r = run[..., None]
+    b1 = blend + 1.0
+    partial = np.where(k < r, 1.0, 1.0 - _smoothstep((k - r + 1) / b1))
+    # A run over the whole transition: slide to the other seam's plant, or let go near it.
+    slide = 1.0 - _smoothstep((k + 1) / (n + 1.0))
+    release = 1.0 - _smoothstep((k - (n - blend) + 1) / b1)
+    full = np.where(other_seam[..., None], slide, release)
+    w = np.where(r >= n, full, partial)
+    return np.where((seam & (run > 0))[..., None], w, 0.0)
