@@ -126,12 +126,12 @@ def ccd(
             raise ValueError(f"hinge {h} must be a chain joint other than a chain root or end")
         hinge_slots.add(slot_of[int(h)])
 
-    # Chain state as matrices, per chain position (slot): local rotation L and offset O, world
+    # Chain state as matrices, per chain position (slot): local rotation L and offset offs, world
     # rotation G and position P, each (..., F, C, 3, 3) or (..., F, C, 3). The parents of the
     # chain roots give the base frame. One quaternion -> matrix conversion for every joint used.
     mats, col = _local_matrices(lrot, parents, chains)
     L = [mats[..., [col[int(j)] for j in chains[:, s]], :, :] for s in range(n_slots)]
-    O = [lpos[..., chains[:, s], :] for s in range(n_slots)]
+    offs = [lpos[..., chains[:, s], :] for s in range(n_slots)]
     base_g, base_p = _bases(mats, col, lpos, parents, chains[:, 0], lead + (n_chains,))
     G: list[Array] = [base_g] * n_slots
     P: list[Array] = [base_p] * n_slots
@@ -143,14 +143,14 @@ def ccd(
         # Forward kinematics of slots first..last from their (up to date) parents.
         for k in range(first, last + 1):
             pg, pp = (G[k - 1], P[k - 1]) if k else (base_g, base_p)
-            P[k] = pp + _mat.apply(pg, O[k])
+            P[k] = pp + _mat.apply(pg, offs[k])
             G[k] = pg @ L[k]
 
     def errors(s: int) -> Array:
         return _mat.norm(P[s] - tgt[s])  # (..., F, C)
 
     update(0, n_slots - 1)
-    hinge = {s: _Hinge.setup(L[s], O[s], O[s + 1]) for s in sorted(hinge_slots)}
+    hinge = {s: _Hinge.setup(L[s], offs[s], offs[s + 1]) for s in sorted(hinge_slots)}
     err_before = {s: errors(s) for s in eff_slots}
     used: dict[int, int] = {}
     changed: list[int] = []
