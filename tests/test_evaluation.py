@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+import types
 from types import SimpleNamespace
 
 import numpy as np
@@ -533,11 +535,34 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN
     cache_file.write_bytes(b"stand-in")
     monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
     out = tmp_path / "out"
+    # A stand-in IK that records its calls and changes nothing: DMIN+IK must then equal DMIN.
+    import ik
+
+    calls = []
+
+    def fix_legs(lrot, lpos, parents, legs, targets):  # noqa: ANN001, ANN202
+        calls.append((lrot.shape, targets.shape, tuple(map(tuple, legs))))
+        return lrot
+
+    stub = types.ModuleType("ik.fix")
+    stub.fix_legs = fix_legs
+    monkeypatch.setitem(sys.modules, "ik.fix", stub)
+    monkeypatch.setattr(ik, "fix", stub, raising=False)
     rc = cli.run(
-        _args(cache=str(cache_file), out=str(out), model=str(gen), ain=str(ainf), plots=str(tmp_path / "p"))
+        _args(
+            cache=str(cache_file),
+            out=str(out),
+            model=str(gen),
+            ik=True,
+            ain=str(ainf),
+            plots=str(tmp_path / "p"),
+        )
     )
     assert rc == 0
     rep = json.loads((out / "benchmark.json").read_text())
+    assert calls and calls[0][0] == (5, 22, 4) and calls[0][1] == (5, 8, 3)
+    assert calls[0][2] == tuple(layout.legs)
+    assert rep["results"]["DMIN+IK"]["15"]["L2Q"] == pytest.approx(rep["results"]["DMIN"]["15"]["L2Q"])
     # The identity "generator" leaves the canvas placeholder (the last frame before the gap)
     # in the gap: it must score exactly like the zero-velocity hold.
     for g in ("5", "15"):
