@@ -42,7 +42,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="directory for benchmark.md and benchmark.json")
     p.add_argument("--plots", help="directory for the figures")
     p.add_argument("--stats", help="training-statistics .npz to read or write (default: OUT/train_stats.npz)")
-    p.add_argument("--max-windows", type=int, help="evaluate at most N test windows (evenly spread)")
+    p.add_argument(
+        "--max-windows",
+        type=int,
+        help="evaluate at most N test windows (evenly spread; per class for the AIN)",
+    )
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--skip-benchmark", action="store_true", help="only the AIN evaluation")
@@ -149,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
             models.check_skeleton(ain_layout, names, parents)
             predictors["AIN"] = ain_eval.onnx_predictor(ain_sess, ain_layout)
         predictors["distance/speed heuristic"] = ain_eval.heuristic_predictor(parents, classes)
-        data = ain_eval.extract_ain_windows(cache, classes, roles)
+        data = ain_eval.extract_ain_windows(cache, classes, roles, max_per_class=args.max_windows)
         sys.stdout.write(f"AIN windows: {len(data.label)}\n")
         ain_res = ain_eval.evaluate_ain(data, predictors, classes)
         report["ain"] = {"classes": classes, "results": ain_res}
