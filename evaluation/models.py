@@ -93,22 +93,31 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
     return method, run
 
 
-def make_ik_method(session: Any, layout: Any, batch_size: int = 64) -> Method:
-    """The "DMIN+IK" method: the generator, then ``ik.fix.fix_legs`` pulling the legs onto the
-    generated leg positions (CCD IK)."""
+def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frames: int = 2) -> Method:
+    """The "DMIN+IK" method: the generator, then ``ik.fix.fix_legs`` re-solving both legs (CCD)
+    toward the generated foot and toe positions, with feet planted at a seam held where the
+    context left them (``before_frames`` context frames on each side give the seams a speed)."""
     from ik import fix  # the CCD IK package; imported here so the benchmark runs without it
 
     _, run = _generator(session, layout, batch_size)
     parents = np.asarray(layout.parents)
+    chains = fix.LegChains.coerce(layout.legs)
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
+        s, e = gap.start, gap.stop
         r, p, legs = run(lrot, lpos, gap)
-        # One transition at a time, as the service calls it: lrot (n, J, 4), lpos (n, J, 3),
-        # legs (n, 8, 3) world targets of layout.leg_joints.
-        r = np.stack(
-            [np.asarray(fix.fix_legs(r[b], p[b], parents, layout.legs, legs[b])) for b in range(len(r))]
+        k = before_frames
+        before = fix.joint_positions(lrot[:, s - k : s], lpos[:, s - k : s], parents, chains.joints)
+        after = fix.joint_positions(lrot[:, e : e + k], lpos[:, e : e + k], parents, chains.joints)
+        # Batched: fix_legs takes any leading axes; legs are the image's leg columns, which are
+        # in chains.joints order, in the windows' world frame (read_transition put them there).
+        r_new, info = fix.fix_legs(r, p, parents, chains, legs, before, after)
+        log.debug(
+            "IK: foot/toe error %.3f -> %.3f cm",
+            info.get("mean_error_before", np.nan),
+            info.get("mean_error", np.nan),
         )
-        return r, p
+        return np.asarray(r_new), p
 
     return method
 

@@ -540,12 +540,16 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN
 
     calls = []
 
-    def fix_legs(lrot, lpos, parents, legs, targets):  # noqa: ANN001, ANN202
-        calls.append((lrot.shape, targets.shape, tuple(map(tuple, legs))))
-        return lrot
+    import ik.fix as real_fix
+
+    def fix_legs(lrot, lpos, parents, legs, targets, before, after):  # noqa: ANN001, ANN202
+        calls.append((lrot.shape, targets.shape, legs.chains, before.shape, after.shape))
+        return lrot, {}
 
     stub = types.ModuleType("ik.fix")
     stub.fix_legs = fix_legs
+    stub.LegChains = real_fix.LegChains
+    stub.joint_positions = real_fix.joint_positions
     monkeypatch.setitem(sys.modules, "ik.fix", stub)
     monkeypatch.setattr(ik, "fix", stub, raising=False)
     rc = cli.run(
@@ -560,8 +564,10 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN
     )
     assert rc == 0
     rep = json.loads((out / "benchmark.json").read_text())
-    assert calls and calls[0][0] == (5, 22, 4) and calls[0][1] == (5, 8, 3)
-    assert calls[0][2] == tuple(layout.legs)
+    shape, targets, chains, before, after = calls[0]
+    b = shape[0]
+    assert shape[1:] == (5, 22, 4) and targets == (b, 5, 8, 3) and chains == tuple(layout.legs)
+    assert before == (b, 2, 8, 3) and after == (b, 2, 8, 3)
     assert rep["results"]["DMIN+IK"]["15"]["L2Q"] == pytest.approx(rep["results"]["DMIN"]["15"]["L2Q"])
     # The identity "generator" leaves the canvas placeholder (the last frame before the gap)
     # in the gap: it must score exactly like the zero-velocity hold.
