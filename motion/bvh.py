@@ -161,10 +161,11 @@ def _decode(text: str | bytes, limits: BVHLimits) -> str:
     if isinstance(text, bytes):
         if len(text) > limits.max_bytes:
             raise BVHError(f"input is {len(text)} bytes, more than the limit of {limits.max_bytes}")
+        raw = text
         try:
-            text = text.decode("utf-8-sig")
+            text = raw.decode("utf-8-sig")
         except UnicodeDecodeError as exc:
-            line = text.count(b"\n", 0, exc.start) + 1
+            line = raw.count(b"\n", 0, exc.start) + 1
             raise BVHError(f"not a text file: invalid UTF-8 at byte {exc.start}", line) from None
     elif len(text) > limits.max_bytes:
         # Characters, not encoded bytes: encoding megabytes only to count them is not worth it.
@@ -338,7 +339,7 @@ def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton
 
 
 def _offset(toks: _Tokens, line: int) -> tuple[float, float, float]:
-    vals = []
+    vals: list[float] = []
     for _ in range(3):
         tok, ln = toks.next("three OFFSET numbers")
         if ln != line and not _NUMBER.match(tok):

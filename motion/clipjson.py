@@ -152,7 +152,8 @@ def clip_to_motion(d: Any, limits: BVHLimits | None = None) -> Motion:
             j = index[name]
             if j == roots[0]:
                 raise ClipError(path, "the root's positions belong in root_positions")
-            if channels[j] is not None and not any(c in POSITION_CHANNELS for c in channels[j]):
+            declared = channels[j]
+            if declared is not None and not any(c in POSITION_CHANNELS for c in declared):
                 raise ClipError(path, f"joint {name!r} has no position channels")
             lpos[:, j] = _array(value, path, (num_frames, 3), ("frames", "numbers"))
 
@@ -312,7 +313,7 @@ def _array(value: Any, path: str, shape: tuple[int | None, ...], what: tuple[str
             arr = None
         # np.array turns "1.5" and true into numbers; JSON clips must use real numbers.
         if arr is not None and arr.ndim == len(shape):
-            flat = value
+            flat: Any = value
             for _ in range(len(shape) - 1):
                 flat = itertools.chain.from_iterable(flat)
             if set(map(type, flat)) & {str, bytes, bool, np.bool_, np.str_}:

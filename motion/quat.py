@@ -20,7 +20,7 @@ _EPS = 1e-8
 
 def eye(shape: tuple[int, ...] = (), dtype: type = np.float64) -> Array:
     """Identity quaternions of shape (*shape, 4)."""
-    q = np.zeros((*shape, 4), dtype=dtype)
+    q: Array = np.zeros((*shape, 4), dtype=dtype)
     q[..., 0] = 1.0
     return q
 
