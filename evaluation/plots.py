@@ -166,7 +166,8 @@ def write_plots(
     if examples:
         paths.append(
             plot_rotation_curves(
-                {m: r for m, (r, _) in examples.items()},
+                # DMIN+IK only changes the legs: its arm curve would hide DMIN's.
+                {m: r for m, (r, _) in examples.items() if m != "DMIN+IK"},
                 roles.arm,
                 joint_names[roles.arm],
                 example_gap,
