@@ -48,6 +48,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Failing here stops the server: a service without its model is misconfigured.
         await run_in_threadpool(state.load)
+        assert state.batcher is not None
+        state.batcher.start()
         if settings.warmup:
             state.warmup_thread = threading.Thread(target=state.warm_up, name="dmin-warmup", daemon=True)
             state.warmup_thread.start()
@@ -55,6 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             assert state.engine is not None
             state.engine._warm.set()
         yield
+        await state.batcher.stop()
         state.engine = None
         state.pipeline = None
 

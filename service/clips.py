@@ -80,11 +80,12 @@ def check_pair(before: Motion, after: Motion) -> None:
         raise APIError(422, "skeleton_mismatch", "before and after use different skeletons",
                        {"only_in_before": sorted(b - a), "only_in_after": sorted(a - b),
                         "same_names_other_hierarchy": b == a})
-    if not np.allclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4):
+    if not np.array_equal(before.offsets, after.offsets) and not np.allclose(before.offsets, after.offsets,
+                                                                            atol=_OFFSET_ATOL, rtol=1e-4):
         raise APIError(422, "skeleton_mismatch", "before and after have the same joints but different bone offsets",
                        {"joints": [before.names[j] for j in np.flatnonzero(
                            ~np.isclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4).all(axis=1))]})
-    if not np.isclose(before.frame_time, after.frame_time, rtol=_FPS_RTOL, atol=0):
+    if abs(before.frame_time - after.frame_time) > _FPS_RTOL * abs(after.frame_time):
         raise APIError(422, "frame_rate_mismatch",
                        f"before is {before.fps:.4g} fps and after is {after.fps:.4g} fps; they must match",
                        {"before_fps": before.fps, "after_fps": after.fps})
@@ -108,8 +109,28 @@ class Match:
         return inv
 
 
+_MATCHES: dict[tuple, Match] = {}
+_MAX_MATCHES = 256
+
+
 def match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) -> Match:
-    """Match a clip to the model's joints by name (after ``joint_map``) and hierarchy."""
+    """Match a clip to the model's joints by name (after ``joint_map``) and hierarchy.
+
+    Clients send the same skeleton again and again: successful matches are memoised by
+    skeleton, joint map and model."""
+    key = (tuple(m.names), m.parents.tobytes(), np.asarray(m.offsets).tobytes(),
+           tuple(sorted(joint_map.items())) if joint_map else (), id(layout))
+    hit = _MATCHES.get(key)
+    if hit is not None:
+        return hit
+    match = _match_skeleton(m, layout, joint_map)
+    if len(_MATCHES) >= _MAX_MATCHES:
+        _MATCHES.clear()
+    _MATCHES[key] = match
+    return match
+
+
+def _match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) -> Match:
     names = [joint_map.get(n, n) for n in m.names] if joint_map else list(m.names)
     if joint_map:
         unknown = sorted(set(joint_map) - set(m.names))

@@ -1,17 +1,22 @@
 """The whole transition, from request clips to the response: the one code path that the HTTP
-routes, the batch route, ``dmin interpolate`` and ``GET /benchmark`` share.
+routes, the micro-batcher, ``dmin interpolate`` and ``GET /benchmark`` share.
 
-Stages (each timed, in milliseconds): ``parse`` (clips -> Motion, checks), ``prepare`` (skeleton
-match, canonical canvas), ``ain`` (gap length, when the request leaves it open), ``generator``
-(one batched forward pass for all items), ``decode`` (canvas -> clip frame), ``ik`` (CCD on the
-legs), ``output`` (JSON arrays and BVH text). A batch runs the models once for all its items;
-an item that fails is reported on its own and does not stop the others.
+Stages, each timed in milliseconds: ``parse`` (clips -> Motion, checks), ``prepare`` (skeleton
+match and the canonical context images, batched), ``ain`` (gap length, when the request leaves
+it open), ``generator`` (one forward pass for all items), ``decode`` (canvas -> clip frame), ``ik``
+(CCD on the legs), ``output`` (JSON arrays and BVH text). The numpy stages run on the whole
+batch at once, grouped by gap length where shapes must agree: the per-call overhead of numpy on
+small arrays, not arithmetic, is what a single transition costs, so batching concurrent
+requests is what buys throughput. Results are those of :func:`motion.image.make_window` and
+:func:`motion.image.read_transition` per item (tested); an item that fails is reported on its
+own and does not stop the others.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,20 +25,49 @@ import numpy as np
 from evaluation.baselines import interp
 from motion import quat
 from motion.bvh import write_bvh
+from motion.canonical import Rigid, apply
 from motion.clip import Motion
-from motion.image import Window, context_image, make_window, place, read_transition
+from motion.image import decode, place
+from service.bvhcodec import BVHCodec, ParsedBVH
 from service.clips import ClipLimits, Match, check_pair, match_skeleton, parse_clip
 from service.engine import Engine
 from service.errors import APIError
-from service.schemas import InterpolateRequest, InterpolateResponse, LengthResponse, Timing, Transition
+from service.schemas import (
+    BVHClip,
+    InterpolateRequest,
+    InterpolateResponse,
+    LengthResponse,
+    Timing,
+    Transition,
+)
+from service.window import context_images
 
 log = logging.getLogger(__name__)
 
 Array = np.ndarray
 
-# JSON output precision: 1e-6 is far below what a joint angle or a centimetre needs, and
-# shorter numbers make a smaller, faster response.
+# JSON output precision: 1e-6 is far below what a joint angle or a millimetre needs, and shorter
+# numbers make a smaller, faster response.
 _DECIMALS = 6
+_DEFAULT_CONTEXT = 10
+
+
+class InternalError(Exception):
+    """An unexpected failure of one item, kept with its traceback for the route to re-raise."""
+
+    def __init__(self, exc: BaseException) -> None:
+        super().__init__(repr(exc))
+        self.original = exc
+
+
+@dataclass
+class Clip:
+    """A parsed request clip: ``motion`` holds frames [start, start + F) of ``total``."""
+
+    motion: Motion
+    total: int
+    start: int = 0
+    bvh: ParsedBVH | None = None
 
 
 @dataclass
@@ -41,57 +75,56 @@ class _Item:
     req: InterpolateRequest
     t0: float
     timing: dict[str, float] = field(default_factory=dict)
-    before: Motion | None = None
-    after: Motion | None = None
+    before: Clip | None = None
+    after: Clip | None = None
     match: Match | None = None
     n: int | None = None
     source: str = "request"
-    window: Window | None = None
-    ctx: Array | None = None  # AIN input (2C, D)
-    n_before_ctx: int = 0
-    lrot: Array | None = None  # transition, clip joint order
+    ctx: Array | None = None  # context image (2C, D)
+    xf: Rigid | None = None  # clip -> canonical frame
+    ref_lpos: Array | None = None  # canonical local positions of the last before-frame
+    ctx_legs: Array | None = None  # world positions of the leg joints in the context (2C, 8, 3)
+    out: Array | None = None  # generator output canvas (T, D)
+    gap: tuple[int, int] = (0, 0)
+    lrot: Array | None = None  # transition (n, J, 4/3), model joint order, then clip order
     lpos: Array | None = None
+    legs: Array | None = None
     ik_applied: bool = False
-    error: APIError | None = None
-
-
-def _ms(t: float) -> float:
-    return round(1000.0 * (time.perf_counter() - t), 3)
+    error: Exception | None = None
 
 
 def _pad_context(lrot: Array, lpos: Array, c: int, at_start: bool) -> tuple[Array, Array]:
-    """Repeat the edge frame of a clip shorter than the model's context (documented)."""
+    """Clips shorter than the model's context repeat their edge frame (documented)."""
     k = c - len(lrot)
     if k <= 0:
         return lrot, lpos
     if at_start:
-        return (np.concatenate([np.repeat(lrot[:1], k, 0), lrot]), np.concatenate([np.repeat(lpos[:1], k, 0), lpos]))
-    return (np.concatenate([lrot, np.repeat(lrot[-1:], k, 0)]), np.concatenate([lpos, np.repeat(lpos[-1:], k, 0)]))
+        return np.concatenate([np.repeat(lrot[:1], k, 0), lrot]), np.concatenate([np.repeat(lpos[:1], k, 0), lpos])
+    return np.concatenate([lrot, np.repeat(lrot[-1:], k, 0)]), np.concatenate([lpos, np.repeat(lpos[-1:], k, 0)])
 
 
 def trajectory_joint(m: Motion) -> int:
     """The first joint whose position channels move (design.md's ``root``), else joint 0."""
     if m.num_frames > 1:
-        moving = np.ptp(m.lpos, axis=0).max(axis=-1) > 1e-6
-        hits = np.flatnonzero(moving)
+        hits = np.flatnonzero(np.ptp(m.lpos, axis=0).max(axis=-1) > 1e-6)
         if len(hits):
             return int(hits[0])
     return 0
 
 
-def _world_positions(lrot: Array, lpos: Array, parents: Array, j: int) -> Array:
-    """World position of joint j over frames, through its ancestor chain only."""
+def world_positions(lrot: Array, lpos: Array, parents: Array, j: int) -> Array:
+    """World position of joint j over frames (..., F, 3), through its ancestor chain only."""
     chain = []
     k = j
     while k >= 0:
         chain.append(k)
         k = int(parents[k])
     chain.reverse()
-    pos = lpos[:, chain[0]]
-    rot = lrot[:, chain[0]]
+    pos = lpos[..., chain[0], :]
+    rot = lrot[..., chain[0], :]
     for k in chain[1:]:
-        pos = pos + quat.mul_vec(rot, lpos[:, k])
-        rot = quat.mul(rot, lrot[:, k])
+        pos = pos + quat.mul_vec(rot, lpos[..., k, :])
+        rot = quat.mul(rot, lrot[..., k, :])
     return pos
 
 
@@ -99,215 +132,269 @@ class Pipeline:
     """Runs transitions with one :class:`Engine` (None: only method 'slerp' with frames given)."""
 
     def __init__(self, engine: Engine | None, limits: ClipLimits | None = None, max_gap: int | None = None,
-                 on_stage: Any = None) -> None:
+                 on_stage: Any = None, codec: BVHCodec | None = None) -> None:
         self.engine = engine
         self.limits = limits or ClipLimits()
         model_max = engine.max_gap if engine is not None else 90
         self.max_gap = min(max_gap or model_max, model_max)
         self.on_stage = on_stage  # callable(stage, seconds) for the metrics
+        self.codec = codec or BVHCodec()
+        self.context = engine.layout.context if engine is not None else _DEFAULT_CONTEXT
 
     # ------------------------------------------------------------------ public
     def interpolate(self, req: InterpolateRequest) -> InterpolateResponse:
         out = self.interpolate_batch([req])[0]
-        if isinstance(out, APIError):
+        if isinstance(out, InternalError):
+            raise out.original
+        if isinstance(out, Exception):
             raise out
         return out
 
-    def interpolate_batch(self, reqs: list[InterpolateRequest]) -> list[InterpolateResponse | APIError]:
-        t_batch = time.perf_counter()
-        items = [_Item(r, t_batch) for r in reqs]
+    def interpolate_batch(self, reqs: list[InterpolateRequest], t0s: list[float] | None = None) -> list[InterpolateResponse | Exception]:
+        """One result per request: the response, an APIError (client mistake) or an
+        InternalError (a fault, logged here). ``t0s``: when each request arrived (for its
+        total; default now)."""
+        now = time.perf_counter()
+        items = [_Item(r, now if t0s is None else t0s[k]) for k, r in enumerate(reqs)]
         for it in items:
             self._guard(it, self._parse)
+        self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
+        self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
+        self._batched(items, self._run_generator, "generator", lambda it: it.req.method == "dmin")
+        self._batched(items, self._decode, "decode", lambda it: True)
+        self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
+        out: list[InterpolateResponse | Exception] = []
         for it in items:
-            self._guard(it, self._prepare)
-        self._run_ain(items)
-        self._run_generator(items)
-        for it in items:
-            self._guard(it, self._finish)
-        out: list[InterpolateResponse | APIError] = []
-        for it in items:
-            if it.error is not None:
-                out.append(it.error)
-                continue
-            t = time.perf_counter()
-            try:
-                resp = self._response(it)
-            except APIError as exc:
-                out.append(exc)
-                continue
-            it.timing["output"] = it.timing.get("output", 0.0) + _ms(t)
-            resp.timing_ms.total = _ms(it.t0)
-            resp.timing_ms.output = it.timing["output"]  # type: ignore[attr-defined]
-            out.append(resp)
-            if self.on_stage is not None:
-                for stage, v in it.timing.items():
-                    self.on_stage(stage, v / 1000.0)
+            if it.error is None:
+                t = time.perf_counter()
+                try:
+                    resp = self._response(it)
+                    self._add(it, "output", t)
+                    resp.timing_ms = Timing(**it.timing, total=round(1000.0 * (time.perf_counter() - it.t0), 3))
+                    if self.on_stage is not None:
+                        for stage, v in it.timing.items():
+                            self.on_stage(stage, v / 1000.0)
+                    out.append(resp)
+                    continue
+                except Exception as exc:  # noqa: BLE001 - reported per item
+                    self._fail(it, exc)
+            out.append(it.error)  # type: ignore[arg-type]
         return out
 
     def predict_length(self, before: Any, after: Any, joint_map: dict[str, str] | None = None) -> LengthResponse:
         if self.engine is None:
             raise APIError(503, "model_unavailable", "no model is loaded")
-        req = InterpolateRequest(before=before, after=after, joint_map=joint_map)
-        it = _Item(req, time.perf_counter())
+        it = _Item(InterpolateRequest(before=before, after=after, joint_map=joint_map), time.perf_counter())
         self._parse(it)
-        self._prepare(it, need_window=True)
+        self._prepare([it])
+        if it.error is not None:
+            raise it.error
         probs = self.engine.predict(it.ctx[None])[0]
         classes = self.engine.classes
         k = int(np.argmax(probs))
         return LengthResponse(frames=self._clamp(classes[k]), classes=classes, probabilities=[float(p) for p in probs])
 
-    # ------------------------------------------------------------------ stages
-    def _guard(self, it: _Item, fn: Any) -> None:
-        if it.error is not None:
-            return
-        try:
-            fn(it)
-        except APIError as exc:
+    # ------------------------------------------------------------------ plumbing
+    def _fail(self, it: _Item, exc: Exception) -> None:
+        if isinstance(exc, APIError):
             it.error = exc
+        else:
+            log.error("transition failed: %r", exc, exc_info=exc)
+            it.error = InternalError(exc)
 
-    def _stage(self, it: _Item, name: str, t: float) -> None:
-        it.timing[name] = it.timing.get(name, 0.0) + _ms(t)
+    def _guard(self, it: _Item, fn: Any) -> None:
+        if it.error is None:
+            try:
+                fn(it)
+            except Exception as exc:  # noqa: BLE001 - one item's failure must not stop the rest
+                self._fail(it, exc)
 
-    def _parse(self, it: _Item) -> None:
+    def _batched(self, items: list[_Item], fn: Any, stage: str, want: Any) -> None:
+        todo = [it for it in items if it.error is None and want(it)]
+        if not todo:
+            return
         t = time.perf_counter()
-        req = it.req
-        it.before = parse_clip(req.before, "before", self.limits)
-        it.after = parse_clip(req.after, "after", self.limits)
-        check_pair(it.before, it.after)
-        if req.frames is not None and req.frames > self.max_gap:
-            raise APIError(422, "gap_too_long", f"frames={req.frames} is more than the maximum gap of {self.max_gap}",
-                           {"frames": req.frames, "max": self.max_gap})
-        self._stage(it, "parse", t)
-
-    def _model_compatible(self, it: _Item) -> tuple[Match | None, APIError | None]:
-        assert self.engine is not None
         try:
-            match = match_skeleton(it.before, self.engine.layout, it.req.joint_map)
-        except APIError as exc:
-            return None, exc
-        if not np.isclose(it.before.fps, self.engine.fps, rtol=1e-3):
-            return None, APIError(
-                422, "unsupported_frame_rate",
-                f"the clips are {it.before.fps:.4g} fps but the model was trained at {self.engine.fps:.4g} fps; "
-                "resample them first (or use method 'slerp')",
-                {"fps": it.before.fps, "model_fps": self.engine.fps})
-        return match, None
+            fn(todo)
+        except Exception as exc:  # noqa: BLE001 - a failed batched step fails its items only
+            for it in todo:
+                if it.error is None:
+                    self._fail(it, exc)
+        ms = 1000.0 * (time.perf_counter() - t)
+        for it in todo:
+            it.timing[stage] = round(it.timing.get(stage, 0.0) + ms, 3)
 
-    def _prepare(self, it: _Item, need_window: bool = False) -> None:
-        t = time.perf_counter()
-        req = it.req
-        dmin = req.method == "dmin"
-        if dmin or req.frames is None or need_window:
-            if self.engine is None:
-                raise APIError(503, "model_unavailable", "no model is loaded; only method 'slerp' with frames works")
-            match, err = self._model_compatible(it)
-            if err is not None:
-                if dmin or need_window:
-                    raise err
-                raise APIError(422, "frames_required",
-                               "frames is required for method 'slerp' on a clip the AIN cannot read: " + err.message,
-                               {"reason": err.code, **(err.details or {})})
-            it.match = match
-            self._window(it)
-        if req.frames is not None:
-            it.n, it.source = req.frames, "request"
-        self._stage(it, "prepare", t)
-
-    def _window(self, it: _Item) -> None:
-        assert self.engine is not None and it.match is not None
-        lay = self.engine.layout
-        c = lay.context
-        o, s = it.match.order, it.match.scale
-        b, a = it.before, it.after
-        b_r, b_p = _pad_context(b.lrot[-c:, o], b.lpos[-c:, o] * s, c, at_start=True)
-        a_r, a_p = _pad_context(a.lrot[:c, o], a.lpos[:c, o] * s, c, at_start=False)
-        # n only places the gap; the context rows (and so the AIN input) do not depend on it.
-        n = it.req.frames or 1
-        it.window = make_window(b_r, b_p, a_r, a_p, n, lay)
-        it.ctx = context_image(it.window, lay)
-        it.n_before_ctx = len(b_r)
+    @staticmethod
+    def _add(it: _Item, stage: str, t: float) -> None:
+        it.timing[stage] = round(it.timing.get(stage, 0.0) + 1000.0 * (time.perf_counter() - t), 3)
 
     def _clamp(self, n: int) -> int:
         return int(min(max(n, 1), self.max_gap))
 
-    def _run_ain(self, items: list[_Item]) -> None:
-        todo = [it for it in items if it.error is None and it.n is None]
+    # ------------------------------------------------------------------ parse
+    def _parse_clip(self, clip: Any, which: str, keep: tuple[str, int] | None) -> Clip:
+        if isinstance(clip, BVHClip):
+            from motion.bvh import BVHError
+
+            text = clip.bvh
+            if not text.strip():
+                raise APIError(422, "invalid_bvh", f"{which}: the BVH text is empty", {"clip": which})
+            try:
+                p = self.codec.read(text, self.limits.bvh(), keep)
+            except BVHError as exc:
+                raise APIError(422, "invalid_bvh", f"{which}: {exc}",
+                               {"clip": which, "line": exc.line, "reason": exc.message}) from None
+            parse_clip(p.motion, which, self.limits)  # the shared size checks
+            return Clip(p.motion, p.total, p.start, p)
+        m = parse_clip(clip, which, self.limits)
+        return Clip(m, m.num_frames)
+
+    def _parse(self, it: _Item) -> None:
+        t = time.perf_counter()
+        req = it.req
+        # Only the frames the model reads are converted, unless the output repeats the clips.
+        full = req.output == "bvh" and req.include_context
+        c = self.context
+        it.before = self._parse_clip(req.before, "before", None if full else ("last", c))
+        it.after = self._parse_clip(req.after, "after", None if full else ("first", c))
+        check_pair(it.before.motion, it.after.motion)
+        if req.frames is not None:
+            if req.frames > self.max_gap:
+                raise APIError(422, "gap_too_long", f"frames={req.frames} is more than the maximum gap of {self.max_gap}",
+                               {"frames": req.frames, "max": self.max_gap})
+            it.n, it.source = req.frames, "request"
+        self._add(it, "parse", t)
+
+    # ------------------------------------------------------------------ prepare
+    def _needs_window(self, it: _Item) -> bool:
+        return it.req.method == "dmin" or it.n is None
+
+    def _match(self, it: _Item) -> None:
+        """Skeleton and frame rate against the model; slerp without frames needs them for the AIN."""
+        if self.engine is None:
+            raise APIError(503, "model_unavailable", "no model is loaded; only method 'slerp' with frames works")
+        b = it.before.motion
+        try:
+            match = match_skeleton(b, self.engine.layout, it.req.joint_map)
+            if not np.isclose(b.fps, self.engine.fps, rtol=1e-3):
+                raise APIError(
+                    422, "unsupported_frame_rate",
+                    f"the clips are {b.fps:.4g} fps but the model was trained at {self.engine.fps:.4g} fps; "
+                    "resample them first (or use method 'slerp')",
+                    {"fps": b.fps, "model_fps": self.engine.fps})
+        except APIError as err:
+            if it.req.method == "dmin":
+                raise
+            raise APIError(422, "frames_required",
+                           "frames is required for method 'slerp' on a clip the AIN cannot read: " + err.message,
+                           {"reason": err.code, **(err.details or {})}) from None
+        it.match = match
+
+    def _prepare(self, items: list[_Item]) -> None:
+        for it in items:
+            self._guard(it, self._match)
+        todo = [it for it in items if it.error is None]
         if not todo:
             return
-        assert self.engine is not None
-        t = time.perf_counter()
-        probs = self.engine.predict(np.stack([it.ctx for it in todo]))
-        k = np.argmax(probs, axis=1)
-        ms = _ms(t)
-        for it, kk in zip(todo, k, strict=True):
-            it.n, it.source = self._clamp(self.engine.classes[int(kk)]), "ain"
-            it.timing["ain"] = ms
+        lay = self.engine.layout
+        c = lay.context
+        rs, ps = [], []
+        for it in todo:
+            o, s = it.match.order, it.match.scale
+            b, a = it.before.motion, it.after.motion
+            b_r, b_p = _pad_context(b.lrot[-c:, o], b.lpos[-c:, o] * s, c, at_start=True)
+            a_r, a_p = _pad_context(a.lrot[:c, o], a.lpos[:c, o] * s, c, at_start=False)
+            rs.append(np.concatenate([b_r, a_r]))
+            ps.append(np.concatenate([b_p, a_p]))
+        # make_window, on the whole batch: canonical frame of the last before-frame.
+        img, xf, ref_lpos, legs = context_images(np.stack(rs), np.stack(ps), lay, c - 1)
+        for k, it in enumerate(todo):
+            it.ctx = img[k]
+            it.xf = Rigid(xf.rot[k], xf.pos[k])
+            it.ref_lpos = ref_lpos[k]
+            it.ctx_legs = legs[k] / it.match.scale  # clip size, for the IK
+
+    # ------------------------------------------------------------------ models
+    def _run_ain(self, items: list[_Item]) -> None:
+        probs = self.engine.predict(np.stack([it.ctx for it in items]))
+        for it, k in zip(items, np.argmax(probs, axis=1), strict=True):
+            it.n, it.source = self._clamp(self.engine.classes[int(k)]), "ain"
 
     def _run_generator(self, items: list[_Item]) -> None:
-        todo = [it for it in items if it.error is None and it.req.method == "dmin"]
-        if not todo:
-            return
-        assert self.engine is not None
         lay = self.engine.layout
-        for it in todo:
-            w = it.window
-            if w.gap[1] - w.gap[0] != it.n:
-                ctx = it.ctx
-                canvas, mask, gap = place(ctx[: it.n_before_ctx], ctx[it.n_before_ctx :], it.n, lay.canvas)
-                it.window = Window(canvas, mask, gap, w.xf, w.ref_lpos)
-        t = time.perf_counter()
-        out = self.engine.generate(np.stack([it.window.canvas for it in todo]), np.stack([it.window.mask for it in todo]))
-        ms = _ms(t)
-        for it, o in zip(todo, out, strict=True):
-            it.timing["generator"] = ms
-            it.ctx = o  # reuse the slot: the output canvas, read in _finish
+        c = lay.context
+        canvases, masks = [], []
+        for it in items:
+            canvas, mask, it.gap = place(it.ctx[:c], it.ctx[c:], it.n, lay.canvas)
+            canvases.append(canvas)
+            masks.append(mask)
+        out = self.engine.generate(np.stack(canvases), np.stack(masks))
+        for it, o in zip(items, out, strict=True):
+            it.out = o
 
-    def _finish(self, it: _Item) -> None:
-        if it.req.method == "slerp":
-            self._slerp(it)
-            return
-        t = time.perf_counter()
-        lay = self.engine.layout
-        lrot, lpos, legs = read_transition(it.window, it.ctx, lay)
-        s = it.match.scale
-        if s != 1.0:
-            lpos, legs = lpos / s, legs / s
-        self._stage(it, "decode", t)
-        if it.req.ik:
-            t = time.perf_counter()
-            lrot = fix_legs_model_order(lrot, lpos, legs, lay)
-            it.ik_applied = True
-            self._stage(it, "ik", t)
-        inv = it.match.inverse
-        # Joints keep their own lpos (bone lengths) from the clip; only the chain down to the
-        # trajectory joint moves, and decode put it in the clip's frame and scale above.
-        it.lrot, it.lpos = lrot[:, inv], lpos[:, inv]
+    # ------------------------------------------------------------------ decode, IK
+    def _decode(self, items: list[_Item]) -> None:
+        groups: dict[int, list[_Item]] = defaultdict(list)
+        for it in items:
+            if it.req.method == "slerp":
+                self._guard(it, self._slerp)
+            else:
+                groups[it.n].append(it)
+        lay = self.engine.layout if self.engine is not None else None
+        for _, group in groups.items():
+            # read_transition on a group of equal gap length.
+            imgs = np.stack([it.out[it.gap[0] : it.gap[1]] for it in group])
+            lrot, lpos, legs = decode(imgs, lay, np.stack([it.ref_lpos for it in group]))
+            inv = Rigid(np.stack([it.xf.rot for it in group]), np.stack([it.xf.pos for it in group])).inverse()
+            lrot, lpos = apply(lrot, lpos, inv)
+            legs = quat.mul_vec(inv.rot[:, None, None, :], legs) + inv.pos[:, None, None, :]
+            lrot = quat.unroll(lrot, axis=1)
+            scale = np.array([it.match.scale for it in group])[:, None, None, None]
+            lpos, legs = lpos / scale, legs / scale  # back to the clip's size
+            for k, it in enumerate(group):
+                it.lrot, it.lpos, it.legs = lrot[k], lpos[k], legs[k]
 
     def _slerp(self, it: _Item) -> None:
-        t = time.perf_counter()
-        b, a, n = it.before, it.after, it.n
+        b, a, n = it.before.motion, it.after.motion, it.n
         lrot = np.concatenate([b.lrot[-1:], np.repeat(b.lrot[-1:], n, 0), a.lrot[:1]])[None]
         lpos = np.concatenate([b.lpos[-1:], np.repeat(b.lpos[-1:], n, 0), a.lpos[:1]])[None]
         r, p = interp(lrot, lpos, slice(1, 1 + n))
         it.lrot, it.lpos = r[0], p[0]
-        self._stage(it, "decode", t)
+
+    def _ik(self, items: list[_Item]) -> None:
+        from ik.fix import fix_legs
+
+        lay = self.engine.layout
+        c = lay.context
+        parents = np.asarray(lay.parents)
+        groups: dict[int, list[_Item]] = defaultdict(list)
+        for it in items:
+            groups[it.n].append(it)
+        for _, group in groups.items():
+            lrot = np.stack([it.lrot for it in group])
+            lpos = np.stack([it.lpos for it in group])
+            legs = np.stack([it.legs for it in group])
+            # The context's own leg positions let the IK keep the feet that are planted at a seam.
+            gpos = np.stack([it.ctx_legs for it in group])
+            fixed, _ = fix_legs(lrot, lpos, parents, lay.legs, legs, gpos[:, :c], gpos[:, c:])
+            for k, it in enumerate(group):
+                it.lrot = fixed[k]
+                it.ik_applied = True
 
     # ------------------------------------------------------------------ output
     def _response(self, it: _Item) -> InterpolateResponse:
-        b = it.before
-        root = trajectory_joint(b) if it.match is None else int(it.match.order[self.engine.layout.root])
-        root_pos = _world_positions(it.lrot, it.lpos, b.parents, root)
-        bvh = None
-        if it.req.output == "bvh":
-            if it.req.include_context:
-                lrot = np.concatenate([b.lrot, it.lrot, it.after.lrot])
-                lpos = np.concatenate([b.lpos, it.lpos, it.after.lpos])
-            else:
-                lrot, lpos = it.lrot, it.lpos
-            bvh = write_bvh(b.with_frames(lrot, lpos))
-        rot = np.round(it.lrot, _DECIMALS)
-        timing = Timing(**{k: round(v, 3) for k, v in it.timing.items()})
-        return InterpolateResponse(
+        b = it.before.motion
+        if it.match is not None:
+            inv = it.match.inverse
+            it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
+            root = int(it.match.order[self.engine.layout.root])
+        else:
+            root = trajectory_joint(b)
+        bvh = self._bvh(it) if it.req.output == "bvh" else None
+        root_pos = world_positions(it.lrot, it.lpos, b.parents, root)
+        # model_construct: the arrays are ours and already the right shape; validating ~10^4
+        # floats again costs milliseconds.
+        return InterpolateResponse.model_construct(
             frames=it.n,
             frames_source=it.source,
             method=it.req.method,
@@ -315,18 +402,28 @@ class Pipeline:
             joints=list(b.names),
             root_joint=b.names[root],
             ik_applied=it.ik_applied,
-            transition=Transition(root_positions=np.round(root_pos, _DECIMALS).tolist(), rotations=rot.tolist()),
+            transition=Transition.model_construct(root_positions=np.round(root_pos, _DECIMALS).tolist(),
+                                                  rotations=np.round(it.lrot, _DECIMALS).tolist()),
             bvh=bvh,
-            timing_ms=timing,
+            timing_ms=Timing(),
         )
 
-
-def fix_legs_model_order(lrot: Array, lpos: Array, legs: Array, layout: Any) -> Array:
-    """CCD IK on both legs towards the generator's predicted leg-joint positions.
-
-    lrot (n, J, 4), lpos (n, J, 3) in the model's joint order and the clip's frame; legs (n, 8, 3)
-    world targets of ``layout.leg_joints``. Returns the corrected lrot.
-    """
-    from ik.fix import fix_legs
-
-    return fix_legs(lrot, lpos, np.asarray(layout.parents), layout.legs, legs)
+    def _bvh(self, it: _Item) -> str:
+        """The transition (or before + transition + after) in the before clip's skeleton."""
+        b, a = it.before, it.after
+        ctx = it.req.include_context
+        if b.bvh is not None:
+            skel = b.bvh.skeleton
+            lines = self.codec.frame_lines(skel, it.lrot, it.lpos)
+            if ctx:
+                # The clips' own frame lines, verbatim: the seams reproduce the input exactly.
+                after = a.bvh.frame_lines() if a.bvh is not None and a.bvh.skeleton.header == skel.header \
+                    else self.codec.frame_lines(skel, a.motion.lrot, a.motion.lpos)
+                lines = [*b.bvh.frame_lines(), *lines, *after]
+            return self.codec.write(skel, b.motion.frame_time, lines)
+        if ctx:
+            lrot = np.concatenate([b.motion.lrot, it.lrot, a.motion.lrot])
+            lpos = np.concatenate([b.motion.lpos, it.lpos, a.motion.lpos])
+        else:
+            lrot, lpos = it.lrot, it.lpos
+        return write_bvh(b.motion.with_frames(lrot, lpos))

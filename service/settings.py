@@ -28,6 +28,8 @@ class Settings(BaseSettings):
     ort_intra_op_threads: int = Field(1, ge=0, le=64, description="onnxruntime intra-op threads (0: ORT default)")
     ort_inter_op_threads: int = Field(1, ge=0, le=64, description="onnxruntime inter-op threads (0: ORT default)")
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
+    batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")
+    max_micro_batch: int = Field(32, ge=1, le=256, description="most concurrent requests run as one batch")
 
     # Limits (each violation is a 4xx naming the limit).
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="request body size (413 above)")

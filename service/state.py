@@ -7,6 +7,7 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
+from service.batcher import Batcher
 from service.clips import ClipLimits
 from service.engine import Engine
 from service.metrics import Metrics
@@ -26,6 +27,7 @@ class ServiceState:
     # GET /benchmark runs one at a time so that it cannot crowd out live requests.
     benchmark_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     warmup_thread: threading.Thread | None = None
+    batcher: Batcher | None = None
 
     def limits(self) -> ClipLimits:
         s = self.settings
@@ -45,6 +47,7 @@ class ServiceState:
         )
         self.pipeline = Pipeline(self.engine, self.limits(), s.max_gap,
                                  on_stage=lambda stage, sec: m.stage.labels(stage).observe(sec))
+        self.batcher = Batcher(self.pipeline, max_batch=s.max_micro_batch, workers=s.batch_workers)
 
     def warm_up(self) -> None:
         assert self.engine is not None

@@ -11,6 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from service.body import is_json, load_json, media_type, parse_model, read_interpolate_form, validate
 from service.deps import Authorized, PipelineDep, SettingsDep, State
 from service.errors import APIError, ErrorResponse, request_id_of
+from service.pipeline import InternalError
 from service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, ItemError, Timing
 
 log = logging.getLogger(__name__)
@@ -67,10 +68,15 @@ async def interpolate(request: Request, pipeline: PipelineDep, settings: Setting
         req = parse_model(await request.body(), InterpolateRequest, settings.max_json_depth)
     else:
         raise APIError(415, "unsupported_media_type", f"send application/json or multipart/form-data, not {mt!r}")
-    # CPU work off the event loop: /health and other requests keep being served meanwhile.
-    resp = await run_in_threadpool(pipeline.interpolate, req)
-    _count(state, resp)
-    return resp
+    # Concurrent requests are micro-batched; the CPU work runs in a worker thread, off the event
+    # loop, so /health and other requests keep being served meanwhile.
+    out = await state.batcher.submit(req) if state.batcher is not None else pipeline.interpolate_batch([req])[0]
+    if isinstance(out, InternalError):
+        raise out.original  # a 500 with the request id (service.middleware)
+    if isinstance(out, Exception):
+        raise out
+    _count(state, out)
+    return out
 
 
 @router.post(
@@ -119,7 +125,12 @@ async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: S
     results: list[InterpolateResponse | ItemError] = []
     for r in reqs:
         o = next(it) if isinstance(r, InterpolateRequest) else r
-        if isinstance(o, APIError):
+        if isinstance(o, InternalError):
+            log.error("batch item failed request_id=%s: %r", rid, o.original)
+            results.append(ItemError.model_validate(APIError(
+                500, "internal_error", "internal server error in this item; quote the request id",
+                {"request_id": rid}).content(rid)))
+        elif isinstance(o, APIError):
             state.metrics.errors.labels(o.code).inc()
             results.append(ItemError.model_validate(o.content(rid)))
         else:

@@ -1,0 +1,249 @@
+"""BVH in and out at request speed.
+
+Clients send the same skeleton in every request, and parsing its HIERARCHY is most of the cost
+of :func:`motion.bvh.read_bvh` on a short clip (~1-2 ms for a Bandai header). :class:`BVHCodec`
+keeps an LRU of the headers it has seen. A header it has not seen goes through ``read_bvh``
+(which then also reports every error, with its line). For a known header only the MOTION block
+is read here, with the same channel mapping and the same :func:`motion.quat.from_euler` as
+``read_bvh``, so the frames are identical (tests check it bit for bit); and only the frames the
+request needs are converted (the transition reads 10 frames on each side), after a cheap check
+of the whole block: the line count and the characters. Whenever the fast path meets anything
+unusual it hands the whole text to ``read_bvh``, so errors always come from the one reader.
+
+Writing reuses the client's own header text verbatim and writes the frames with the column
+layout and number format of :func:`motion.bvh.write_bvh`; columns that are constant over the
+written frames (the position channels of non-root joints in the Bandai layout) are formatted
+once. Context frames written back (``include_context``) are the client's own lines, verbatim.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import threading
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from motion import quat
+from motion.bvh import BVHLimits, read_bvh
+from motion.clip import POSITION_CHANNELS, Motion
+
+Array = np.ndarray
+
+_MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
+_HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*(\d+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
+_NUMERIC = re.compile(r"[0-9eE+\-. \t\n]*\Z")
+_AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """A parsed hierarchy: a 0-frame Motion to copy, and the column maps of its channels."""
+
+    template: Motion
+    header: str  # the text before the MOTION line, verbatim (line ends normalised)
+    num_channels: int
+    pos_src: Array
+    pos_dst: Array
+    rot_groups: tuple[tuple[str, Array, Array], ...]  # (order, joints, (k, len(order)) columns)
+    write_cols: tuple[tuple[int, str, int], ...]  # per column: (joint, "pos"|"rot", axis or slot)
+
+    def matches(self, m: Motion) -> bool:
+        t = self.template
+        return (t.names == m.names and t.channels == m.channels and np.array_equal(t.parents, m.parents)
+                and np.array_equal(t.offsets, m.offsets))
+
+
+@dataclass
+class ParsedBVH:
+    """A read clip: ``motion`` holds frames [start, start + motion.num_frames) of the file's
+    ``total`` frames; ``lines`` are the file's frame lines (for writing context back)."""
+
+    motion: Motion
+    skeleton: Skeleton
+    total: int
+    start: int
+    lines: list[str] | None = None
+    block: str = ""
+
+    def frame_lines(self) -> list[str]:
+        if self.lines is None:
+            self.lines = self.block.split("\n")
+        return self.lines
+
+
+def _skeleton(m: Motion, header: str) -> Skeleton:
+    pos_src, pos_dst = [], []
+    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
+    wcols = []
+    col = 0
+    for j, chans in enumerate(m.channels):
+        order, rcols = "", []
+        for c in chans:
+            if c in POSITION_CHANNELS:
+                pos_src.append(col)
+                pos_dst.append(3 * j + _AXIS[c[0]])
+                wcols.append((j, "pos", _AXIS[c[0]]))
+            else:
+                wcols.append((j, "rot", len(order)))
+                order += c[0]
+                rcols.append(col)
+            col += 1
+        if order:
+            js, cs = groups.setdefault(order, ([], []))
+            js.append(j)
+            cs.append(rcols)
+    template = replace(m, lrot=m.lrot[:0].copy(), lpos=m.lpos[:0].copy())
+    return Skeleton(
+        template=template,
+        header=header,
+        num_channels=col,
+        pos_src=np.array(pos_src, dtype=np.int64),
+        pos_dst=np.array(pos_dst, dtype=np.int64),
+        rot_groups=tuple((o, np.array(js), np.array(cs)) for o, (js, cs) in groups.items()),
+        write_cols=tuple(wcols),
+    )
+
+
+def _to_motion(skel: Skeleton, values: Array, frame_time: float) -> Motion:
+    """(F, C) channel values -> Motion, exactly as motion.bvh builds it."""
+    t = skel.template
+    f, nj = len(values), len(t.names)
+    lpos = np.repeat(t.offsets[None], f, axis=0)
+    if skel.pos_src.size:
+        lpos.reshape(f, nj * 3)[:, skel.pos_dst] = values[:, skel.pos_src]
+    lrot = quat.eye((f, nj))
+    for order, js, cols in skel.rot_groups:
+        lrot[:, js] = quat.from_euler(values[:, cols], order)
+    lrot = quat.unroll(lrot, axis=0)
+    return replace(t, names=list(t.names), channels=list(t.channels), lrot=lrot, lpos=lpos, frame_time=frame_time)
+
+
+class BVHCodec:
+    def __init__(self, max_skeletons: int = 32) -> None:
+        self._cache: OrderedDict[str, Skeleton] = OrderedDict()
+        self._lock = threading.Lock()
+        self._max = max_skeletons
+
+    # ------------------------------------------------------------------ reading
+    def read(self, text: str, limits: BVHLimits, keep: tuple[str, int] | None = None) -> ParsedBVH:
+        """Parse BVH text. ``keep``: None for every frame, ("last", k) or ("first", k) for only
+        those (the rest of the block is still checked for its line count and characters)."""
+        if "\r" in text:
+            text = text.replace("\r\n", "\n").replace("\r", "\n")
+        if text.startswith("\ufeff"):
+            text = text[1:]
+        m = _MOTION.search(text) if len(text) <= limits.max_bytes else None
+        if m is None:
+            return self._slow(text, limits, None)
+        header = text[: m.start()]
+        with self._lock:
+            skel = self._cache.get(header)
+            if skel is not None:
+                self._cache.move_to_end(header)
+        if skel is None or len(skel.template.names) > limits.max_joints:
+            return self._slow(text, limits, header, keep)
+        fast = self._read_frames(skel, text, m.end(), limits, keep)
+        return fast if fast is not None else self._slow(text, limits, header, keep)
+
+    def _slow(self, text: str, limits: BVHLimits, header: str | None, keep: tuple[str, int] | None = None) -> ParsedBVH:
+        motion = read_bvh(text, limits)  # raises BVHError naming the problem
+        if header is None:
+            m = _MOTION.search(text)
+            header = text[: m.start()] if m else ""
+        skel = _skeleton(motion, header)
+        with self._lock:
+            self._cache[header] = skel
+            self._cache.move_to_end(header)
+            while len(self._cache) > self._max:
+                self._cache.popitem(last=False)
+        h = _HEAD.search(text)
+        block = text[h.end():].strip() if h else ""
+        total = motion.num_frames
+        start, stop = _span(total, keep)
+        if (start, stop) != (0, total):
+            motion = motion.slice(start, stop)
+        return ParsedBVH(motion, skel, total, start, block=block)
+
+    def _read_frames(self, skel: Skeleton, text: str, pos: int, limits: BVHLimits,
+                     keep: tuple[str, int] | None) -> ParsedBVH | None:
+        h = _HEAD.match(text, pos)
+        if h is None:
+            return None
+        total = int(h.group(1))
+        if not 0 < total <= limits.max_frames:
+            return None
+        try:
+            frame_time = float(h.group(2))
+        except ValueError:
+            return None
+        if not (np.isfinite(frame_time) and frame_time > 0):
+            return None
+        block = text[h.end():].strip()
+        # One line per frame, no blank lines, only number characters: anything else is
+        # read_bvh's to judge (and to report with a line number).
+        if block.count("\n") + 1 != total or not _NUMERIC.match(block):
+            return None
+        start, stop = _span(total, keep)
+        lines = None
+        if (start, stop) == (0, total):
+            part = block
+        else:
+            lines = block.split("\n")
+            part = "\n".join(lines[start:stop])
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                values = np.loadtxt(io.StringIO(part), dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:
+            return None
+        if values.shape != (stop - start, skel.num_channels) or not np.isfinite(values).all():
+            return None
+        return ParsedBVH(_to_motion(skel, values, frame_time), skel, total, start, lines=lines, block=block)
+
+    # ------------------------------------------------------------------ writing
+    def skeleton_of(self, m: Motion) -> Skeleton | None:
+        with self._lock:
+            for skel in reversed(self._cache.values()):
+                if skel.matches(m):
+                    return skel
+        return None
+
+    def frame_lines(self, skel: Skeleton, lrot: Array, lpos: Array, precision: int = 6) -> list[str]:
+        """Frame lines of ``skel``'s channel layout for lrot (F, J, 4), lpos (F, J, 3)."""
+        n = len(lrot)
+        if n == 0:
+            return []
+        euler: dict[int, Array] = {}
+        for order, js, _ in skel.rot_groups:
+            # Partial layouts: decompose with the missing axes last (as write_bvh does).
+            full = order + "".join(a for a in "XYZ" if a not in order)
+            angles = quat.to_euler(lrot[:, js], full)
+            for k, j in enumerate(js):
+                euler[int(j)] = angles[:, k, : len(order)]
+        cols = [lpos[:, j, a] if kind == "pos" else euler[j][:, a] for j, kind, a in skel.write_cols]
+        data = np.stack(cols, axis=1)
+        f = f"%.{precision}f"
+        const = np.all(data == data[:1], axis=0) if n > 1 else np.zeros(data.shape[1], bool)
+        # Constant columns are formatted once, into the row template ('%' cannot occur in them).
+        parts = [(f % data[0, k]) if const[k] else f for k in range(data.shape[1])]
+        row = " ".join(parts)
+        var = data[:, ~const]
+        if var.shape[1] == 0:
+            return [row] * n
+        return [row % tuple(r) for r in var.tolist()]
+
+    def write(self, skel: Skeleton, frame_time: float, lines: list[str]) -> str:
+        head = skel.header.rstrip("\n")
+        return "\n".join([head, "MOTION", f"Frames: {len(lines)}", f"Frame Time: {frame_time:.10g}", *lines]) + "\n"
+
+
+def _span(total: int, keep: tuple[str, int] | None) -> tuple[int, int]:
+    if keep is None:
+        return 0, total
+    how, k = keep
+    k = min(max(k, 1), total)
+    return (total - k, total) if how == "last" else (0, k)
