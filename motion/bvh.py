@@ -443,9 +443,14 @@ def _build_motion(skel: _Skeleton, values: Array, frame_time: float) -> Motion:
     lpos = np.repeat(offsets[None], num_frames, axis=0)
     if pos_src:
         lpos.reshape(num_frames, num_joints * 3)[:, pos_dst] = values[:, pos_src]
-    lrot = quat.eye((num_frames, num_joints))
-    for order, (js, cols) in rot_groups.items():
-        lrot[:, js] = quat.from_euler(values[:, np.array(cols)], order)
+    if len(rot_groups) == 1 and next(iter(rot_groups.values()))[0] == list(range(num_joints)):
+        # Every joint rotates in the same order (the usual file): no scatter needed.
+        order, (_, cols) = next(iter(rot_groups.items()))
+        lrot = quat.from_euler(values[:, np.array(cols)], order)
+    else:
+        lrot = quat.eye((num_frames, num_joints))
+        for order, (js, cols) in rot_groups.items():
+            lrot[:, js] = quat.from_euler(values[:, np.array(cols)], order)
     lrot = quat.unroll(lrot, axis=0)
     return Motion(
         names=skel.names,

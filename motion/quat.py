@@ -104,9 +104,9 @@ def unroll(q: Array, axis: int = 0) -> Array:
     q = np.moveaxis(np.array(q, dtype=np.float64, copy=True), axis, 0)
     if len(q) < 2:
         return np.moveaxis(q, 0, axis)
-    d = dot(q[1:], q[:-1])
-    sign = np.cumprod(np.where(d < 0.0, -1.0, 1.0), axis=0)
-    q[1:] *= sign[..., None]
+    d = np.einsum("...i,...i->...", q[1:], q[:-1])
+    flip = np.logical_xor.accumulate(d < 0.0, axis=0)  # the running parity of sign changes
+    np.negative(q[1:], out=q[1:], where=flip[..., None])
     return np.moveaxis(q, 0, axis)
 
 

@@ -3,7 +3,8 @@
     python scripts/bench_bvh.py [--clip PATH] [--runs 50] [--mb 4]
 
 Times ``motion.bvh.read_bvh`` on the text already in memory (``time.perf_counter``, median and
-best of ``--runs`` runs after one warm-up), and the writer once per run on the same clip. The
+best of ``--runs`` runs after one warm-up, plus the median process CPU time, which is what a run
+costs when other jobs share the cores), and ``write_bvh`` on the same clip. The
 default clip is ``dataset-2_walk_normal_001.bvh`` (273 frames) from the Bandai data folder when
 it exists, else the committed fixture ``dataset-2_walk_normal_010.bvh`` (240 frames).
 """
@@ -11,6 +12,7 @@ it exists, else the committed fixture ``dataset-2_walk_normal_010.bvh`` (240 fra
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
@@ -23,26 +25,35 @@ FIXTURE = ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_walk_normal_010.bv
 
 
 def tiled(text: str, target_bytes: int) -> str:
-    """The clip with its frame lines repeated until the file is at least ``target_bytes``."""
+    """The clip with its frame lines repeated (cyclically, whole lines) until the file is about
+    ``target_bytes`` long."""
     i = text.index("Frame Time")
     i = text.index("\n", i) + 1
     header, block = text[:i], text[i:]
-    if not block.endswith("\n"):
-        block += "\n"
-    lines = block.count("\n")
-    reps = max(1, -(-(target_bytes - len(header)) // len(block)))
-    header = header.replace(header[header.index("Frames:") : header.index("\n", header.index("Frames:"))], f"Frames:\t{lines * reps}")
-    return header + block * reps
+    lines = block.splitlines(keepends=True)
+    out: list[str] = []
+    size = len(header)
+    while size < target_bytes:
+        line = lines[len(out) % len(lines)]
+        out.append(line)
+        size += len(line)
+    start = header.index("Frames:")
+    header = header[:start] + f"Frames:\t{len(out)}" + header[header.index("\n", start) :]
+    return header + "".join(out)
 
 
-def bench(fn, runs: int) -> tuple[float, float]:
+def bench(fn, runs: int) -> tuple[float, float, float]:
+    """(median wall ms, best wall ms, median CPU ms). The CPU time of this process
+    (``time.process_time``) shows what a run costs when other jobs share the cores."""
     fn()  # warm-up: imports, caches
-    ts = []
+    wall, cpu = [], []
     for _ in range(runs):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3, min(ts) * 1e3
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall) * 1e3, min(wall) * 1e3, statistics.median(cpu) * 1e3
 
 
 def main() -> None:
@@ -54,16 +65,20 @@ def main() -> None:
 
     text = args.clip.read_text()
     m = read_bvh(text)
-    med, best = bench(lambda: read_bvh(text), args.runs)
-    print(f"read  {args.clip.name}: {m.num_frames} frames, {len(text) / 1e6:.2f} MB: median {med:.2f} ms, best {best:.2f} ms")
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}, {os.cpu_count()} CPUs")
+    med, best, cpu = bench(lambda: read_bvh(text), args.runs)
+    print(f"read  {args.clip.name}: {m.num_frames} frames, {len(text) / 1e6:.2f} MB: "
+          f"median {med:.2f} ms, best {best:.2f} ms, median CPU {cpu:.2f} ms")
 
     big = tiled(text, int(args.mb * 1e6))
     mb = read_bvh(big)
-    med, best = bench(lambda: read_bvh(big), max(5, args.runs // 5))
-    print(f"read  tiled: {mb.num_frames} frames, {len(big) / 1e6:.2f} MB: median {med:.2f} ms, best {best:.2f} ms")
+    med, best, cpu = bench(lambda: read_bvh(big), max(5, args.runs // 5))
+    print(f"read  tiled: {mb.num_frames} frames, {len(big) / 1e6:.2f} MB: "
+          f"median {med:.2f} ms, best {best:.2f} ms, median CPU {cpu:.2f} ms")
 
-    med, best = bench(lambda: write_bvh(m), max(5, args.runs // 5))
-    print(f"write {args.clip.name}: median {med:.2f} ms, best {best:.2f} ms")
+    med, best, cpu = bench(lambda: write_bvh(m), max(5, args.runs // 5))
+    print(f"write {args.clip.name}: median {med:.2f} ms, best {best:.2f} ms, median CPU {cpu:.2f} ms")
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":
