@@ -16,10 +16,10 @@ Steps. A ball joint turns by the shortest arc that points the joint -> effector 
 target (``between``, computed in world space and converted to the local frame through the
 parent's world rotation). A joint listed in ``hinges`` (a knee) turns only about its bend axis:
 the normal of the plane of the bone into it and the bone out of it, in its parent's frame, taken
-from the input pose per frame and blended with the mean over all frames near the straight pose,
-where the plane is ill-defined. Its bend stays within [min(input, 0), max(input, ``max_bend``)],
-so the knee never flips backwards through the straight pose nor twists out of its plane (which a
-shortest-arc step on a knee does). When the hinge's parent is solved in the same sweep (the hip,
+from the input pose per frame and blended with the clip's mean near the straight pose, where the
+plane is ill-defined (the mean is per batch entry: entries never influence each other). Its bend
+stays within [min(input, 0), max(input, ``max_bend``)], so the knee never flips backwards through
+the straight pose nor twists out of its plane (which a shortest-arc step on a knee does). When the hinge's parent is solved in the same sweep (the hip,
 right after the knee) the hinge takes a *reach* step instead of the plain CCD one: it bends so
 that the effector's distance from the parent joint equals the target's, and the parent's aiming
 step then lands on the target. Plain CCD on a nearly straight knee with a nearer target aims the
@@ -51,7 +51,7 @@ _HINGE_PRIOR = np.sin(np.radians(10.0))
 bend of about 10 degrees the mean axis dominates, so a nearly straight knee keeps bending in the
 plane the rest of the clip bends in."""
 
-_STALL = 0.1
+_STALL = 0.01
 """An effector stops iterating once no frame improved by more than this fraction of the
 tolerance in a sweep (an unreachable target converges to the stretched pose and stalls)."""
 
@@ -282,12 +282,14 @@ class _Hinge:
         out = _mat.apply(lk, o_out)
         out = out / np.maximum(_mat.norm(out), 1e-9)[..., None]
         c = _mat.apply(_mat.skew(into), out)  # per-frame bend axis, length sin(bend)
-        mean = c.reshape(-1, *c.shape[-2:]).sum(axis=0)  # (C, 3): over frames and batch
+        # Mean axis of each clip (batch entry) and chain, over its frames only: batch entries
+        # must not influence each other.
+        mean = c.sum(axis=-3, keepdims=True)  # (..., 1, C, 3)
         n = _mat.norm(mean)[..., None]
         if np.any(n <= 1e-6):
             # A chain straight in every frame has no bend plane at all: take one orthogonal to
             # the incoming bone so that the solve still runs (the plane is then arbitrary).
-            first_in = into.reshape(-1, *into.shape[-2:])[0]
+            first_in = into[..., :1, :, :]
             fallback = np.cross(first_in, np.array([0.0, 0.0, 1.0]))
             weak = _mat.norm(fallback)[..., None] < 1e-6
             fallback = np.where(weak, np.cross(first_in, np.array([1.0, 0.0, 0.0])), fallback)

@@ -11,8 +11,10 @@ Targets, per leg and per foot joint (foot, then toes), over the n transition fra
 * if the joint is in contact at the last frame before the gap, it stays at that frame's position
   for the leading run of transition frames in which the *predicted* joint is in contact;
   likewise, at the first frame after, for the trailing run;
-* after a leading run (before a trailing one) the target eases from the planted position to the
-  prediction over ``blend`` frames (smoothstep), so that lifting a foot does not pop;
+* after a leading run (before a trailing one) the target is the prediction shifted by the offset
+  between the plant and the run's last (first) predicted frame, an offset that eases to zero
+  over ``blend`` frames (smoothstep): the foot lifts off with the predicted motion instead of
+  popping, and without being dragged back toward the plant while the prediction moves fast;
 * a joint in contact over the whole transition slides from the before-seam position to the
   after-seam one if both seams are in contact, and otherwise is released over the last (first)
   ``blend`` frames, so that the transition still meets the context;
@@ -194,9 +196,11 @@ def fix_legs(
     total = wb + wa
     over = np.maximum(total, 1.0)  # overlapping easing zones of a short gap: share the weight
     wb, wa, total = wb / over, wa / over, total / over
-    plant_b = p_before[..., -1:, :] if kb else 0.0
-    plant_a = p_after[..., :1, :] if ka else 0.0
-    tgt = (1.0 - total)[..., None] * p_pred + wb[..., None] * plant_b + wa[..., None] * plant_a
+    tgt = p_pred.copy()
+    if kb:
+        tgt += wb[..., None] * (p_before[..., -1:, :] - _at_run_end(p_pred, lead))
+    if ka:
+        tgt += wa[..., None] * (p_after[..., :1, :] - _at_run_end(p_pred[..., ::-1, :], trail)[..., ::-1, :])
     tgt = np.moveaxis(tgt, -2, -4)  # (..., n, L, 2, 3)
 
     chains = [list(ch) for ch in legs.chains]
@@ -229,6 +233,15 @@ def fix_legs(
 def _smoothstep(x: Array) -> Array:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
+
+
+def _at_run_end(pred: Array, run: Array) -> Array:
+    """pred (..., n, 3) at frame min(k, run - 1) for every frame k (frames counted from the
+    seam): inside the run the plant replaces the prediction frame by frame; after it, the
+    offset between the plant and the run's last predicted frame is what eases off."""
+    k = np.arange(pred.shape[-2])
+    idx = np.minimum(k, np.maximum(run[..., None] - 1, 0))
+    return np.take_along_axis(pred, idx[..., None], axis=-2)
 
 
 def _plant_weights(run: Array, seam: Array, other_seam: Array, n: int, blend: int) -> Array:
