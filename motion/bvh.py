@@ -184,7 +184,10 @@ def _clip(s: str, n: int = 40) -> str:
 
 def _number(tok: str, line: int, what: str) -> float:
     if _NUMBER.match(tok):
-        return float(tok)
+        v = float(tok)
+        if not np.isfinite(v):
+            raise BVHError(f"{what} {_clip(tok)} is too large for a float (infinity is not allowed)", line)
+        return v
     if _NONFINITE.match(tok):
         raise BVHError(f"{what} is {tok}; NaN and infinity are not allowed", line)
     raise BVHError(f"{what}: {_clip(tok)!r} is not a number", line)
@@ -408,8 +411,7 @@ def _diagnose_values(block: str, first_line: int, num_frames: int, num_channels:
                 f"{few} values: expected {num_channels} (one per channel), found {len(toks)}{hint}", ln
             )
         for k, t in enumerate(toks):
-            if not _NUMBER.match(t):
-                _number(t, ln, f"value {k + 1}")
+            _number(t, ln, f"value {k + 1}")
         row += 1
     if row < num_frames:
         raise BVHError(f"'Frames: {num_frames}' but only {row} motion lines (truncated file?)", last)

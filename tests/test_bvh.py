@@ -105,6 +105,15 @@ def test_partial_position_channels_keep_other_offset_axes():
     assert read_bvh(write_bvh(m)).channels == m.channels
 
 
+def test_number_spellings():
+    for v in ["+.5", "-5.", "1E5", "1e+05", "+0", ".5e-3", "00012"]:
+        m = read_bvh(TINY.replace("1 2 3 90 0 0 0 90", f"1 2 3 {v} 0 0 0 90"))
+        expected = quat.from_euler(np.array([float(v), 0.0, 0.0]), "ZXY")
+        assert abs(abs(float(quat.dot(m.lrot[1, 0], expected))) - 1.0) < 1e-12
+    for v in ["1_0", "0x10", "5e", "1,5", "--1"]:
+        assert "not a number" in _err(TINY.replace("1 2 3 90 0 0 0 90", f"1 2 3 {v} 0 0 0 90")).message
+
+
 def test_formatting_variants_read_the_same():
     ref = read_bvh(TINY)
     variants = [
@@ -320,6 +329,8 @@ BAD = {
     "non-numeric": (TINY.replace("1 2 3 90 0 0 0 90", "1 2 3 abc 0 0 0 90"), "'abc' is not a number"),
     "nan": (TINY.replace("1 2 3 90 0 0 0 90", "1 2 3 nan 0 0 0 90"), "NaN and infinity"),
     "inf": (TINY.replace("1 2 3 90 0 0 0 90", "1 2 3 -inf 0 0 0 90"), "NaN and infinity"),
+    "overflow": (TINY.replace("1 2 3 90 0 0 0 90", "1 2 3 1e999 0 0 0 90"), "too large"),
+    "overflow offset": (TINY.replace("OFFSET 0 10 0", "OFFSET 0 -1e400 0", 1), "too large"),
     "nan offset": (TINY.replace("OFFSET 0 10 0", "OFFSET 0 NaN 0", 1), "NaN and infinity"),
     "zero frames": (TINY.replace("Frames:\t2", "Frames:\t0"), "zero frames"),
     "negative frames": (TINY.replace("Frames:\t2", "Frames:\t-2"), "not a non-negative integer"),
@@ -447,7 +458,8 @@ def test_mutations_raise_only_bvh_error(data):
     try:
         m = read_bvh(text)
     except BVHError as e:
-        assert e.message
+        # the line-by-line diagnosis names the problem; the generic fallback is never needed
+        assert e.message and "could not be parsed" not in e.message, e.message
         return
     assert np.isfinite(m.lrot).all() and np.isfinite(m.lpos).all()
     np.testing.assert_allclose(np.linalg.norm(m.lrot, axis=-1), 1.0, atol=1e-9)
