@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from motion.bvh import BVHError, BVHLimits, read_bvh
-from motion.clip import Motion
+from motion.clip import POSITION_CHANNELS, Motion
 from motion.image import Layout
 from service.errors import APIError
 from service.schemas import BVHClip
@@ -44,7 +44,7 @@ def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: Clip
         except BVHError as exc:
             raise APIError(422, "invalid_bvh", f"{which}: {exc}", {"clip": which, "line": exc.line, "reason": exc.message}) from None
     elif isinstance(clip, dict):
-        m = _from_json_form(clip, which)
+        m = _from_json_form(clip, which, limits.bvh())
     else:  # pragma: no cover - pydantic rules this out
         raise APIError(422, "invalid_clip", f"{which}: not a clip")
     if m.num_frames < 1:
@@ -62,15 +62,23 @@ def _empty(which: str) -> Motion:
     raise APIError(422, "invalid_bvh", f"{which}: the BVH text is empty", {"clip": which})
 
 
-def _from_json_form(obj: dict[str, Any], which: str) -> Motion:
+def _from_json_form(obj: dict[str, Any], which: str, limits: BVHLimits) -> Motion:
     try:
         from motion import clipjson
     except ModuleNotFoundError:  # the JSON clip form ships with motion.clipjson
         raise APIError(422, "unsupported_clip_form", f"{which}: the JSON clip form is not available in this build") from None
     try:
-        return clipjson.from_json(obj)
+        return clipjson.clip_to_motion(obj, limits)
     except clipjson.ClipError as exc:
-        raise APIError(422, "invalid_clip", f"{which}: {exc}", {"clip": which}) from None
+        raise APIError(422, "invalid_clip", f"{which}: {exc}", {"clip": which, "path": exc.path}) from None
+
+
+def _fixed_offsets(m: Motion) -> Array:
+    """Joints whose OFFSET matters: those without all three position channels (a position
+    channel replaces its OFFSET axis, so Bandai's per-file Hips OFFSETs do not count)."""
+    if not m.channels:
+        return np.ones(m.num_joints, bool)
+    return np.array([sum(c in POSITION_CHANNELS for c in ch) < 3 for ch in m.channels])
 
 
 def check_pair(before: Motion, after: Motion) -> None:
@@ -80,11 +88,13 @@ def check_pair(before: Motion, after: Motion) -> None:
         raise APIError(422, "skeleton_mismatch", "before and after use different skeletons",
                        {"only_in_before": sorted(b - a), "only_in_after": sorted(a - b),
                         "same_names_other_hierarchy": b == a})
-    if not np.array_equal(before.offsets, after.offsets) and not np.allclose(before.offsets, after.offsets,
-                                                                            atol=_OFFSET_ATOL, rtol=1e-4):
-        raise APIError(422, "skeleton_mismatch", "before and after have the same joints but different bone offsets",
-                       {"joints": [before.names[j] for j in np.flatnonzero(
-                           ~np.isclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4).all(axis=1))]})
+    if not np.array_equal(before.offsets, after.offsets):
+        fixed = _fixed_offsets(before) & _fixed_offsets(after)
+        close = np.isclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4).all(axis=1)
+        bad = np.flatnonzero(fixed & ~close)
+        if len(bad):
+            raise APIError(422, "skeleton_mismatch", "before and after have the same joints but different bone offsets",
+                           {"joints": [before.names[j] for j in bad]})
     if abs(before.frame_time - after.frame_time) > _FPS_RTOL * abs(after.frame_time):
         raise APIError(422, "frame_rate_mismatch",
                        f"before is {before.fps:.4g} fps and after is {after.fps:.4g} fps; they must match",
@@ -109,7 +119,7 @@ class Match:
         return inv
 
 
-_MATCHES: dict[tuple, Match] = {}
+_MATCHES: dict[tuple, Array] = {}
 _MAX_MATCHES = 256
 
 
@@ -118,19 +128,17 @@ def match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) 
 
     Clients send the same skeleton again and again: successful matches are memoised by
     skeleton, joint map and model."""
-    key = (tuple(m.names), m.parents.tobytes(), np.asarray(m.offsets).tobytes(),
-           tuple(sorted(joint_map.items())) if joint_map else (), id(layout))
-    hit = _MATCHES.get(key)
-    if hit is not None:
-        return hit
-    match = _match_skeleton(m, layout, joint_map)
-    if len(_MATCHES) >= _MAX_MATCHES:
-        _MATCHES.clear()
-    _MATCHES[key] = match
-    return match
+    key = (tuple(m.names), m.parents.tobytes(), tuple(sorted(joint_map.items())) if joint_map else (), id(layout))
+    order = _MATCHES.get(key)
+    if order is None:
+        order = _match_order(m, layout, joint_map)
+        if len(_MATCHES) >= _MAX_MATCHES:
+            _MATCHES.clear()
+        _MATCHES[key] = order
+    return Match(order=order, scale=_leg_scale(m, order, layout))
 
 
-def _match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) -> Match:
+def _match_order(m: Motion, layout: Layout, joint_map: dict[str, str] | None) -> Array:
     names = [joint_map.get(n, n) for n in m.names] if joint_map else list(m.names)
     if joint_map:
         unknown = sorted(set(joint_map) - set(m.names))
@@ -165,7 +173,7 @@ def _match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None)
     if bad:
         raise APIError(422, "hierarchy_mismatch", f"joints with another parent than in the model: {bad[:10]}",
                        {"joints": bad})
-    return Match(order=order, scale=_leg_scale(m, order, layout))
+    return order
 
 
 def _leg_length(offsets: Array, legs: tuple[tuple[int, ...], ...]) -> float:
@@ -177,9 +185,9 @@ def _leg_length(offsets: Array, legs: tuple[tuple[int, ...], ...]) -> float:
 
 
 def _leg_scale(m: Motion, order: Array, layout: Layout) -> float:
-    # Bone lengths from the clip's rest offsets; position channels on non-root joints (Bandai has
-    # them on every joint) equal the offsets, so either is fine.
-    clip_len = _leg_length(np.asarray(m.offsets)[order], layout.legs)
+    # Bone vectors as the clip animates them: position channels (Bandai has them on every
+    # joint) replace the OFFSETs, so the last frame's local positions are the real lengths.
+    clip_len = _leg_length(np.asarray(m.lpos[-1])[order], layout.legs)
     model_len = _leg_length(np.asarray(layout.offsets), layout.legs)
     if clip_len < 1e-6 or model_len < 1e-6:
         raise APIError(422, "degenerate_skeleton", "the legs have zero length; cannot scale the clip to the model")

@@ -50,6 +50,9 @@ Array = np.ndarray
 # numbers make a smaller, faster response.
 _DECIMALS = 6
 _DEFAULT_CONTEXT = 10
+# Position channels closer than this to their OFFSET are left out of transition.joint_positions
+# (Bandai's non-root joints differ from theirs by ~1e-5 cm).
+_POSITION_TOL = 1e-4
 
 
 class InternalError(Exception):
@@ -391,7 +394,10 @@ class Pipeline:
         else:
             root = trajectory_joint(b)
         bvh = self._bvh(it) if it.req.output == "bvh" else None
-        root_pos = world_positions(it.lrot, it.lpos, b.parents, root)
+        traj = world_positions(it.lrot, it.lpos, b.parents, root)
+        # The clip form's "moving" rule: joints whose positions differ from their OFFSET.
+        off = np.abs(it.lpos[:, 1:] - b.offsets[None, 1:]).max(axis=(0, 2))
+        moving = [j + 1 for j in np.flatnonzero(off > _POSITION_TOL) if b.has_positions(j + 1)]
         # model_construct: the arrays are ours and already the right shape; validating ~10^4
         # floats again costs milliseconds.
         return InterpolateResponse.model_construct(
@@ -400,10 +406,14 @@ class Pipeline:
             method=it.req.method,
             fps=round(b.fps, 6),
             joints=list(b.names),
-            root_joint=b.names[root],
+            trajectory_joint=b.names[root],
             ik_applied=it.ik_applied,
-            transition=Transition.model_construct(root_positions=np.round(root_pos, _DECIMALS).tolist(),
-                                                  rotations=np.round(it.lrot, _DECIMALS).tolist()),
+            transition=Transition.model_construct(
+                root_positions=np.round(it.lpos[:, 0], _DECIMALS).tolist(),
+                rotations=np.round(it.lrot, _DECIMALS).tolist(),
+                joint_positions={b.names[j]: np.round(it.lpos[:, j], _DECIMALS).tolist() for j in moving},
+                trajectory=np.round(traj, _DECIMALS).tolist(),
+            ),
             bvh=bvh,
             timing_ms=Timing(),
         )

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
 from service.errors import ErrorBody
 
@@ -16,9 +16,34 @@ class BVHClip(BaseModel):
     bvh: str = Field(description="the whole BVH file (HIERARCHY and MOTION)")
 
 
-# The JSON clip form (docs/clip-format.md) is validated by motion.clipjson, which owns it; here it
-# is an object that is not ``{"bvh": ...}``.
-JSONClip = dict[str, Any]
+_CLIP_FORM_SCHEMA: dict[str, Any] = {
+    "title": "JSONClip",
+    "description": "The JSON clip form (docs/clip-format.md), validated by motion.clipjson.",
+    "type": "object",
+    "required": ["skeleton", "fps", "root_positions", "rotations"],
+    "properties": {
+        "skeleton": {
+            "type": "object",
+            "properties": {"joints": {"type": "array", "items": {
+                "type": "object", "required": ["name", "parent", "offset"],
+                "properties": {"name": {"type": "string"}, "parent": {"type": ["string", "null"]},
+                               "offset": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+                               "channels": {"type": "array", "items": {"type": "string"}}}}}},
+        },
+        "fps": {"type": "number", "exclusiveMinimum": 0},
+        "root_positions": {"type": "array", "description": "(F, 3) local position of the hierarchy root",
+                           "items": {"type": "array", "items": {"type": "number"}}},
+        "rotations": {"type": "array", "description": "(F, J, 4) local unit quaternions (w, x, y, z)",
+                      "items": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}},
+        "joint_positions": {"type": "object", "description": "{joint: (F, 3)} position channels of non-root joints",
+                            "additionalProperties": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}},
+        "end_sites": {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "number"}}},
+    },
+}
+
+# The JSON clip form is validated by motion.clipjson, which owns it (and reports the JSON path of
+# a bad value); pydantic only checks that it is an object, and documents it.
+JSONClip = Annotated[dict[str, Any], WithJsonSchema(_CLIP_FORM_SCHEMA)]
 
 
 class InterpolateRequest(BaseModel):
@@ -41,8 +66,15 @@ class InterpolateRequest(BaseModel):
 
 
 class Transition(BaseModel):
-    root_positions: list[list[float]] = Field(description="(n, 3) world position of the root (trajectory) joint")
+    """The transition frames with the fields of the JSON clip form: add the before clip's
+    ``skeleton`` and ``fps`` and it is a clip (docs/clip-format.md)."""
+
+    root_positions: list[list[float]] = Field(description="(n, 3) local position of the hierarchy root (joint 0)")
     rotations: list[list[list[float]]] = Field(description="(n, J, 4) local rotations, unit quaternions (w, x, y, z)")
+    joint_positions: dict[str, list[list[float]]] = Field(
+        default_factory=dict, description="{joint: (n, 3)} local positions of the other joints whose positions "
+        "differ from their OFFSET (Bandai: Hips, the trajectory)")
+    trajectory: list[list[float]] = Field(description="(n, 3) world position of the trajectory joint (trajectory_joint)")
 
 
 class Timing(BaseModel):
@@ -60,7 +92,8 @@ class InterpolateResponse(BaseModel):
     method: Literal["dmin", "slerp"]
     fps: float
     joints: list[str] = Field(description="joint names of the before clip, in its order")
-    root_joint: str = Field(description="the joint whose positions are root_positions")
+    trajectory_joint: str = Field(description="the joint whose world positions are transition.trajectory "
+                                  "(the first joint whose position channels move; Bandai: Hips)")
     ik_applied: bool
     transition: Transition
     bvh: str | None = Field(None, description="with output bvh: the result in the before clip's skeleton")
