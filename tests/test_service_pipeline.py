@@ -1,0 +1,329 @@
+"""The service's numpy side: equal to the motion core's definitions, and its checks."""
+
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motion import quat
+from motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
+from motion.image import Layout, context_image, make_window, read_transition
+from service.body import json_depth
+from service.bvhcodec import BVHCodec
+from service.clips import ClipLimits, check_pair, match_skeleton
+from service.engine import Engine
+from service.errors import APIError
+from service.pipeline import Pipeline
+from service.schemas import BVHClip, InterpolateRequest
+from service.window import context_images
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "service" / "examples"
+WALK, WAVE = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
+FIXTURE_BVHS = sorted(glob.glob(str(ROOT / "tests" / "fixtures" / "bandai" / "*.bvh"))) + [str(EXAMPLES / "walk.bvh")]
+
+
+@pytest.fixture(scope="module")
+def engine(onnx_pair: tuple[Path, Path]) -> Engine:
+    e = Engine(*onnx_pair)
+    e.warm_up()
+    return e
+
+
+@pytest.fixture
+def pipeline(engine: Engine) -> Pipeline:
+    return Pipeline(engine)
+
+
+def _req(**kw: object) -> InterpolateRequest:
+    base = {"before": BVHClip(bvh=WALK), "after": BVHClip(bvh=WAVE), "frames": 30}
+    return InterpolateRequest(**{**base, **kw})
+
+
+def _same_rotation(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(np.abs(np.sum(a * b, axis=-1)) - 1.0).max())
+
+
+# ---------------------------------------------------------------- BVH codec
+
+
+@pytest.mark.parametrize("path", FIXTURE_BVHS, ids=lambda p: Path(p).name)
+def test_codec_reads_like_read_bvh(path: str) -> None:
+    text = Path(path).read_text()
+    ref = read_bvh(text)
+    codec = BVHCodec()
+    first = codec.read(text, BVHLimits())  # header not cached yet: read_bvh itself
+    fast = codec.read(text, BVHLimits())  # cached header: the codec's own frame reader
+    for p in (first, fast):
+        assert p.total == ref.num_frames and p.start == 0
+        np.testing.assert_array_equal(p.motion.lrot, ref.lrot)
+        np.testing.assert_array_equal(p.motion.lpos, ref.lpos)
+        assert p.motion.names == ref.names and p.motion.channels == ref.channels
+        assert p.motion.frame_time == ref.frame_time
+    last = codec.read(text, BVHLimits(), ("last", 10))
+    k = min(10, ref.num_frames)
+    assert last.start == ref.num_frames - k and last.motion.num_frames == k
+    np.testing.assert_array_equal(last.motion.lpos, ref.lpos[-k:])
+    assert _same_rotation(last.motion.lrot, ref.lrot[-k:]) < 1e-12
+
+
+@pytest.mark.parametrize("path", FIXTURE_BVHS, ids=lambda p: Path(p).name)
+def test_codec_writes_like_write_bvh(path: str) -> None:
+    text = Path(path).read_text()
+    codec = BVHCodec()
+    p = codec.read(text, BVHLimits())
+    m = p.motion
+    mine = codec.write(p.skeleton, m.frame_time, codec.frame_lines(p.skeleton, m.lrot, m.lpos))
+    theirs = write_bvh(m)
+    assert mine.split("MOTION", 1)[1] == theirs.split("MOTION", 1)[1]
+    back = read_bvh(mine)
+    np.testing.assert_allclose(back.lpos, m.lpos, atol=1e-5)
+    assert _same_rotation(back.lrot, m.lrot) < 1e-9
+
+
+@pytest.mark.parametrize(
+    "mutate, line",
+    [
+        (lambda t: t.replace("Frames:\t41", "Frames:\t42"), None),
+        (lambda t: t[: t.rindex("\n", 0, len(t) - 2)] + "\n", None),
+        (lambda t: t.replace("0.000000 0.000000", "0.000000 nan", 1) if "MOTION" in t else t, None),
+        (lambda t: t.replace("\n", "\n\n").replace("HIERARCHY\n\n", "HIERARCHY\n"), None),
+    ],
+)
+def test_codec_bad_frames_go_to_read_bvh(mutate, line) -> None:  # noqa: ANN001
+    codec = BVHCodec()
+    codec.read(WALK, BVHLimits())  # cache the header
+    bad = mutate(WALK)
+    try:
+        expected = read_bvh(bad)
+    except BVHError as exc:
+        with pytest.raises(BVHError) as got:
+            codec.read(bad, BVHLimits(), ("last", 10))
+        assert str(got.value) == str(exc)
+    else:  # read_bvh accepts it (blank lines): so must the codec, with the same frames
+        got = codec.read(bad, BVHLimits())
+        np.testing.assert_array_equal(got.motion.lpos, expected.lpos)
+
+
+def test_codec_garbage_in_an_unread_frame_is_an_error() -> None:
+    codec = BVHCodec()
+    codec.read(WALK, BVHLimits())
+    lines = WALK.split("\n")
+    i = lines.index("MOTION") + 5  # a frame the transition does not read
+    lines[i] = lines[i].replace("0.000000", "zero", 1)
+    with pytest.raises(BVHError, match="not a number"):
+        codec.read("\n".join(lines), BVHLimits(), ("last", 10))
+
+
+# ---------------------------------------------------------------- context images, decode
+
+
+def test_context_images_equal_make_window() -> None:
+    a, b = read_bvh(WALK), read_bvh(WAVE)
+    lay = Layout.from_skeleton(a.names, a.parents, a.offsets)
+    w = make_window(a.lrot, a.lpos, b.lrot, b.lpos, 30, lay)
+    r = np.concatenate([a.lrot[-10:], b.lrot[:10]])[None]
+    p = np.concatenate([a.lpos[-10:], b.lpos[:10]])[None]
+    img, xf, ref_lpos, legs = context_images(np.repeat(r, 3, 0), np.repeat(p, 3, 0), lay, 9)
+    for k in range(3):
+        np.testing.assert_allclose(img[k], context_image(w, lay), atol=1e-5)
+        np.testing.assert_allclose(xf.rot[k], w.xf.rot, atol=1e-12)
+        np.testing.assert_allclose(xf.pos[k], w.xf.pos, atol=1e-9)
+        np.testing.assert_allclose(ref_lpos[k], w.ref_lpos, atol=1e-9)
+    from motion.kinematics import fk
+
+    _, gpos = fk(r[0], p[0], lay.parents)
+    np.testing.assert_allclose(legs[0], gpos[:, lay.leg_joints], atol=1e-9)
+
+
+def test_pipeline_equals_make_window_and_read_transition(pipeline: Pipeline, engine: Engine) -> None:
+    """Without IK, the batched pipeline gives what the motion core's per-window functions give."""
+    a, b = read_bvh(WALK), read_bvh(WAVE)
+    lay = engine.layout
+    for n in (1, 7, 30, lay.max_gap):
+        w = make_window(a.lrot, a.lpos, b.lrot, b.lpos, n, lay)
+        out = engine.generate(w.canvas[None], w.mask[None])[0]
+        lrot, lpos, _ = read_transition(w, out, lay)
+        resp = pipeline.interpolate(_req(frames=n, ik=False))
+        got = np.asarray(resp.transition.rotations)
+        assert got.shape == (n, lay.num_joints, 4)
+        assert _same_rotation(got, lrot) < 1e-5
+        np.testing.assert_allclose(np.asarray(resp.transition.root_positions), lpos[:, 0], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(resp.transition.joint_positions["Hips"]), lpos[:, lay.root], atol=1e-4)
+
+
+def test_batch_equals_singles(pipeline: Pipeline) -> None:
+    reqs = [_req(frames=n, ik=ik) for n in (10, 30, 10, 45) for ik in (False, True)]
+    batch = pipeline.interpolate_batch(reqs)
+    for r, got in zip(reqs, batch, strict=True):
+        one = pipeline.interpolate(r)
+        a, b = np.asarray(one.transition.rotations), np.asarray(got.transition.rotations)
+        # CCD stops when the whole batch meets its tolerance, so IK results agree to that.
+        assert _same_rotation(a, b) < (1e-3 if r.ik else 1e-5)  # float32 batched kernels
+
+
+def test_unit_quaternions_and_seams(pipeline: Pipeline) -> None:
+    resp = pipeline.interpolate(_req(frames=20))
+    rot = np.asarray(resp.transition.rotations)
+    np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
+    assert resp.frames == 20 and resp.ik_applied and resp.trajectory_joint == "Hips"
+    assert set(resp.transition.joint_positions) == {"Hips"}
+    assert {"parse", "prepare", "generator", "decode", "ik", "output", "total"} <= set(resp.timing_ms.model_dump())
+
+
+def test_ain_chooses_a_class(pipeline: Pipeline, engine: Engine) -> None:
+    resp = pipeline.interpolate(_req(frames=None, ik=False))
+    assert resp.frames_source == "ain" and resp.frames in engine.classes
+    r = pipeline.predict_length(BVHClip(bvh=WALK), BVHClip(bvh=WAVE))
+    assert r.frames in r.classes and abs(sum(r.probabilities) - 1.0) < 1e-4
+    assert r.frames == resp.frames
+
+
+def test_short_clips_are_padded(pipeline: Pipeline) -> None:
+    short = read_bvh(WALK).slice(0, 3)
+    resp = pipeline.interpolate(_req(before=BVHClip(bvh=write_bvh(short)), frames=12))
+    assert resp.frames == 12
+
+
+# ---------------------------------------------------------------- skeleton matching
+
+
+def _renamed(text: str, mapping: dict[str, str]) -> str:
+    for old, new in mapping.items():
+        text = text.replace(f"JOINT {old}\n", f"JOINT {new}\n")
+    return text
+
+
+def test_joint_map_renames(pipeline: Pipeline) -> None:
+    mapping = {"Hips": "pelvis", "Foot_L": "l_foot"}
+    before, after = _renamed(WALK, mapping), _renamed(WAVE, mapping)
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after)))
+    assert e.value.status == 422 and e.value.code == "skeleton_mismatch"
+    assert set(e.value.details["missing"]) == {"Hips", "Foot_L"}
+    assert set(e.value.details["extra"]) == {"pelvis", "l_foot"}
+    inverse = {v: k for k, v in mapping.items()}
+    resp = pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after), joint_map=inverse))
+    assert resp.joints[1] == "pelvis" and resp.trajectory_joint == "pelvis"
+    with pytest.raises(APIError, match="does not have"):
+        pipeline.interpolate(_req(joint_map={"nope": "Hips"}))
+
+
+def test_scaled_skeleton_gives_a_scaled_transition(pipeline: Pipeline) -> None:
+    """A character twice the size: the root path scales, the rotations stay (uniform scale)."""
+    a, b = read_bvh(WALK), read_bvh(WAVE)
+
+    def big(m):  # noqa: ANN001, ANN202
+        m2 = m.with_frames(m.lrot, m.lpos * 2.0)
+        m2.offsets = m.offsets * 2.0
+        return BVHClip(bvh=write_bvh(m2))
+
+    small = pipeline.interpolate(_req(ik=False))
+    large = pipeline.interpolate(_req(before=big(a), after=big(b), ik=False))
+    assert _same_rotation(np.asarray(small.transition.rotations), np.asarray(large.transition.rotations)) < 1e-4
+    np.testing.assert_allclose(np.asarray(large.transition.trajectory), 2 * np.asarray(small.transition.trajectory), atol=1e-2)
+
+
+def test_slerp_on_any_skeleton(pipeline: Pipeline) -> None:
+    tiny = """HIERARCHY
+ROOT root
+{
+\tOFFSET 0 0 0
+\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+\tJOINT tip
+\t{
+\t\tOFFSET 0 10 0
+\t\tCHANNELS 3 Zrotation Xrotation Yrotation
+\t\tEnd Site
+\t\t{
+\t\t\tOFFSET 0 5 0
+\t\t}
+\t}
+}
+MOTION
+Frames: 2
+Frame Time: 0.04
+0 0 0 0 0 0 0 0 0
+10 0 0 0 0 0 90 0 0
+"""
+    after = tiny.replace("0 0 0 0 0 0 0 0 0\n10 0 0 0 0 0 90 0 0", "30 0 0 0 0 0 0 0 0\n40 0 0 0 0 0 0 0 0")
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), frames=3))
+    assert e.value.code == "skeleton_mismatch"
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), method="slerp"))
+    assert e.value.code == "frames_required"
+    resp = pipeline.interpolate(InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), frames=3,
+                                                   method="slerp", output="bvh", include_context=True))
+    traj = np.asarray(resp.transition.trajectory)
+    np.testing.assert_allclose(traj[:, 0], [15, 20, 25], atol=1e-9)  # LERP between 10 and 30
+    assert resp.fps == 25 and not resp.ik_applied
+    out = read_bvh(resp.bvh)
+    assert out.num_frames == 7 and out.frame_time == pytest.approx(0.04)
+
+
+def test_pair_checks() -> None:
+    a = read_bvh(WALK)
+    b = a.with_frames(a.lrot, a.lpos)
+    b.frame_time = 1 / 60
+    with pytest.raises(APIError) as e:
+        check_pair(a, b)
+    assert e.value.code == "frame_rate_mismatch"
+    c = a.with_frames(a.lrot[:, :-1], a.lpos[:, :-1])
+    c.names, c.parents, c.offsets, c.channels = a.names[:-1], a.parents[:-1], a.offsets[:-1], a.channels[:-1]
+    with pytest.raises(APIError) as e:
+        check_pair(a, c)
+    assert e.value.code == "skeleton_mismatch" and e.value.details["only_in_before"] == ["Toes_R"]
+
+
+def test_hierarchy_mismatch(engine: Engine) -> None:
+    a = read_bvh(WALK)
+    parents = a.parents.copy()
+    parents[a.names.index("Head")] = a.names.index("Chest")
+    a.parents = parents
+    with pytest.raises(APIError) as e:
+        match_skeleton(a, engine.layout, None)
+    assert e.value.code == "hierarchy_mismatch" and e.value.details["joints"] == ["Head"]
+
+
+def test_frame_rate_refused(pipeline: Pipeline) -> None:
+    before = WALK.replace("Frame Time:\t0.0333333", "Frame Time:\t0.0166667")
+    after = WAVE.replace("Frame Time:\t0.0333333", "Frame Time:\t0.0166667")
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after)))
+    assert e.value.code == "unsupported_frame_rate"
+    ok = pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after), method="slerp"))
+    assert ok.fps == pytest.approx(60, rel=1e-4)
+
+
+def test_limits(engine: Engine) -> None:
+    p = Pipeline(engine, ClipLimits(max_frames=20, max_joints=512), max_gap=40)
+    with pytest.raises(APIError) as e:
+        p.interpolate(_req())
+    assert e.value.code == "invalid_bvh" and "more than the limit of 20" in e.value.message
+    p = Pipeline(engine, ClipLimits(), max_gap=40)
+    with pytest.raises(APIError) as e:
+        p.interpolate(_req(frames=41))
+    assert e.value.code == "gap_too_long" and p.max_gap == 40
+    assert Pipeline(engine, max_gap=10_000).max_gap == engine.max_gap  # never more than the model's
+
+
+# ---------------------------------------------------------------- JSON depth
+
+
+@pytest.mark.parametrize(
+    "text, depth",
+    [(b"{}", 1), (b"[]", 1), (b'{"a": [1, [2, {"b": 3}]]}', 4), (b'"[[[["', 0), (b'{"a": "x\\"[[[" }', 1),
+     (b"[" * 5000 + b"]" * 5000, 5000), (b"17", 0)],
+)
+def test_json_depth(text: bytes, depth: int) -> None:
+    assert json_depth(text) == depth
+
+
+def test_rotations_are_unit(pipeline: Pipeline) -> None:
+    resp = pipeline.interpolate(_req(frames=5, method="slerp"))
+    rot = np.asarray(resp.transition.rotations)
+    np.testing.assert_allclose(quat.normalize(rot), rot, atol=1e-6)
