@@ -59,47 +59,70 @@ def t(m: Array) -> Array:
     return np.swapaxes(m, -1, -2)
 
 
+def _quadratic_form() -> Array:
+    """(16, 9): rotation-matrix entries as quadratic forms of a unit quaternion, so that
+    from_quat is one outer product and one matmul: m_ij = sum_km q_k q_m B[4k + m, 3i + j]."""
+    w, x, y, z = range(4)
+    terms = {
+        (0, 0): {(w, w): 1, (x, x): 1, (y, y): -1, (z, z): -1},
+        (0, 1): {(x, y): 2, (w, z): -2},
+        (0, 2): {(x, z): 2, (w, y): 2},
+        (1, 0): {(x, y): 2, (w, z): 2},
+        (1, 1): {(w, w): 1, (x, x): -1, (y, y): 1, (z, z): -1},
+        (1, 2): {(y, z): 2, (w, x): -2},
+        (2, 0): {(x, z): 2, (w, y): -2},
+        (2, 1): {(y, z): 2, (w, x): 2},
+        (2, 2): {(w, w): 1, (x, x): -1, (y, y): -1, (z, z): 1},
+    }
+    b = np.zeros((16, 9))
+    for (i, j), coefs in terms.items():
+        for (k, m), c in coefs.items():
+            b[4 * k + m, 3 * i + j] = c
+    return b
+
+
+def _linear_forms() -> tuple[Array, Array]:
+    """(9, 16) and (16,): Shepperd's four quaternion forms as affine functions of the matrix
+    entries, so that to_quat needs one matmul. Row r of the (4, 4) result is 4 q_r q."""
+    e = {(i, j): 3 * i + j for i in range(3) for j in range(3)}
+    rows = [
+        [(1, {(0, 0): 1, (1, 1): 1, (2, 2): 1}), (0, {(2, 1): 1, (1, 2): -1}), (0, {(0, 2): 1, (2, 0): -1}), (0, {(1, 0): 1, (0, 1): -1})],
+        [(0, {(2, 1): 1, (1, 2): -1}), (1, {(0, 0): 1, (1, 1): -1, (2, 2): -1}), (0, {(0, 1): 1, (1, 0): 1}), (0, {(0, 2): 1, (2, 0): 1})],
+        [(0, {(0, 2): 1, (2, 0): -1}), (0, {(0, 1): 1, (1, 0): 1}), (1, {(0, 0): -1, (1, 1): 1, (2, 2): -1}), (0, {(1, 2): 1, (2, 1): 1})],
+        [(0, {(1, 0): 1, (0, 1): -1}), (0, {(0, 2): 1, (2, 0): 1}), (0, {(1, 2): 1, (2, 1): 1}), (1, {(0, 0): -1, (1, 1): -1, (2, 2): 1})],
+    ]
+    a = np.zeros((9, 16))
+    c = np.zeros(16)
+    for r, row in enumerate(rows):
+        for s, (const, coefs) in enumerate(row):
+            c[4 * r + s] = const
+            for ij, v in coefs.items():
+                a[e[ij], 4 * r + s] = v
+    return a, c
+
+
+_Q2M = _quadratic_form()
+_M2Q, _M2Q_CONST = _linear_forms()
+
+
 def from_quat(q: Array) -> Array:
     """Unit quaternions (..., 4) (w, x, y, z) -> rotation matrices (..., 3, 3)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    m = np.stack(
-        [
-            0.5 - (yy + zz), xy - wz, xz + wy,
-            xy + wz, 0.5 - (xx + zz), yz - wx,
-            xz - wy, yz + wx, 0.5 - (xx + yy),
-        ],
-        axis=-1,
-    )  # fmt: skip
-    return (2.0 * m).reshape(q.shape[:-1] + (3, 3))
+    outer = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
+    return (outer @ _Q2M).reshape(q.shape[:-1] + (3, 3))
 
 
 def to_quat(m: Array) -> Array:
     """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4), w >= 0.
 
-    Each of the four standard forms is 4 q_i q for one component i; the one with the largest
-    |q_i| is the well-conditioned choice (Shepperd). Normalising also absorbs the tiny
-    non-orthogonality the solver's matrix products accumulate.
+    Each of Shepperd's four forms is 4 q_r q for one component r; the one with the largest
+    |q_r| (the largest diagonal entry) is the well-conditioned choice, also for the half-turns
+    that leg joints' local rotations often are. Normalising absorbs the tiny non-orthogonality
+    the solver's matrix products accumulate.
     """
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    a, b, c = m21 - m12, m02 - m20, m10 - m01
-    d, e, f = m01 + m10, m02 + m20, m12 + m21
-    forms = np.stack(
-        [
-            1.0 + m00 + m11 + m22, a, b, c,
-            a, 1.0 + m00 - m11 - m22, d, e,
-            b, d, 1.0 - m00 + m11 - m22, f,
-            c, e, f, 1.0 - m00 - m11 + m22,
-        ],
-        axis=-1,
-    ).reshape(m.shape[:-2] + (4, 4))  # fmt: skip
-    diag = np.stack([forms[..., 0, 0], forms[..., 1, 1], forms[..., 2, 2], forms[..., 3, 3]], axis=-1)
-    best = np.argmax(diag, axis=-1)[..., None, None]
-    q = np.take_along_axis(forms, best, axis=-2)[..., 0, :]
+    forms = (m.reshape(m.shape[:-2] + (9,)) @ _M2Q + _M2Q_CONST).reshape(m.shape[:-2] + (4, 4))
+    best = np.argmax(np.diagonal(forms, axis1=-2, axis2=-1), axis=-1)
+    pick = (best[..., None] == np.arange(4)).astype(forms.dtype)  # one-hot: a matmul, not a gather
+    q = (pick[..., None, :] @ forms)[..., 0, :]
     q = q / norm(q)[..., None]
     return np.where(q[..., :1] < 0.0, -q, q)
 

@@ -130,8 +130,14 @@ def ccd(
     # rotation G and position P, each (..., F, C, 3, 3) or (..., F, C, 3). The parents of the
     # chain roots give the base frame. One quaternion -> matrix conversion for every joint used.
     mats, col = _local_matrices(lrot, parents, chains)
-    L = [mats[..., [col[int(j)] for j in chains[:, s]], :, :] for s in range(n_slots)]
-    offs = [lpos[..., chains[:, s], :] for s in range(n_slots)]
+    if len(col) != mats.shape[-3]:
+        # A chain inside another's base would need the base re-evaluated as that chain moves.
+        raise ValueError("parallel chains must not hang off one another")
+    # The chain joints come last in ``mats``, chain-major: slots are views, no gathers.
+    chain_mats = mats[..., mats.shape[-3] - chains.size :, :, :].reshape(lead + (n_chains, n_slots, 3, 3))
+    chain_offs = lpos[..., chains.ravel(), :].reshape(lead + (n_chains, n_slots, 3))
+    L = [chain_mats[..., s, :, :] for s in range(n_slots)]
+    offs = [chain_offs[..., s, :] for s in range(n_slots)]
     base_g, base_p = _bases(mats, col, lpos, parents, chains[:, 0], lead + (n_chains,))
     G: list[Array] = [base_g] * n_slots
     P: list[Array] = [base_p] * n_slots
@@ -139,12 +145,14 @@ def ccd(
     def parent_g(s: int) -> Array:
         return G[s - 1] if s else base_g
 
-    def update(first: int, last: int) -> None:
-        # Forward kinematics of slots first..last from their (up to date) parents.
+    def update(first: int, last: int, last_rotation: bool = True) -> None:
+        # Forward kinematics of slots first..last from their (up to date) parents. Within a
+        # sweep only the effector's position matters, not its rotation: one matmul saved a step.
         for k in range(first, last + 1):
             pg, pp = (G[k - 1], P[k - 1]) if k else (base_g, base_p)
             P[k] = pp + _mat.apply(pg, offs[k])
-            G[k] = pg @ L[k]
+            if k < last or last_rotation:
+                G[k] = pg @ L[k]
 
     def errors(s: int) -> Array:
         return _mat.norm(P[s] - tgt[s])  # (..., F, C)
@@ -175,7 +183,7 @@ def ccd(
                     r = _mat.between(P[e] - P[s], tgt[e] - P[s], None if w[s] == 1.0 else float(w[s]))
                     G[s] = r @ G[s]
                     L[s] = _mat.t(parent_g(s)) @ G[s]
-                update(s + 1, e)
+                update(s + 1, e, last_rotation=False)
             used[e] += 1
             if exact:
                 break
@@ -184,8 +192,10 @@ def ccd(
             err = new
             if stalled:
                 break
-        if used[e] and e + 1 < n_slots:
-            update(e + 1, n_slots - 1)  # the slots below the effector follow it
+        if used[e]:
+            G[e] = parent_g(e) @ L[e]
+            if e + 1 < n_slots:
+                update(e + 1, n_slots - 1)  # the slots below the effector follow it
         first = e
 
     out = lrot.copy()
@@ -204,19 +214,21 @@ def _check_chains(chains: Array, parents: Array, num_joints: int) -> None:
         raise ValueError(f"parents has {len(parents)} joints, lrot {num_joints}")
     if chains.ndim != 2 or chains.shape[1] == 0:
         raise ValueError("chain must be a non-empty list of joint indices (or a list of such lists)")
-    if np.any(chains < 0) or np.any(chains >= num_joints):
+    flat = chains.ravel().tolist()  # python ints: cheaper than numpy scalars in these loops
+    if min(flat) < 0 or max(flat) >= num_joints:
         raise ValueError("chain joint index out of range")
-    if len(set(chains.ravel().tolist())) != chains.size:
+    if len(set(flat)) != len(flat):
         raise ValueError("chains must not share joints")
-    for c in chains:
+    par = parents.tolist()
+    for c in chains.tolist():
         for a, b in zip(c[:-1], c[1:], strict=True):
-            if parents[b] != a:
+            if par[b] != a:
                 raise ValueError(f"joint {b} is not a child of {a}: a chain must follow the hierarchy")
 
 
 def _local_matrices(lrot: Array, parents: Array, chains: Array) -> tuple[Array, dict[int, int]]:
-    """Local rotation matrices (..., F, K, 3, 3) of the chain joints and all their ancestors,
-    and {joint: column in that array}."""
+    """Local rotation matrices (..., F, K, 3, 3) of the ancestors of the chain roots, then of
+    the chain joints in ``chains.ravel()`` order (last), and {joint: column in that array}."""
     need: set[int] = set()
     for r in chains[:, 0]:
         j = int(parents[r])

@@ -28,14 +28,18 @@ CONTACT_SPEED = 1.0
 def horizontal_speed(gpos_joint: Array, up: int = 1) -> Array:
     """Speed in the ground plane, (..., F, 3) -> (..., F), in position units per frame.
 
-    Central differences inside, one-sided at the first and last frame (``np.gradient``); a
+    Central differences inside, one-sided at the first and last frame (as ``np.gradient``); a
     single frame has speed 0 (no motion to see).
     """
     gpos_joint = np.asarray(gpos_joint, dtype=np.float64)
     if gpos_joint.shape[-2] < 2:
         return np.zeros(gpos_joint.shape[:-1])
-    ground = [a for a in range(3) if a != up]
-    v = np.gradient(gpos_joint[..., ground], axis=-2)
+    flat = gpos_joint.copy()
+    flat[..., up] = 0.0  # only the ground-plane motion counts
+    v = np.empty_like(flat)
+    v[..., 1:-1, :] = 0.5 * (flat[..., 2:, :] - flat[..., :-2, :])  # central inside
+    v[..., :1, :] = flat[..., 1:2, :] - flat[..., :1, :]  # one-sided at the ends
+    v[..., -1:, :] = flat[..., -1:, :] - flat[..., -2:-1, :]
     return np.sqrt(np.sum(v * v, axis=-1))
 
 

@@ -186,21 +186,21 @@ def fix_legs(
     thresholds = np.array([[foot_height], [toe_height]])  # (2, 1): foot row, toes row
     c = contacts(seq, thresholds, speed, up)  # (..., L, 2, kb + n + ka)
     c_pred = c[..., kb : kb + n]
-    seam_b = c[..., kb - 1] if kb else np.zeros(c.shape[:-1], dtype=bool)
-    seam_a = c[..., kb + n] if ka else np.zeros(c.shape[:-1], dtype=bool)
-
-    lead = np.cumprod(c_pred, axis=-1).sum(axis=-1)  # leading contact run, (..., L, 2)
-    trail = np.cumprod(c_pred[..., ::-1], axis=-1).sum(axis=-1)
-    wb = _plant_weights(lead, seam_b, seam_a, n, blend)
-    wa = _plant_weights(trail, seam_a, seam_b, n, blend)[..., ::-1]
-    total = wb + wa
+    # Both seams at once on a leading "side" axis (0: before, 1: after), frames counted away
+    # from the seam (the after side reversed), so one pass builds both plants' weights.
+    no = np.zeros(c.shape[:-1], dtype=bool)
+    seam = np.stack([c[..., kb - 1] if kb else no, c[..., kb + n] if ka else no])  # (2, ..., L, 2)
+    run = np.cumprod(np.stack([c_pred, c_pred[..., ::-1]]), axis=-1).sum(axis=-1)  # contact runs
+    w = _plant_weights(run, seam, seam[::-1], n, blend)  # (2, ..., L, 2, n), away from each seam
+    w = np.stack([w[0], w[1, ..., ::-1]])
+    total = w.sum(axis=0)
     over = np.maximum(total, 1.0)  # overlapping easing zones of a short gap: share the weight
-    wb, wa, total = wb / over, wa / over, total / over
-    tgt = p_pred.copy()
-    if kb:
-        tgt += wb[..., None] * (p_before[..., -1:, :] - _at_run_end(p_pred, lead))
-    if ka:
-        tgt += wa[..., None] * (p_after[..., :1, :] - _at_run_end(p_pred[..., ::-1, :], trail)[..., ::-1, :])
+    w, total = w / over, total / over
+    zero = np.zeros(p_pred.shape[:-2] + (1, 3))
+    plants = np.stack([p_before[..., -1:, :] if kb else zero, p_after[..., :1, :] if ka else zero])
+    ends = _at_run_end(np.stack([p_pred, p_pred[..., ::-1, :]]), run)
+    offsets = plants - np.stack([ends[0], ends[1, ..., ::-1, :]])  # (2, ..., L, 2, n, 3)
+    tgt = p_pred + np.sum(w[..., None] * offsets, axis=0)
     tgt = np.moveaxis(tgt, -2, -4)  # (..., n, L, 2, 3)
 
     chains = [list(ch) for ch in legs.chains]
