@@ -5,10 +5,10 @@ of :func:`motion.bvh.read_bvh` on a short clip (~1-2 ms for a Bandai header). :c
 keeps an LRU of the headers it has seen. A header it has not seen goes through ``read_bvh``
 (which then also reports every error, with its line). For a known header only the MOTION block
 is read here, with the same channel mapping and the same :func:`motion.quat.from_euler` as
-``read_bvh``, so the frames are identical (tests check it bit for bit); and only the frames the
-request needs are converted (the transition reads 10 frames on each side), after a cheap check
-of the whole block: the line count and the characters. Whenever the fast path meets anything
-unusual it hands the whole text to ``read_bvh``, so errors always come from the one reader.
+``read_bvh``, so the frames are identical (tests check it bit for bit); every frame is parsed
+as numbers, but only the frames the request needs become quaternions (the transition reads 10
+frames on each side). Whenever the fast path meets anything unusual it hands the whole text to
+``read_bvh``, so errors always come from the one reader.
 
 Writing reuses the client's own header text verbatim and writes the frames with the column
 layout and number format of :func:`motion.bvh.write_bvh`; columns that are constant over the
@@ -35,7 +35,6 @@ Array = np.ndarray
 
 _MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
 _HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*(\d+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
-_NUMERIC = re.compile(r"[0-9eE+\-. \t\n]*\Z")
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
 
 
@@ -183,26 +182,19 @@ class BVHCodec:
         if not (np.isfinite(frame_time) and frame_time > 0):
             return None
         block = text[h.end():].strip()
-        # One line per frame, no blank lines, only number characters: anything else is
-        # read_bvh's to judge (and to report with a line number).
-        if block.count("\n") + 1 != total or not _NUMERIC.match(block):
-            return None
-        start, stop = _span(total, keep)
-        lines = None
-        if (start, stop) == (0, total):
-            part = block
-        else:
-            lines = block.split("\n")
-            part = "\n".join(lines[start:stop])
+        # Every frame is read as numbers (a bad line anywhere is an error, even in frames the
+        # transition does not use); anything unusual is read_bvh's to judge and report.
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                values = np.loadtxt(io.StringIO(part), dtype=np.float64, comments=None, ndmin=2)
+                values = np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
         except ValueError:
             return None
-        if values.shape != (stop - start, skel.num_channels) or not np.isfinite(values).all():
+        if values.shape != (total, skel.num_channels) or not np.isfinite(values).all():
             return None
-        return ParsedBVH(_to_motion(skel, values, frame_time), skel, total, start, lines=lines, block=block)
+        start, stop = _span(total, keep)
+        # Only the frames the request needs become quaternions.
+        return ParsedBVH(_to_motion(skel, values[start:stop], frame_time), skel, total, start, block=block)
 
     # ------------------------------------------------------------------ writing
     def skeleton_of(self, m: Motion) -> Skeleton | None:

@@ -1,0 +1,313 @@
+"""The HTTP API in-process (FastAPI's TestClient): routes, error shape, limits, auth, metrics."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from motion.bvh import read_bvh
+from motion.clipjson import clip_to_motion, motion_to_clip
+from service.app import create_app
+from service.settings import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()
+WAVE = (ROOT / "service" / "examples" / "wave.bvh").read_text()
+BODY = {"before": {"bvh": WALK}, "after": {"bvh": WAVE}, "frames": 30}
+
+
+def _client(onnx_pair: tuple[Path, Path], **kw: object) -> TestClient:
+    settings = Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], **kw)
+    return TestClient(create_app(settings), raise_server_exceptions=False)
+
+
+def _wait_ready(c: TestClient) -> None:
+    for _ in range(200):
+        if c.get("/ready").status_code == 200:
+            return
+        time.sleep(0.02)
+    raise AssertionError("never ready")
+
+
+@pytest.fixture(scope="module")
+def client(onnx_pair: tuple[Path, Path]) -> Iterator[TestClient]:
+    with _client(onnx_pair) as c:
+        _wait_ready(c)
+        yield c
+
+
+def _error(r, status: int, code: str | None = None) -> dict:  # noqa: ANN001
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert set(body) == {"error"} and {"code", "message", "details", "request_id"} <= set(body["error"])
+    assert body["error"]["request_id"] == r.headers["x-request-id"]
+    if code is not None:
+        assert body["error"]["code"] == code, body
+    return body["error"]
+
+
+# ---------------------------------------------------------------- health, model, docs
+
+
+def test_health_ready_model(client: TestClient) -> None:
+    assert client.get("/health").json() == {"status": "ok"}
+    assert client.get("/ready").json()["ready"] is True
+    m = client.get("/model").json()
+    assert m["layout"]["names"][1] == "Hips" and m["classes"] == [5, 25, 45, 65, 85]
+    assert m["generator"]["metadata"]["dmin.license"]
+    assert [i["name"] for i in m["generator"]["inputs"]] == ["motion", "mask"]
+    assert m["limits"]["max_body_bytes"] == 16 * 1024 * 1024 and m["limits"]["max_gap"] == 90
+
+
+def test_openapi_documents_the_bodies(client: TestClient) -> None:
+    spec = client.get("/openapi.json").json()
+    body = spec["paths"]["/interpolate"]["post"]["requestBody"]["content"]
+    assert set(body) == {"application/json", "multipart/form-data"}
+    assert {"InterpolateRequest", "BatchRequest", "LengthRequest", "InterpolateResponse"} <= set(spec["components"]["schemas"])
+    assert "/predict-length" in spec["paths"] and "/benchmark" in spec["paths"]
+    assert client.get("/docs").status_code == 200
+
+
+def test_not_found_and_method_not_allowed(client: TestClient) -> None:
+    _error(client.get("/nope"), 404, "not_found")
+    _error(client.get("/interpolate"), 405, "method_not_allowed")
+
+
+# ---------------------------------------------------------------- interpolate
+
+
+def test_interpolate_json(client: TestClient) -> None:
+    r = client.post("/interpolate", json=BODY)
+    assert r.status_code == 200, r.text
+    d = r.json()
+    assert d["frames"] == 30 and d["frames_source"] == "request" and d["method"] == "dmin"
+    assert d["fps"] == pytest.approx(30, rel=1e-4) and d["joints"][:2] == ["joint_Root", "Hips"]
+    rot = np.asarray(d["transition"]["rotations"])
+    assert rot.shape == (30, 22, 4)
+    np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1, atol=1e-5)
+    assert np.asarray(d["transition"]["root_positions"]).shape == (30, 3)
+    assert np.asarray(d["transition"]["trajectory"]).shape == (30, 3)
+    assert d["bvh"] is None and d["ik_applied"] is True
+    assert {"parse", "ain", "generator", "ik", "total"} <= set(d["timing_ms"])
+
+
+def test_interpolate_bvh_out_and_context(client: TestClient) -> None:
+    d = client.post("/interpolate", json={**BODY, "output": "bvh", "frames": 12}).json()
+    out = read_bvh(d["bvh"])
+    assert out.num_frames == 12 and out.names == read_bvh(WALK).names
+    d = client.post("/interpolate", json={**BODY, "output": "bvh", "include_context": True}).json()
+    out, a, b = read_bvh(d["bvh"]), read_bvh(WALK), read_bvh(WAVE)
+    assert out.num_frames == a.num_frames + 30 + b.num_frames
+    np.testing.assert_allclose(out.lpos[: a.num_frames], a.lpos, atol=1e-4)
+    np.testing.assert_allclose(out.lpos[-b.num_frames :], b.lpos, atol=1e-4)
+
+
+def test_interpolate_ain_and_slerp(client: TestClient) -> None:
+    d = client.post("/interpolate", json={**BODY, "frames": None}).json()
+    assert d["frames_source"] == "ain" and d["frames"] in (5, 25, 45, 65, 85)
+    d = client.post("/interpolate", json={"before": BODY["before"], "after": BODY["after"], "method": "slerp", "frames": 8}).json()
+    assert d["method"] == "slerp" and d["frames"] == 8 and d["ik_applied"] is False
+
+
+def test_interpolate_clip_form(client: TestClient) -> None:
+    before, after = motion_to_clip(read_bvh(WALK)), motion_to_clip(read_bvh(WAVE))
+    d = client.post("/interpolate", json={"before": before, "after": after, "frames": 10, "output": "bvh"}).json()
+    via_bvh = client.post("/interpolate", json={**BODY, "frames": 10}).json()
+    np.testing.assert_allclose(d["transition"]["rotations"], via_bvh["transition"]["rotations"], atol=1e-4)
+    # The transition plus the clip's skeleton and fps is itself a clip.
+    m = clip_to_motion({"skeleton": before["skeleton"], "fps": d["fps"], **d["transition"]})
+    assert m.num_frames == 10
+    np.testing.assert_allclose(m.lpos, read_bvh(d["bvh"]).lpos, atol=1e-4)
+    bad = {**before, "rotations": before["rotations"][:-1]}
+    e = _error(client.post("/interpolate", json={"before": bad, "after": after}), 422, "invalid_clip")
+    assert "root_positions" in e["message"] or "rotations" in e["message"]
+
+
+def test_interpolate_multipart(client: TestClient) -> None:
+    files = {"before": ("walk.bvh", WALK), "after": ("wave.bvh", WAVE)}
+    r = client.post("/interpolate", files=files, data={"frames": "15", "output": "bvh", "ik": "false"})
+    assert r.status_code == 200, r.text
+    d = r.json()
+    assert d["frames"] == 15 and d["ik_applied"] is False and read_bvh(d["bvh"]).num_frames == 15
+    r = client.post("/interpolate", files=files, data={"frames": "", "method": "dmin"})
+    assert r.json()["frames_source"] == "ain"
+    e = _error(client.post("/interpolate", files={"before": ("a.bvh", WALK)}), 422, "validation_error")
+    assert "after" in e["message"]
+    _error(client.post("/interpolate", files=files, data={"bogus": "1"}), 422, "validation_error")
+    _error(client.post("/interpolate", files=files, data={"frames": "many"}), 422, "validation_error")
+    _error(client.post("/interpolate", files=files, data={"joint_map": "{"}), 400, "malformed_json")
+
+
+# ---------------------------------------------------------------- client mistakes
+
+
+@pytest.mark.parametrize(
+    "content, status, code",
+    [
+        (b"", 400, "empty_body"),
+        (b"{not json", 400, "malformed_json"),
+        (b"[" * 200 + b"]" * 200, 400, "json_too_deep"),
+        (json.dumps({"before": {"bvh": WALK}}).encode(), 422, "validation_error"),
+        (json.dumps({**BODY, "frames": "ten"}).encode(), 422, "validation_error"),
+        (json.dumps({**BODY, "frames": 0}).encode(), 422, "validation_error"),
+        (json.dumps({**BODY, "frames": 500}).encode(), 422, "gap_too_long"),
+        (json.dumps({**BODY, "method": "magic"}).encode(), 422, "validation_error"),
+        (json.dumps({**BODY, "typo": 1}).encode(), 422, "validation_error"),
+        (json.dumps({**BODY, "before": {"bvh": "HIERARCHY\nROOT x\n{"}}).encode(), 422, "invalid_bvh"),
+        (json.dumps({**BODY, "before": {"bvh": ""}}).encode(), 422, "invalid_bvh"),
+        (json.dumps({**BODY, "before": 7}).encode(), 422, "validation_error"),
+        (json.dumps([1, 2]).encode(), 422, "validation_error"),
+    ],
+)
+def test_client_mistakes_are_4xx(client: TestClient, content: bytes, status: int, code: str) -> None:
+    r = client.post("/interpolate", content=content, headers={"content-type": "application/json"})
+    e = _error(r, status, code)
+    assert e["message"]
+    assert len(r.content) < 20_000  # the offending input is not echoed back
+
+
+def test_bvh_error_names_the_line(client: TestClient) -> None:
+    lines = WALK.split("\n")
+    lines[lines.index("MOTION") + 3] = "1 2 3"
+    e = _error(client.post("/interpolate", json={**BODY, "before": {"bvh": "\n".join(lines)}}), 422, "invalid_bvh")
+    assert e["details"]["clip"] == "before" and e["details"]["line"] is not None
+
+
+def test_unsupported_media_type(client: TestClient) -> None:
+    _error(client.post("/interpolate", content=b"x", headers={"content-type": "text/plain"}), 415, "unsupported_media_type")
+
+
+def test_body_limit(onnx_pair: tuple[Path, Path]) -> None:
+    with _client(onnx_pair, max_body_bytes=4096) as c:
+        _error(c.post("/interpolate", json=BODY), 413, "body_too_large")
+
+        def chunks() -> Iterator[bytes]:  # no Content-Length: counted as it streams
+            for _ in range(10):
+                yield b" " * 1000
+
+        _error(c.post("/interpolate", content=chunks(), headers={"content-type": "application/json"}), 413, "body_too_large")
+        assert c.get("/health").status_code == 200
+
+
+def test_skeleton_mismatch_names_the_joints(client: TestClient) -> None:
+    before = WALK.replace("JOINT Head\n", "JOINT Kopf\n")
+    after = WAVE.replace("JOINT Head\n", "JOINT Kopf\n")
+    e = _error(client.post("/interpolate", json={**BODY, "before": {"bvh": before}, "after": {"bvh": after}}), 422,
+               "skeleton_mismatch")
+    assert e["details"] == {"missing": ["Head"], "extra": ["Kopf"]}
+    r = client.post("/interpolate", json={**BODY, "before": {"bvh": before}, "after": {"bvh": after},
+                                          "joint_map": {"Kopf": "Head"}})
+    assert r.status_code == 200 and "Kopf" in r.json()["joints"]
+    e = _error(client.post("/interpolate", json={**BODY, "after": {"bvh": after}}), 422, "skeleton_mismatch")
+    assert e["details"]["only_in_before"] == ["Head"]
+
+
+# ---------------------------------------------------------------- batch, length
+
+
+def test_batch(client: TestClient) -> None:
+    items = [BODY, {**BODY, "frames": 10, "output": "bvh"}, {**BODY, "before": {"bvh": "nonsense"}}, {"before": 1}]
+    r = client.post("/interpolate/batch", json={"items": items})
+    assert r.status_code == 200, r.text
+    res = r.json()["results"]
+    assert len(res) == 4
+    assert res[0]["frames"] == 30 and res[1]["frames"] == 10 and read_bvh(res[1]["bvh"]).num_frames == 10
+    assert res[2]["error"]["code"] == "invalid_bvh" and res[3]["error"]["code"] == "validation_error"
+    _error(client.post("/interpolate/batch", json={"items": []}), 422, "validation_error")
+    _error(client.post("/interpolate/batch", json=[BODY]), 422, "validation_error")
+    _error(client.post("/interpolate/batch", json={"items": [BODY] * 65}), 422, "too_many_items")
+
+
+def test_predict_length(client: TestClient) -> None:
+    d = client.post("/predict-length", json={"before": BODY["before"], "after": BODY["after"]}).json()
+    assert d["frames"] in d["classes"] and len(d["probabilities"]) == len(d["classes"])
+    assert abs(sum(d["probabilities"]) - 1) < 1e-4
+    _error(client.post("/predict-length", json={"before": BODY["before"]}), 422, "validation_error")
+
+
+# ---------------------------------------------------------------- metrics, benchmark
+
+
+def test_metrics(client: TestClient) -> None:
+    client.post("/interpolate", json=BODY)
+    text = client.get("/metrics").text
+    assert 'dmin_http_requests_total{method="POST",route="/interpolate",status="200"}' in text
+    assert "dmin_http_request_duration_seconds_bucket" in text
+    assert "dmin_generator_forward_seconds_bucket" in text
+    assert 'route="/nope"' not in text  # unmatched paths share one label
+
+
+def test_benchmark(client: TestClient) -> None:
+    d = client.get("/benchmark", params={"runs": 3, "frames": "15,30"}).json()
+    assert d["frames"] == [15, 30] and d["runs"] == 3
+    for n in ("15", "30"):
+        for stage in ("parse", "generator", "ik", "pipeline"):
+            s = d["ms"][n][stage]
+            assert 0 <= s["p50"] <= s["p95"] <= s["p99"]
+    _error(client.get("/benchmark", params={"runs": 10_000}), 422, "too_many_runs")
+    _error(client.get("/benchmark", params={"frames": "0"}), 422, "gap_too_long")
+    _error(client.get("/benchmark", params={"frames": "x"}), 422, "validation_error")
+
+
+# ---------------------------------------------------------------- faults, auth, CORS
+
+
+def test_fault_is_500_with_request_id_and_server_survives(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    pipeline = client.app.state.dmin.pipeline
+
+    def boom(items):  # noqa: ANN001, ANN202
+        raise RuntimeError("simulated fault")
+
+    monkeypatch.setattr(pipeline, "_run_generator", boom)
+    r = client.post("/interpolate", json=BODY, headers={"x-request-id": "abc-123"})
+    e = _error(r, 500, "internal_error")
+    assert e["request_id"] == "abc-123" and "simulated" not in r.text
+    res = client.post("/interpolate/batch", json={"items": [BODY]}).json()["results"]
+    assert res[0]["error"]["code"] == "internal_error"
+    monkeypatch.undo()
+    assert client.post("/interpolate", json=BODY).status_code == 200
+
+
+def test_token(onnx_pair: tuple[Path, Path]) -> None:
+    with _client(onnx_pair, api_token="s3cret") as c:
+        _wait_ready(c)
+        assert c.get("/health").status_code == 200 and c.get("/ready").status_code == 200
+        for path in ("/model", "/metrics", "/openapi.json", "/docs", "/benchmark?runs=1&frames=5"):
+            e = _error(c.get(path), 401, "unauthorized")
+            assert "Bearer" in e["message"]
+        _error(c.post("/interpolate", json=BODY), 401)
+        _error(c.post("/interpolate", json=BODY, headers={"Authorization": "Bearer wrong"}), 401)
+        _error(c.post("/interpolate", json=BODY, headers={"Authorization": "Basic s3cret"}), 401)
+        ok = {"Authorization": "Bearer s3cret"}
+        assert c.post("/interpolate", json=BODY, headers=ok).status_code == 200
+        assert c.get("/model", headers=ok).status_code == 200
+
+
+def test_cors(onnx_pair: tuple[Path, Path], client: TestClient) -> None:
+    hdr = {"Origin": "https://example.org"}
+    assert "access-control-allow-origin" not in client.get("/health", headers=hdr).headers
+    with _client(onnx_pair, cors_origins=["https://example.org"]) as c:
+        r = c.options("/interpolate", headers={**hdr, "Access-Control-Request-Method": "POST"})
+        assert r.headers.get("access-control-allow-origin") == "https://example.org"
+
+
+def test_settings_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DMIN_MAX_BODY_BYTES", "2048")
+    monkeypatch.setenv("DMIN_CORS_ORIGINS", "https://a.example, https://b.example")
+    monkeypatch.setenv("DMIN_API_TOKEN", "")
+    s = Settings()
+    assert s.max_body_bytes == 2048 and s.cors_origins == ["https://a.example", "https://b.example"]
+    assert s.api_token is None
+    assert s.generator_path.name == "dmin-generator.onnx" and s.generator_path.parent.name == "models"
+
+
+def test_missing_model_fails_at_start(tmp_path: Path) -> None:
+    app = create_app(Settings(generator_path=tmp_path / "none.onnx", ain_path=tmp_path / "none2.onnx"))
+    with pytest.raises(Exception, match="not found"), TestClient(app):
+        pass
