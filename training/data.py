@@ -70,6 +70,10 @@ def fast_window(lrot: Array, lpos: Array, gpos: Array, start: int, n: int, layou
     q = lrot[start:stop].astype(np.float64)
     q[:, 0] = quat.mul(rot, q[:, 0])
     q = q * np.where(q[c - 1 : c, :, :1] < 0.0, -1.0, 1.0)
+    # make_window unrolls the after-context straight from the last frame before the gap (the
+    # gap frames are unknown there); do the same so that training sees the service's signs.
+    flip = np.sum(q[c + n] * q[c - 1], axis=-1) < 0.0
+    q[c + n :, flip] *= -1.0
     cols = [layout.root, *layout.leg_joints]
     pos = quat.mul_vec(rot, gpos[start:stop][:, cols].astype(np.float64) - ground)
     L = stop - start

@@ -54,23 +54,38 @@ def qrot(q: Tensor, v: Tensor) -> Tensor:
     return v + q[..., :1] * t + torch.cross(u, t, dim=-1)
 
 
-def fk_image(img: Tensor, ref_lpos: Tensor, parents: list[int], root: int) -> tuple[Tensor, Tensor]:
-    """World rotations and positions of a raw image.
+def quat_to_matrix(q: Tensor) -> Tensor:
+    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
 
-    img (B, T, D), ref_lpos (B, J, 3) -> grot (B, T, J, 4), gpos (B, T, J, 3). The root joint's
-    world position is the image's root column; every other joint uses ref_lpos.
+
+def fk_image(img: Tensor, ref_lpos: Tensor, parents: list[int], root: int) -> tuple[Tensor, Tensor]:
+    """World rotations (as matrices) and positions of a raw image.
+
+    img (B, T, D), ref_lpos (B, J, 3) -> grot (B, T, J, 3, 3), gpos (B, T, J, 3). The root
+    joint's world position is the image's root column; every other joint uses ref_lpos.
+    Matrices rather than quaternions: one matmul per joint keeps the autograd graph small, and
+    a matrix has no sign ambiguity for the global-rotation loss.
     """
     B, T, _ = img.shape
     J = len(parents)
-    lrot = img[..., : 4 * J].reshape(B, T, J, 4)
+    rot = quat_to_matrix(img[..., : 4 * J].reshape(B, T, J, 4))
     root_pos = img[..., 4 * J : 4 * J + 3]
-    lpos = ref_lpos[:, None].expand(B, T, J, 3)
-    grot: list[Tensor] = [lrot[:, :, 0]]
-    gpos: list[Tensor] = [root_pos if root == 0 else lpos[:, :, 0]]
+    lpos = ref_lpos[:, None, :, :, None]  # (B, 1, J, 3, 1)
+    grot: list[Tensor] = [rot[:, :, 0]]
+    gpos: list[Tensor] = [root_pos if root == 0 else lpos[:, :, 0, :, 0].expand(B, T, 3)]
     for j in range(1, J):
         p = parents[j]
-        grot.append(qmul(grot[p], lrot[:, :, j]))
-        gpos.append(root_pos if j == root else qrot(grot[p], lpos[:, :, j]) + gpos[p])
+        grot.append(grot[p] @ rot[:, :, j])
+        gpos.append(root_pos if j == root else (grot[p] @ lpos[:, :, j])[..., 0] + gpos[p])
     return torch.stack(grot, dim=2), torch.stack(gpos, dim=2)
 
 
@@ -134,9 +149,10 @@ def reconstruction_losses(
     terms["smooth"] = (dq * rows).sum() / rows.sum().clamp_min(1.0)
     terms["ssim"] = ssim_loss(out_z, target_z, gap)
     grot_p, gpos_p = fk_image(out, ref_lpos, parents, root)
-    grot_t, gpos_t = fk_image(target, ref_lpos, parents, root)
+    with torch.no_grad():
+        grot_t, gpos_t = fk_image(target, ref_lpos, parents, root)
     g4 = gap[..., None, None]
-    terms["grot"] = ((grot_p - grot_t).abs() * g4).sum() / (g4.sum() * J * 4).clamp_min(1.0)
+    terms["grot"] = ((grot_p - grot_t).abs() * gap[..., None, None, None]).sum() / (g4.sum() * J * 9).clamp_min(1.0)
     terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * g4).sum() / (g4.sum() * J * 3).clamp_min(1.0)
     terms["total"] = sum((getattr(w, k) * terms[k] for k in ("mask", "overlap", "bpe", "smooth", "ssim", "grot", "pos")), torch.zeros(()))
     return terms

@@ -197,7 +197,7 @@ class Generator(nn.Module):
 class Discriminator(nn.Module):
     """Fully convolutional PatchGAN over time: one real/fake logit per patch of frames."""
 
-    def __init__(self, width: int, channels: int = 64) -> None:
+    def __init__(self, width: int, channels: int = 32) -> None:
         super().__init__()
         c = channels
         self.net = nn.Sequential(

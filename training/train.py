@@ -103,6 +103,9 @@ def setup(device: str, threads: int) -> Dist:
     else:
         dev = torch.device("cpu")
         torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) // world))
+    # Denormals appear as the zero-initialised output layer starts to learn and slow CPU
+    # kernels by orders of magnitude.
+    torch.set_flush_denormal(True)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if use_cuda else "gloo")
     return Dist(rank, world, dev)
@@ -173,7 +176,7 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
     model_cfg.width, model_cfg.num_joints = layout.width, layout.num_joints
     g = Generator(model_cfg).to(d.device)
     disc = Discriminator(layout.width).to(d.device)
-    opt_g = torch.optim.Adam(g.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt_g = torch.optim.Adam(g.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     opt_d = torch.optim.Adam(disc.parameters(), lr=cfg.d_lr, betas=(0.5, 0.999))
     step, best = 0, math.inf
     ck_path = out / "last.pt"

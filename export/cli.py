@@ -1,0 +1,45 @@
+"""``dmin export``: checkpoints -> ONNX artifacts (torch is imported by the command)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export the generator and/or AIN checkpoints to ONNX (needs the train extra)")
+    p.add_argument("--generator", help="generator checkpoint (best.pt of `dmin train generator`)")
+    p.add_argument("--ain", help="AIN checkpoint (best.pt of `dmin train ain`)")
+    p.add_argument("--out", default="service/models", help="output folder for dmin-generator.onnx / dmin-ain.onnx")
+    p.add_argument("--version", default="dev", help="model version string stored in the metadata")
+    p.add_argument("--random", metavar="BVH", help="instead: export small random-weight models for this BVH's skeleton (tests)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from export.onnx import export_ain, export_generator, random_models
+    from motion.bvh import read_bvh_file
+    from motion.image import Layout
+    from training.train import load_ain, load_generator
+
+    out = Path(args.out)
+    if args.random:
+        m = read_bvh_file(args.random)
+        random_models(Layout.from_skeleton(m.names, m.parents, m.offsets), out)
+        return 0
+    if not (args.generator or args.ain):
+        log.error("nothing to export: pass --generator and/or --ain (or --random BVH)")
+        return 2
+    if args.generator:
+        g, layout, ck = load_generator(args.generator)
+        extra = {"train": ck.get("train_config"), "step": ck.get("step"), "wall_s": ck.get("wall_s")}
+        export_generator(g, layout, out / "dmin-generator.onnx", args.version, extra)
+    if args.ain:
+        a, layout, ck = load_ain(args.ain)
+        extra = {"train": ck.get("train_config"), "step": ck.get("step"), "val_accuracy": ck.get("val_accuracy")}
+        export_ain(a, layout, out / "dmin-ain.onnx", args.version, extra)
+    return 0
