@@ -379,17 +379,15 @@ class _Hinge:
 
 
 def _info(chains: Array, eff_slots: list[int], before: dict, after: dict, used: dict) -> dict:
-    info: dict = {"iterations": max(used.values(), default=0), "iterations_per_effector": {}}
+    info: dict = {"iterations": max(used.values(), default=0), "iterations_per_effector": {}, "error": {}}
+    joints = [int(j) for s in eff_slots for j in chains[:, s]]  # slot-major, as stacked below
     for key, errs in (("before", before), ("after", after)):
-        info[f"mean_{key}"], info[f"max_{key}"] = {}, {}
-        for s in eff_slots:
-            flat = errs[s].reshape(-1, chains.shape[0])  # (frames x batch, C)
-            means = flat.mean(axis=0) if flat.size else np.zeros(chains.shape[0])
-            maxes = flat.max(axis=0) if flat.size else np.zeros(chains.shape[0])
-            for c, j in enumerate(chains[:, s]):
-                info[f"mean_{key}"][int(j)] = float(means[c])
-                info[f"max_{key}"][int(j)] = float(maxes[c])
-    info["error"] = {}
+        # One reduction over frames and batch for all effectors: (..., F, C) per slot -> (S C,).
+        flat = np.stack([errs[s] for s in eff_slots], axis=-2).reshape(-1, len(joints))
+        means = flat.mean(axis=0).tolist() if len(flat) else [0.0] * len(joints)
+        maxes = flat.max(axis=0).tolist() if len(flat) else [0.0] * len(joints)
+        info[f"mean_{key}"] = dict(zip(joints, means, strict=True))
+        info[f"max_{key}"] = dict(zip(joints, maxes, strict=True))
     for s in eff_slots:
         for c, j in enumerate(chains[:, s]):
             info["iterations_per_effector"][int(j)] = used[s]
