@@ -1,0 +1,49 @@
+# DMIN-serve. Two commands on a fresh machine with Python 3.11:
+#   make serve   install the service into .venv and start it with the bundled model
+#   make test    install everything the tests need into .venv and run the whole suite
+
+PYTHON ?= python3.11
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+HOST   ?= 127.0.0.1
+PORT   ?= 8000
+PYTEST_ARGS ?=
+
+.PHONY: serve test install install-dev lint bench wheel clean
+
+$(BIN)/python:
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (set PYTHON=...)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+# The base install is the service (numpy, scipy, onnxruntime, FastAPI; no torch).
+$(VENV)/.serve: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e .
+	@touch $@
+
+# The tests also train and export a little (the train extra pins torch==2.13.0).
+$(VENV)/.dev: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[dev,train]'
+	@touch $@ $(VENV)/.serve
+
+install: $(VENV)/.serve
+install-dev: $(VENV)/.dev
+
+serve: $(VENV)/.serve
+	$(BIN)/dmin serve --host $(HOST) --port $(PORT)
+
+test: $(VENV)/.dev
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+lint: $(VENV)/.dev
+	$(BIN)/ruff check .
+
+# Speed of the running service (loopback only); see docs/benchmarks.md "Service speed".
+bench: $(VENV)/.dev
+	$(BIN)/python scripts/bench_service.py
+
+wheel: | $(BIN)/python
+	$(BIN)/pip wheel --no-deps --wheel-dir dist .
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info

@@ -1,0 +1,163 @@
+"""End to end: the real server (``dmin serve`` under uvicorn) on a free loopback port, a real
+Bandai BVH pair in BVH, multipart and JSON clip form."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from motion.bvh import read_bvh
+from motion.clipjson import motion_to_clip
+
+ROOT = Path(__file__).resolve().parent.parent
+BEFORE = "dataset-2_walk_normal_010.bvh"
+AFTER = "dataset-2_wave-left-hand_active_011.bvh"
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+@pytest.fixture(scope="module")
+def server(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "DMIN_GENERATOR_PATH": str(onnx_pair[0]), "DMIN_AIN_PATH": str(onnx_pair[1]),
+           "DMIN_API_TOKEN": ""}
+    log = tmp_path_factory.mktemp("server") / "server.log"
+    with open(log, "wb") as out:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+                                cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        ready_s = None
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                if httpx.get(base + "/ready", timeout=1).status_code == 200:
+                    ready_s = time.perf_counter() - t0
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.05)
+        assert ready_s is not None, log.read_text()
+        yield {"base": base, "pid": proc.pid, "ready_s": ready_s, "log": log}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def pair(bandai_dir: Path) -> tuple[str, str]:
+    return (bandai_dir / BEFORE).read_text(), (bandai_dir / AFTER).read_text()
+
+
+def _check_transition(d: dict, n: int) -> np.ndarray:
+    assert d["frames"] == n
+    rot = np.asarray(d["transition"]["rotations"])
+    assert rot.shape == (n, 22, 4)
+    np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
+    assert np.asarray(d["transition"]["trajectory"]).shape == (n, 3)
+    return rot
+
+
+def _same_rotation(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(np.abs(np.sum(a * b, axis=-1)) - 1.0).max())
+
+
+def test_starts_fast_and_small(server: dict) -> None:
+    r = httpx.get(server["base"] + "/health")
+    assert r.status_code == 200 and r.json() == {"status": "ok"}
+    # Contract: ready <= 3 s and RSS <= 250 MB after warm-up; a loaded CI machine gets slack
+    # on the first, not on the second.
+    assert server["ready_s"] < 15, server["ready_s"]
+    assert _rss_mb(server["pid"]) <= 250, _rss_mb(server["pid"])
+
+
+def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
+    before, after = pair
+    a, b = read_bvh(before), read_bvh(after)
+    r = httpx.post(server["base"] + "/interpolate",
+                   json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "output": "bvh"}, timeout=30)
+    assert r.status_code == 200, r.text
+    d = r.json()
+    rot = _check_transition(d, 30)
+    # The keys are not repeated: the transition starts after before's last frame.
+    assert _same_rotation(rot[0], a.lrot[-1]) > 1e-8 or not np.allclose(d["transition"]["trajectory"][0], 0)
+    out = read_bvh(d["bvh"])
+    assert out.num_frames == 30 and out.names == a.names and out.channels == a.channels
+    assert out.frame_time == pytest.approx(a.frame_time)
+    assert _same_rotation(out.lrot, rot) < 1e-6
+    # Round trip: the written BVH reads back to itself.
+    again = read_bvh(d["bvh"])
+    np.testing.assert_array_equal(again.lpos, out.lpos)
+
+
+def test_include_context_reproduces_the_inputs(server: dict, pair: tuple[str, str]) -> None:
+    before, after = pair
+    a, b = read_bvh(before), read_bvh(after)
+    d = httpx.post(server["base"] + "/interpolate",
+                   json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 20, "output": "bvh",
+                         "include_context": True}, timeout=30).json()
+    out = read_bvh(d["bvh"])
+    na, nb = a.num_frames, b.num_frames
+    assert out.num_frames == na + 20 + nb
+    np.testing.assert_allclose(out.lpos[:na], a.lpos, atol=1e-4)
+    np.testing.assert_allclose(out.lpos[-nb:], b.lpos, atol=1e-4)
+    assert _same_rotation(out.lrot[:na], a.lrot) < 1e-8
+    assert _same_rotation(out.lrot[-nb:], b.lrot) < 1e-8
+    assert _same_rotation(out.lrot[na : na + 20], np.asarray(d["transition"]["rotations"])) < 1e-6
+
+
+def test_multipart_like_curl(server: dict, pair: tuple[str, str]) -> None:
+    before, after = pair
+    r = httpx.post(server["base"] + "/interpolate", files={"before": ("a.bvh", before), "after": ("b.bvh", after)},
+                   data={"frames": "25", "output": "bvh"}, timeout=30)
+    assert r.status_code == 200, r.text
+    d = r.json()
+    _check_transition(d, 25)
+    assert read_bvh(d["bvh"]).num_frames == 25
+
+
+def test_json_clip_form(server: dict, pair: tuple[str, str]) -> None:
+    before, after = pair
+    a, b = read_bvh(before), read_bvh(after)
+    d = httpx.post(server["base"] + "/interpolate",
+                   json={"before": motion_to_clip(a), "after": motion_to_clip(b), "frames": 30}, timeout=30).json()
+    rot = _check_transition(d, 30)
+    ref = httpx.post(server["base"] + "/interpolate",
+                     json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30}, timeout=30).json()
+    assert _same_rotation(rot, np.asarray(ref["transition"]["rotations"])) < 1e-5
+
+
+def test_ain_and_errors(server: dict, pair: tuple[str, str]) -> None:
+    before, after = pair
+    base = server["base"]
+    d = httpx.post(base + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}}, timeout=30).json()
+    assert d["frames_source"] == "ain"
+    r = httpx.post(base + "/interpolate", content=b"{", headers={"content-type": "application/json"})
+    assert r.status_code == 400 and r.json()["error"]["code"] == "malformed_json"
+    r = httpx.post(base + "/interpolate", content=b"x" * (17 * 1024 * 1024), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    assert httpx.get(base + "/health").status_code == 200
+    m = httpx.get(base + "/metrics").text
+    assert 'route="/interpolate"' in m and "dmin_generator_forward_seconds" in m

@@ -1,0 +1,147 @@
+"""The Dockerfile's build, install and start steps, run without a Docker engine: the COPY'd
+sources into a build context, its `pip wheel` line, its `pip install` line into a truly fresh
+venv (no system site-packages), then its CMD on loopback and its HEALTHCHECK."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCKERFILE = (ROOT / "Dockerfile").read_text()
+WALK = ROOT / "service" / "examples" / "walk.bvh"
+WAVE = ROOT / "service" / "examples" / "wave.bvh"
+
+
+def _instructions() -> list[tuple[str, str]]:
+    text = re.sub(r"\\\n\s*", " ", DOCKERFILE)  # line continuations
+    out = []
+    for line in text.splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            op, _, rest = line.partition(" ")
+            out.append((op.upper(), rest.strip()))
+    return out
+
+
+def test_dockerfile_shape() -> None:
+    ins = _instructions()
+    froms = [a for op, a in ins if op == "FROM"]
+    assert len(froms) == 2 and all(f.startswith("python:3.11-slim") for f in froms)
+    final = ins[[i for i, (op, _) in enumerate(ins) if op == "FROM"][-1]:]
+    users = [a for op, a in final if op == "USER"]
+    assert users and users[-1] not in ("root", "0")
+    assert ("EXPOSE", "8000") in final
+    health = [a for op, a in final if op == "HEALTHCHECK"]
+    assert health and "/health" in health[0]
+    cmd = [a for op, a in final if op == "CMD"][-1]
+    assert cmd.replace(" ", "") == '["dmin","serve","--host","0.0.0.0"]'
+    installs = [a for op, a in final if op == "RUN" and "pip install" in a]
+    assert installs and "[" not in installs[0]  # base install only: no extras, so no torch
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.slow
+def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Path, Path]) -> None:
+    ins = _instructions()
+    ctx = tmp_path / "src"
+    ctx.mkdir()
+    wheels = tmp_path / "wheels"
+    first_from = [i for i, (op, _) in enumerate(ins) if op == "FROM"]
+    build = ins[first_from[0] : first_from[1]]
+    final = ins[first_from[1] :]
+    # The build stage: COPY into the context, then its pip wheel line.
+    for op, arg in build:
+        if op == "COPY":
+            *srcs, _dst = shlex.split(arg)
+            for s in srcs:
+                src = ROOT / s
+                if src.is_dir():
+                    shutil.copytree(src, ctx / s, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+                else:
+                    shutil.copy2(src, ctx / s)
+        elif op == "RUN":
+            cmd = arg.replace("/wheels", str(wheels))
+            cmd = re.sub(r"^pip ", f"{shlex.quote(sys.executable)} -m pip ", cmd)
+            subprocess.run(cmd, shell=True, cwd=ctx, check=True, timeout=600)
+    whl = sorted(wheels.glob("*.whl"))
+    assert len(whl) == 1
+    names = zipfile.ZipFile(whl[0]).namelist()
+    assert "service/examples/walk.bvh" in names and "service/examples/LICENSE.md" in names
+    shipped = [n for n in names if n.startswith("service/models/") and n.endswith(".onnx")]
+
+    # The final stage's install line, in a fresh venv.
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
+    vpy, vbin = venv / "bin" / "python", venv / "bin"
+    for op, arg in final:
+        if op == "RUN" and "pip install" in arg:
+            cmd = arg.replace("/wheels/*.whl", " ".join(shlex.quote(str(w)) for w in whl))
+            cmd = cmd.split("&&")[0]  # the rest only removes the wheels folder
+            cmd = re.sub(r"^pip ", f"{shlex.quote(str(vpy))} -m pip ", cmd.strip())
+            subprocess.run(cmd, shell=True, check=True, timeout=1200)
+    probe = subprocess.run([str(vpy), "-c", "import torch"], capture_output=True)
+    assert probe.returncode != 0, "the base install must not bring torch"
+
+    # CMD, bound to loopback instead of 0.0.0.0 (tests talk to 127.0.0.1 only).
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DMIN_")}
+    env["DMIN_PORT"] = str(port)
+    if len(shipped) < 2:  # the lead ships service/models/*.onnx; until then the test pair
+        env["DMIN_GENERATOR_PATH"], env["DMIN_AIN_PATH"] = str(onnx_pair[0]), str(onnx_pair[1])
+    run_dir = tmp_path / "run"  # not the repository: the installed package must be used
+    run_dir.mkdir()
+    log = open(tmp_path / "serve.log", "wb")
+    proc = subprocess.Popen([str(vbin / "dmin"), "serve", "--host", "127.0.0.1"], cwd=run_dir, env=env,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        health = [a for op, a in final if op == "HEALTHCHECK"][0]
+        check = health.split("CMD", 1)[1].strip().replace("127.0.0.1:8000", f"127.0.0.1:{port}")
+        check = re.sub(r"^python ", f"{shlex.quote(str(vpy))} ", check)
+        deadline = time.monotonic() + 60
+        ok = False
+        while time.monotonic() < deadline and proc.poll() is None:
+            if subprocess.run(check, shell=True, cwd=run_dir, capture_output=True).returncode == 0:
+                ok = True
+                break
+            time.sleep(0.2)
+        assert ok, (tmp_path / "serve.log").read_text()
+        client = (
+            "import json, sys, time, urllib.request as u\n"
+            f"base = 'http://127.0.0.1:{port}'\n"
+            "for _ in range(200):\n"
+            "    try:\n"
+            "        if u.urlopen(base + '/ready', timeout=2).status == 200: break\n"
+            "    except Exception: time.sleep(0.05)\n"
+            f"body = json.dumps({{'before': {{'bvh': open({str(WALK)!r}).read()}}, 'after': {{'bvh': open({str(WAVE)!r}).read()}},"
+            " 'frames': 10, 'output': 'bvh'}).encode()\n"
+            "r = u.urlopen(u.Request(base + '/interpolate', body, {'content-type': 'application/json'}), timeout=30)\n"
+            "d = json.load(r)\n"
+            "assert d['frames'] == 10 and d['bvh'].startswith('HIERARCHY'), d\n"
+            "print('ok')\n"
+        )
+        out = subprocess.run([str(vpy), "-c", client], cwd=run_dir, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr + (tmp_path / "serve.log").read_text()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
