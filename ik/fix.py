@@ -17,7 +17,9 @@ Targets, per leg and per foot joint (foot, then toes), over the n transition fra
   popping, and without being dragged back toward the plant while the prediction moves fast;
 * a joint in contact over the whole transition slides from the before-seam position to the
   after-seam one if both seams are in contact, and otherwise is released over the last (first)
-  ``blend`` frames, so that the transition still meets the context;
+  ``blend`` frames, so that the transition still meets the context (it stays planted if there
+  is no context on the other side);
+* easing never runs past the far seam: a short transition compresses it;
 * elsewhere the target is the prediction.
 
 Then :func:`ik.ccd.ccd` on both legs at once, knees as hinges: hip and knee bring the foot to
@@ -186,13 +188,17 @@ def fix_legs(
     thresholds = np.array([[foot_height], [toe_height]])  # (2, 1): foot row, toes row
     c = contacts(seq, thresholds, speed, up)  # (..., L, 2, kb + n + ka)
     c_pred = c[..., kb : kb + n]
-    # Both seams at once on a leading "side" axis (0: before, 1: after), frames counted away
-    # from the seam (the after side reversed), so one pass builds both plants' weights.
+    # Both seams on a leading "side" axis (0: before, 1: after); runs and run ends are counted
+    # away from their seam (the after side reversed), so one code path serves both.
     no = np.zeros(c.shape[:-1], dtype=bool)
     seam = np.stack([c[..., kb - 1] if kb else no, c[..., kb + n] if ka else no])  # (2, ..., L, 2)
     run = np.cumprod(np.stack([c_pred, c_pred[..., ::-1]]), axis=-1).sum(axis=-1)  # contact runs
-    w = _plant_weights(run, seam, seam[::-1], n, blend)  # (2, ..., L, 2, n), away from each seam
-    w = np.stack([w[0], w[1, ..., ::-1]])
+    w = np.stack(
+        [
+            _plant_weights(run[0], seam[0], seam[1], ka > 0, n, blend),
+            _plant_weights(run[1], seam[1], seam[0], kb > 0, n, blend)[..., ::-1],
+        ]
+    )  # (2, ..., L, 2, n)
     total = w.sum(axis=0)
     over = np.maximum(total, 1.0)  # overlapping easing zones of a short gap: share the weight
     w, total = w / over, total / over
@@ -244,20 +250,26 @@ def _at_run_end(pred: Array, run: Array) -> Array:
     return np.take_along_axis(pred, idx[..., None], axis=-2)
 
 
-def _plant_weights(run: Array, seam: Array, other_seam: Array, n: int, blend: int) -> Array:
+def _plant_weights(run: Array, seam: Array, other_seam: Array, other_known: bool, n: int, blend: int) -> Array:
     """Weight (..., n) of a seam's planted position in the targets, counting frames away from
     that seam (index 0 is next to it).
 
     run (...,): the predicted contact run length from the seam; seam (...,): in contact at the
-    seam; other_seam: in contact at the opposite seam (only matters when the run spans all n).
+    seam; other_seam (...,): in contact at the opposite seam, other_known: whether there is
+    an opposite context at all (both only matter when the run spans all n frames).
+
+    The easing after a run ends by the opposite seam at the latest: the context frame there is
+    where the weight reaches 0, so a short transition never hands the context a shifted foot.
     """
     k = np.arange(n)
     r = run[..., None]
-    b1 = blend + 1.0
-    partial = np.where(k < r, 1.0, 1.0 - _smoothstep((k - r + 1) / b1))
-    # A run over the whole transition: slide to the other seam's plant, or let go near it.
+    ease = np.clip(n - r, 0, blend) + 1.0  # frames to zero weight, counting the first free one
+    partial = np.where(k < r, 1.0, 1.0 - _smoothstep((k - r + 1) / ease))
+    # A run over the whole transition: slide to the other seam's plant, or let go toward the
+    # other context (which is not in contact), or, with no other context, stay planted.
     slide = 1.0 - _smoothstep((k + 1) / (n + 1.0))
-    release = 1.0 - _smoothstep((k - (n - blend) + 1) / b1)
+    b = min(blend, n)
+    release = 1.0 - _smoothstep((k - (n - b) + 1) / (b + 1.0)) if other_known else np.ones(n)
     full = np.where(other_seam[..., None], slide, release)
     w = np.where(r >= n, full, partial)
     return np.where((seam & (run > 0))[..., None], w, 0.0)

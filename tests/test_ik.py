@@ -369,11 +369,20 @@ def test_fix_legs_whole_transition_in_contact_slides_between_seams():
 
 def test_plant_weights_release_and_blend():
     n, blend = 10, 3
-    w = _plant_weights(np.array([4, 10, 10, 0]), np.array([True, True, True, True]), np.array([False, False, True, False]), n, blend)
+    yes = np.array([True, True, True, True])
+    w = _plant_weights(np.array([4, 10, 10, 0]), yes, np.array([False, False, True, False]), True, n, blend)
     assert w[0, :4].tolist() == [1.0] * 4 and 0 < w[0, 4] < 1 and w[0, 7:].tolist() == [0.0] * 3
     assert np.all(np.diff(w[0]) <= 0)
     assert w[1, : n - blend].tolist() == [1.0] * (n - blend) and w[1, -1] < 0.2  # let go near the far seam
     assert np.all(np.diff(w[2]) < 0)  # slide to the far seam
     assert not w[3].any()  # predicted foot leaves at once: nothing to plant
-    no_seam = _plant_weights(np.array([5]), np.array([False]), np.array([False]), n, blend)
+    no_seam = _plant_weights(np.array([5]), np.array([False]), np.array([False]), True, n, blend)
     assert not no_seam.any()
+    # No context on the far side: a run over the whole transition stays planted.
+    alone = _plant_weights(np.array([10]), np.array([True]), np.array([False]), False, n, blend)
+    assert np.all(alone == 1.0)
+    # A short transition: the easing after the run is squeezed in before the far seam, and a
+    # whole-transition release starts from (almost) fully planted.
+    short = _plant_weights(np.array([1, 3]), np.array([True, True]), np.array([False, False]), True, 3, 4)
+    np.testing.assert_allclose(short[0], [1.0, 20 / 27, 7 / 27])  # 1 - smoothstep(1/3), (2/3)
+    assert 0.5 < short[1, 0] < 1.0 and short[1, 2] < short[1, 0]
