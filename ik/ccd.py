@@ -169,7 +169,6 @@ def ccd(
             (len(joints) == 1 and joints[0] not in hinge)
             or (len(joints) == 2 and joints[0] in hinge and joints[1] not in hinge)
         )
-        changed += joints
         used[e] = 0
         err = errors(e)
         for _ in range(iterations if joints else 0):
@@ -193,6 +192,7 @@ def ccd(
             if stalled:
                 break
         if used[e]:
+            changed += joints  # joints of an effector already within tolerance keep their input
             G[e] = parent_g(e) @ L[e]
             if e + 1 < n_slots:
                 update(e + 1, n_slots - 1)  # the slots below the effector follow it

@@ -386,3 +386,12 @@ def test_plant_weights_release_and_blend():
     short = _plant_weights(np.array([1, 3]), np.array([True, True]), np.array([False, False]), True, 3, 4)
     np.testing.assert_allclose(short[0], [1.0, 20 / 27, 7 / 27])  # 1 - smoothstep(1/3), (2/3)
     assert 0.5 < short[1, 0] < 1.0 and short[1, 2] < short[1, 0]
+
+
+def test_targets_already_met_leave_rotations_untouched():
+    rng = np.random.default_rng(18)
+    lrot, lpos = natural_pose(rng, 7)
+    targets = leg_targets(lrot, lpos, [6, 7])
+    out, info = ccd(lrot, lpos, PARENTS, LEFT, targets, hinges=[5])
+    np.testing.assert_array_equal(out, lrot)
+    assert info["iterations"] == 0 and info["max_after"][6] < 1e-9
