@@ -177,11 +177,9 @@ def _match_order(m: Motion, layout: Layout, joint_map: dict[str, str] | None) ->
 
 
 def _leg_length(offsets: Array, legs: tuple[tuple[int, ...], ...]) -> float:
-    """Mean length of the two legs: hip -> knee -> foot (toes are too short to matter)."""
-    total = 0.0
-    for chain in legs:
-        total += float(np.linalg.norm(offsets[chain[1]]) + np.linalg.norm(offsets[chain[2]]))
-    return total / len(legs)
+    """Mean length of the legs: hip -> knee -> foot (toes are too short to matter)."""
+    bones = offsets[[j for chain in legs for j in chain[1:3]]]
+    return float(np.sqrt((bones * bones).sum(-1)).sum()) / len(legs)
 
 
 def _leg_scale(m: Motion, order: Array, layout: Layout) -> float:

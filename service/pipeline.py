@@ -399,7 +399,7 @@ class Pipeline:
         off = np.abs(it.lpos[:, 1:] - b.offsets[None, 1:]).max(axis=(0, 2))
         moving = [j + 1 for j in np.flatnonzero(off > _POSITION_TOL) if b.has_positions(j + 1)]
         # model_construct: the arrays are ours and already the right shape; validating ~10^4
-        # floats again costs milliseconds.
+        # floats again (and converting them to lists) costs milliseconds.
         return InterpolateResponse.model_construct(
             frames=it.n,
             frames_source=it.source,
@@ -408,11 +408,12 @@ class Pipeline:
             joints=list(b.names),
             trajectory_joint=b.names[root],
             ik_applied=it.ik_applied,
+            # numpy arrays, not lists: service.jsonio writes them to JSON directly.
             transition=Transition.model_construct(
-                root_positions=np.round(it.lpos[:, 0], _DECIMALS).tolist(),
-                rotations=np.round(it.lrot, _DECIMALS).tolist(),
-                joint_positions={b.names[j]: np.round(it.lpos[:, j], _DECIMALS).tolist() for j in moving},
-                trajectory=np.round(traj, _DECIMALS).tolist(),
+                root_positions=np.round(it.lpos[:, 0], _DECIMALS),
+                rotations=np.round(it.lrot, _DECIMALS),
+                joint_positions={b.names[j]: np.round(it.lpos[:, j], _DECIMALS) for j in moving},
+                trajectory=np.round(traj, _DECIMALS),
             ),
             bvh=bvh,
             timing_ms=Timing(),

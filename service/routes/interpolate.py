@@ -5,14 +5,15 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from service.body import is_json, load_json, media_type, parse_model, read_interpolate_form, validate
 from service.deps import Authorized, PipelineDep, SettingsDep, State
 from service.errors import APIError, ErrorResponse, request_id_of
+from service.jsonio import JSONBytes, interpolate_payload
 from service.pipeline import InternalError
-from service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, ItemError, Timing
+from service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +58,7 @@ def _count(state: Any, resp: InterpolateResponse) -> None:
         }
     },
 )
-async def interpolate(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> InterpolateResponse:
+async def interpolate(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> Response:
     """The transition starts after the last frame of `before` and ends before the first frame of
     `after` (neither key frame is repeated). Send JSON, or multipart/form-data with files
     `before` and `after` (`curl -F before=@a.bvh -F after=@b.bvh`) and the options as fields."""
@@ -76,7 +77,7 @@ async def interpolate(request: Request, pipeline: PipelineDep, settings: Setting
     if isinstance(out, Exception):
         raise out
     _count(state, out)
-    return out
+    return JSONBytes(interpolate_payload(out))
 
 
 @router.post(
@@ -88,7 +89,7 @@ async def interpolate(request: Request, pipeline: PipelineDep, settings: Setting
         "requestBody": {"required": True, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/BatchRequest"}}}}
     },
 )
-async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> BatchResponse:
+async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> Response:
     """`{"items": [<interpolate body>, ...]}` -> `{"results": [...]}` in the same order. An item
     that fails (bad clip, unknown skeleton...) gets `{"error": {...}}` in its slot; the others
     still run."""
@@ -122,18 +123,17 @@ async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: S
     outs, total = await run_in_threadpool(run)
     it = iter(outs)
     rid = request_id_of(request)
-    results: list[InterpolateResponse | ItemError] = []
+    results: list[dict[str, Any]] = []
     for r in reqs:
         o = next(it) if isinstance(r, InterpolateRequest) else r
         if isinstance(o, InternalError):
             log.error("batch item failed request_id=%s: %r", rid, o.original)
-            results.append(ItemError.model_validate(APIError(
-                500, "internal_error", "internal server error in this item; quote the request id",
-                {"request_id": rid}).content(rid)))
+            results.append(APIError(500, "internal_error", "internal server error in this item; quote the request id",
+                                    {"request_id": rid}).content(rid))
         elif isinstance(o, APIError):
             state.metrics.errors.labels(o.code).inc()
-            results.append(ItemError.model_validate(o.content(rid)))
+            results.append(o.content(rid))
         else:
             _count(state, o)
-            results.append(o)
-    return BatchResponse(results=results, timing_ms=Timing(total=round(total, 3)))
+            results.append(interpolate_payload(o))
+    return JSONBytes({"results": results, "timing_ms": Timing(total=round(total, 3)).model_dump()})

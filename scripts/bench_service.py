@@ -1,0 +1,214 @@
+"""Service speed: the generator alone, then the real server over loopback.
+
+Starts ``dmin serve`` on a free 127.0.0.1 port (the bundled model, or DMIN_GENERATOR_PATH /
+DMIN_AIN_PATH), then measures, with bounded loops that stop by themselves:
+
+1. generator forward time at batch 1 for several gap lengths, and at batch 32 (in-process);
+2. POST /interpolate, BVH in and out, 30-frame gap, IK on: latency at concurrency 1, and
+   throughput and latency at concurrency 16 (a minimal asyncio HTTP/1.1 keep-alive client, so
+   that the load generator costs little CPU beside the server);
+3. POST /interpolate/batch with 32 items against one item;
+4. start-to-ready time and the server's RSS after the runs.
+
+Prints a Markdown table and writes the numbers as JSON (--out). Only 127.0.0.1 is contacted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+EXAMPLES = ROOT / "service" / "examples"
+
+
+def pct(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values)
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "p99": float(np.percentile(a, 99)),
+            "n": len(values)}
+
+
+def generator_bench(gen: Path, ain: Path, runs: int, threads: int) -> dict:
+    from motion.bvh import read_bvh
+    from motion.image import make_window
+    from service.engine import Engine
+
+    e = Engine(gen, ain, intra_threads=threads)
+    e.warm_up()
+    a, b = read_bvh(EXAMPLES / "walk.bvh"), read_bvh(EXAMPLES / "wave.bvh")
+    out: dict[str, dict] = {}
+    for n in (5, 15, 30, 60, 90):
+        w = make_window(a.lrot, a.lpos, b.lrot, b.lpos, n, e.layout)
+        for batch in (1, 32):
+            canvas, mask = np.repeat(w.canvas[None], batch, 0), np.repeat(w.mask[None], batch, 0)
+            e.generate(canvas, mask)
+            ts = []
+            for _ in range(runs if batch == 1 else max(5, runs // 10)):
+                t = time.perf_counter()
+                e.generate(canvas, mask)
+                ts.append(1000 * (time.perf_counter() - t))
+            out[f"gap{n}_batch{batch}"] = pct(ts)
+    return out
+
+
+class Conn:
+    """One keep-alive HTTP/1.1 connection; requests are pre-encoded bytes."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+
+    async def open(self) -> None:
+        self.r, self.w = await asyncio.open_connection(self.host, self.port)
+
+    async def send(self, raw: bytes) -> tuple[int, bytes]:
+        self.w.write(raw)
+        head = await self.r.readuntil(b"\r\n\r\n")
+        status = int(head.split(b" ", 2)[1])
+        length = 0
+        for line in head.split(b"\r\n"):
+            if line.lower().startswith(b"content-length:"):
+                length = int(line.split(b":", 1)[1])
+        body = await self.r.readexactly(length)
+        return status, body
+
+    def close(self) -> None:
+        self.w.close()
+
+
+def request_bytes(path: str, body: bytes, port: int) -> bytes:
+    return (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n").encode() + body
+
+
+async def run_load(port: int, raw: bytes, concurrency: int, total: int, max_s: float) -> dict:
+    conns = [Conn("127.0.0.1", port) for _ in range(concurrency)]
+    for c in conns:
+        await c.open()
+    lat: list[float] = []
+    errors = 0
+    sent = 0
+    deadline = time.perf_counter() + max_s
+
+    async def worker(c: Conn) -> None:
+        nonlocal sent, errors
+        while sent < total and time.perf_counter() < deadline:
+            sent += 1
+            t = time.perf_counter()
+            status, _ = await c.send(raw)
+            lat.append(1000 * (time.perf_counter() - t))
+            if status != 200:
+                errors += 1
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(worker(c) for c in conns))
+    wall = time.perf_counter() - t0
+    for c in conns:
+        c.close()
+    return {"concurrency": concurrency, "requests": len(lat), "errors": errors, "wall_s": wall,
+            "rps": len(lat) / wall, **pct(lat)}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=200, help="requests at concurrency 1 (and generator runs)")
+    ap.add_argument("--load", type=int, default=2000, help="requests at concurrency 16 (stops after --max-seconds)")
+    ap.add_argument("--max-seconds", type=float, default=30.0)
+    ap.add_argument("--out", type=Path, default=None, help="write the numbers as JSON")
+    args = ap.parse_args()
+
+    from service.settings import Settings
+
+    s = Settings()
+    gen, ain = s.generator_path, s.ain_path
+    res: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
+                             "load_avg_before": os.getloadavg()},
+                 "models": {"generator": str(gen), "ain": str(ain)}}
+    res["generator_ms"] = generator_bench(gen, ain, args.runs, s.ort_intra_op_threads)
+
+    port = free_port()
+    env = {**os.environ, "DMIN_GENERATOR_PATH": str(gen), "DMIN_AIN_PATH": str(ain), "DMIN_API_TOKEN": ""}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        base = f"http://127.0.0.1:{port}"
+        for _ in range(600):
+            try:
+                if urllib.request.urlopen(base + "/ready", timeout=1).status == 200:
+                    break
+            except OSError:
+                time.sleep(0.02)
+        res["start_to_ready_s"] = time.perf_counter() - t0
+        before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
+        item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "ik": True, "output": "bvh"}
+        one = request_bytes("/interpolate", json.dumps(item).encode(), port)
+        batch1 = request_bytes("/interpolate/batch", json.dumps({"items": [item]}).encode(), port)
+        batch32 = request_bytes("/interpolate/batch", json.dumps({"items": [item] * 32}).encode(), port)
+        asyncio.run(run_load(port, one, 1, 20, 10))  # warm
+        res["c1"] = asyncio.run(run_load(port, one, 1, args.runs, args.max_seconds))
+        res["c16"] = asyncio.run(run_load(port, one, 16, args.load, args.max_seconds))
+        res["batch1"] = asyncio.run(run_load(port, batch1, 1, 30, args.max_seconds))
+        res["batch32"] = asyncio.run(run_load(port, batch32, 1, 30, args.max_seconds))
+        res["batch32_over_1"] = res["batch32"]["p50"] / res["batch1"]["p50"]
+        res["rss_mb"] = rss_mb(proc.pid)
+        with urllib.request.urlopen(base + "/benchmark?runs=50&frames=15,30,60", timeout=120) as r:
+            res["benchmark_route"] = json.load(r)["ms"]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    res["machine"]["load_avg_after"] = os.getloadavg()
+
+    g = res["generator_ms"]
+    print(f"machine: {res['machine']['cpus']} CPUs, load {res['machine']['load_avg_before'][0]:.2f}; python {res['machine']['python']}")
+    print("| measure | p50 ms | p95 ms | p99 ms | other |")
+    print("| --- | --- | --- | --- | --- |")
+    for n in (5, 15, 30, 60, 90):
+        x = g[f"gap{n}_batch1"]
+        print(f"| generator forward, batch 1, gap {n} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
+    x = g["gap30_batch32"]
+    print(f"| generator forward, batch 32, gap 30 | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
+    for k, label in (("c1", "POST /interpolate, concurrency 1"), ("c16", "POST /interpolate, concurrency 16")):
+        x = res[k]
+        print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | {x['rps']:.0f} req/s, "
+              f"{x['requests']} requests, {x['errors']} errors |")
+    for k, label in (("batch1", "POST /interpolate/batch, 1 item"), ("batch32", "POST /interpolate/batch, 32 items")):
+        x = res[k]
+        print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
+    print(f"\nbatch of 32 / one: {res['batch32_over_1']:.1f}x; start to ready {res['start_to_ready_s']:.2f} s; "
+          f"RSS {res['rss_mb']:.0f} MB")
+    r30 = res["benchmark_route"]["30"]
+    print("GET /benchmark, gap 30 (ms p50): " + ", ".join(f"{k} {v['p50']:.2f}" for k, v in r30.items()))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
