@@ -1,15 +1,14 @@
 """Request bodies read by hand: nesting depth is checked *before* any JSON parser runs, and one
 route takes either JSON or multipart/form-data.
 
-The depth check strips string literals with one regex and takes a cumulative sum over the
-remaining brackets in numpy, so that it costs microseconds on a typical body and stays linear on
-a 16 MB hostile one (a Python loop over the bytes would take seconds).
+The depth check is a few numpy passes over the bytes (strings found from their unescaped
+quotes, then a cumulative sum over the brackets outside them): ~0.1 ms on a typical body, linear
+on a 16 MB hostile one, where a Python loop over the bytes would take seconds.
 """
 
 from __future__ import annotations
 
 import json
-import re
 from typing import Any, TypeVar
 
 import numpy as np
@@ -20,24 +19,28 @@ from service.errors import APIError, from_validation_error
 
 M = TypeVar("M", bound=BaseModel)
 
-# A JSON string: quote, then runs of plain characters or escapes (unrolled, so no backtracking).
-_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.S)
 _DELTA = np.zeros(256, dtype=np.int8)
 _DELTA[ord("[")] = _DELTA[ord("{")] = 1
 _DELTA[ord("]")] = _DELTA[ord("}")] = -1
-_BRACKETS = re.compile(rb"[\[\]{}]")
+_KEEP = b'[]{}"'
+_DROP = bytes(c for c in range(256) if c not in _KEEP)
 
 
 def json_depth(body: bytes) -> int:
-    """The maximum nesting depth of arrays and objects in a JSON text (strings ignored)."""
-    if not _BRACKETS.search(body):
+    """The maximum nesting depth of arrays and objects in a JSON text (brackets inside strings
+    ignored). Escapes are blanked first (``\\\\`` then ``\\"``, left to right as JSON reads
+    them), so that every quote left opens or closes a string; then only brackets and quotes are
+    kept (``bytes.translate``, C speed: a typical body keeps a few dozen bytes of its 100 kB),
+    and a bracket counts when an even number of quotes precede it."""
+    if b"\\" in body:
+        body = body.replace(b"\\\\", b"__").replace(b'\\"', b"__")
+    a = np.frombuffer(body.translate(None, _DROP), dtype=np.uint8)
+    if a.size == 0:
         return 0
-    stripped = _STRING.sub(b'""', body)
-    delta = _DELTA[np.frombuffer(stripped, dtype=np.uint8)]
-    nz = delta[delta != 0]
-    if nz.size == 0:
-        return 0
-    return int(np.cumsum(nz, dtype=np.int64).max())
+    quote = a == 34
+    outside = (np.cumsum(quote) % 2 == 0) & ~quote
+    delta = _DELTA[a] * outside
+    return max(int(np.cumsum(delta, dtype=np.int64).max()), 0)
 
 
 def check_depth(body: bytes, limit: int) -> None:

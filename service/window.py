@@ -32,20 +32,24 @@ def _needed(parents: list[int], joints: list[int]) -> list[int]:
 
 
 def subset_positions(lrot: Array, lpos: Array, parents: list[int], joints: list[int]) -> Array:
-    """World positions (..., len(joints), 3) from lrot (..., J, 4), lpos (..., J, 3)."""
+    """World positions (..., len(joints), 3) from lrot (..., J, 4), lpos (..., J, 3).
+
+    Rotation matrices: one conversion for the needed joints, then one matmul per joint down
+    the chain (quaternion products cost ~10 numpy calls each on these small arrays)."""
     need = _needed(parents, joints)
-    targets = set(joints)
+    with_kids = {parents[k] for k in need}
+    mats = quat.to_matrix(lrot[..., need, :])  # (..., len(need), 3, 3)
+    col = {j: k for k, j in enumerate(need)}
     grot: dict[int, Array] = {}
     gpos: dict[int, Array] = {}
     for j in need:
         p = parents[j]
         if p < 0:
-            grot[j], gpos[j] = lrot[..., j, :], lpos[..., j, :]
+            grot[j], gpos[j] = mats[..., col[j], :, :], lpos[..., j, :]
             continue
-        gpos[j] = quat.mul_vec(grot[p], lpos[..., j, :]) + gpos[p]
-        # A joint with no needed child keeps no rotation.
-        if any(parents[k] == j for k in need) or j not in targets:
-            grot[j] = quat.mul(grot[p], lrot[..., j, :])
+        gpos[j] = np.einsum("...ij,...j->...i", grot[p], lpos[..., j, :]) + gpos[p]
+        if j in with_kids:  # a leaf's world rotation is never needed
+            grot[j] = grot[p] @ mats[..., col[j], :, :]
     return np.stack([gpos[j] for j in joints], axis=-2)
 
 
