@@ -105,7 +105,7 @@ def export_ain(model: AIN, layout: Layout, path: str | Path, version: str, extra
     model = model.eval().cpu()
     ex = torch.randn(3, 2 * layout.context, layout.width)
     with torch.no_grad():
-        _export(_AINProbabilities(model), (ex,), path, ["context"], ["probabilities"])
+        _export(_AINProbabilities(model).eval(), (ex,), path, ["context"], ["probabilities"])
     _check_symbolic_batch(path)
     meta = {
         "dmin.kind": "ain",

@@ -111,9 +111,15 @@ class WindowSampler:
         i = self.rng.choice(len(room), p=room / room.sum())
         return int(self.starts[i] + self.rng.integers(0, room[i])), need
 
+    @property
+    def max_gap(self) -> int:
+        """The longest gap these clips can hold (the layout's maximum on real data)."""
+        return int(min(self.layout.max_gap, self.lengths.max() - 2 * self.layout.context))
+
     def sample(self, batch: int, gaps: Array | None = None) -> Batch:
         if gaps is None:
-            gaps = gap_lengths(self.rng, batch, self.layout.max_gap)
+            top = self.max_gap
+            gaps = gap_lengths(self.rng, batch, top, short=min(45, top))
         items = []
         for n in gaps:
             s, need = self.draw(int(n))

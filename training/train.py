@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from motion.dataset import load_cache
 from motion.image import Layout
-from training.data import Batch, WindowSampler, cut_window, fixed_windows, normalisation
+from training.data import Batch, WindowSampler, fast_window, fixed_windows, normalisation
 from training.losses import LossWeights, fk_image, reconstruction_losses
 from training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig
 
@@ -121,6 +121,10 @@ def _samplers(cache_path: str, layout_kw: dict | None = None, seed: int = 0) -> 
     layout = Layout.from_skeleton(list(cache.names), cache.parents, cache.offsets, **(layout_kw or {}))
     train = cache.split == 0
     val = cache.split == 1
+    if not val.any():
+        # Tiny folders (tests, a user's few clips) may have no validation take.
+        log.warning("no validation clips in %s; validating on the training clips", cache_path)
+        val = train
     tr = WindowSampler(cache.lrot, cache.lpos, cache.clip_start[train], cache.clip_len[train], layout, seed=seed)
     va = WindowSampler(cache.lrot, cache.lpos, cache.clip_start[val], cache.clip_len[val], layout, seed=12345)
     return layout, tr, va
@@ -306,7 +310,7 @@ def ain_batch(sampler: WindowSampler, classes: tuple[int, ...], size: int) -> tu
     for k in labels:
         n = classes[int(k)]
         s, need = sampler.draw(n)
-        canvas, _, mask, _ = cut_window(sampler.lrot[s : s + need], sampler.lpos[s : s + need], 0, n, sampler.layout)
+        canvas, _, mask, _ = fast_window(sampler.lrot, sampler.lpos, sampler.gpos, s, n, sampler.layout)
         ctx.append(canvas[mask[:, 1] > 0.5])
     return np.stack(ctx).astype(np.float32), labels
 
@@ -374,9 +378,9 @@ def train_ain(cfg: AINTrainConfig, model_cfg: AINConfig) -> Path:
                 vloss = float(F.cross_entropy(vl, vy_t))
                 acc = float((vl.argmax(-1) == vy_t).float().mean())
             model.train()
-            bar.set_postfix(loss=f"{float(loss):.3f}", val_acc=f"{acc:.3f}")
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}", val_acc=f"{acc:.3f}")
             if log_file is not None:
-                log_file.write(f"{step},{float(loss):.5f},{vloss:.5f},{acc:.4f},{time.perf_counter() - t0:.1f}\n")
+                log_file.write(f"{step},{float(loss.detach()):.5f},{vloss:.5f},{acc:.4f},{time.perf_counter() - t0:.1f}\n")
                 log_file.flush()
             ck = {
                 "model_config": asdict(model_cfg),

@@ -1,0 +1,85 @@
+"""export.onnx: onnxruntime vs torch parity at several batch sizes and gaps, a symbolic batch
+axis, and the metadata the service reads."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+onnx = pytest.importorskip("onnx")
+
+from export.onnx import export_ain, export_generator  # noqa: E402
+from motion.bvh import read_bvh_file  # noqa: E402
+from motion.image import Layout, place  # noqa: E402
+from training.model import AIN, AINConfig, Generator, GeneratorConfig  # noqa: E402
+
+FIX = Path(__file__).parent / "fixtures" / "bandai"
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    m = read_bvh_file(FIX / "dataset-2_walk_normal_010.bvh")
+    layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
+    torch.manual_seed(0)
+    g = Generator(GeneratorConfig(width=layout.width, channels=16, max_channels=24, adain_channels=8))
+    torch.nn.init.normal_(g.out.weight, std=1e-2)
+    g.set_normalisation(torch.randn(layout.width) * 0.1, torch.rand(layout.width) + 0.5)
+    a = AIN(AINConfig(width=layout.width, channels=8))
+    a.eval()
+    d = tmp_path_factory.mktemp("onnx")
+    return layout, g.eval(), a, export_generator(g, layout, d / "g.onnx", "t1"), export_ain(a, layout, d / "a.onnx", "t1")
+
+
+def _batch(layout: Layout, gaps: list[int], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    cs, ms = [], []
+    for n in gaps:
+        img = rng.normal(size=(20, layout.width)).astype(np.float32)
+        c, m, _ = place(img[:10], img[10:], n, layout.canvas)
+        cs.append(c)
+        ms.append(m)
+    return np.stack(cs), np.stack(ms)
+
+
+@pytest.mark.parametrize("gaps", [[5], [1, 90], [15, 30, 45, 60, 7]])
+def test_generator_parity(exported, gaps):
+    layout, g, _, path, _ = exported
+    x, m = _batch(layout, gaps)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (out,) = sess.run(None, {"motion": x, "mask": m})
+    with torch.no_grad():
+        ref = g(torch.from_numpy(x), torch.from_numpy(m)).numpy()
+    assert out.shape == x.shape
+    assert np.abs(out - ref).max() <= 1e-4
+
+
+@pytest.mark.parametrize("batch", [1, 2, 7])
+def test_ain_parity(exported, batch):
+    layout, _, a, _, path = exported
+    x = np.random.default_rng(batch).normal(size=(batch, 20, layout.width)).astype(np.float32)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (p,) = sess.run(None, {"context": x})
+    with torch.no_grad():
+        ref = torch.softmax(a(torch.from_numpy(x)), -1).numpy()
+    assert np.abs(p - ref).max() <= 1e-4
+    np.testing.assert_allclose(p.sum(-1), 1.0, atol=1e-5)
+
+
+def test_symbolic_batch_and_metadata(exported):
+    layout, _, _, gpath, apath = exported
+    for path, names in ((gpath, ["motion", "mask", "motion_out"]), (apath, ["context", "probabilities"])):
+        m = onnx.load(str(path))
+        dims = {vi.name: vi.type.tensor_type.shape.dim[0] for vi in [*m.graph.input, *m.graph.output]}
+        assert sorted(dims) == sorted(names)
+        assert all(d.dim_param for d in dims.values()), "batch axis must stay symbolic"
+    meta = ort.InferenceSession(str(gpath), providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+    assert Layout.from_json(meta["dmin.layout"]) == layout
+    assert meta["dmin.model_version"] == "t1" and "CC BY-NC 4.0" in meta["dmin.license"]
+    assert "Bandai" in meta["dmin.training_data"]
+    ameta = ort.InferenceSession(str(apath), providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+    assert json.loads(ameta["dmin.classes"]) == [5, 25, 45, 65, 85]

@@ -1,0 +1,100 @@
+"""training.model: the generator's contract (known frames kept, unit quaternions, starts as
+interpolation), batched vs single, ablation variants, discriminator and AIN shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from motion.image import place  # noqa: E402
+from training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig  # noqa: E402
+
+J, D, T = 22, 4 * 22 + 27, 112
+
+
+def _canvas(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    rng = np.random.default_rng(seed)
+    img = rng.normal(size=(20, D)).astype(np.float32)
+    q = img[:, : 4 * J].reshape(20, J, 4)
+    img[:, : 4 * J] = (q / np.linalg.norm(q, axis=-1, keepdims=True)).reshape(20, -1)
+    c, m, _ = place(img[:10], img[10:], n, T)
+    return torch.from_numpy(c)[None], torch.from_numpy(m)[None]
+
+
+def _perturbed(cfg: GeneratorConfig) -> Generator:
+    torch.manual_seed(0)
+    g = Generator(cfg)
+    torch.nn.init.normal_(g.out.weight, std=1e-2)
+    return g.eval()
+
+
+@pytest.mark.parametrize("n", [1, 17, 45, 90])
+def test_known_frames_kept_and_unit_quaternions(n):
+    g = _perturbed(GeneratorConfig(channels=16, max_channels=16))
+    x, m = _canvas(n)
+    with torch.no_grad():
+        y = g(x, m)
+    gap = m[0, :, 0] > 0.5
+    assert torch.equal(y[0, ~gap], x[0, ~gap])
+    q = y[0, gap, : 4 * J].reshape(-1, J, 4)
+    torch.testing.assert_close(torch.linalg.vector_norm(q, dim=-1), torch.ones(q.shape[:2]), atol=1e-5, rtol=0)
+    assert not torch.allclose(y[0, gap], g.interpolate(x, m[..., 0])[0, gap])
+
+
+def test_untrained_generator_is_the_interpolation():
+    """The output layer starts at zero, so training starts from the Interp baseline."""
+    g = Generator(GeneratorConfig(channels=16, max_channels=16)).eval()
+    x, m = _canvas(30)
+    with torch.no_grad():
+        y = g(x, m)
+        lerp = g.interpolate(x, m[..., 0])
+    gap = m[0, :, 0] > 0.5
+    s = int(torch.nonzero(gap)[0])
+    # The root column is a straight line between the keys.
+    a, b = x[0, s - 1, 4 * J : 4 * J + 3], x[0, s + 30, 4 * J : 4 * J + 3]
+    torch.testing.assert_close(y[0, s + 14, 4 * J : 4 * J + 3], a + (b - a) * 15 / 31)
+    torch.testing.assert_close(y[0, gap, 4 * J :], lerp[0, gap, 4 * J :])
+
+
+def test_batched_equals_single():
+    g = _perturbed(GeneratorConfig(channels=16, max_channels=16))
+    xs, ms = zip(*[_canvas(n, seed=n) for n in (3, 30, 80)], strict=True)
+    with torch.no_grad():
+        batched = g(torch.cat(xs), torch.cat(ms))
+        for i, (x, m) in enumerate(zip(xs, ms, strict=True)):
+            torch.testing.assert_close(batched[i : i + 1], g(x, m), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        GeneratorConfig(channels=16, max_channels=16, adain=False),
+        GeneratorConfig(channels=16, max_channels=16, swish=False),
+        GeneratorConfig(channels=16, max_channels=16, arch="unet"),
+    ],
+    ids=["no-adain", "relu", "unet"],
+)
+def test_ablations_train(cfg):
+    g = Generator(cfg)
+    x, m = _canvas(20)
+    out, raw_z = g(x, m, raw=True)
+    raw_z.abs().mean().backward()
+    assert all(p.grad is not None for p in g.parameters() if p.requires_grad)
+    assert out.shape == x.shape
+    if not cfg.adain:
+        assert g.adain is None
+    if not cfg.swish:
+        assert not any(isinstance(mod, torch.nn.SiLU) for mod in g.modules())
+
+
+def test_discriminator_is_patchgan():
+    d = Discriminator(D)
+    logits = d(torch.randn(4, T, D), torch.zeros(4, T))
+    assert logits.shape == (4, 1, T // 8)
+
+
+def test_ain_shapes():
+    a = AIN(AINConfig(width=D)).eval()
+    assert a(torch.randn(3, 20, D)).shape == (3, 5)
