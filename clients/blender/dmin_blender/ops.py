@@ -1,0 +1,257 @@
+"""Operators: make the transition (``dmin.interpolate``) and guess a joint map (``dmin.guess_joint_map``)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import urllib.parse
+from dataclasses import dataclass
+from typing import Any
+
+import bpy
+
+from . import client, keys, names, rig
+from .rig import Rig, RigError, Sampled
+
+log = logging.getLogger(__name__)
+
+# Without a BVH to write, the service reads only the context around the gap (10 frames for the
+# Bandai model); 30 leaves room for models with a longer context and keeps requests small.
+CONTEXT_FRAMES = 30
+
+
+def token_of(context: bpy.types.Context) -> str:
+    # The token lives on the window manager, which is never saved into the .blend file.
+    return (context.window_manager.dmin_token or os.environ.get("DMIN_API_TOKEN", "")).strip()
+
+
+def url_of(context: bpy.types.Context) -> str:
+    return context.scene.dmin_service.url.strip() or os.environ.get("DMIN_URL", client.DEFAULT_URL)
+
+
+def _check_online(url: str) -> None:
+    # Blender's "Allow Online Access" governs the internet; a service on this machine is not.
+    host = urllib.parse.urlsplit(url).hostname or ""
+    if not client._is_loopback(host) and not getattr(bpy.app, "online_access", True):
+        raise client.ServiceError("online access is off (Preferences > System > Network); "
+                                  "allow it, or run the service on this machine")
+
+
+def joint_map_of(props: Any) -> dict[str, str] | None:
+    text = props.joint_map
+    if text is None:
+        return None
+    raw = text.as_string().strip()
+    if not raw:
+        return None
+    try:
+        m = json.loads(raw)
+    except ValueError as exc:
+        raise RigError(f"joint map text {text.name!r} is not JSON: {exc}") from None
+    if not isinstance(m, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in m.items()):
+        raise RigError(f'joint map text {text.name!r} must be a JSON object {{"bone": "model joint", ...}}')
+    return m or None
+
+
+def _in_order(r: Rig, s: Sampled, names: list[str]) -> tuple[Rig, Sampled]:
+    """``r`` and ``s`` with the bones in the order ``names`` (two imports of one skeleton may list
+    children in another order; the service wants both clips alike)."""
+    if r.names == names:
+        return r, s
+    idx = r.index()
+    if set(idx) != set(names):
+        extra = sorted(set(idx) ^ set(names))
+        raise RigError(f"{r.object_name} and the target armature have different bones: {extra[:5]}")
+    order = [idx[n] for n in names]
+    where = {old: new for new, old in enumerate(order)}
+    parents = [-1 if r.parents[o] < 0 else where[r.parents[o]] for o in order]
+    r2 = Rig(r.object_name, list(names), parents, [r.rest[o] for o in order], [r.offsets[o] for o in order],
+             r.scale, [r.connected[o] for o in order], {where[k]: v for k, v in r.end_sites.items()})
+
+    def pick(rows: list[list[Any]]) -> list[list[Any]]:
+        return [[row[o] for o in order] for row in rows]
+
+    s2 = Sampled(s.action_name, s.frames, pick(s.basis_loc), pick(s.basis_rot), [s.has_loc[o] for o in order],
+                 pick(s.rot), pick(s.pos))
+    return r2, s2
+
+
+@dataclass
+class _Source:
+    action: bpy.types.Action
+    owner: bpy.types.Object
+    rig: Rig
+    sampled: Sampled
+    native: bool  # the action already shows this motion on the target armature
+
+
+def _source(action: bpy.types.Action, target_ob: bpy.types.Object, target: Rig) -> _Source:
+    owner = rig.owner_of(action, prefer=target_ob) or target_ob
+    r = target if owner is target_ob else rig.build_rig(owner)
+    s = rig.sample(action, owner, r)
+    r, s = _in_order(r, s, target.names)
+    return _Source(action, owner, r, s, owner is target_ob or rig.same_rest(r, target))
+
+
+def _fps(context: bpy.types.Context, props: Any) -> float:
+    if props.fps > 0:
+        return float(props.fps)
+    rd = context.scene.render
+    return rd.fps / rd.fps_base
+
+
+class DMIN_OT_interpolate(bpy.types.Operator):
+    """Generate the transition from the 'before' action to the 'after' action with the DMIN
+    service and insert it on this armature"""
+
+    bl_idname = "dmin.interpolate"
+    bl_label = "Interpolate"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        ob = context.active_object
+        return ob is not None and ob.type == "ARMATURE"
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        ob = context.active_object
+        try:
+            summary = self._run(context, ob)
+        except (RigError, client.ServiceError) as exc:
+            ob.dmin.last_result = f"failed: {exc}"
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        ob.dmin.last_result = summary
+        self.report({"INFO"}, summary)
+        return {"FINISHED"}
+
+    def _run(self, context: bpy.types.Context, ob: bpy.types.Object) -> str:
+        props = ob.dmin
+        if props.before_action is None or props.after_action is None:
+            raise RigError("choose the action before and the action after the gap")
+        t0 = time.perf_counter()
+        target = rig.build_rig(ob)
+        before = _source(props.before_action, ob, target)
+        after = _source(props.after_action, ob, target)
+        fps = _fps(context, props)
+        bvh_path = bpy.path.abspath(props.bvh_path) if props.bvh_path.strip() else ""
+        positions = [a or b for a, b in zip(before.sampled.has_loc, after.sampled.has_loc, strict=True)]
+        nb = len(before.sampled.frames)
+        # A stitched BVH repeats both clips whole; otherwise the context around the gap is enough.
+        first, last = (0, None) if bvh_path else (max(0, nb - CONTEXT_FRAMES), CONTEXT_FRAMES)
+        body = {
+            "before": rig.to_clip(before.rig, before.sampled, fps, first, None, positions),
+            "after": rig.to_clip(after.rig, after.sampled, fps, 0, last, positions),
+            "frames": None if props.auto_gap else int(props.frames),
+            "method": props.method,
+            "ik": bool(props.ik),
+            "output": "bvh" if bvh_path else "json",
+            "include_context": bool(bvh_path),
+        }
+        jm = joint_map_of(props)
+        if jm:
+            body["joint_map"] = jm
+        url = url_of(context)
+        _check_online(url)
+        wm = context.window_manager
+        wm.progress_begin(0, 1)
+        try:
+            resp = client.interpolate(url, body, token_of(context), float(context.scene.dmin_service.timeout))
+        finally:
+            wm.progress_end()
+
+        n = int(resp["frames"])
+        f0, f1 = rig.action_range(before.action)
+        t_frames = list(range(f1 + 1, f1 + 1 + n))
+        rots, poss = rig.answer_to_clip_space(resp, before.rig, target)
+        t_loc, t_rot = rig.to_basis(target, rots, poss)
+        keyed_loc = [j == 0 or p for j, p in enumerate(positions)]
+        b_loc, b_rot = (before.sampled.basis_loc, before.sampled.basis_rot) if before.native \
+            else rig.retarget(before.sampled, before.rig, target)
+        a_loc, a_rot = (after.sampled.basis_loc, after.sampled.basis_rot) if after.native \
+            else rig.retarget(after.sampled, after.rig, target)
+        a_start = f1 + n + 1
+        label = f"{before.action.name} \u2192 {after.action.name}"
+
+        if props.result == "NLA":
+            trans, slot, bag = keys.new_action(f"DMIN {label}", ob)
+            keys.write_keys(bag, ob, target, t_frames, t_loc, t_rot, keyed_loc, prev_rot=b_rot[-1])
+            strips = []
+            for src, locs, rots_, name in ((before, b_loc, b_rot, before.action.name), (after, a_loc, a_rot, after.action.name)):
+                if src.native:
+                    strips.append((name, src.sampled.frames[0], src.action, None))
+                else:
+                    # The action would show another armature's rest pose here (each BVH import
+                    # bakes its file's OFFSETs into its bones): key a copy that shows its motion.
+                    act, sl, bg = keys.new_action(f"{name} (on {ob.name})", ob)
+                    keys.write_keys(bg, ob, target, src.sampled.frames, locs, rots_, keyed_loc)
+                    strips.append((act.name, src.sampled.frames[0], act, sl))
+            b_strip, a_strip = strips
+            keys.place_nla(ob, f"DMIN {label}", [b_strip, (trans.name, f1 + 1, trans, slot),
+                                                (a_strip[0], a_start, a_strip[2], a_strip[3])])
+            where = f"NLA track 'DMIN {label}'"
+        else:
+            act, slot, bag = keys.new_action(f"DMIN {before.action.name} + {after.action.name}", ob)
+            frames = [*range(f0, f0 + len(b_loc)), *t_frames, *range(a_start, a_start + len(a_loc))]
+            keys.write_keys(bag, ob, target, frames, [*b_loc, *t_loc, *a_loc], [*b_rot, *t_rot, *a_rot], keyed_loc)
+            ad = ob.animation_data_create()
+            ad.action = act
+            ad.action_slot = slot
+            where = f"action '{act.name}'"
+
+        end = a_start + len(a_loc) - 1
+        scene = context.scene
+        if scene.frame_end < end:
+            scene.frame_end = end
+        if bvh_path:
+            os.makedirs(os.path.dirname(bvh_path) or ".", exist_ok=True)
+            with open(bvh_path, "w", encoding="utf-8") as f:
+                f.write(resp.get("bvh") or "")
+        ms = 1000.0 * (time.perf_counter() - t0)
+        extra = " + IK" if resp.get("ik_applied") else ""
+        src = "chosen by the AIN" if resp.get("frames_source") == "ain" else "requested"
+        summary = (f"{n} frames ({src}), {resp.get('method')}{extra}, frames {f1 + 1}-{f1 + n}, in {where}; "
+                   f"{ms:.0f} ms")
+        if bvh_path:
+            summary += f"; BVH written to {bvh_path}"
+        log.info("DMIN: %s", summary)
+        return summary
+
+
+class DMIN_OT_guess_joint_map(bpy.types.Operator):
+    """Ask the service for its model's joints and match this armature's bones to them by name
+    (case, namespace and side spelling ignored); the map goes into a text you can edit"""
+
+    bl_idname = "dmin.guess_joint_map"
+    bl_label = "Guess Joint Map"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        ob = context.active_object
+        return ob is not None and ob.type == "ARMATURE"
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        ob = context.active_object
+        try:
+            url = url_of(context)
+            _check_online(url)
+            info = client.model_info(url, token_of(context), float(context.scene.dmin_service.timeout))
+        except client.ServiceError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        model = list(info.get("layout", {}).get("names", []))
+        mapping, unmatched = names.guess_joint_map([b.name for b in ob.data.bones], model)
+        name = f"DMIN joint map {ob.name}"
+        text = bpy.data.texts.get(name) or bpy.data.texts.new(name)
+        text.clear()
+        text.write(json.dumps(mapping, indent=2) + "\n")
+        ob.dmin.joint_map = text
+        if unmatched:
+            self.report({"WARNING"}, f"{len(mapping)} bones mapped; no bone for {len(unmatched)} model joints: "
+                                     f"{', '.join(unmatched[:8])} (edit the text '{name}')")
+        else:
+            self.report({"INFO"}, f"{len(mapping)} bones renamed for the model; all {len(model)} model joints found")
+        return {"FINISHED"}

@@ -1,0 +1,149 @@
+"""Runs inside Blender (the ``bpy`` module's Python): import a BVH pair with Blender's own
+importer, run the add-on's operator against a live service, and dump what the test checks.
+
+    python scenario.py --url http://127.0.0.1:PORT --before a.bvh --after b.bvh --out result.json
+        [--frames 30 | --auto] [--result NLA|ACTION] [--scale 1.0] [--rename] [--bvh out.bvh]
+
+The JSON written to --out holds the request and the answer exchanged with the service (recorded
+around the add-on's client), the frame layout, and the world positions of every bone head at
+every frame of the result, read back from Blender's evaluated depsgraph. tests/test_blender.py
+compares them with forward kinematics of the answer and of the BVH files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import bpy
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+import dmin_blender  # noqa: E402
+from dmin_blender import client  # noqa: E402
+
+log = logging.getLogger("scenario")
+
+
+def rename(name: str) -> str:
+    """Another rig's spelling of a Bandai bone: a namespace, lower case, Blender's side suffix
+    ("UpperLeg_L" -> "rig:upperleg.L")."""
+    base = name.lower()
+    if base.endswith(("_l", "_r")):
+        base = base[:-2] + "." + base[-1].upper()
+    return "rig:" + base
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--url", required=True)
+    ap.add_argument("--before", required=True)
+    ap.add_argument("--after", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--auto", action="store_true")
+    ap.add_argument("--method", default="dmin")
+    ap.add_argument("--no-ik", dest="ik", action="store_false")
+    ap.add_argument("--result", default="NLA")
+    ap.add_argument("--scale", type=float, default=1.0)
+    ap.add_argument("--rename", action="store_true")
+    ap.add_argument("--bvh", default="")
+    ap.add_argument("--token", default="")
+    args = ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])
+    logging.basicConfig(level=logging.INFO)
+
+    t0 = time.perf_counter()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    imported = []
+    for k, path in enumerate((args.before, args.after)):
+        # The importer's defaults (forward -Z, up Y -> Blender's Z up), 1:1 frames, scene fps from the file.
+        res = bpy.ops.import_anim.bvh(filepath=path, global_scale=args.scale, update_scene_fps=k == 0)
+        assert res == {"FINISHED"}, res
+        imported.append(bpy.context.active_object)
+    arm_b, arm_a = imported
+    act_b, act_a = arm_b.animation_data.action, arm_a.animation_data.action
+    names0 = [b.name for b in arm_b.data.bones]
+    renames = {}
+    if args.rename:
+        for ob in imported:
+            for b in ob.data.bones:
+                # Renaming a bone also renames the F-curve paths of the armature's own action.
+                b.name = renames.setdefault(b.name, rename(b.name))
+
+    dmin_blender.register()
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(ob is arm_b)
+    bpy.context.view_layer.objects.active = arm_b
+    bpy.context.scene.dmin_service.url = args.url
+    bpy.context.window_manager.dmin_token = args.token
+    props = arm_b.dmin
+    props.before_action = act_b
+    props.after_action = act_a
+    props.auto_gap = args.auto
+    props.frames = args.frames
+    props.method = args.method
+    props.ik = args.ik
+    props.result = args.result
+    props.bvh_path = args.bvh
+
+    guessed = None
+    if args.rename:
+        res = bpy.ops.dmin.guess_joint_map()
+        assert res == {"FINISHED"}, res
+        guessed = json.loads(props.joint_map.as_string())
+
+    calls = []
+    real = client.request
+
+    def recording(method, base_url, path, body=None, token=None, timeout=120.0):  # noqa: ANN001, ANN202
+        answer = real(method, base_url, path, body, token, timeout)
+        calls.append({"method": method, "path": path, "body": body, "answer": answer})
+        return answer
+
+    client.request = recording
+    try:
+        res = bpy.ops.dmin.interpolate()
+    finally:
+        client.request = real
+    assert res == {"FINISHED"}, (res, props.last_result)
+    call = next(c for c in calls if c["path"] == "/interpolate")
+
+    scene = bpy.context.scene
+    f0, f1 = (int(round(x)) for x in act_b.frame_range)
+    n = call["answer"]["frames"]
+    last = f1 + n + int(round(act_a.frame_range[1] - act_a.frame_range[0])) + 1
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    world: dict[str, dict[str, list[float]]] = {}
+    for f in range(f0, last + 1):
+        scene.frame_set(f)
+        ev = arm_b.evaluated_get(depsgraph)
+        mw = ev.matrix_world
+        world[str(f)] = {pb.name: list(mw @ pb.head) for pb in ev.pose.bones}
+
+    ad = arm_b.animation_data
+    layout = {
+        "before_first": f0, "before_last": f1, "transition_first": f1 + 1, "transition_last": f1 + n,
+        "after_first": f1 + n + 1, "last": last,
+        "nla": [[tr.name, [[s.name, s.action.name, s.frame_start, s.frame_end] for s in tr.strips]] for tr in ad.nla_tracks],
+        "action": ad.action.name if ad.action else None,
+        "actions": sorted(a.name for a in bpy.data.actions),
+    }
+    out = {
+        "request": call["body"], "answer": call["answer"], "layout": layout, "world": world,
+        "bone_names": [b.name for b in arm_b.data.bones], "original_names": names0, "renames": renames,
+        "guessed_joint_map": guessed, "last_result": props.last_result, "scale": args.scale,
+        "fps": scene.render.fps / scene.render.fps_base, "seconds": time.perf_counter() - t0,
+        "blender": bpy.app.version_string,
+    }
+    Path(args.out).write_text(json.dumps(out))
+    log.info("scenario done in %.2f s: %s", out["seconds"], props.last_result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

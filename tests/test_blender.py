@@ -1,0 +1,235 @@
+"""The Blender add-on (clients/blender/dmin_blender), for real: headless Blender (the ``bpy``
+module, ``pip install bpy==5.0.1``) imports a Bandai BVH pair with its own importer, the add-on's
+operator calls the real service on a loopback port, and the armature's evaluated world positions
+are checked against forward kinematics of the service's JSON answer (within 0.01 cm), and the
+before / after frames against FK of the BVH files.
+
+Blender runs in its own interpreter (bpy pins numpy < 2): ``DMIN_BLENDER_PYTHON``, else
+``.venv-blender/bin/python`` (what .ci/run builds), else this one if it has bpy. Without one the
+Blender tests skip locally and fail under CI (``CI`` set): they must not pass by skipping there.
+The pure-Python parts of the add-on (HTTP client, joint-map guess) are tested here directly.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motion.bvh import read_bvh
+from motion.clipjson import clip_to_motion
+from motion.kinematics import fk
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from web.liveserver import live_server  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+ADDON = ROOT / "clients" / "blender" / "dmin_blender"
+SCENARIO = ROOT / "clients" / "blender" / "tests" / "scenario.py"
+BANDAI = ROOT / "tests" / "fixtures" / "bandai"
+# Blender's world from the BVH's axes: the importer's default conversion (forward -Z, up Y).
+WORLD_FROM_BVH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+FEET_HANDS = ("Foot_L", "Toes_L", "Foot_R", "Toes_R", "Hand_L", "Hand_R")
+TOL_CM = 0.01
+
+
+def _load(name: str):  # noqa: ANN202 - a module loaded by path, without the bpy package __init__
+    spec = importlib.util.spec_from_file_location(f"dmin_blender_{name}", ADDON / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# ----------------------------------------------------------------------------- no Blender needed
+
+
+def test_guess_joint_map() -> None:
+    names = _load("names")
+    model = ["joint_Root", "Hips", "UpperLeg_L", "UpperLeg_R", "Hand_L", "Head"]
+    bones = ["rig:joint_root", "rig:hips", "rig:upperleg.L", "rig:upperleg.R", "LeftHand", "Head"]
+    mapping, unmatched = names.guess_joint_map(bones, model)
+    assert mapping == {"rig:joint_root": "joint_Root", "rig:hips": "Hips", "rig:upperleg.L": "UpperLeg_L",
+                       "rig:upperleg.R": "UpperLeg_R", "LeftHand": "Hand_L"}
+    assert unmatched == []
+    # Two bones that normalise alike are left for the user rather than guessed.
+    mapping, unmatched = names.guess_joint_map(["hips", "HIPS"], ["Hips"])
+    assert mapping == {} and unmatched == ["Hips"]
+
+
+class _Handler(BaseHTTPRequestHandler):
+    def log_message(self, *args: object) -> None:
+        pass
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's spelling
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        if self.headers.get("Authorization") != "Bearer s3cret":
+            self._send(401, {"error": {"code": "unauthorized", "message": "missing or wrong bearer token",
+                                       "details": None, "request_id": "r1"}})
+        else:
+            self._send(200, {"echo": body})
+
+    def do_GET(self) -> None:  # noqa: N802
+        self._send(502, b"<html>bad gateway</html>")
+
+    def _send(self, status: int, obj: object) -> None:
+        data = obj if isinstance(obj, bytes) else json.dumps(obj).encode()
+        self.send_response(status)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        self.wfile.write(data)
+
+
+def test_client_errors_and_token() -> None:
+    client = _load("client")
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    base = f"http://127.0.0.1:{srv.server_address[1]}"
+    try:
+        assert client.request("POST", base, "/interpolate", {"a": 1}, token="s3cret") == {"echo": {"a": 1}}
+        with pytest.raises(client.ServiceError) as e:
+            client.interpolate(base, {"a": 1}, token="wrong")
+        assert e.value.status == 401 and e.value.code == "unauthorized" and "bearer token" in e.value.message
+        with pytest.raises(client.ServiceError, match="HTTP 502"):
+            client.model_info(base)
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    with pytest.raises(client.ServiceError, match="cannot reach"):
+        client.request("GET", base, "/model", timeout=2)
+    with pytest.raises(client.ServiceError, match="must look like"):
+        client.endpoint("file:///etc/passwd", "/model")
+
+
+# ----------------------------------------------------------------------------- in Blender
+
+
+def _blender_python() -> str | None:
+    cands = [os.environ.get("DMIN_BLENDER_PYTHON"), str(ROOT / ".venv-blender" / "bin" / "python"), sys.executable]
+    for c in cands:
+        if c and Path(c).exists():
+            r = subprocess.run([c, "-c", "import bpy"], capture_output=True, timeout=120)
+            if r.returncode == 0:
+                return c
+    return None
+
+
+@pytest.fixture(scope="module")
+def blender_python() -> str:
+    py = _blender_python()
+    if py is None:
+        msg = "no Python with bpy (pip install bpy==5.0.1 into .venv-blender, or set DMIN_BLENDER_PYTHON)"
+        if os.environ.get("CI"):
+            pytest.fail(msg + ": CI must run the Blender tests")
+        pytest.skip(msg)
+    return py
+
+
+@pytest.fixture(scope="module")
+def service(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    log = tmp_path_factory.mktemp("blender-server") / "server.log"
+    with live_server(onnx_pair[0], onnx_pair[1], log, token="t0ken") as base:
+        yield base
+
+
+def _scenario(py: str, url: str, out: Path, before: str, after: str, *extra: str) -> dict:
+    cmd = [py, str(SCENARIO), "--url", url, "--token", "t0ken", "--before", str(BANDAI / before),
+           "--after", str(BANDAI / after), "--out", str(out), *extra]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=out.parent)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    return json.loads(out.read_text())
+
+
+def _world(res: dict, frames: range, names: list[str]) -> np.ndarray:
+    """Blender's world positions (F, J, 3) -> the BVH's axes, in the clip's units."""
+    w = np.array([[res["world"][str(f)][n] for n in names] for f in frames])
+    return w @ WORLD_FROM_BVH  # row vectors: x_bvh = W^T x_world
+
+
+def _fk_answer(res: dict) -> tuple[list[str], np.ndarray]:
+    """FK of the service's answer, in the skeleton of the before clip the add-on sent."""
+    req, tr = res["request"]["before"], res["answer"]["transition"]
+    m = clip_to_motion({"skeleton": req["skeleton"], "fps": req["fps"], "root_positions": tr["root_positions"],
+                        "rotations": tr["rotations"], "joint_positions": tr["joint_positions"]})
+    return m.names, fk(m.lrot, m.lpos, m.parents)[1]
+
+
+def _fk_file(name: str) -> np.ndarray:
+    m = read_bvh(BANDAI / name)
+    return fk(m.lrot, m.lpos, m.parents)[1]
+
+
+def _check(res: dict, before: str, after: str) -> None:
+    lay, scale = res["layout"], res["scale"]
+    tol = TOL_CM * scale  # clip units: Blender units, i.e. centimetres times the import scale
+    n = res["answer"]["frames"]
+    assert lay["transition_last"] - lay["transition_first"] + 1 == n
+    # The add-on read Blender's Bandai skeleton back as the file's OFFSETs (in Blender units).
+    file_b = read_bvh(BANDAI / before)
+    sent = np.array([j["offset"] for j in res["request"]["before"]["skeleton"]["joints"]])
+    np.testing.assert_allclose(sent, file_b.offsets * scale, atol=1e-3 * scale)
+
+    # The inserted frames: what Blender shows is what the service answered.
+    names, ref = _fk_answer(res)
+    got = _world(res, range(lay["transition_first"], lay["transition_last"] + 1), names)
+    err = np.linalg.norm(got - ref, axis=-1)
+    model_names = [res["renames"].get(n, n) for n in FEET_HANDS]
+    cols = [names.index(n) for n in model_names]
+    assert err[:, cols].max() < tol, f"feet/hands off by {err[:, cols].max() / scale:.5f} cm"
+    assert err.max() < tol, f"a joint off by {err.max() / scale:.5f} cm"
+    # The transition moves (it is not the rest pose or one held frame).
+    assert np.ptp(ref[:, cols], axis=0).max() > 1.0 * scale
+
+    # Before and after play as their BVH files (after: on this armature, whose rest pose holds
+    # another file's Hips OFFSET, so the add-on keyed a copy of it when needed).
+    bone_names = res["bone_names"]
+    for fk_pos, first in ((_fk_file(before), lay["before_first"]), (_fk_file(after), lay["after_first"])):
+        got = _world(res, range(first, first + len(fk_pos)), bone_names)
+        assert np.abs(got - fk_pos * scale).max() < tol
+
+
+BEFORE, AFTER = "dataset-2_walk_normal_010.bvh", "dataset-2_wave-left-hand_active_011.bvh"
+BEFORE2, AFTER2 = "dataset-2_run_active_048.bvh", "dataset-2_walk-turn-left_exhausted_038.bvh"
+
+
+@pytest.mark.slow
+def test_blender_nla_strips(blender_python: str, service: str, tmp_path: Path) -> None:
+    res = _scenario(blender_python, service, tmp_path / "nla.json", BEFORE, AFTER, "--frames", "30", "--result", "NLA")
+    assert res["answer"]["frames"] == 30 and res["answer"]["ik_applied"]
+    _check(res, BEFORE, AFTER)
+    lay = res["layout"]
+    assert lay["action"] is None  # the NLA plays, not an active action on top of it
+    ((track, strips),) = lay["nla"]
+    assert [s[2:] for s in strips] == [[1.0, 240.0], [241.0, 270.0], [271.0, 289.0]]
+    assert strips[0][1] == Path(BEFORE).stem and strips[1][1].startswith("DMIN ")
+    # The wave file's armature has another Hips OFFSET than the walk's: a copy keyed for this one.
+    assert strips[2][1].startswith(Path(AFTER).stem) and strips[2][1].endswith("(on dataset-2_walk_normal_010)")
+
+
+@pytest.mark.slow
+def test_blender_action_joint_map_metres_auto_bvh(blender_python: str, service: str, tmp_path: Path) -> None:
+    """Bones renamed (the guessed joint map sends the model's names), imported in metres, gap
+    chosen by the AIN, one baked action, and the stitched BVH written."""
+    bvh = tmp_path / "stitched.bvh"
+    res = _scenario(blender_python, service, tmp_path / "act.json", BEFORE2, AFTER2, "--auto", "--result", "ACTION",
+                    "--scale", "0.01", "--rename", "--bvh", str(bvh))
+    assert res["answer"]["frames_source"] == "ain"
+    assert res["guessed_joint_map"] == {v: k for k, v in res["renames"].items()}
+    assert res["request"]["joint_map"] == res["guessed_joint_map"]
+    _check(res, BEFORE2, AFTER2)
+    lay = res["layout"]
+    assert lay["nla"] == [] and lay["action"].startswith("DMIN ")
+    n = res["answer"]["frames"]
+    stitched = read_bvh(bvh)
+    fb, fa = read_bvh(BANDAI / BEFORE2), read_bvh(BANDAI / AFTER2)
+    assert stitched.num_frames == fb.num_frames + n + fa.num_frames
+    assert stitched.names == [res["renames"][x] for x in fb.names]
+    np.testing.assert_allclose(stitched.lpos[: fb.num_frames, 1], fb.lpos[:, 1] * 0.01, atol=1e-5)
