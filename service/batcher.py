@@ -14,6 +14,7 @@ import asyncio
 import logging
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 from fastapi.concurrency import run_in_threadpool
 
@@ -31,8 +32,9 @@ class _Job:
 
 
 class Batcher:
-    def __init__(self, pipeline: Pipeline, max_batch: int = 32, workers: int = 2) -> None:
+    def __init__(self, pipeline: Pipeline, max_batch: int = 32, workers: int = 2, on_batch: Any = None) -> None:
         self.pipeline = pipeline
+        self.on_batch = on_batch  # callable(size), for the metrics
         self.max_batch = max_batch
         self.workers = workers
         self._queue: asyncio.Queue[_Job] | None = None
@@ -81,6 +83,8 @@ class Batcher:
                 results = [exc] * len(live)
             self.batches += 1
             self.items += len(live)
+            if self.on_batch is not None:
+                self.on_batch(len(live))
             for j, r in zip(live, results, strict=True):
                 if not j.future.done():
                     j.future.set_result(r)

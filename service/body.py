@@ -32,7 +32,7 @@ def json_depth(body: bytes) -> int:
     them), so that every quote left opens or closes a string; then only brackets and quotes are
     kept (``bytes.translate``, C speed: a typical body keeps a few dozen bytes of its 100 kB),
     and a bracket counts when an even number of quotes precede it."""
-    if b"\\" in body:
+    if b"\\\\" in body or b'\\"' in body:  # only these escapes can hide a quote (not \\n, \\t)
         body = body.replace(b"\\\\", b"__").replace(b'\\"', b"__")
     a = np.frombuffer(body.translate(None, _DROP), dtype=np.uint8)
     if a.size == 0:

@@ -1,4 +1,8 @@
-"""FastAPI dependencies, used as ``Annotated[..., Depends(...)]`` aliases in the routes."""
+"""FastAPI dependencies, used as ``Annotated[..., Depends(...)]`` aliases in the routes.
+
+They are ``async def`` on purpose: FastAPI runs a plain ``def`` dependency in the threadpool,
+and four thread hand-offs per request cost more than the lookups themselves.
+"""
 
 from __future__ import annotations
 
@@ -16,21 +20,21 @@ from service.state import ServiceState
 _bearer = HTTPBearer(auto_error=False, description="DMIN_API_TOKEN, when the server sets one")
 
 
-def get_state(request: Request) -> ServiceState:
+async def get_state(request: Request) -> ServiceState:
     return request.app.state.dmin
 
 
 State = Annotated[ServiceState, Depends(get_state)]
 
 
-def get_settings(state: State) -> Settings:
+async def get_settings(state: State) -> Settings:
     return state.settings
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def get_pipeline(state: State) -> Pipeline:
+async def get_pipeline(state: State) -> Pipeline:
     if not state.ready or state.pipeline is None:
         raise APIError(503, "not_ready", state.load_error or "the models are still loading; retry shortly")
     return state.pipeline
@@ -39,7 +43,7 @@ def get_pipeline(state: State) -> Pipeline:
 PipelineDep = Annotated[Pipeline, Depends(get_pipeline)]
 
 
-def require_token(settings: SettingsDep, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+async def require_token(settings: SettingsDep, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
     """With DMIN_API_TOKEN set, ``Authorization: Bearer <token>`` is required (constant-time compare)."""
     token = settings.api_token
     if token is None:

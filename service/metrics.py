@@ -29,6 +29,8 @@ class Metrics:
                                buckets=_LATENCY_BUCKETS, registry=r)
         self.transitions = Counter("dmin_transitions", "transitions generated", ["method", "frames_source"], registry=r)
         self.errors = Counter("dmin_errors", "error responses by code", ["code"], registry=r)
+        self.micro_batch = Histogram("dmin_micro_batch_size", "POST /interpolate requests run together",
+                                     buckets=(1, 2, 4, 8, 16, 32, 64), registry=r)
 
     def batch_label(self, b: int) -> str:
         # Bounded label values: exact for small batches, bucketed above.

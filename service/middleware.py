@@ -9,11 +9,12 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import os
 import re
 import time
-import uuid
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -24,6 +25,10 @@ from service.metrics import Metrics
 log = logging.getLogger("service.request")
 
 _SAFE_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+# Request ids: a random per-process prefix and a counter (uuid4 per request showed up in
+# profiles); unique within the process and unlikely to collide across restarts.
+_ID_PREFIX = os.urandom(4).hex()
+_ID_COUNTER = itertools.count(1)
 
 
 async def _send_json(send: Send, status: int, content: dict[str, Any], headers: list[tuple[bytes, bytes]] | None = None) -> None:
@@ -104,7 +109,7 @@ class ObservabilityMiddleware:
                 cand = v.decode("latin-1")
                 rid = cand if _SAFE_ID.match(cand) else None
                 break
-        rid = rid or uuid.uuid4().hex
+        rid = rid or f"{_ID_PREFIX}-{next(_ID_COUNTER):x}"
         state = scope.setdefault("state", {})
         state["request_id"] = rid
         rid_header = (b"x-request-id", rid.encode())

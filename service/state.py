@@ -47,7 +47,8 @@ class ServiceState:
         )
         self.pipeline = Pipeline(self.engine, self.limits(), s.max_gap,
                                  on_stage=lambda stage, sec: m.stage.labels(stage).observe(sec))
-        self.batcher = Batcher(self.pipeline, max_batch=s.max_micro_batch, workers=s.batch_workers)
+        self.batcher = Batcher(self.pipeline, max_batch=s.max_micro_batch, workers=s.batch_workers,
+                               on_batch=m.micro_batch.observe)
 
     def warm_up(self) -> None:
         assert self.engine is not None
