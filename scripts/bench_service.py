@@ -121,6 +121,12 @@ async def run_load(port: int, raw: bytes, concurrency: int, total: int, max_s: f
             "rps": len(lat) / wall, **pct(lat)}
 
 
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (its threads included)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -171,8 +177,11 @@ def main() -> int:
         batch1 = request_bytes("/interpolate/batch", json.dumps({"items": [item]}).encode(), port)
         batch32 = request_bytes("/interpolate/batch", json.dumps({"items": [item] * 32}).encode(), port)
         asyncio.run(run_load(port, one, 1, 20, 10))  # warm
-        res["c1"] = asyncio.run(run_load(port, one, 1, args.runs, args.max_seconds))
-        res["c16"] = asyncio.run(run_load(port, one, 16, args.load, args.max_seconds))
+        for key, conc, total in (("c1", 1, args.runs), ("c16", 16, args.load)):
+            c0 = cpu_s(proc.pid)
+            res[key] = asyncio.run(run_load(port, one, conc, total, args.max_seconds))
+            # Server CPU per request: much less sensitive to a busy machine than wall time.
+            res[key]["server_cpu_ms_per_request"] = 1000 * (cpu_s(proc.pid) - c0) / max(res[key]["requests"], 1)
         res["batch1"] = asyncio.run(run_load(port, batch1, 1, 30, args.max_seconds))
         res["batch32"] = asyncio.run(run_load(port, batch32, 1, 30, args.max_seconds))
         res["batch32_over_1"] = res["batch32"]["p50"] / res["batch1"]["p50"]
@@ -196,7 +205,7 @@ def main() -> int:
     for k, label in (("c1", "POST /interpolate, concurrency 1"), ("c16", "POST /interpolate, concurrency 16")):
         x = res[k]
         print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | {x['rps']:.0f} req/s, "
-              f"{x['requests']} requests, {x['errors']} errors |")
+              f"{x['requests']} requests, {x['errors']} errors, server CPU {x['server_cpu_ms_per_request']:.1f} ms/request |")
     for k, label in (("batch1", "POST /interpolate/batch, 1 item"), ("batch32", "POST /interpolate/batch, 32 items")):
         x = res[k]
         print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
