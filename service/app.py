@@ -25,14 +25,12 @@ from service.bench import CLIP_PAIR
 from service.deps import require_token
 from service.errors import APIError, install_handlers
 from service.middleware import BodyLimitMiddleware, ObservabilityMiddleware
-from service.routes import benchmark, health, interpolate, length, metrics, model
+from service.routes import benchmark, health, interpolate, length, metrics, model, ui
 from service.schemas import BatchRequest, InterpolateRequest, LengthRequest
 from service.settings import EXAMPLES_DIR, Settings, get_settings
 from service.state import ServiceState
 
 log = logging.getLogger(__name__)
-
-STATIC_DIR = EXAMPLES_DIR.parent / "static"
 
 DESCRIPTION = """Motion in-betweening: give the clip before a gap and the clip after it, get the
 transition. `method` "dmin" runs the DMIN generator (ONNX) with CCD IK on the legs; "slerp" is the
@@ -72,7 +70,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.dmin = state
     install_handlers(app)
-    for r in (health.router, interpolate.router, length.router, model.router, metrics.router, benchmark.router):
+    for r in (health.router, interpolate.router, length.router, model.router, metrics.router, benchmark.router,
+              ui.router):
         app.include_router(r)
     _docs_routes(app)
     _page_routes(app)
@@ -115,13 +114,7 @@ def _docs_routes(app: FastAPI) -> None:
 
 
 def _page_routes(app: FastAPI) -> None:
-    @app.get("/", include_in_schema=False, dependencies=[Depends(require_token)])
-    async def page() -> HTMLResponse:
-        index = STATIC_DIR / "index.html"
-        if not index.is_file():
-            return HTMLResponse('<p>DMIN-serve. See <a href="/docs">/docs</a>.</p>')
-        return HTMLResponse(index.read_text())
-
+    # The page itself and its scripts: service/routes/ui.py.
     @app.get("/examples/{name}", include_in_schema=False, dependencies=[Depends(require_token)])
     async def example(name: str) -> FileResponse:
         if name not in CLIP_PAIR:

@@ -19,11 +19,25 @@ from service.errors import APIError, from_validation_error
 
 M = TypeVar("M", bound=BaseModel)
 
+try:  # twice as fast as json.loads on a batch body full of BVH strings
+    from orjson import loads as _loads
+except ModuleNotFoundError:  # pragma: no cover
+    _loads = json.loads
+
 _DELTA = np.zeros(256, dtype=np.int8)
 _DELTA[ord("[")] = _DELTA[ord("{")] = 1
 _DELTA[ord("]")] = _DELTA[ord("}")] = -1
 _KEEP = b'[]{}"'
 _DROP = bytes(c for c in range(256) if c not in _KEEP)
+
+
+def _hides_quotes(body: bytes) -> bool:
+    """Whether an escape could hide a quote: ``\\\\`` or ``\\"`` somewhere (not ``\\n``,
+    ``\\t``, the escapes a BVH in JSON is full of). Looking at the byte after each backslash
+    in numpy beats searching for the two-byte needles, which CPython does at ~250 MB/s."""
+    a = np.frombuffer(body, dtype=np.uint8)
+    after = a[np.flatnonzero(a[:-1] == 92) + 1]
+    return bool(((after == 92) | (after == 34)).any())
 
 
 def json_depth(body: bytes) -> int:
@@ -32,7 +46,7 @@ def json_depth(body: bytes) -> int:
     them), so that every quote left opens or closes a string; then only brackets and quotes are
     kept (``bytes.translate``, C speed: a typical body keeps a few dozen bytes of its 100 kB),
     and a bracket counts when an even number of quotes precede it."""
-    if b"\\\\" in body or b'\\"' in body:  # only these escapes can hide a quote (not \\n, \\t)
+    if b"\\" in body and _hides_quotes(body):
         body = body.replace(b"\\\\", b"__").replace(b'\\"', b"__")
     a = np.frombuffer(body.translate(None, _DROP), dtype=np.uint8)
     if a.size == 0:
@@ -67,7 +81,7 @@ def load_json(body: bytes, depth_limit: int) -> Any:
         raise APIError(400, "empty_body", "the request body is empty; send a JSON object")
     check_depth(body, depth_limit)
     try:
-        return json.loads(body)
+        return _loads(body)
     except (ValueError, RecursionError) as exc:
         raise APIError(400, "malformed_json", f"request body is not valid JSON: {exc}") from None
 

@@ -317,10 +317,35 @@ def test_limits(engine: Engine) -> None:
 @pytest.mark.parametrize(
     "text, depth",
     [(b"{}", 1), (b"[]", 1), (b'{"a": [1, [2, {"b": 3}]]}', 4), (b'"[[[["', 0), (b'{"a": "x\\"[[[" }', 1),
-     (b"[" * 5000 + b"]" * 5000, 5000), (b"17", 0)],
+     (b"[" * 5000 + b"]" * 5000, 5000), (b"17", 0), (b'["\\\\", [1]]', 2), (b'["\\\\\\"[", [1]]', 2),
+     (b'{"k\\\\": "\\\\\\\\"}', 1), (b"", 0), (b"]]]", 0), (b"\\", 0)],
 )
 def test_json_depth(text: bytes, depth: int) -> None:
     assert json_depth(text) == depth
+
+
+def test_json_depth_matches_the_parsed_structure() -> None:
+    import json
+    import random
+
+    rng = random.Random(0)
+
+    def gen(d: int) -> object:
+        if d == 0 or rng.random() < 0.3:
+            return rng.choice(['a"[b', "\\", "}{", 'x\\"y', 3, None, '\\\\"', "a\nb[", "\t{"])
+        if rng.random() < 0.5:
+            return [gen(d - 1) for _ in range(rng.randint(0, 3))]
+        return {f'{i}["\\': gen(d - 1) for i in range(rng.randint(0, 3))}
+
+    def depth(o: object) -> int:
+        if isinstance(o, list | dict):
+            vals = o.values() if isinstance(o, dict) else o
+            return 1 + max((depth(v) for v in vals), default=0)
+        return 0
+
+    for _ in range(500):
+        o = gen(6)
+        assert json_depth(json.dumps(o).encode()) == depth(o)
 
 
 def test_rotations_are_unit(pipeline: Pipeline) -> None:

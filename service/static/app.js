@@ -1,0 +1,262 @@
+// The preview page: pick two clips, ask POST /interpolate for before + transition + after as
+// one BVH (and the Interp baseline for the same gap when asked), play it as a 3D skeleton.
+
+import * as THREE from "three";
+import { countFrames, parseBVH, trajectoryJoint, worldPositions } from "./bvh.js";
+import { COLORS, Viewer } from "./viewer.js";
+
+const $ = (id) => document.getElementById(id);
+const state = {
+  before: null, // {name, text}
+  after: null,
+  dmin: null, // {resp, clip}
+  interp: null,
+  frame: 0,
+  playing: false,
+  last: 0,
+};
+let viewer = null;
+
+function status(text, kind = "") {
+  const el = $("status");
+  el.textContent = text;
+  el.className = kind;
+}
+
+function headers(json = false) {
+  const h = {};
+  if (json) h["Content-Type"] = "application/json";
+  const token = $("token").value.trim();
+  if (token) h.Authorization = `Bearer ${token}`;
+  return h;
+}
+
+async function call(path, options = {}) {
+  // Relative URLs: the page also works behind a reverse proxy that mounts it under a prefix.
+  const r = await fetch(path, { ...options, headers: { ...headers(!!options.body), ...(options.headers || {}) } });
+  const isJSON = (r.headers.get("Content-Type") || "").includes("json");
+  const body = isJSON ? await r.json() : await r.text();
+  if (!r.ok) {
+    const e = isJSON && body.error ? body.error : { code: `http_${r.status}`, message: String(body).slice(0, 200) };
+    const hint = r.status === 401 ? " (enter the service token under Service)" : "";
+    throw new Error(`${e.message}${hint}`);
+  }
+  return body;
+}
+
+function refreshButtons() {
+  $("interpolate").disabled = !(state.before && state.after);
+  $("clip-names").textContent = state.before && state.after
+    ? `${state.before.name} (${countFrames(state.before.text)} frames) \u2192 ${state.after.name} (${countFrames(state.after.text)} frames)`
+    : state.before || state.after ? "Choose the other clip too." : "No clips yet.";
+}
+
+async function readFile(input, slot) {
+  const file = input.files[0];
+  if (!file) return;
+  state[slot] = { name: file.name, text: await file.text() };
+  refreshButtons();
+}
+
+async function useExamples() {
+  try {
+    status("Loading the bundled clips\u2026");
+    const [walk, wave] = await Promise.all([call("examples/walk.bvh"), call("examples/wave.bvh")]);
+    state.before = { name: "walk.bvh", text: walk };
+    state.after = { name: "wave.bvh", text: wave };
+    refreshButtons();
+    status("Bundled clips loaded (Bandai-Namco-Research-Motiondataset-2, CC BY-NC 4.0).");
+  } catch (e) {
+    status(e.message, "error");
+  }
+}
+
+// A stitched BVH (before + transition + after) -> what the viewer draws.
+function clipFromBVH(text, nBefore, nTransition) {
+  const bvh = parseBVH(text);
+  const positions = worldPositions(bvh);
+  const J = bvh.names.length;
+  let minY = Infinity;
+  let maxY = -Infinity;
+  for (let k = 1; k < positions.length; k += 3) {
+    minY = Math.min(minY, positions[k]);
+    maxY = Math.max(maxY, positions[k]);
+  }
+  // Height from the first frame only: a jump must not shrink the figure.
+  let h0 = -Infinity;
+  let l0 = Infinity;
+  for (let j = 0; j < J; j++) {
+    h0 = Math.max(h0, positions[3 * j + 1]);
+    l0 = Math.min(l0, positions[3 * j + 1]);
+  }
+  return {
+    bvh,
+    positions,
+    parents: bvh.parents,
+    numFrames: bvh.numFrames,
+    frameTime: bvh.frameTime,
+    segments: [nBefore, nTransition, bvh.numFrames - nBefore - nTransition],
+    trajectory: trajectoryJoint(bvh, positions),
+    groundY: Math.min(minY, 0),
+    height: Math.max(h0 - l0, 1e-3),
+  };
+}
+
+function request(method, frames) {
+  return {
+    before: { bvh: state.before.text },
+    after: { bvh: state.after.text },
+    frames,
+    method,
+    ik: $("ik").checked,
+    output: "bvh",
+    include_context: true,
+  };
+}
+
+async function fetchInterp() {
+  if (!state.dmin) return;
+  const n = state.dmin.resp.frames;
+  const resp = await call("interpolate", { method: "POST", body: JSON.stringify(request("slerp", n)) });
+  state.interp = { resp, clip: clipFromBVH(resp.bvh, countFrames(state.before.text), resp.frames) };
+}
+
+async function interpolate() {
+  const button = $("interpolate");
+  button.disabled = true;
+  try {
+    status("Interpolating\u2026");
+    const frames = $("auto").checked ? null : Number($("frames").value);
+    const resp = await call("interpolate", { method: "POST", body: JSON.stringify(request("dmin", frames)) });
+    const nBefore = countFrames(state.before.text);
+    state.dmin = { resp, clip: clipFromBVH(resp.bvh, nBefore, resp.frames) };
+    state.interp = null;
+    if ($("show-interp").checked) await fetchInterp();
+    const dl = $("download");
+    if (dl.dataset.url) URL.revokeObjectURL(dl.dataset.url);
+    dl.dataset.url = URL.createObjectURL(new Blob([resp.bvh], { type: "text/plain" }));
+    dl.href = dl.dataset.url;
+    dl.download = `${state.before.name.replace(/\.bvh$/i, "")}-to-${state.after.name.replace(/\.bvh$/i, "")}.bvh`;
+    dl.classList.remove("disabled");
+    dl.removeAttribute("aria-disabled");
+    const how = resp.frames_source === "ain" ? "chosen by the AIN" : "requested";
+    status(`${resp.frames} transition frames (${how}), ${resp.method}${resp.ik_applied ? " + IK" : ""}, ` +
+      `${resp.timing_ms.total.toFixed(0)} ms on the server.`, "ok");
+    setupView(nBefore + Math.floor(resp.frames / 2));
+    play(true);
+  } catch (e) {
+    status(e.message, "error");
+  } finally {
+    button.disabled = !(state.before && state.after);
+  }
+}
+
+function setupView(frame) {
+  const clips = [{ clip: state.dmin.clip, color: COLORS.transition, shift: new THREE.Vector3() }];
+  if ($("show-interp").checked && state.interp) {
+    // Beside: one body height to the side.
+    clips.push({ clip: state.interp.clip, color: COLORS.interp, shift: new THREE.Vector3(state.dmin.clip.height, 0, 0) });
+  }
+  viewer.setClips(clips);
+  const s = $("scrubber");
+  s.max = String(state.dmin.clip.numFrames - 1);
+  s.disabled = false;
+  $("play").disabled = false;
+  show(frame);
+}
+
+function show(frame) {
+  const clip = state.dmin.clip;
+  state.frame = ((frame % clip.numFrames) + clip.numFrames) % clip.numFrames;
+  viewer.show(state.frame);
+  $("scrubber").value = String(state.frame);
+  const [nb, nt] = clip.segments;
+  const seg = state.frame < nb ? "before" : state.frame < nb + nt ? "transition" : "after";
+  $("frame-label").textContent = `${state.frame + 1} / ${clip.numFrames} \u00b7 ${seg}`;
+  $("frame-label").dataset.segment = seg;
+}
+
+function play(on) {
+  state.playing = on;
+  $("play").innerHTML = on ? "&#10074;&#10074;" : "&#9654;";
+  $("play").setAttribute("aria-label", on ? "pause" : "play");
+  state.last = performance.now();
+}
+
+function tick(now) {
+  if (state.playing && state.dmin) {
+    const dt = state.dmin.clip.frameTime * 1000;
+    if (now - state.last >= dt) {
+      const steps = Math.floor((now - state.last) / dt);
+      state.last += steps * dt;
+      show(state.frame + steps);
+    }
+  }
+  requestAnimationFrame(tick);
+}
+
+async function loadModelInfo() {
+  try {
+    const m = await call("model");
+    const max = m.limits && m.limits.max_gap;
+    if (max) $("frames").max = String(max);
+    const classes = (m.classes || []).join(", ");
+    $("model-info").textContent = `Model ${m.generator?.metadata?.["dmin.model_version"] ?? ""}: ` +
+      `${m.layout.names.length} joints at ${Math.round(m.fps)} fps; gaps 1\u2013${max}; AIN classes ${classes}.`;
+  } catch (e) {
+    $("model-info").textContent = `Model info unavailable: ${e.message}`;
+  }
+}
+
+function main() {
+  try {
+    viewer = new Viewer($("canvas"));
+  } catch (e) {
+    status(`3D view unavailable (WebGL): ${e.message}`, "error");
+    return;
+  }
+  $("token").value = sessionStorage.getItem("dmin-token") || "";
+  $("token").addEventListener("change", () => {
+    sessionStorage.setItem("dmin-token", $("token").value.trim());
+    loadModelInfo();
+  });
+  $("before-file").addEventListener("change", (e) => readFile(e.target, "before"));
+  $("after-file").addEventListener("change", (e) => readFile(e.target, "after"));
+  $("use-examples").addEventListener("click", useExamples);
+  $("interpolate").addEventListener("click", interpolate);
+  $("auto").addEventListener("change", () => { $("frames").disabled = $("auto").checked; });
+  $("play").addEventListener("click", () => play(!state.playing));
+  $("scrubber").addEventListener("input", (e) => {
+    play(false);
+    show(Number(e.target.value));
+  });
+  $("show-interp").addEventListener("change", async () => {
+    if (!state.dmin) return;
+    try {
+      if ($("show-interp").checked && !state.interp) {
+        status("Asking for the Interp baseline\u2026");
+        await fetchInterp();
+        status("Interp (SLERP) beside DMIN, same gap.", "ok");
+      }
+      setupView(state.frame);
+    } catch (e) {
+      status(e.message, "error");
+    }
+  });
+  $("download").addEventListener("click", (e) => {
+    if ($("download").classList.contains("disabled")) e.preventDefault();
+  });
+  document.addEventListener("keydown", (e) => {
+    if (e.target.tagName === "INPUT" || !state.dmin) return;
+    if (e.code === "Space") { e.preventDefault(); play(!state.playing); }
+    if (e.code === "ArrowRight") { play(false); show(state.frame + 1); }
+    if (e.code === "ArrowLeft") { play(false); show(state.frame - 1); }
+  });
+  refreshButtons();
+  loadModelInfo();
+  requestAnimationFrame(tick);
+  // For scripts and tests: what is on screen.
+  window.dminPreview = { state, show, play };
+}
+
+main();
