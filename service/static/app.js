@@ -39,6 +39,7 @@ async function call(path, options = {}) {
   if (!r.ok) {
     const e = isJSON && body.error ? body.error : { code: `http_${r.status}`, message: String(body).slice(0, 200) };
     const hint = r.status === 401 ? " (enter the service token under Service)" : "";
+    if (r.status === 401) $("service").open = true;
     throw new Error(`${e.message}${hint}`);
   }
   return body;

@@ -20,8 +20,14 @@ class SkeletonMesh {
     this.transitionColor = new THREE.Color(transitionColor);
     this.contextColor = new THREE.Color(COLORS.context);
     const J = clip.parents.length;
+    // Joints above the trajectory joint (Bandai's joint_Root, parked at the origin) are not
+    // part of the body: neither they nor the link down to the trajectory joint are drawn.
+    this.hidden = new Set();
+    for (let j = clip.parents[clip.trajectory]; j >= 0; j = clip.parents[j]) this.hidden.add(j);
     this.bones = [];
-    for (let j = 0; j < J; j++) if (clip.parents[j] >= 0) this.bones.push([clip.parents[j], j]);
+    for (let j = 0; j < J; j++) {
+      if (clip.parents[j] >= 0 && !this.hidden.has(j) && !this.hidden.has(clip.parents[j])) this.bones.push([clip.parents[j], j]);
+    }
     this.material = new THREE.MeshStandardMaterial({ color: this.contextColor, roughness: 0.55, metalness: 0.05 });
     const sphere = new THREE.SphereGeometry(radius * 1.5, 14, 10);
     const cyl = new THREE.CylinderGeometry(radius, radius, 1, 10, 1);
@@ -76,7 +82,8 @@ class SkeletonMesh {
     const base = f * J * 3;
     const at = (j, v) => v.set(positions[base + 3 * j], positions[base + 3 * j + 1], positions[base + 3 * j + 2]).add(this.shift);
     for (let j = 0; j < J; j++) {
-      this.m.makeTranslation(at(j, this.a));
+      if (this.hidden.has(j)) this.m.makeScale(0, 0, 0);
+      else this.m.makeTranslation(at(j, this.a));
       this.joints.setMatrixAt(j, this.m);
     }
     this.bones.forEach(([p, c], k) => {
@@ -119,6 +126,8 @@ export class Viewer {
     this.scene.add(sun);
     this.grid = null;
     this.skeletons = [];
+    this.follow = null;
+    this.tracked = null;
     new ResizeObserver(() => this.resize()).observe(canvas.parentElement);
     this.resize();
     this.controls.addEventListener("change", () => this.render());
@@ -145,29 +154,50 @@ export class Viewer {
     }
     const size = box.getSize(new THREE.Vector3());
     const height = clips[0].clip.height;
-    this.skeletons = clips.map(({ clip, color, shift }) => new SkeletonMesh(this.scene, clip, color, height * 0.011, shift));
+    this.skeletons = clips.map(({ clip, color, shift }) => new SkeletonMesh(this.scene, clip, color, height * 0.016, shift));
     if (this.grid) {
       this.scene.remove(this.grid);
       this.grid.geometry.dispose();
     }
-    const extent = Math.max(size.x, size.z, height) * 1.6;
+    const extent = Math.max(size.x, size.z, height * 4) * 1.3;
     const step = Math.pow(10, Math.round(Math.log10(height / 4)));
     this.grid = new THREE.GridHelper(Math.ceil(extent / step) * step, Math.ceil(extent / step), 0x3b4150, 0x262a33);
     const c = box.getCenter(new THREE.Vector3());
     this.grid.position.set(c.x, clips[0].clip.groundY, c.z);
     this.scene.add(this.grid);
-    // Frame the whole motion from the front-right, a little above.
-    const dist = Math.max(size.x, size.z, height) * 1.25 + height;
-    this.controls.target.set(c.x, clips[0].clip.groundY + height * 0.5, c.z);
-    this.camera.position.set(c.x + dist * 0.75, clips[0].clip.groundY + height * 1.3, c.z + dist * 0.85);
+    // The camera follows the first clip's trajectory joint; orbiting and zooming move it
+    // relative to the body, so the figure stays in view over a long walk.
+    if (this.follow !== clips[0].clip) this.tracked = null; // a new result: a fresh view
+    this.follow = clips[0].clip;
+    this.height = height;
     this.camera.near = height / 50;
-    this.camera.far = dist * 20;
+    this.camera.far = extent * 20;
     this.camera.updateProjectionMatrix();
+  }
+
+  #track(frame) {
+    const clip = this.follow;
+    if (!clip) return;
+    const J = clip.parents.length;
+    const f = Math.min(Math.max(frame, 0), clip.numFrames - 1);
+    const o = (f * J + clip.trajectory) * 3;
+    const p = new THREE.Vector3(clip.positions[o], clip.groundY + this.height * 0.5, clip.positions[o + 2]);
+    if (this.skeletons.length > 1) p.x += this.skeletons[1].shift.x / 2; // both figures in view
+    if (this.tracked === null) {
+      // First view: from the front-right, a little above, three body heights away.
+      const h = this.height;
+      this.camera.position.set(p.x + 2.2 * h, p.y + 0.9 * h, p.z + 2.6 * h);
+    } else {
+      this.camera.position.add(p.clone().sub(this.tracked));
+    }
+    this.controls.target.copy(p);
+    this.tracked = p;
     this.controls.update();
   }
 
   show(frame) {
     for (const s of this.skeletons) s.show(frame);
+    this.#track(frame);
     this.render();
   }
 

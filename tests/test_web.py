@@ -1,0 +1,163 @@
+"""The preview page at ``/``: its routes in-process, its files on disk, and the page for real in
+headless Chromium against the live service (tests/web/preview.mjs, playwright-core driving
+Debian's /usr/bin/chromium; no browser download).
+
+The browser test needs ``node``, ``tests/web/node_modules`` (``npm ci`` in tests/web) and a
+Chromium (``DMIN_CHROMIUM``, default /usr/bin/chromium); .ci/run installs all three. Without
+them it skips locally and fails under CI (``CI`` set). Its screenshot is kept in
+artifacts/web/ (and copied to docs/images/web-preview.png with DMIN_UPDATE_DOC_IMAGES=1).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from motion.bvh import read_bvh
+from service.app import create_app
+from service.settings import Settings
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from web.liveserver import live_server  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+STATIC = ROOT / "service" / "static"
+WEB = ROOT / "tests" / "web"
+BANDAI = ROOT / "tests" / "fixtures" / "bandai"
+BEFORE, AFTER = "dataset-2_walk_normal_010.bvh", "dataset-2_wave-left-hand_active_011.bvh"
+
+
+# ----------------------------------------------------------------------------- files and routes
+
+
+def test_static_modules_resolve_and_three_is_vendored() -> None:
+    """Every relative import of the page's modules names a file in service/static/, the import
+    map points at the vendored three.js, and the vendored build is the pinned npm package's."""
+    html = (STATIC / "index.html").read_text()
+    imap = json.loads(re.search(r'<script type="importmap">(.*?)</script>', html, re.S).group(1))
+    assert imap["imports"]["three"] == "./static/three.module.min.js"
+    assert not re.search(r"https?://", html), "no CDN or other host at run time"
+    for js in STATIC.glob("*.js"):
+        code = re.sub(r"/\*.*?\*/", "", js.read_text(), flags=re.S)  # doc comments show example imports
+        for spec in re.findall(r"""(?:from|import)\s*["']([^"']+)["']""", code):
+            if spec == "three":
+                continue
+            assert spec.startswith("./") and (STATIC / spec[2:]).is_file(), f"{js.name} imports {spec}"
+    # three r17x+ splits its build in two: the module imports the core.
+    assert 'from"./three.core.min.js"' in (STATIC / "three.module.min.js").read_text()
+    size = sum((STATIC / f).stat().st_size for f in ("three.module.min.js", "three.core.min.js"))
+    assert size < 1_000_000
+    assert "MIT" in (STATIC / "three.LICENSE.txt").read_text()
+    pinned = json.loads((WEB / "package.json").read_text())["devDependencies"]["three"]
+    pkg = WEB / "node_modules" / "three"
+    if pkg.is_dir():
+        assert json.loads((pkg / "package.json").read_text())["version"] == pinned
+        for f in ("three.module.min.js", "three.core.min.js"):
+            assert (pkg / "build" / f).read_bytes() == (STATIC / f).read_bytes(), f
+        assert (pkg / "examples/jsm/controls/OrbitControls.js").read_bytes() == (STATIC / "OrbitControls.js").read_bytes()
+
+
+@pytest.fixture(scope="module")
+def client(onnx_pair: tuple[Path, Path]):  # noqa: ANN201
+    settings = Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], api_token="tok", warmup=False)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        yield c
+
+
+def test_page_routes(client: TestClient) -> None:
+    # The page and its scripts hold no data: open even with DMIN_API_TOKEN set.
+    r = client.get("/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html") and "importmap" in r.text
+    for name, mt in (("app.js", "text/javascript"), ("three.module.min.js", "text/javascript"), ("style.css", "text/css")):
+        r = client.get(f"/static/{name}")
+        assert r.status_code == 200 and r.headers["content-type"].startswith(mt), name
+        assert r.headers["cache-control"] == "no-cache"
+    for bad in ("nope.js", "..%2Fapp.py", ".hidden.js", "index.htm"):
+        r = client.get(f"/static/{bad}")
+        assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", bad
+    # What the page calls still needs the token: the clips and the API.
+    assert client.get("/examples/walk.bvh").status_code == 401
+    r = client.get("/examples/walk.bvh", headers={"Authorization": "Bearer tok"})
+    assert r.status_code == 200 and r.text.startswith("HIERARCHY")
+    assert client.get("/model").status_code == 401
+    # Not in the API schema.
+    paths = client.get("/openapi.json", headers={"Authorization": "Bearer tok"}).json()["paths"]
+    assert "/" not in paths and not any(p.startswith("/static") for p in paths)
+
+
+# ----------------------------------------------------------------------------- in Chromium
+
+
+def _browser_tools() -> tuple[str, str] | str:
+    node = shutil.which("node")
+    chromium = os.environ.get("DMIN_CHROMIUM", "/usr/bin/chromium")
+    if node is None:
+        return "node not found"
+    if not (WEB / "node_modules" / "playwright-core").is_dir():
+        return "tests/web/node_modules missing (cd tests/web && npm ci)"
+    if not Path(chromium).exists():
+        return f"no Chromium at {chromium} (apt-get install chromium)"
+    return node, chromium
+
+
+@pytest.fixture(scope="module")
+def browser_tools() -> tuple[str, str]:
+    tools = _browser_tools()
+    if isinstance(tools, str):
+        if os.environ.get("CI"):
+            pytest.fail(tools + ": CI must run the browser test")
+        pytest.skip(tools)
+    return tools
+
+
+@pytest.mark.slow
+def test_preview_page_in_chromium(browser_tools: tuple[str, str], onnx_pair: tuple[Path, Path], tmp_path: Path) -> None:
+    node, chromium = browser_tools
+    out = tmp_path / "out"
+    out.mkdir()
+    with live_server(onnx_pair[0], onnx_pair[1], tmp_path / "server.log", token="web-tok") as base:
+        r = subprocess.run([node, str(WEB / "preview.mjs"), "--url", base, "--before", str(BANDAI / BEFORE),
+                            "--after", str(BANDAI / AFTER), "--out", str(out), "--frames", "30",
+                            "--chromium", chromium, "--token", "web-tok"],
+                           capture_output=True, text=True, timeout=240, cwd=WEB)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["errors"] == [], res["errors"]
+    # Before the token was typed in, the page's one call (GET /model) was refused, and it said so.
+    assert res["before_token"] and all("401" in e for e in res["before_token"])
+
+    nb, na = read_bvh(BANDAI / BEFORE).num_frames, read_bvh(BANDAI / AFTER).num_frames
+    assert res["frames"] == 30 and res["segments"] == [nb, 30, na] and res["numFrames"] == nb + 30 + na
+    assert res["playing"] and res["paused"]
+    assert res["label_transition"].endswith("transition") and res["label_before"].endswith("before")
+    # Frames render: the canvas changes from frame to frame, and only transition frames show the
+    # transition colour (the ground trail keeps a thin orange line in every frame).
+    c = res["census"]
+    assert c["before"]["lit"] > 2000 and c["transition"]["lit"] > 2000
+    assert res["changed_before_transition"] > 0.01 and res["changed_transition_after"] > 0.01
+    assert c["transition"]["orange"] > 5 * max(c["before"]["orange"], c["after"]["orange"], 100)
+    # Interp beside: a green figure at the same frame, same gap, method slerp.
+    assert res["interp_method"] == "slerp" and res["interp_frames"] == 30
+    assert c["interp"]["green"] > 2000 and c["transition"]["green"] == 0
+
+    # The download is the stitched clip, and the project's parser reads it.
+    m = read_bvh(Path(res["download_path"]))
+    assert m.num_frames == nb + 30 + na and res["download_name"].endswith(".bvh")
+    np.testing.assert_allclose(m.lpos[:nb], read_bvh(BANDAI / BEFORE).lpos, atol=1e-4)
+
+    shot = out / "web-preview.png"
+    assert shot.stat().st_size > 10_000
+    keep = ROOT / "artifacts" / "web"
+    keep.mkdir(parents=True, exist_ok=True)
+    shutil.copy(shot, keep / "web-preview.png")
+    if os.environ.get("DMIN_UPDATE_DOC_IMAGES"):
+        shutil.copy(shot, ROOT / "docs" / "images" / "web-preview.png")
