@@ -8,8 +8,13 @@ BIN    := $(VENV)/bin
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 PYTEST_ARGS ?=
+# The Blender add-on's tests run headless Blender (the bpy module) in an interpreter of its own,
+# because bpy pins its own numpy; set DMIN_BLENDER_PYTHON to use one you have.
+BLENDER_VENV ?= .venv-blender
+BPY ?= bpy==5.0.1
+BLENDER_DEP := $(if $(DMIN_BLENDER_PYTHON),,$(BLENDER_VENV)/.bpy)
 
-.PHONY: serve test install install-dev lint bench wheel clean
+.PHONY: serve test install install-dev blender lint bench wheel clean
 
 $(BIN)/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (set PYTHON=...)"; exit 1; }
@@ -26,13 +31,19 @@ $(VENV)/.dev: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[dev,train]'
 	@touch $@ $(VENV)/.serve
 
+$(BLENDER_VENV)/.bpy:
+	$(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/pip install --quiet '$(BPY)'
+	@touch $@
+
 install: $(VENV)/.serve
 install-dev: $(VENV)/.dev
+blender: $(BLENDER_VENV)/.bpy
 
 serve: $(VENV)/.serve
 	$(BIN)/dmin serve --host $(HOST) --port $(PORT)
 
-test: $(VENV)/.dev
+test: $(VENV)/.dev $(BLENDER_DEP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 lint: $(VENV)/.dev
@@ -46,4 +57,4 @@ wheel: | $(BIN)/python
 	$(BIN)/pip wheel --no-deps --wheel-dir dist .
 
 clean:
-	rm -rf $(VENV) build dist *.egg-info
+	rm -rf $(VENV) $(BLENDER_VENV) build dist *.egg-info

@@ -101,8 +101,8 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     assert r.status_code == 200, r.text
     d = r.json()
     rot = _check_transition(d, 30)
-    # The keys are not repeated: the transition starts after before's last frame.
-    assert _same_rotation(rot[0], a.lrot[-1]) > 1e-8 or not np.allclose(d["transition"]["trajectory"][0], 0)
+    # The keys are not repeated: the transition's first and last frames are new poses.
+    assert _same_rotation(rot[0], a.lrot[-1]) > 1e-6 and _same_rotation(rot[-1], b.lrot[0]) > 1e-6
     out = read_bvh(d["bvh"])
     assert out.num_frames == 30 and out.names == a.names and out.channels == a.channels
     assert out.frame_time == pytest.approx(a.frame_time)
@@ -110,6 +110,23 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     # Round trip: the written BVH reads back to itself.
     again = read_bvh(d["bvh"])
     np.testing.assert_array_equal(again.lpos, out.lpos)
+
+
+def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
+    """Interp puts frame k of n at t = k / (n + 1) between the keys: 0 and 1 are the keys."""
+    from motion import quat
+
+    before, after = pair
+    a, b = read_bvh(before), read_bvh(after)
+    n = 9
+    d = httpx.post(server["base"] + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after},
+                                                          "frames": n, "method": "slerp"}, timeout=30).json()
+    rot = _check_transition(d, n)
+    t = np.arange(1, n + 1)[:, None, None] / (n + 1)
+    expect = quat.slerp(a.lrot[-1][None], b.lrot[0][None], t)
+    np.testing.assert_allclose(quat.align(rot, expect), expect, atol=1e-6)  # the JSON has 6 decimals
+    hips = np.asarray(d["transition"]["joint_positions"]["Hips"])
+    np.testing.assert_allclose(hips, a.lpos[-1, 1] + t[:, :, 0] * (b.lpos[0, 1] - a.lpos[-1, 1]), atol=1e-5)
 
 
 def test_include_context_reproduces_the_inputs(server: dict, pair: tuple[str, str]) -> None:
