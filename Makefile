@@ -13,6 +13,8 @@ PYTEST_ARGS ?=
 BLENDER_VENV ?= .venv-blender
 BPY ?= bpy==5.0.1
 BLENDER_DEP := $(if $(DMIN_BLENDER_PYTHON),,$(BLENDER_VENV)/.bpy)
+# The preview page's browser test drives Chromium with playwright-core (tests/web, npm ci).
+WEB_DEP := $(if $(shell command -v npm 2>/dev/null),tests/web/node_modules/.package-lock.json,)
 
 .PHONY: serve test install install-dev blender lint bench wheel clean
 
@@ -31,6 +33,9 @@ $(VENV)/.dev: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[dev,train]'
 	@touch $@ $(VENV)/.serve
 
+tests/web/node_modules/.package-lock.json: tests/web/package-lock.json
+	cd tests/web && npm ci --no-audit --no-fund --loglevel=error
+
 $(BLENDER_VENV)/.bpy:
 	$(PYTHON) -m venv $(BLENDER_VENV)
 	$(BLENDER_VENV)/bin/pip install --quiet '$(BPY)'
@@ -43,8 +48,10 @@ blender: $(BLENDER_VENV)/.bpy
 serve: $(VENV)/.serve
 	$(BIN)/dmin serve --host $(HOST) --port $(PORT)
 
-test: $(VENV)/.dev $(BLENDER_DEP)
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+# pytest exits 5 when it collects no test: say so and succeed (make would turn it into 2).
+test: $(VENV)/.dev $(BLENDER_DEP) $(WEB_DEP)
+	@rc=0; $(BIN)/python -m pytest $(PYTEST_ARGS) || rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make: pytest collected no tests"; exit 0; fi; exit $$rc
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check .
