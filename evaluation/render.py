@@ -185,8 +185,8 @@ def write_gif(data: RenderData, out: Path, fps: float | None = None, size: tuple
         panels.append((key, body, ghost))
     caption = fig.text(0.5, 0.03, "", ha="center", fontsize=9, color="#444")
     if title:
-        fig.text(0.5, 0.95, title, ha="center", fontsize=9, color="#222")
-    fig.subplots_adjust(left=0, right=1, bottom=0.06, top=0.9, wspace=0)
+        fig.text(0.5, 0.965, title, ha="center", fontsize=9, color="#222")
+    fig.subplots_adjust(left=0, right=1, bottom=0.06, top=0.86, wspace=0)
 
     def draw(fr: int) -> list:
         inside = g0 <= fr < g1

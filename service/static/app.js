@@ -153,10 +153,11 @@ async function interpolate() {
 }
 
 function setupView(frame) {
-  const clips = [{ clip: state.dmin.clip, color: COLORS.transition, shift: new THREE.Vector3() }];
+  const clips = [{ clip: state.dmin.clip, color: COLORS.transition, shift: new THREE.Vector3(), name: "DMIN" }];
   if ($("show-interp").checked && state.interp) {
     // Beside: one body height to the side.
-    clips.push({ clip: state.interp.clip, color: COLORS.interp, shift: new THREE.Vector3(state.dmin.clip.height, 0, 0) });
+    clips.push({ clip: state.interp.clip, color: COLORS.interp, shift: new THREE.Vector3(state.dmin.clip.height, 0, 0),
+      name: "Interp" });
   }
   viewer.setClips(clips);
   const s = $("scrubber");

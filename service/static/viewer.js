@@ -14,8 +14,9 @@ const UP = new THREE.Vector3(0, 1, 0);
 
 class SkeletonMesh {
   // positions: Float32Array(F * J * 3); parents: J; segments: [nBefore, nTransition, nAfter].
-  constructor(scene, clip, transitionColor, radius, shift) {
+  constructor(scene, clip, transitionColor, radius, shift, label) {
     this.clip = clip;
+    this.label = label;
     this.shift = shift;
     this.transitionColor = new THREE.Color(transitionColor);
     this.contextColor = new THREE.Color(COLORS.context);
@@ -98,7 +99,20 @@ class SkeletonMesh {
     this.links.instanceMatrix.needsUpdate = true;
   }
 
+  // The highest joint of frame f (for the name tag above the figure).
+  top(f) {
+    const { positions, numFrames } = this.clip;
+    const J = this.clip.parents.length;
+    const base = Math.min(Math.max(f, 0), numFrames - 1) * J * 3;
+    let best = -1;
+    for (let j = 0; j < J; j++) {
+      if (!this.hidden.has(j) && (best < 0 || positions[base + 3 * j + 1] > positions[base + 3 * best + 1])) best = j;
+    }
+    return new THREE.Vector3(positions[base + 3 * best], positions[base + 3 * best + 1], positions[base + 3 * best + 2]).add(this.shift);
+  }
+
   dispose(scene) {
+    this.label?.remove();
     for (const o of [this.joints, this.links, this.trail]) {
       scene.remove(o);
       o.geometry.dispose();
@@ -130,7 +144,11 @@ export class Viewer {
     this.tracked = null;
     new ResizeObserver(() => this.resize()).observe(canvas.parentElement);
     this.resize();
-    this.controls.addEventListener("change", () => this.render());
+    this.frame = 0;
+    this.controls.addEventListener("change", () => {
+      this.render();
+      this.#tags(this.frame);
+    });
   }
 
   resize() {
@@ -141,9 +159,10 @@ export class Viewer {
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
     this.render();
+    this.#tags(this.frame);
   }
 
-  // clips: [{clip, color, shift: THREE.Vector3}]; the first sets the camera and the ground.
+  // clips: [{clip, color, shift: THREE.Vector3, name}]; the first sets the camera and the ground.
   setClips(clips) {
     for (const s of this.skeletons) s.dispose(this.scene);
     const box = new THREE.Box3();
@@ -154,7 +173,14 @@ export class Viewer {
     }
     const size = box.getSize(new THREE.Vector3());
     const height = clips[0].clip.height;
-    this.skeletons = clips.map(({ clip, color, shift }) => new SkeletonMesh(this.scene, clip, color, height * 0.016, shift));
+    this.skeletons = clips.map(({ clip, color, shift, name }) => {
+      const tag = document.createElement("div");
+      tag.className = "tag";
+      tag.textContent = name || "";
+      tag.style.color = `#${new THREE.Color(color).getHexString()}`;
+      this.canvas.parentElement.appendChild(tag);
+      return new SkeletonMesh(this.scene, clip, color, height * 0.016, shift, tag);
+    });
     if (this.grid) {
       this.scene.remove(this.grid);
       this.grid.geometry.dispose();
@@ -196,9 +222,25 @@ export class Viewer {
   }
 
   show(frame) {
+    this.frame = frame;
     for (const s of this.skeletons) s.show(frame);
     this.#track(frame);
     this.render();
+    this.#tags(frame);
+  }
+
+  // Name tags above the figures, in page pixels.
+  #tags(frame) {
+    const rect = this.canvas.getBoundingClientRect();
+    for (const s of this.skeletons) {
+      const p = s.top(frame);
+      p.y += this.height * 0.12;
+      p.project(this.camera);
+      const visible = p.z > -1 && p.z < 1;
+      s.label.style.display = visible ? "block" : "none";
+      s.label.style.left = `${((p.x + 1) / 2) * rect.width}px`;
+      s.label.style.top = `${((1 - p.y) / 2) * rect.height}px`;
+    }
   }
 
   render() {
