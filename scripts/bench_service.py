@@ -37,8 +37,12 @@ EXAMPLES = ROOT / "service" / "examples"
 
 def pct(values: list[float]) -> dict[str, float]:
     a = np.asarray(values)
-    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "p99": float(np.percentile(a, 99)),
-            "n": len(values)}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p95": float(np.percentile(a, 95)),
+        "p99": float(np.percentile(a, 99)),
+        "n": len(values),
+    }
 
 
 def generator_bench(gen: Path, ain: Path, runs: int, threads: int) -> dict:
@@ -89,8 +93,10 @@ class Conn:
 
 
 def request_bytes(path: str, body: bytes, port: int) -> bytes:
-    return (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
-            f"Content-Length: {len(body)}\r\n\r\n").encode() + body
+    return (
+        f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(body)}\r\n\r\n"
+    ).encode() + body
 
 
 async def run_load(port: int, raw: bytes, concurrency: int, total: int, max_s: float) -> dict:
@@ -117,8 +123,14 @@ async def run_load(port: int, raw: bytes, concurrency: int, total: int, max_s: f
     wall = time.perf_counter() - t0
     for c in conns:
         c.close()
-    return {"concurrency": concurrency, "requests": len(lat), "errors": errors, "wall_s": wall,
-            "rps": len(lat) / wall, **pct(lat)}
+    return {
+        "concurrency": concurrency,
+        "requests": len(lat),
+        "errors": errors,
+        "wall_s": wall,
+        "rps": len(lat) / wall,
+        **pct(lat),
+    }
 
 
 def cpu_s(pid: int) -> float:
@@ -143,7 +155,9 @@ def rss_mb(pid: int) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=200, help="requests at concurrency 1 (and generator runs)")
-    ap.add_argument("--load", type=int, default=2000, help="requests at concurrency 16 (stops after --max-seconds)")
+    ap.add_argument(
+        "--load", type=int, default=2000, help="requests at concurrency 16 (stops after --max-seconds)"
+    )
     ap.add_argument("--max-seconds", type=float, default=30.0)
     ap.add_argument("--out", type=Path, default=None, help="write the numbers as JSON")
     args = ap.parse_args()
@@ -152,16 +166,27 @@ def main() -> int:
 
     s = Settings()
     gen, ain = s.generator_path, s.ain_path
-    res: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
-                             "load_avg_before": os.getloadavg()},
-                 "models": {"generator": str(gen), "ain": str(ain)}}
+    res: dict = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "load_avg_before": os.getloadavg(),
+        },
+        "models": {"generator": str(gen), "ain": str(ain)},
+    }
     res["generator_ms"] = generator_bench(gen, ain, args.runs, s.ort_intra_op_threads)
 
     port = free_port()
     env = {**os.environ, "DMIN_GENERATOR_PATH": str(gen), "DMIN_AIN_PATH": str(ain), "DMIN_API_TOKEN": ""}
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         base = f"http://127.0.0.1:{port}"
         for _ in range(600):
@@ -181,7 +206,9 @@ def main() -> int:
             c0 = cpu_s(proc.pid)
             res[key] = asyncio.run(run_load(port, one, conc, total, args.max_seconds))
             # Server CPU per request: much less sensitive to a busy machine than wall time.
-            res[key]["server_cpu_ms_per_request"] = 1000 * (cpu_s(proc.pid) - c0) / max(res[key]["requests"], 1)
+            res[key]["server_cpu_ms_per_request"] = (
+                1000 * (cpu_s(proc.pid) - c0) / max(res[key]["requests"], 1)
+            )
         res["batch1"] = asyncio.run(run_load(port, batch1, 1, 30, args.max_seconds))
         res["batch32"] = asyncio.run(run_load(port, batch32, 1, 30, args.max_seconds))
         res["batch32_over_1"] = res["batch32"]["p50"] / res["batch1"]["p50"]
@@ -194,7 +221,9 @@ def main() -> int:
     res["machine"]["load_avg_after"] = os.getloadavg()
 
     g = res["generator_ms"]
-    print(f"machine: {res['machine']['cpus']} CPUs, load {res['machine']['load_avg_before'][0]:.2f}; python {res['machine']['python']}")
+    print(
+        f"machine: {res['machine']['cpus']} CPUs, load {res['machine']['load_avg_before'][0]:.2f}; python {res['machine']['python']}"
+    )
     print("| measure | p50 ms | p95 ms | p99 ms | other |")
     print("| --- | --- | --- | --- | --- |")
     for n in (5, 15, 30, 60, 90):
@@ -202,15 +231,25 @@ def main() -> int:
         print(f"| generator forward, batch 1, gap {n} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
     x = g["gap30_batch32"]
     print(f"| generator forward, batch 32, gap 30 | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
-    for k, label in (("c1", "POST /interpolate, concurrency 1"), ("c16", "POST /interpolate, concurrency 16")):
+    for k, label in (
+        ("c1", "POST /interpolate, concurrency 1"),
+        ("c16", "POST /interpolate, concurrency 16"),
+    ):
         x = res[k]
-        print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | {x['rps']:.0f} req/s, "
-              f"{x['requests']} requests, {x['errors']} errors, server CPU {x['server_cpu_ms_per_request']:.1f} ms/request |")
-    for k, label in (("batch1", "POST /interpolate/batch, 1 item"), ("batch32", "POST /interpolate/batch, 32 items")):
+        print(
+            f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | {x['rps']:.0f} req/s, "
+            f"{x['requests']} requests, {x['errors']} errors, server CPU {x['server_cpu_ms_per_request']:.1f} ms/request |"
+        )
+    for k, label in (
+        ("batch1", "POST /interpolate/batch, 1 item"),
+        ("batch32", "POST /interpolate/batch, 32 items"),
+    ):
         x = res[k]
         print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
-    print(f"\nbatch of 32 / one: {res['batch32_over_1']:.1f}x; start to ready {res['start_to_ready_s']:.2f} s; "
-          f"RSS {res['rss_mb']:.0f} MB")
+    print(
+        f"\nbatch of 32 / one: {res['batch32_over_1']:.1f}x; start to ready {res['start_to_ready_s']:.2f} s; "
+        f"RSS {res['rss_mb']:.0f} MB"
+    )
     r30 = res["benchmark_route"]["30"]
     print("GET /benchmark, gap 30 (ms p50): " + ", ".join(f"{k} {v['p50']:.2f}" for k, v in r30.items()))
     if args.out:

@@ -70,8 +70,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.dmin = state
     install_handlers(app)
-    for r in (health.router, interpolate.router, length.router, model.router, metrics.router, benchmark.router,
-              ui.router):
+    for r in (
+        health.router,
+        interpolate.router,
+        length.router,
+        model.router,
+        metrics.router,
+        benchmark.router,
+        ui.router,
+    ):
         app.include_router(r)
     _docs_routes(app)
     _page_routes(app)
@@ -80,8 +87,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # everything, so even a 413 from the body limit gets an id and is counted.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
-                           allow_headers=["Authorization", "Content-Type"])
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
     app.add_middleware(ObservabilityMiddleware, metrics=state.metrics)
     return app
 

@@ -32,7 +32,9 @@ class _Job:
 
 
 class Batcher:
-    def __init__(self, pipeline: Pipeline, max_batch: int = 32, workers: int = 2, on_batch: Any = None) -> None:
+    def __init__(
+        self, pipeline: Pipeline, max_batch: int = 32, workers: int = 2, on_batch: Any = None
+    ) -> None:
         self.pipeline = pipeline
         self.on_batch = on_batch  # callable(size), for the metrics
         self.max_batch = max_batch
@@ -44,7 +46,9 @@ class Batcher:
 
     def start(self) -> None:
         self._queue = asyncio.Queue()
-        self._tasks = [asyncio.create_task(self._work(), name=f"dmin-batcher-{i}") for i in range(self.workers)]
+        self._tasks = [
+            asyncio.create_task(self._work(), name=f"dmin-batcher-{i}") for i in range(self.workers)
+        ]
 
     async def stop(self) -> None:
         for t in self._tasks:
@@ -76,8 +80,9 @@ class Batcher:
                 continue
             try:
                 # Each item's total includes its time in the queue.
-                results = await run_in_threadpool(self.pipeline.interpolate_batch, [j.req for j in live],
-                                                  [j.t0 for j in live])
+                results = await run_in_threadpool(
+                    self.pipeline.interpolate_batch, [j.req for j in live], [j.t0 for j in live]
+                )
             except Exception as exc:  # noqa: BLE001 - interpolate_batch reports per item; this is a bug
                 log.exception("batch failed")
                 results = [exc] * len(live)

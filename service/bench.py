@@ -23,16 +23,24 @@ def example_pair() -> tuple[str, str]:
 def stats(values: list[float]) -> dict[str, float]:
     a = np.asarray(values, dtype=np.float64)
     p50, p95, p99 = np.percentile(a, [50, 95, 99])
-    return {"p50": round(float(p50), 3), "p95": round(float(p95), 3), "p99": round(float(p99), 3),
-            "mean": round(float(a.mean()), 3)}
+    return {
+        "p50": round(float(p50), 3),
+        "p95": round(float(p95), 3),
+        "p99": round(float(p99), 3),
+        "mean": round(float(a.mean()), 3),
+    }
 
 
-def run_benchmark(pipeline: Pipeline, runs: int, frames: list[int], ik: bool = True) -> dict[str, dict[str, dict[str, float]]]:
+def run_benchmark(
+    pipeline: Pipeline, runs: int, frames: list[int], ik: bool = True
+) -> dict[str, dict[str, dict[str, float]]]:
     """Per gap length: stats (ms) of each pipeline stage and of the whole call, BVH in and out."""
     before, after = example_pair()
     out: dict[str, dict[str, dict[str, float]]] = {}
     for n in frames:
-        req = InterpolateRequest(before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=n, ik=ik, output="bvh")
+        req = InterpolateRequest(
+            before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=n, ik=ik, output="bvh"
+        )
         pipeline.interpolate(req)  # not timed: first call at this gap length
         per_stage: dict[str, list[float]] = {}
         for _ in range(runs):

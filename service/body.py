@@ -60,8 +60,12 @@ def json_depth(body: bytes) -> int:
 def check_depth(body: bytes, limit: int) -> None:
     depth = json_depth(body)
     if depth > limit:
-        raise APIError(400, "json_too_deep", f"JSON nesting depth {depth} exceeds the limit of {limit} (DMIN_MAX_JSON_DEPTH)",
-                       {"depth": depth, "limit": limit})
+        raise APIError(
+            400,
+            "json_too_deep",
+            f"JSON nesting depth {depth} exceeds the limit of {limit} (DMIN_MAX_JSON_DEPTH)",
+            {"depth": depth, "limit": limit},
+        )
 
 
 def parse_model(body: bytes, model: type[M], depth_limit: int) -> M:
@@ -112,18 +116,31 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
         for key in ("before", "after"):
             part = form.get(key)
             if part is None:
-                raise APIError(422, "validation_error", f"multipart body needs a '{key}' part (a BVH file)",
-                               [{"loc": ["body", key], "msg": "Field required", "type": "missing"}])
+                raise APIError(
+                    422,
+                    "validation_error",
+                    f"multipart body needs a '{key}' part (a BVH file)",
+                    [{"loc": ["body", key], "msg": "Field required", "type": "missing"}],
+                )
             raw = await part.read() if hasattr(part, "read") else str(part).encode()
             try:
                 text = raw.decode("utf-8-sig") if isinstance(raw, bytes) else raw
             except UnicodeDecodeError:
-                raise APIError(422, "invalid_bvh", f"{key}: the file is not UTF-8 text", {"clip": key}) from None
+                raise APIError(
+                    422, "invalid_bvh", f"{key}: the file is not UTF-8 text", {"clip": key}
+                ) from None
             obj[key] = {"bvh": text}
         unknown = sorted(set(form.keys()) - {"before", "after", *_FORM_FIELDS})
         if unknown:
-            raise APIError(422, "validation_error", f"unknown form fields: {unknown}",
-                           [{"loc": ["body", k], "msg": "Extra inputs are not permitted", "type": "extra_forbidden"} for k in unknown])
+            raise APIError(
+                422,
+                "validation_error",
+                f"unknown form fields: {unknown}",
+                [
+                    {"loc": ["body", k], "msg": "Extra inputs are not permitted", "type": "extra_forbidden"}
+                    for k in unknown
+                ],
+            )
         for key in _FORM_FIELDS:
             v = form.get(key)
             if v is None or not isinstance(v, str):

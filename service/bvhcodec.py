@@ -52,8 +52,12 @@ class Skeleton:
 
     def matches(self, m: Motion) -> bool:
         t = self.template
-        return (t.names == m.names and t.channels == m.channels and np.array_equal(t.parents, m.parents)
-                and np.array_equal(t.offsets, m.offsets))
+        return (
+            t.names == m.names
+            and t.channels == m.channels
+            and np.array_equal(t.parents, m.parents)
+            and np.array_equal(t.offsets, m.offsets)
+        )
 
 
 @dataclass
@@ -118,7 +122,9 @@ def _to_motion(skel: Skeleton, values: Array, frame_time: float) -> Motion:
     for order, js, cols in skel.rot_groups:
         lrot[:, js] = quat.from_euler(values[:, cols], order)
     lrot = quat.unroll(lrot, axis=0)
-    return replace(t, names=list(t.names), channels=list(t.channels), lrot=lrot, lpos=lpos, frame_time=frame_time)
+    return replace(
+        t, names=list(t.names), channels=list(t.channels), lrot=lrot, lpos=lpos, frame_time=frame_time
+    )
 
 
 class BVHCodec:
@@ -148,7 +154,9 @@ class BVHCodec:
         fast = self._read_frames(skel, text, m.end(), limits, keep)
         return fast if fast is not None else self._slow(text, limits, header, keep)
 
-    def _slow(self, text: str, limits: BVHLimits, header: str | None, keep: tuple[str, int] | None = None) -> ParsedBVH:
+    def _slow(
+        self, text: str, limits: BVHLimits, header: str | None, keep: tuple[str, int] | None = None
+    ) -> ParsedBVH:
         motion = read_bvh(text, limits)  # raises BVHError naming the problem
         if header is None:
             m = _MOTION.search(text)
@@ -160,15 +168,16 @@ class BVHCodec:
             while len(self._cache) > self._max:
                 self._cache.popitem(last=False)
         h = _HEAD.search(text)
-        block = text[h.end():].strip() if h else ""
+        block = text[h.end() :].strip() if h else ""
         total = motion.num_frames
         start, stop = _span(total, keep)
         if (start, stop) != (0, total):
             motion = motion.slice(start, stop)
         return ParsedBVH(motion, skel, total, start, block=block)
 
-    def _read_frames(self, skel: Skeleton, text: str, pos: int, limits: BVHLimits,
-                     keep: tuple[str, int] | None) -> ParsedBVH | None:
+    def _read_frames(
+        self, skel: Skeleton, text: str, pos: int, limits: BVHLimits, keep: tuple[str, int] | None
+    ) -> ParsedBVH | None:
         h = _HEAD.match(text, pos)
         if h is None:
             return None
@@ -181,7 +190,7 @@ class BVHCodec:
             return None
         if not (np.isfinite(frame_time) and frame_time > 0):
             return None
-        block = text[h.end():].strip()
+        block = text[h.end() :].strip()
         # Every frame is read as numbers (a bad line anywhere is an error, even in frames the
         # transition does not use); anything unusual is read_bvh's to judge and report.
         try:
@@ -230,7 +239,10 @@ class BVHCodec:
 
     def write(self, skel: Skeleton, frame_time: float, lines: list[str]) -> str:
         head = skel.header.rstrip("\n")
-        return "\n".join([head, "MOTION", f"Frames: {len(lines)}", f"Frame Time: {frame_time:.10g}", *lines]) + "\n"
+        return (
+            "\n".join([head, "MOTION", f"Frames: {len(lines)}", f"Frame Time: {frame_time:.10g}", *lines])
+            + "\n"
+        )
 
 
 def _span(total: int, keep: tuple[str, int] | None) -> tuple[int, int]:

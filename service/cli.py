@@ -17,23 +17,31 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("serve", help="run the HTTP service (FastAPI + onnxruntime)",
-                       description="Serve the DMIN models over HTTP. Settings come from DMIN_* environment variables "
-                                   "(see docs/service.md); --host and --port override DMIN_HOST and DMIN_PORT.")
+    p = sub.add_parser(
+        "serve",
+        help="run the HTTP service (FastAPI + onnxruntime)",
+        description="Serve the DMIN models over HTTP. Settings come from DMIN_* environment variables "
+        "(see docs/service.md); --host and --port override DMIN_HOST and DMIN_PORT.",
+    )
     p.add_argument("--host", default=None, help="bind address (default DMIN_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default DMIN_PORT or 8000)")
     p.set_defaults(func=_serve)
 
-    p = sub.add_parser("interpolate", help="generate a transition between two BVH clips (offline)",
-                       description="Write the transition between the last frame of BEFORE and the first frame of AFTER "
-                                   "as a BVH in BEFORE's skeleton; the same code path as POST /interpolate.")
+    p = sub.add_parser(
+        "interpolate",
+        help="generate a transition between two BVH clips (offline)",
+        description="Write the transition between the last frame of BEFORE and the first frame of AFTER "
+        "as a BVH in BEFORE's skeleton; the same code path as POST /interpolate.",
+    )
     p.add_argument("before", type=Path, help="BVH clip before the gap")
     p.add_argument("after", type=Path, help="BVH clip after the gap")
     p.add_argument("-o", "--out", type=Path, required=True, help="output BVH")
     p.add_argument("--frames", type=int, default=None, help="transition length (default: the AIN chooses)")
     p.add_argument("--method", choices=("dmin", "slerp"), default="dmin")
     p.add_argument("--no-ik", dest="ik", action="store_false", help="skip the CCD leg fix")
-    p.add_argument("--include-context", action="store_true", help="write before + transition + after as one clip")
+    p.add_argument(
+        "--include-context", action="store_true", help="write before + transition + after as one clip"
+    )
     p.add_argument("--joint-map", type=Path, default=None, help="JSON file {clip joint: model joint}")
     _model_args(p)
     p.set_defaults(func=_interpolate)
@@ -47,15 +55,27 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _model_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--generator", type=Path, default=None, help="generator ONNX (default DMIN_GENERATOR_PATH or the bundled one)")
-    p.add_argument("--ain", type=Path, default=None, help="AIN ONNX (default DMIN_AIN_PATH or the bundled one)")
+    p.add_argument(
+        "--generator",
+        type=Path,
+        default=None,
+        help="generator ONNX (default DMIN_GENERATOR_PATH or the bundled one)",
+    )
+    p.add_argument(
+        "--ain", type=Path, default=None, help="AIN ONNX (default DMIN_AIN_PATH or the bundled one)"
+    )
 
 
 def _settings(args: argparse.Namespace):  # noqa: ANN202 - Settings, imported lazily
     from service.settings import Settings
 
     over = {}
-    for key, attr in (("generator_path", "generator"), ("ain_path", "ain"), ("host", "host"), ("port", "port")):
+    for key, attr in (
+        ("generator_path", "generator"),
+        ("ain_path", "ain"),
+        ("host", "host"),
+        ("port", "port"),
+    ):
         v = getattr(args, attr, None)
         if v is not None:
             over[key] = v
@@ -71,8 +91,14 @@ def _serve(args: argparse.Namespace) -> int:
     app = create_app(settings)
     # One process: the models are shared and RSS stays low; concurrency comes from the
     # micro-batcher and onnxruntime releasing the GIL.
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
-                access_log=False, timeout_graceful_shutdown=5)
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level.lower(),
+        access_log=False,
+        timeout_graceful_shutdown=5,
+    )
     return 0
 
 
@@ -130,9 +156,16 @@ def _interpolate(args: argparse.Namespace) -> int:
     # slerp with an explicit length needs no model at all.
     pipeline = _pipeline(args, need_model=not (args.method == "slerp" and args.frames is not None))
     try:
-        req = InterpolateRequest(before=BVHClip(bvh=_read(args.before)), after=BVHClip(bvh=_read(args.after)),
-                                 frames=args.frames, method=args.method, ik=args.ik, output="bvh",
-                                 include_context=args.include_context, joint_map=_joint_map(args.joint_map))
+        req = InterpolateRequest(
+            before=BVHClip(bvh=_read(args.before)),
+            after=BVHClip(bvh=_read(args.after)),
+            frames=args.frames,
+            method=args.method,
+            ik=args.ik,
+            output="bvh",
+            include_context=args.include_context,
+            joint_map=_joint_map(args.joint_map),
+        )
     except ValidationError as exc:
         sys.stderr.write(f"dmin: {exc.errors(include_url=False)[0]['msg']}\n")
         return 2
@@ -143,8 +176,10 @@ def _interpolate(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(resp.bvh or "")
     t = resp.timing_ms
-    sys.stdout.write(f"{args.out}: {resp.frames} transition frames ({resp.frames_source}, {resp.method}"
-                     f"{', IK' if resp.ik_applied else ''}) in {t.total:.1f} ms\n")
+    sys.stdout.write(
+        f"{args.out}: {resp.frames} transition frames ({resp.frames_source}, {resp.method}"
+        f"{', IK' if resp.ik_applied else ''}) in {t.total:.1f} ms\n"
+    )
     return 0
 
 
@@ -154,7 +189,9 @@ def _predict_length(args: argparse.Namespace) -> int:
 
     pipeline = _pipeline(args, need_model=True)
     try:
-        r = pipeline.predict_length(BVHClip(bvh=_read(args.before)), BVHClip(bvh=_read(args.after)), _joint_map(args.joint_map))
+        r = pipeline.predict_length(
+            BVHClip(bvh=_read(args.before)), BVHClip(bvh=_read(args.after)), _joint_map(args.joint_map)
+        )
     except APIError as exc:
         return _fail(exc)
     sys.stdout.write(json.dumps(r.model_dump()) + "\n")

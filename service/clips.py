@@ -42,7 +42,12 @@ def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: Clip
         try:
             m = read_bvh(clip.bvh, limits.bvh()) if clip.bvh.strip() else _empty(which)
         except BVHError as exc:
-            raise APIError(422, "invalid_bvh", f"{which}: {exc}", {"clip": which, "line": exc.line, "reason": exc.message}) from None
+            raise APIError(
+                422,
+                "invalid_bvh",
+                f"{which}: {exc}",
+                {"clip": which, "line": exc.line, "reason": exc.message},
+            ) from None
     elif isinstance(clip, dict):
         m = _from_json_form(clip, which, limits.bvh())
     else:  # pragma: no cover - pydantic rules this out
@@ -50,11 +55,19 @@ def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: Clip
     if m.num_frames < 1:
         raise APIError(422, "empty_clip", f"{which}: the clip has no frames", {"clip": which})
     if m.num_frames > limits.max_frames:
-        raise APIError(422, "too_many_frames", f"{which}: {m.num_frames} frames, more than the limit of {limits.max_frames}",
-                       {"clip": which, "frames": m.num_frames, "limit": limits.max_frames})
+        raise APIError(
+            422,
+            "too_many_frames",
+            f"{which}: {m.num_frames} frames, more than the limit of {limits.max_frames}",
+            {"clip": which, "frames": m.num_frames, "limit": limits.max_frames},
+        )
     if m.num_joints > limits.max_joints:
-        raise APIError(422, "too_many_joints", f"{which}: {m.num_joints} joints, more than the limit of {limits.max_joints}",
-                       {"clip": which, "joints": m.num_joints, "limit": limits.max_joints})
+        raise APIError(
+            422,
+            "too_many_joints",
+            f"{which}: {m.num_joints} joints, more than the limit of {limits.max_joints}",
+            {"clip": which, "joints": m.num_joints, "limit": limits.max_joints},
+        )
     return m
 
 
@@ -66,7 +79,9 @@ def _from_json_form(obj: dict[str, Any], which: str, limits: BVHLimits) -> Motio
     try:
         from motion import clipjson
     except ModuleNotFoundError:  # the JSON clip form ships with motion.clipjson
-        raise APIError(422, "unsupported_clip_form", f"{which}: the JSON clip form is not available in this build") from None
+        raise APIError(
+            422, "unsupported_clip_form", f"{which}: the JSON clip form is not available in this build"
+        ) from None
     try:
         return clipjson.clip_to_motion(obj, limits)
     except clipjson.ClipError as exc:
@@ -85,20 +100,34 @@ def check_pair(before: Motion, after: Motion) -> None:
     """``before`` and ``after`` must share one skeleton and one frame rate."""
     if before.names != after.names or not np.array_equal(before.parents, after.parents):
         b, a = set(before.names), set(after.names)
-        raise APIError(422, "skeleton_mismatch", "before and after use different skeletons",
-                       {"only_in_before": sorted(b - a), "only_in_after": sorted(a - b),
-                        "same_names_other_hierarchy": b == a})
+        raise APIError(
+            422,
+            "skeleton_mismatch",
+            "before and after use different skeletons",
+            {
+                "only_in_before": sorted(b - a),
+                "only_in_after": sorted(a - b),
+                "same_names_other_hierarchy": b == a,
+            },
+        )
     if not np.array_equal(before.offsets, after.offsets):
         fixed = _fixed_offsets(before) & _fixed_offsets(after)
         close = np.isclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4).all(axis=1)
         bad = np.flatnonzero(fixed & ~close)
         if len(bad):
-            raise APIError(422, "skeleton_mismatch", "before and after have the same joints but different bone offsets",
-                           {"joints": [before.names[j] for j in bad]})
+            raise APIError(
+                422,
+                "skeleton_mismatch",
+                "before and after have the same joints but different bone offsets",
+                {"joints": [before.names[j] for j in bad]},
+            )
     if abs(before.frame_time - after.frame_time) > _FPS_RTOL * abs(after.frame_time):
-        raise APIError(422, "frame_rate_mismatch",
-                       f"before is {before.fps:.4g} fps and after is {after.fps:.4g} fps; they must match",
-                       {"before_fps": before.fps, "after_fps": after.fps})
+        raise APIError(
+            422,
+            "frame_rate_mismatch",
+            f"before is {before.fps:.4g} fps and after is {after.fps:.4g} fps; they must match",
+            {"before_fps": before.fps, "after_fps": after.fps},
+        )
 
 
 @dataclass(frozen=True)
@@ -128,7 +157,12 @@ def match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) 
 
     Clients send the same skeleton again and again: successful matches are memoised by
     skeleton, joint map and model."""
-    key = (tuple(m.names), m.parents.tobytes(), tuple(sorted(joint_map.items())) if joint_map else (), id(layout))
+    key = (
+        tuple(m.names),
+        m.parents.tobytes(),
+        tuple(sorted(joint_map.items())) if joint_map else (),
+        id(layout),
+    )
     order = _MATCHES.get(key)
     if order is None:
         order = _match_order(m, layout, joint_map)
@@ -143,11 +177,20 @@ def _match_order(m: Motion, layout: Layout, joint_map: dict[str, str] | None) ->
     if joint_map:
         unknown = sorted(set(joint_map) - set(m.names))
         if unknown:
-            raise APIError(422, "invalid_joint_map", f"joint_map renames joints the clip does not have: {unknown[:10]}",
-                           {"unknown": unknown})
+            raise APIError(
+                422,
+                "invalid_joint_map",
+                f"joint_map renames joints the clip does not have: {unknown[:10]}",
+                {"unknown": unknown},
+            )
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
-            raise APIError(422, "invalid_joint_map", f"joint_map maps several joints onto {dup[:10]}", {"duplicates": dup})
+            raise APIError(
+                422,
+                "invalid_joint_map",
+                f"joint_map maps several joints onto {dup[:10]}",
+                {"duplicates": dup},
+            )
     model = list(layout.names)
     missing = [n for n in model if n not in set(names)]
     extra = [n for n in names if n not in set(model)]
@@ -171,8 +214,12 @@ def _match_order(m: Motion, layout: Layout, joint_map: dict[str, str] | None) ->
         if mapped != layout.parents[k]:
             bad.append(model[k])
     if bad:
-        raise APIError(422, "hierarchy_mismatch", f"joints with another parent than in the model: {bad[:10]}",
-                       {"joints": bad})
+        raise APIError(
+            422,
+            "hierarchy_mismatch",
+            f"joints with another parent than in the model: {bad[:10]}",
+            {"joints": bad},
+        )
     return order
 
 
@@ -188,7 +235,9 @@ def _leg_scale(m: Motion, order: Array, layout: Layout) -> float:
     clip_len = _leg_length(np.asarray(m.lpos[-1])[order], layout.legs)
     model_len = _leg_length(np.asarray(layout.offsets), layout.legs)
     if clip_len < 1e-6 or model_len < 1e-6:
-        raise APIError(422, "degenerate_skeleton", "the legs have zero length; cannot scale the clip to the model")
+        raise APIError(
+            422, "degenerate_skeleton", "the legs have zero length; cannot scale the clip to the model"
+        )
     s = model_len / clip_len
     # Exactly 1 for the model's own skeleton, so that its clips go through untouched.
     return 1.0 if abs(s - 1.0) < 1e-4 else s

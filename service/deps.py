@@ -43,15 +43,21 @@ async def get_pipeline(state: State) -> Pipeline:
 PipelineDep = Annotated[Pipeline, Depends(get_pipeline)]
 
 
-async def require_token(settings: SettingsDep, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+async def require_token(
+    settings: SettingsDep, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
     """With DMIN_API_TOKEN set, ``Authorization: Bearer <token>`` is required (constant-time compare)."""
     token = settings.api_token
     if token is None:
         return
     given = creds.credentials if creds is not None and creds.scheme.lower() == "bearer" else ""
     if not hmac.compare_digest(given.encode(), token.get_secret_value().encode()):
-        raise APIError(401, "unauthorized", "missing or wrong bearer token (Authorization: Bearer <DMIN_API_TOKEN>)",
-                       headers={"WWW-Authenticate": "Bearer"})
+        raise APIError(
+            401,
+            "unauthorized",
+            "missing or wrong bearer token (Authorization: Bearer <DMIN_API_TOKEN>)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
 
 
 Authorized = Depends(require_token)

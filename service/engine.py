@@ -128,14 +128,26 @@ class Engine:
         self._ain_in = self._ain.get_inputs()[0].name
         self._ain_out = self._ain.get_outputs()[0].name
         self.metadata = {
-            "generator": {"path": str(self.generator_path), **_io(self._gen),
-                          "metadata": {k: _json_meta(gmeta, k) for k in sorted(gmeta)}},
-            "ain": {"path": str(self.ain_path), **_io(self._ain),
-                    "metadata": {k: _json_meta(ameta, k) for k in sorted(ameta)}},
+            "generator": {
+                "path": str(self.generator_path),
+                **_io(self._gen),
+                "metadata": {k: _json_meta(gmeta, k) for k in sorted(gmeta)},
+            },
+            "ain": {
+                "path": str(self.ain_path),
+                **_io(self._ain),
+                "metadata": {k: _json_meta(ameta, k) for k in sorted(ameta)},
+            },
         }
         self._warm = threading.Event()
-        log.info("models loaded in %.0f ms: %d joints, D=%d, classes %s, %.3g fps",
-                 1000 * (time.perf_counter() - t0), self.layout.num_joints, self.layout.width, self.classes, self.fps)
+        log.info(
+            "models loaded in %.0f ms: %d joints, D=%d, classes %s, %.3g fps",
+            1000 * (time.perf_counter() - t0),
+            self.layout.num_joints,
+            self.layout.width,
+            self.classes,
+            self.fps,
+        )
 
     @property
     def max_gap(self) -> int:
@@ -148,8 +160,10 @@ class Engine:
     def generate(self, canvas: Array, mask: Array) -> Array:
         """canvas (B, T, D), mask (B, T, 2) float32 -> (B, T, D)."""
         t0 = time.perf_counter()
-        feeds = {self._gen_in[0]: np.ascontiguousarray(canvas, dtype=np.float32),
-                 self._gen_in[1]: np.ascontiguousarray(mask, dtype=np.float32)}
+        feeds = {
+            self._gen_in[0]: np.ascontiguousarray(canvas, dtype=np.float32),
+            self._gen_in[1]: np.ascontiguousarray(mask, dtype=np.float32),
+        }
         out = self._gen.run([self._gen_out], feeds)[0]
         if self.on_generator is not None:
             self.on_generator(time.perf_counter() - t0, len(canvas))
@@ -158,7 +172,9 @@ class Engine:
     def predict(self, context: Array) -> Array:
         """context (B, 2C, D) -> probabilities (B, K)."""
         t0 = time.perf_counter()
-        out = self._ain.run([self._ain_out], {self._ain_in: np.ascontiguousarray(context, dtype=np.float32)})[0]
+        out = self._ain.run([self._ain_out], {self._ain_in: np.ascontiguousarray(context, dtype=np.float32)})[
+            0
+        ]
         if self.on_ain is not None:
             self.on_ain(time.perf_counter() - t0)
         return out

@@ -34,8 +34,9 @@ class ErrorResponse(BaseModel):
 class APIError(Exception):
     """A request the service refuses; rendered as ``status`` with the error shape."""
 
-    def __init__(self, status: int, code: str, message: str, details: Any = None,
-                 headers: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, status: int, code: str, message: str, details: Any = None, headers: dict[str, str] | None = None
+    ) -> None:
         super().__init__(message)
         self.status = status
         self.code = code
@@ -49,7 +50,12 @@ class APIError(Exception):
 
 class BodyTooLarge(APIError):
     def __init__(self, limit: int) -> None:
-        super().__init__(413, "body_too_large", f"request body exceeds {limit} bytes (DMIN_MAX_BODY_BYTES)", {"limit": limit})
+        super().__init__(
+            413,
+            "body_too_large",
+            f"request body exceeds {limit} bytes (DMIN_MAX_BODY_BYTES)",
+            {"limit": limit},
+        )
 
 
 def request_id_of(scope_or_request: Any) -> str | None:
@@ -58,13 +64,23 @@ def request_id_of(scope_or_request: Any) -> str | None:
     return state.get("request_id")
 
 
-def error_content(code: str, message: str, details: Any = None, request_id: str | None = None) -> dict[str, Any]:
+def error_content(
+    code: str, message: str, details: Any = None, request_id: str | None = None
+) -> dict[str, Any]:
     return {"error": {"code": code, "message": message, "details": details, "request_id": request_id}}
 
 
-def error_response(status: int, code: str, message: str, details: Any = None, request_id: str | None = None,
-                   headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse(error_content(code, message, details, request_id), status_code=status, headers=headers)
+def error_response(
+    status: int,
+    code: str,
+    message: str,
+    details: Any = None,
+    request_id: str | None = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    return JSONResponse(
+        error_content(code, message, details, request_id), status_code=status, headers=headers
+    )
 
 
 def validation_details(errors: list[Any]) -> list[dict[str, Any]]:
@@ -92,21 +108,40 @@ def from_validation_error(exc: ValidationError, prefix: tuple[str, ...] = ("body
 
 def install_handlers(app: FastAPI) -> None:
     async def on_api_error(request: Request, exc: APIError) -> JSONResponse:
-        return error_response(exc.status, exc.code, exc.message, exc.details, request_id_of(request), exc.headers)
+        return error_response(
+            exc.status, exc.code, exc.message, exc.details, request_id_of(request), exc.headers
+        )
 
     async def on_validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         details = validation_details(list(exc.errors()))
         first = details[0] if details else {"loc": [], "msg": "invalid request"}
         where = ".".join(first["loc"])
-        return error_response(422, "validation_error", f"invalid request: {where}: {first['msg']}", details,
-                              request_id_of(request))
+        return error_response(
+            422,
+            "validation_error",
+            f"invalid request: {where}: {first['msg']}",
+            details,
+            request_id_of(request),
+        )
 
     async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        codes = {401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
-                 413: "body_too_large", 415: "unsupported_media_type"}
+        codes = {
+            401: "unauthorized",
+            403: "forbidden",
+            404: "not_found",
+            405: "method_not_allowed",
+            413: "body_too_large",
+            415: "unsupported_media_type",
+        }
         code = codes.get(exc.status_code, f"http_{exc.status_code}")
-        return error_response(exc.status_code, code, str(exc.detail), None, request_id_of(request),
-                              headers=getattr(exc, "headers", None))
+        return error_response(
+            exc.status_code,
+            code,
+            str(exc.detail),
+            None,
+            request_id_of(request),
+            headers=getattr(exc, "headers", None),
+        )
 
     app.add_exception_handler(APIError, on_api_error)  # type: ignore[arg-type]
     app.add_exception_handler(RequestValidationError, on_validation)  # type: ignore[arg-type]

@@ -31,7 +31,9 @@ _ID_PREFIX = os.urandom(4).hex()
 _ID_COUNTER = itertools.count(1)
 
 
-async def _send_json(send: Send, status: int, content: dict[str, Any], headers: list[tuple[bytes, bytes]] | None = None) -> None:
+async def _send_json(
+    send: Send, status: int, content: dict[str, Any], headers: list[tuple[bytes, bytes]] | None = None
+) -> None:
     body = json.dumps(content).encode()
     hdrs = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     await send({"type": "http.response.start", "status": status, "headers": hdrs + (headers or [])})
@@ -57,7 +59,11 @@ class BodyLimitMiddleware:
             try:
                 n = int(length)
             except ValueError:
-                await _send_json(send, 400, error_content("bad_content_length", "Content-Length is not an integer", None, rid))
+                await _send_json(
+                    send,
+                    400,
+                    error_content("bad_content_length", "Content-Length is not an integer", None, rid),
+                )
                 return
             if n > self.max_bytes:
                 exc = BodyTooLarge(self.max_bytes)
@@ -133,10 +139,16 @@ class ObservabilityMiddleware:
             if isinstance(exc, APIError):  # raised where no handler ran (should not happen)
                 status, content = exc.status, error_content(exc.code, exc.message, exc.details, rid)
             else:
-                log.exception("unhandled error request_id=%s %s %s", rid, scope.get("method"), scope.get("path"))
+                log.exception(
+                    "unhandled error request_id=%s %s %s", rid, scope.get("method"), scope.get("path")
+                )
                 status = 500
-                content = error_content("internal_error", "internal server error; quote the request id when reporting it",
-                                        {"request_id": rid}, rid)
+                content = error_content(
+                    "internal_error",
+                    "internal server error; quote the request id when reporting it",
+                    {"request_id": rid},
+                    rid,
+                )
             if started:
                 raise
             await _send_json(send, status, content, [rid_header])

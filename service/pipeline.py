@@ -102,8 +102,12 @@ def _pad_context(lrot: Array, lpos: Array, c: int, at_start: bool) -> tuple[Arra
     if k <= 0:
         return lrot, lpos
     if at_start:
-        return np.concatenate([np.repeat(lrot[:1], k, 0), lrot]), np.concatenate([np.repeat(lpos[:1], k, 0), lpos])
-    return np.concatenate([lrot, np.repeat(lrot[-1:], k, 0)]), np.concatenate([lpos, np.repeat(lpos[-1:], k, 0)])
+        return np.concatenate([np.repeat(lrot[:1], k, 0), lrot]), np.concatenate(
+            [np.repeat(lpos[:1], k, 0), lpos]
+        )
+    return np.concatenate([lrot, np.repeat(lrot[-1:], k, 0)]), np.concatenate(
+        [lpos, np.repeat(lpos[-1:], k, 0)]
+    )
 
 
 def trajectory_joint(m: Motion) -> int:
@@ -134,8 +138,14 @@ def world_positions(lrot: Array, lpos: Array, parents: Array, j: int) -> Array:
 class Pipeline:
     """Runs transitions with one :class:`Engine` (None: only method 'slerp' with frames given)."""
 
-    def __init__(self, engine: Engine | None, limits: ClipLimits | None = None, max_gap: int | None = None,
-                 on_stage: Any = None, codec: BVHCodec | None = None) -> None:
+    def __init__(
+        self,
+        engine: Engine | None,
+        limits: ClipLimits | None = None,
+        max_gap: int | None = None,
+        on_stage: Any = None,
+        codec: BVHCodec | None = None,
+    ) -> None:
         self.engine = engine
         self.limits = limits or ClipLimits()
         model_max = engine.max_gap if engine is not None else 90
@@ -153,7 +163,9 @@ class Pipeline:
             raise out
         return out
 
-    def interpolate_batch(self, reqs: list[InterpolateRequest], t0s: list[float] | None = None) -> list[InterpolateResponse | Exception]:
+    def interpolate_batch(
+        self, reqs: list[InterpolateRequest], t0s: list[float] | None = None
+    ) -> list[InterpolateResponse | Exception]:
         """One result per request: the response, an APIError (client mistake) or an
         InternalError (a fault, logged here). ``t0s``: when each request arrived (for its
         total; default now)."""
@@ -173,7 +185,9 @@ class Pipeline:
                 try:
                     resp = self._response(it)
                     self._add(it, "output", t)
-                    resp.timing_ms = Timing(**it.timing, total=round(1000.0 * (time.perf_counter() - it.t0), 3))
+                    resp.timing_ms = Timing(
+                        **it.timing, total=round(1000.0 * (time.perf_counter() - it.t0), 3)
+                    )
                     if self.on_stage is not None:
                         for stage, v in it.timing.items():
                             self.on_stage(stage, v / 1000.0)
@@ -184,7 +198,9 @@ class Pipeline:
             out.append(it.error)  # type: ignore[arg-type]
         return out
 
-    def predict_length(self, before: Any, after: Any, joint_map: dict[str, str] | None = None) -> LengthResponse:
+    def predict_length(
+        self, before: Any, after: Any, joint_map: dict[str, str] | None = None
+    ) -> LengthResponse:
         if self.engine is None:
             raise APIError(503, "model_unavailable", "no model is loaded")
         it = _Item(InterpolateRequest(before=before, after=after, joint_map=joint_map), time.perf_counter())
@@ -195,7 +211,9 @@ class Pipeline:
         probs = self.engine.predict(it.ctx[None])[0]
         classes = self.engine.classes
         k = int(np.argmax(probs))
-        return LengthResponse(frames=self._clamp(classes[k]), classes=classes, probabilities=[float(p) for p in probs])
+        return LengthResponse(
+            frames=self._clamp(classes[k]), classes=classes, probabilities=[float(p) for p in probs]
+        )
 
     # ------------------------------------------------------------------ plumbing
     def _fail(self, it: _Item, exc: Exception) -> None:
@@ -245,8 +263,12 @@ class Pipeline:
             try:
                 p = self.codec.read(text, self.limits.bvh(), keep)
             except BVHError as exc:
-                raise APIError(422, "invalid_bvh", f"{which}: {exc}",
-                               {"clip": which, "line": exc.line, "reason": exc.message}) from None
+                raise APIError(
+                    422,
+                    "invalid_bvh",
+                    f"{which}: {exc}",
+                    {"clip": which, "line": exc.line, "reason": exc.message},
+                ) from None
             parse_clip(p.motion, which, self.limits)  # the shared size checks
             return Clip(p.motion, p.total, p.start, p)
         m = parse_clip(clip, which, self.limits)
@@ -263,8 +285,12 @@ class Pipeline:
         check_pair(it.before.motion, it.after.motion)
         if req.frames is not None:
             if req.frames > self.max_gap:
-                raise APIError(422, "gap_too_long", f"frames={req.frames} is more than the maximum gap of {self.max_gap}",
-                               {"frames": req.frames, "max": self.max_gap})
+                raise APIError(
+                    422,
+                    "gap_too_long",
+                    f"frames={req.frames} is more than the maximum gap of {self.max_gap}",
+                    {"frames": req.frames, "max": self.max_gap},
+                )
             it.n, it.source = req.frames, "request"
         self._add(it, "parse", t)
 
@@ -275,22 +301,29 @@ class Pipeline:
     def _match(self, it: _Item) -> None:
         """Skeleton and frame rate against the model; slerp without frames needs them for the AIN."""
         if self.engine is None:
-            raise APIError(503, "model_unavailable", "no model is loaded; only method 'slerp' with frames works")
+            raise APIError(
+                503, "model_unavailable", "no model is loaded; only method 'slerp' with frames works"
+            )
         b = it.before.motion
         try:
             match = match_skeleton(b, self.engine.layout, it.req.joint_map)
             if not np.isclose(b.fps, self.engine.fps, rtol=1e-3):
                 raise APIError(
-                    422, "unsupported_frame_rate",
+                    422,
+                    "unsupported_frame_rate",
                     f"the clips are {b.fps:.4g} fps but the model was trained at {self.engine.fps:.4g} fps; "
                     "resample them first (or use method 'slerp')",
-                    {"fps": b.fps, "model_fps": self.engine.fps})
+                    {"fps": b.fps, "model_fps": self.engine.fps},
+                )
         except APIError as err:
             if it.req.method == "dmin":
                 raise
-            raise APIError(422, "frames_required",
-                           "frames is required for method 'slerp' on a clip the AIN cannot read: " + err.message,
-                           {"reason": err.code, **(err.details or {})}) from None
+            raise APIError(
+                422,
+                "frames_required",
+                "frames is required for method 'slerp' on a clip the AIN cannot read: " + err.message,
+                {"reason": err.code, **(err.details or {})},
+            ) from None
         it.match = match
 
     def _prepare(self, items: list[_Item]) -> None:
@@ -348,7 +381,9 @@ class Pipeline:
             # read_transition on a group of equal gap length.
             imgs = np.stack([it.out[it.gap[0] : it.gap[1]] for it in group])
             lrot, lpos, legs = decode(imgs, lay, np.stack([it.ref_lpos for it in group]))
-            inv = Rigid(np.stack([it.xf.rot for it in group]), np.stack([it.xf.pos for it in group])).inverse()
+            inv = Rigid(
+                np.stack([it.xf.rot for it in group]), np.stack([it.xf.pos for it in group])
+            ).inverse()
             lrot, lpos = apply(lrot, lpos, inv)
             legs = quat.mul_vec(inv.rot[:, None, None, :], legs) + inv.pos[:, None, None, :]
             lrot = quat.unroll(lrot, axis=1)
@@ -428,8 +463,11 @@ class Pipeline:
             lines = self.codec.frame_lines(skel, it.lrot, it.lpos)
             if ctx:
                 # The clips' own frame lines, verbatim: the seams reproduce the input exactly.
-                after = a.bvh.frame_lines() if a.bvh is not None and a.bvh.skeleton.header == skel.header \
+                after = (
+                    a.bvh.frame_lines()
+                    if a.bvh is not None and a.bvh.skeleton.header == skel.header
                     else self.codec.frame_lines(skel, a.motion.lrot, a.motion.lpos)
+                )
                 lines = [*b.bvh.frame_lines(), *lines, *after]
             return self.codec.write(skel, b.motion.frame_time, lines)
         if ctx:

@@ -24,20 +24,50 @@ _CLIP_FORM_SCHEMA: dict[str, Any] = {
     "properties": {
         "skeleton": {
             "type": "object",
-            "properties": {"joints": {"type": "array", "items": {
-                "type": "object", "required": ["name", "parent", "offset"],
-                "properties": {"name": {"type": "string"}, "parent": {"type": ["string", "null"]},
-                               "offset": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
-                               "channels": {"type": "array", "items": {"type": "string"}}}}}},
+            "properties": {
+                "joints": {
+                    "type": "array",
+                    "items": {
+                        "type": "object",
+                        "required": ["name", "parent", "offset"],
+                        "properties": {
+                            "name": {"type": "string"},
+                            "parent": {"type": ["string", "null"]},
+                            "offset": {
+                                "type": "array",
+                                "items": {"type": "number"},
+                                "minItems": 3,
+                                "maxItems": 3,
+                            },
+                            "channels": {"type": "array", "items": {"type": "string"}},
+                        },
+                    },
+                }
+            },
         },
         "fps": {"type": "number", "exclusiveMinimum": 0},
-        "root_positions": {"type": "array", "description": "(F, 3) local position of the hierarchy root",
-                           "items": {"type": "array", "items": {"type": "number"}}},
-        "rotations": {"type": "array", "description": "(F, J, 4) local unit quaternions (w, x, y, z)",
-                      "items": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}},
-        "joint_positions": {"type": "object", "description": "{joint: (F, 3)} position channels of non-root joints",
-                            "additionalProperties": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}},
-        "end_sites": {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "number"}}},
+        "root_positions": {
+            "type": "array",
+            "description": "(F, 3) local position of the hierarchy root",
+            "items": {"type": "array", "items": {"type": "number"}},
+        },
+        "rotations": {
+            "type": "array",
+            "description": "(F, J, 4) local unit quaternions (w, x, y, z)",
+            "items": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        },
+        "joint_positions": {
+            "type": "object",
+            "description": "{joint: (F, 3)} position channels of non-root joints",
+            "additionalProperties": {
+                "type": "array",
+                "items": {"type": "array", "items": {"type": "number"}},
+            },
+        },
+        "end_sites": {
+            "type": "object",
+            "additionalProperties": {"type": "array", "items": {"type": "number"}},
+        },
     },
 }
 
@@ -50,31 +80,59 @@ class InterpolateRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
         json_schema_extra={
-            "examples": [{"before": {"bvh": "HIERARCHY ..."}, "after": {"bvh": "HIERARCHY ..."}, "frames": 30,
-                          "method": "dmin", "ik": True, "output": "json"}]
+            "examples": [
+                {
+                    "before": {"bvh": "HIERARCHY ..."},
+                    "after": {"bvh": "HIERARCHY ..."},
+                    "frames": 30,
+                    "method": "dmin",
+                    "ik": True,
+                    "output": "json",
+                }
+            ]
         },
     )
 
-    before: BVHClip | JSONClip = Field(description="the clip before the gap; the transition starts after its last frame")
-    after: BVHClip | JSONClip = Field(description="the clip after the gap; the transition ends before its first frame")
+    before: BVHClip | JSONClip = Field(
+        description="the clip before the gap; the transition starts after its last frame"
+    )
+    after: BVHClip | JSONClip = Field(
+        description="the clip after the gap; the transition ends before its first frame"
+    )
     frames: int | None = Field(None, ge=1, description="transition length in frames; null: the AIN chooses")
-    method: Literal["dmin", "slerp"] = Field("dmin", description="dmin: the generator; slerp: the Interp baseline (any skeleton)")
-    ik: bool = Field(True, description="fix the legs with CCD IK towards the generator's predicted foot positions")
+    method: Literal["dmin", "slerp"] = Field(
+        "dmin", description="dmin: the generator; slerp: the Interp baseline (any skeleton)"
+    )
+    ik: bool = Field(
+        True, description="fix the legs with CCD IK towards the generator's predicted foot positions"
+    )
     output: Literal["json", "bvh"] = Field("json", description="bvh: also return the result as BVH text")
-    include_context: bool = Field(False, description="with output bvh: the BVH holds before + transition + after")
-    joint_map: dict[str, str] | None = Field(None, description="rename the clip's joints {clip name: model name}")
+    include_context: bool = Field(
+        False, description="with output bvh: the BVH holds before + transition + after"
+    )
+    joint_map: dict[str, str] | None = Field(
+        None, description="rename the clip's joints {clip name: model name}"
+    )
 
 
 class Transition(BaseModel):
     """The transition frames with the fields of the JSON clip form: add the before clip's
     ``skeleton`` and ``fps`` and it is a clip (docs/clip-format.md)."""
 
-    root_positions: list[list[float]] = Field(description="(n, 3) local position of the hierarchy root (joint 0)")
-    rotations: list[list[list[float]]] = Field(description="(n, J, 4) local rotations, unit quaternions (w, x, y, z)")
+    root_positions: list[list[float]] = Field(
+        description="(n, 3) local position of the hierarchy root (joint 0)"
+    )
+    rotations: list[list[list[float]]] = Field(
+        description="(n, J, 4) local rotations, unit quaternions (w, x, y, z)"
+    )
     joint_positions: dict[str, list[list[float]]] = Field(
-        default_factory=dict, description="{joint: (n, 3)} local positions of the other joints whose positions "
-        "differ from their OFFSET (Bandai: Hips, the trajectory)")
-    trajectory: list[list[float]] = Field(description="(n, 3) world position of the trajectory joint (trajectory_joint)")
+        default_factory=dict,
+        description="{joint: (n, 3)} local positions of the other joints whose positions "
+        "differ from their OFFSET (Bandai: Hips, the trajectory)",
+    )
+    trajectory: list[list[float]] = Field(
+        description="(n, 3) world position of the trajectory joint (trajectory_joint)"
+    )
 
 
 class Timing(BaseModel):
@@ -92,8 +150,10 @@ class InterpolateResponse(BaseModel):
     method: Literal["dmin", "slerp"]
     fps: float
     joints: list[str] = Field(description="joint names of the before clip, in its order")
-    trajectory_joint: str = Field(description="the joint whose world positions are transition.trajectory "
-                                  "(the first joint whose position channels move; Bandai: Hips)")
+    trajectory_joint: str = Field(
+        description="the joint whose world positions are transition.trajectory "
+        "(the first joint whose position channels move; Bandai: Hips)"
+    )
     ik_applied: bool
     transition: Transition
     bvh: str | None = Field(None, description="with output bvh: the result in the before clip's skeleton")
@@ -106,11 +166,15 @@ class ItemError(BaseModel):
 
 class BatchRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    items: list[InterpolateRequest] = Field(description="transitions; all run through one batched forward pass")
+    items: list[InterpolateRequest] = Field(
+        description="transitions; all run through one batched forward pass"
+    )
 
 
 class BatchResponse(BaseModel):
-    results: list[InterpolateResponse | ItemError] = Field(description="one per item, in order; a failed item has an error")
+    results: list[InterpolateResponse | ItemError] = Field(
+        description="one per item, in order; a failed item has an error"
+    )
     timing_ms: Timing
 
 

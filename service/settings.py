@@ -25,8 +25,12 @@ class Settings(BaseSettings):
     ain_path: Path = Field(MODELS_DIR / "dmin-ain.onnx", description="AIN (gap length) ONNX file")
     # One intra-op thread per session: the service gets its throughput from concurrent requests
     # (onnxruntime releases the GIL), and more threads per call only fight over the same cores.
-    ort_intra_op_threads: int = Field(1, ge=0, le=64, description="onnxruntime intra-op threads (0: ORT default)")
-    ort_inter_op_threads: int = Field(1, ge=0, le=64, description="onnxruntime inter-op threads (0: ORT default)")
+    ort_intra_op_threads: int = Field(
+        1, ge=0, le=64, description="onnxruntime intra-op threads (0: ORT default)"
+    )
+    ort_inter_op_threads: int = Field(
+        1, ge=0, le=64, description="onnxruntime inter-op threads (0: ORT default)"
+    )
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
     batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")
     max_micro_batch: int = Field(32, ge=1, le=256, description="most concurrent requests run as one batch")
@@ -42,7 +46,9 @@ class Settings(BaseSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
-    api_token: SecretStr | None = Field(None, description="when set, every route but /health and /ready needs it")
+    api_token: SecretStr | None = Field(
+        None, description="when set, every route but /health and /ready needs it"
+    )
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="comma-separated allowed origins; empty: CORS closed"
     )

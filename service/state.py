@@ -45,10 +45,18 @@ class ServiceState:
             on_generator=lambda sec, b: m.generator.labels(m.batch_label(b)).observe(sec),
             on_ain=lambda sec: m.ain.observe(sec),
         )
-        self.pipeline = Pipeline(self.engine, self.limits(), s.max_gap,
-                                 on_stage=lambda stage, sec: m.stage.labels(stage).observe(sec))
-        self.batcher = Batcher(self.pipeline, max_batch=s.max_micro_batch, workers=s.batch_workers,
-                               on_batch=m.micro_batch.observe)
+        self.pipeline = Pipeline(
+            self.engine,
+            self.limits(),
+            s.max_gap,
+            on_stage=lambda stage, sec: m.stage.labels(stage).observe(sec),
+        )
+        self.batcher = Batcher(
+            self.pipeline,
+            max_batch=s.max_micro_batch,
+            workers=s.batch_workers,
+            on_batch=m.micro_batch.observe,
+        )
 
     def warm_up(self) -> None:
         assert self.engine is not None

@@ -81,10 +81,16 @@ def _stand_in_pair(folder: Path, skeleton_bvh: Path) -> tuple[Path, Path]:
     ctx = helper.make_tensor_value_info("context", TensorProto.FLOAT, ["B", 2 * layout.context, d])
     probs = helper.make_tensor_value_info("probabilities", TensorProto.FLOAT, ["B", len(classes)])
     ain = helper.make_graph(
-        [helper.make_node("ReduceMean", ["context"], ["mean"], keepdims=0, axes=[1]),
-         helper.make_node("MatMul", ["mean", "w"], ["logits"]),
-         helper.make_node("Softmax", ["logits"], ["probabilities"], axis=-1)],
-        "standin_ain", [ctx], [probs], [w])
+        [
+            helper.make_node("ReduceMean", ["context"], ["mean"], keepdims=0, axes=[1]),
+            helper.make_node("MatMul", ["mean", "w"], ["logits"]),
+            helper.make_node("Softmax", ["logits"], ["probabilities"], axis=-1),
+        ],
+        "standin_ain",
+        [ctx],
+        [probs],
+        [w],
+    )
     g_path, a_path = folder / GENERATOR, folder / AIN
     save(gen, g_path, {})
     save(ain, a_path, {"dmin.classes": json.dumps(classes)})

@@ -69,7 +69,9 @@ def test_openapi_documents_the_bodies(client: TestClient) -> None:
     spec = client.get("/openapi.json").json()
     body = spec["paths"]["/interpolate"]["post"]["requestBody"]["content"]
     assert set(body) == {"application/json", "multipart/form-data"}
-    assert {"InterpolateRequest", "BatchRequest", "LengthRequest", "InterpolateResponse"} <= set(spec["components"]["schemas"])
+    assert {"InterpolateRequest", "BatchRequest", "LengthRequest", "InterpolateResponse"} <= set(
+        spec["components"]["schemas"]
+    )
     assert "/predict-length" in spec["paths"] and "/benchmark" in spec["paths"]
     assert client.get("/docs").status_code == 200
 
@@ -111,13 +113,18 @@ def test_interpolate_bvh_out_and_context(client: TestClient) -> None:
 def test_interpolate_ain_and_slerp(client: TestClient) -> None:
     d = client.post("/interpolate", json={**BODY, "frames": None}).json()
     assert d["frames_source"] == "ain" and d["frames"] in (5, 25, 45, 65, 85)
-    d = client.post("/interpolate", json={"before": BODY["before"], "after": BODY["after"], "method": "slerp", "frames": 8}).json()
+    d = client.post(
+        "/interpolate",
+        json={"before": BODY["before"], "after": BODY["after"], "method": "slerp", "frames": 8},
+    ).json()
     assert d["method"] == "slerp" and d["frames"] == 8 and d["ik_applied"] is False
 
 
 def test_interpolate_clip_form(client: TestClient) -> None:
     before, after = motion_to_clip(read_bvh(WALK)), motion_to_clip(read_bvh(WAVE))
-    d = client.post("/interpolate", json={"before": before, "after": after, "frames": 10, "output": "bvh"}).json()
+    d = client.post(
+        "/interpolate", json={"before": before, "after": after, "frames": 10, "output": "bvh"}
+    ).json()
     via_bvh = client.post("/interpolate", json={**BODY, "frames": 10}).json()
     np.testing.assert_allclose(d["transition"]["rotations"], via_bvh["transition"]["rotations"], atol=1e-4)
     # The transition plus the clip's skeleton and fps is itself a clip.
@@ -175,12 +182,18 @@ def test_client_mistakes_are_4xx(client: TestClient, content: bytes, status: int
 def test_bvh_error_names_the_line(client: TestClient) -> None:
     lines = WALK.split("\n")
     lines[lines.index("MOTION") + 3] = "1 2 3"
-    e = _error(client.post("/interpolate", json={**BODY, "before": {"bvh": "\n".join(lines)}}), 422, "invalid_bvh")
+    e = _error(
+        client.post("/interpolate", json={**BODY, "before": {"bvh": "\n".join(lines)}}), 422, "invalid_bvh"
+    )
     assert e["details"]["clip"] == "before" and e["details"]["line"] is not None
 
 
 def test_unsupported_media_type(client: TestClient) -> None:
-    _error(client.post("/interpolate", content=b"x", headers={"content-type": "text/plain"}), 415, "unsupported_media_type")
+    _error(
+        client.post("/interpolate", content=b"x", headers={"content-type": "text/plain"}),
+        415,
+        "unsupported_media_type",
+    )
 
 
 def test_body_limit(onnx_pair: tuple[Path, Path]) -> None:
@@ -191,18 +204,27 @@ def test_body_limit(onnx_pair: tuple[Path, Path]) -> None:
             for _ in range(10):
                 yield b" " * 1000
 
-        _error(c.post("/interpolate", content=chunks(), headers={"content-type": "application/json"}), 413, "body_too_large")
+        _error(
+            c.post("/interpolate", content=chunks(), headers={"content-type": "application/json"}),
+            413,
+            "body_too_large",
+        )
         assert c.get("/health").status_code == 200
 
 
 def test_skeleton_mismatch_names_the_joints(client: TestClient) -> None:
     before = WALK.replace("JOINT Head\n", "JOINT Kopf\n")
     after = WAVE.replace("JOINT Head\n", "JOINT Kopf\n")
-    e = _error(client.post("/interpolate", json={**BODY, "before": {"bvh": before}, "after": {"bvh": after}}), 422,
-               "skeleton_mismatch")
+    e = _error(
+        client.post("/interpolate", json={**BODY, "before": {"bvh": before}, "after": {"bvh": after}}),
+        422,
+        "skeleton_mismatch",
+    )
     assert e["details"] == {"missing": ["Head"], "extra": ["Kopf"]}
-    r = client.post("/interpolate", json={**BODY, "before": {"bvh": before}, "after": {"bvh": after},
-                                          "joint_map": {"Kopf": "Head"}})
+    r = client.post(
+        "/interpolate",
+        json={**BODY, "before": {"bvh": before}, "after": {"bvh": after}, "joint_map": {"Kopf": "Head"}},
+    )
     assert r.status_code == 200 and "Kopf" in r.json()["joints"]
     e = _error(client.post("/interpolate", json={**BODY, "after": {"bvh": after}}), 422, "skeleton_mismatch")
     assert e["details"]["only_in_before"] == ["Head"]
@@ -212,7 +234,12 @@ def test_skeleton_mismatch_names_the_joints(client: TestClient) -> None:
 
 
 def test_batch(client: TestClient) -> None:
-    items = [BODY, {**BODY, "frames": 10, "output": "bvh"}, {**BODY, "before": {"bvh": "nonsense"}}, {"before": 1}]
+    items = [
+        BODY,
+        {**BODY, "frames": 10, "output": "bvh"},
+        {**BODY, "before": {"bvh": "nonsense"}},
+        {"before": 1},
+    ]
     r = client.post("/interpolate/batch", json={"items": items})
     assert r.status_code == 200, r.text
     res = r.json()["results"]
@@ -258,7 +285,9 @@ def test_benchmark(client: TestClient) -> None:
 # ---------------------------------------------------------------- faults, auth, CORS
 
 
-def test_fault_is_500_with_request_id_and_server_survives(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_fault_is_500_with_request_id_and_server_survives(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pipeline = client.app.state.dmin.pipeline
 
     def boom(items):  # noqa: ANN001, ANN202

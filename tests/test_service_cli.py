@@ -40,7 +40,9 @@ def test_interpolate(models: None, tmp_path: Path, capsys: pytest.CaptureFixture
 def test_slerp_needs_no_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("DMIN_GENERATOR_PATH", str(tmp_path / "missing.onnx"))
     out = tmp_path / "s.bvh"
-    assert main(["interpolate", str(WALK), str(WAVE), "-o", str(out), "--frames", "5", "--method", "slerp"]) == 0
+    assert (
+        main(["interpolate", str(WALK), str(WAVE), "-o", str(out), "--frames", "5", "--method", "slerp"]) == 0
+    )
     assert read_bvh(out).num_frames == 5
     with pytest.raises(SystemExit, match="model file not found"):
         main(["interpolate", str(WALK), str(WAVE), "-o", str(out)])
@@ -62,10 +64,14 @@ def test_client_mistakes_exit_2(models: None, tmp_path: Path, capsys: pytest.Cap
 
 
 def test_serve_help_and_no_torch() -> None:
-    r = subprocess.run([sys.executable, "-m", "dmin.cli", "serve", "--help"], capture_output=True, text=True, cwd=ROOT)
+    r = subprocess.run(
+        [sys.executable, "-m", "dmin.cli", "serve", "--help"], capture_output=True, text=True, cwd=ROOT
+    )
     assert r.returncode == 0 and "--host" in r.stdout and "--port" in r.stdout
     # The service's import graph never reaches torch (training/export are imported lazily).
-    code = ("import sys, service.app, service.cli, service.pipeline; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'training', 'export')]; "
-            "sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, service.app, service.cli, service.pipeline; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'training', 'export')]; "
+        "sys.exit(1 if bad else 0)"
+    )
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0

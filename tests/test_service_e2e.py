@@ -36,13 +36,22 @@ def server(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactor
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = {**os.environ, "DMIN_GENERATOR_PATH": str(onnx_pair[0]), "DMIN_AIN_PATH": str(onnx_pair[1]),
-           "DMIN_API_TOKEN": ""}
+    env = {
+        **os.environ,
+        "DMIN_GENERATOR_PATH": str(onnx_pair[0]),
+        "DMIN_AIN_PATH": str(onnx_pair[1]),
+        "DMIN_API_TOKEN": "",
+    }
     log = tmp_path_factory.mktemp("server") / "server.log"
     with open(log, "wb") as out:
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-                                cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
     base = f"http://127.0.0.1:{port}"
     try:
         ready_s = None
@@ -96,8 +105,11 @@ def test_starts_fast_and_small(server: dict) -> None:
 def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
     a, b = read_bvh(before), read_bvh(after)
-    r = httpx.post(server["base"] + "/interpolate",
-                   json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "output": "bvh"}, timeout=30)
+    r = httpx.post(
+        server["base"] + "/interpolate",
+        json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "output": "bvh"},
+        timeout=30,
+    )
     assert r.status_code == 200, r.text
     d = r.json()
     rot = _check_transition(d, 30)
@@ -119,8 +131,11 @@ def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
     a, b = read_bvh(before), read_bvh(after)
     n = 9
-    d = httpx.post(server["base"] + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after},
-                                                          "frames": n, "method": "slerp"}, timeout=30).json()
+    d = httpx.post(
+        server["base"] + "/interpolate",
+        json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": n, "method": "slerp"},
+        timeout=30,
+    ).json()
     rot = _check_transition(d, n)
     t = np.arange(1, n + 1)[:, None, None] / (n + 1)
     expect = quat.slerp(a.lrot[-1][None], b.lrot[0][None], t)
@@ -132,9 +147,17 @@ def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
 def test_include_context_reproduces_the_inputs(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
     a, b = read_bvh(before), read_bvh(after)
-    d = httpx.post(server["base"] + "/interpolate",
-                   json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 20, "output": "bvh",
-                         "include_context": True}, timeout=30).json()
+    d = httpx.post(
+        server["base"] + "/interpolate",
+        json={
+            "before": {"bvh": before},
+            "after": {"bvh": after},
+            "frames": 20,
+            "output": "bvh",
+            "include_context": True,
+        },
+        timeout=30,
+    ).json()
     out = read_bvh(d["bvh"])
     na, nb = a.num_frames, b.num_frames
     assert out.num_frames == na + 20 + nb
@@ -147,8 +170,12 @@ def test_include_context_reproduces_the_inputs(server: dict, pair: tuple[str, st
 
 def test_multipart_like_curl(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
-    r = httpx.post(server["base"] + "/interpolate", files={"before": ("a.bvh", before), "after": ("b.bvh", after)},
-                   data={"frames": "25", "output": "bvh"}, timeout=30)
+    r = httpx.post(
+        server["base"] + "/interpolate",
+        files={"before": ("a.bvh", before), "after": ("b.bvh", after)},
+        data={"frames": "25", "output": "bvh"},
+        timeout=30,
+    )
     assert r.status_code == 200, r.text
     d = r.json()
     _check_transition(d, 25)
@@ -158,22 +185,32 @@ def test_multipart_like_curl(server: dict, pair: tuple[str, str]) -> None:
 def test_json_clip_form(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
     a, b = read_bvh(before), read_bvh(after)
-    d = httpx.post(server["base"] + "/interpolate",
-                   json={"before": motion_to_clip(a), "after": motion_to_clip(b), "frames": 30}, timeout=30).json()
+    d = httpx.post(
+        server["base"] + "/interpolate",
+        json={"before": motion_to_clip(a), "after": motion_to_clip(b), "frames": 30},
+        timeout=30,
+    ).json()
     rot = _check_transition(d, 30)
-    ref = httpx.post(server["base"] + "/interpolate",
-                     json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30}, timeout=30).json()
+    ref = httpx.post(
+        server["base"] + "/interpolate",
+        json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30},
+        timeout=30,
+    ).json()
     assert _same_rotation(rot, np.asarray(ref["transition"]["rotations"])) < 1e-5
 
 
 def test_ain_and_errors(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
     base = server["base"]
-    d = httpx.post(base + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}}, timeout=30).json()
+    d = httpx.post(
+        base + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}}, timeout=30
+    ).json()
     assert d["frames_source"] == "ain"
     r = httpx.post(base + "/interpolate", content=b"{", headers={"content-type": "application/json"})
     assert r.status_code == 400 and r.json()["error"]["code"] == "malformed_json"
-    r = httpx.post(base + "/interpolate", content=b"x" * (17 * 1024 * 1024), headers={"content-type": "application/json"})
+    r = httpx.post(
+        base + "/interpolate", content=b"x" * (17 * 1024 * 1024), headers={"content-type": "application/json"}
+    )
     assert r.status_code == 413
     assert httpx.get(base + "/health").status_code == 200
     m = httpx.get(base + "/metrics").text

@@ -38,7 +38,7 @@ def test_dockerfile_shape() -> None:
     ins = _instructions()
     froms = [a for op, a in ins if op == "FROM"]
     assert len(froms) == 2 and all(f.startswith("python:3.11-slim") for f in froms)
-    final = ins[[i for i, (op, _) in enumerate(ins) if op == "FROM"][-1]:]
+    final = ins[[i for i, (op, _) in enumerate(ins) if op == "FROM"][-1] :]
     users = [a for op, a in final if op == "USER"]
     assert users and users[-1] not in ("root", "0")
     assert ("EXPOSE", "8000") in final
@@ -107,8 +107,13 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
     run_dir = tmp_path / "run"  # not the repository: the installed package must be used
     run_dir.mkdir()
     log = open(tmp_path / "serve.log", "wb")
-    proc = subprocess.Popen([str(vbin / "dmin"), "serve", "--host", "127.0.0.1"], cwd=run_dir, env=env,
-                            stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [str(vbin / "dmin"), "serve", "--host", "127.0.0.1"],
+        cwd=run_dir,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         health = [a for op, a in final if op == "HEALTHCHECK"][0]
         check = health.split("CMD", 1)[1].strip().replace("127.0.0.1:8000", f"127.0.0.1:{port}")
@@ -135,8 +140,12 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
             "assert d['frames'] == 10 and d['bvh'].startswith('HIERARCHY'), d\n"
             "print('ok')\n"
         )
-        out = subprocess.run([str(vpy), "-c", client], cwd=run_dir, capture_output=True, text=True, timeout=120)
-        assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr + (tmp_path / "serve.log").read_text()
+        out = subprocess.run(
+            [str(vpy), "-c", client], cwd=run_dir, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0 and out.stdout.strip() == "ok", (
+            out.stderr + (tmp_path / "serve.log").read_text()
+        )
     finally:
         proc.terminate()
         try:

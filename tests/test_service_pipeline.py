@@ -23,7 +23,9 @@ from service.window import context_images
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "service" / "examples"
 WALK, WAVE = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
-FIXTURE_BVHS = sorted(glob.glob(str(ROOT / "tests" / "fixtures" / "bandai" / "*.bvh"))) + [str(EXAMPLES / "walk.bvh")]
+FIXTURE_BVHS = sorted(glob.glob(str(ROOT / "tests" / "fixtures" / "bandai" / "*.bvh"))) + [
+    str(EXAMPLES / "walk.bvh")
+]
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +154,9 @@ def test_pipeline_equals_make_window_and_read_transition(pipeline: Pipeline, eng
         assert got.shape == (n, lay.num_joints, 4)
         assert _same_rotation(got, lrot) < 1e-5
         np.testing.assert_allclose(np.asarray(resp.transition.root_positions), lpos[:, 0], atol=1e-4)
-        np.testing.assert_allclose(np.asarray(resp.transition.joint_positions["Hips"]), lpos[:, lay.root], atol=1e-4)
+        np.testing.assert_allclose(
+            np.asarray(resp.transition.joint_positions["Hips"]), lpos[:, lay.root], atol=1e-4
+        )
 
 
 def test_batch_equals_singles(pipeline: Pipeline) -> None:
@@ -171,7 +175,9 @@ def test_unit_quaternions_and_seams(pipeline: Pipeline) -> None:
     np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
     assert resp.frames == 20 and resp.ik_applied and resp.trajectory_joint == "Hips"
     assert set(resp.transition.joint_positions) == {"Hips"}
-    assert {"parse", "prepare", "generator", "decode", "ik", "output", "total"} <= set(resp.timing_ms.model_dump())
+    assert {"parse", "prepare", "generator", "decode", "ik", "output", "total"} <= set(
+        resp.timing_ms.model_dump()
+    )
 
 
 def test_ain_chooses_a_class(pipeline: Pipeline, engine: Engine) -> None:
@@ -223,8 +229,12 @@ def test_scaled_skeleton_gives_a_scaled_transition(pipeline: Pipeline) -> None:
 
     small = pipeline.interpolate(_req(ik=False))
     large = pipeline.interpolate(_req(before=big(a), after=big(b), ik=False))
-    assert _same_rotation(np.asarray(small.transition.rotations), np.asarray(large.transition.rotations)) < 1e-4
-    np.testing.assert_allclose(np.asarray(large.transition.trajectory), 2 * np.asarray(small.transition.trajectory), atol=1e-2)
+    assert (
+        _same_rotation(np.asarray(small.transition.rotations), np.asarray(large.transition.rotations)) < 1e-4
+    )
+    np.testing.assert_allclose(
+        np.asarray(large.transition.trajectory), 2 * np.asarray(small.transition.trajectory), atol=1e-2
+    )
 
 
 def test_slerp_on_any_skeleton(pipeline: Pipeline) -> None:
@@ -254,10 +264,20 @@ Frame Time: 0.04
         pipeline.interpolate(InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), frames=3))
     assert e.value.code == "skeleton_mismatch"
     with pytest.raises(APIError) as e:
-        pipeline.interpolate(InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), method="slerp"))
+        pipeline.interpolate(
+            InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), method="slerp")
+        )
     assert e.value.code == "frames_required"
-    resp = pipeline.interpolate(InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), frames=3,
-                                                   method="slerp", output="bvh", include_context=True))
+    resp = pipeline.interpolate(
+        InterpolateRequest(
+            before=BVHClip(bvh=tiny),
+            after=BVHClip(bvh=after),
+            frames=3,
+            method="slerp",
+            output="bvh",
+            include_context=True,
+        )
+    )
     traj = np.asarray(resp.transition.trajectory)
     np.testing.assert_allclose(traj[:, 0], [15, 20, 25], atol=1e-9)  # LERP between 10 and 30
     assert resp.fps == 25 and not resp.ik_applied
@@ -316,9 +336,21 @@ def test_limits(engine: Engine) -> None:
 
 @pytest.mark.parametrize(
     "text, depth",
-    [(b"{}", 1), (b"[]", 1), (b'{"a": [1, [2, {"b": 3}]]}', 4), (b'"[[[["', 0), (b'{"a": "x\\"[[[" }', 1),
-     (b"[" * 5000 + b"]" * 5000, 5000), (b"17", 0), (b'["\\\\", [1]]', 2), (b'["\\\\\\"[", [1]]', 2),
-     (b'{"k\\\\": "\\\\\\\\"}', 1), (b"", 0), (b"]]]", 0), (b"\\", 0)],
+    [
+        (b"{}", 1),
+        (b"[]", 1),
+        (b'{"a": [1, [2, {"b": 3}]]}', 4),
+        (b'"[[[["', 0),
+        (b'{"a": "x\\"[[[" }', 1),
+        (b"[" * 5000 + b"]" * 5000, 5000),
+        (b"17", 0),
+        (b'["\\\\", [1]]', 2),
+        (b'["\\\\\\"[", [1]]', 2),
+        (b'{"k\\\\": "\\\\\\\\"}', 1),
+        (b"", 0),
+        (b"]]]", 0),
+        (b"\\", 0),
+    ],
 )
 def test_json_depth(text: bytes, depth: int) -> None:
     assert json_depth(text) == depth

@@ -15,26 +15,41 @@ from service.schemas import BenchmarkResult
 router = APIRouter(tags=["model"], dependencies=[Authorized])
 
 
-@router.get("/benchmark", response_model=BenchmarkResult,
-            responses={c: {"model": ErrorResponse} for c in (401, 422, 503)},
-            summary="p50/p95/p99 per stage and for the whole pipeline (BVH in and out, IK on)")
+@router.get(
+    "/benchmark",
+    response_model=BenchmarkResult,
+    responses={c: {"model": ErrorResponse} for c in (401, 422, 503)},
+    summary="p50/p95/p99 per stage and for the whole pipeline (BVH in and out, IK on)",
+)
 async def benchmark(
     pipeline: PipelineDep,
     settings: SettingsDep,
     state: State,
-    runs: Annotated[int, Query(ge=1, description="timed runs per gap length (bounded by DMIN_MAX_BENCHMARK_RUNS)")] = 20,
-    frames: Annotated[str, Query(pattern=r"^\d{1,3}(,\d{1,3}){0,9}$", description="comma-separated gap lengths")] = "15,30,60",
+    runs: Annotated[
+        int, Query(ge=1, description="timed runs per gap length (bounded by DMIN_MAX_BENCHMARK_RUNS)")
+    ] = 20,
+    frames: Annotated[
+        str, Query(pattern=r"^\d{1,3}(,\d{1,3}){0,9}$", description="comma-separated gap lengths")
+    ] = "15,30,60",
 ) -> BenchmarkResult:
     """Runs are serialised (one benchmark at a time) and execute in a worker thread, so a
     benchmark cannot starve live traffic of the event loop."""
     if runs > settings.max_benchmark_runs:
-        raise APIError(422, "too_many_runs", f"runs={runs} is more than the limit of {settings.max_benchmark_runs}",
-                       {"runs": runs, "limit": settings.max_benchmark_runs})
+        raise APIError(
+            422,
+            "too_many_runs",
+            f"runs={runs} is more than the limit of {settings.max_benchmark_runs}",
+            {"runs": runs, "limit": settings.max_benchmark_runs},
+        )
     gaps = [int(f) for f in frames.split(",")]
     bad = [g for g in gaps if not 1 <= g <= pipeline.max_gap]
     if bad:
-        raise APIError(422, "gap_too_long", f"gap lengths must be within 1..{pipeline.max_gap}: {bad}",
-                       {"frames": bad, "max": pipeline.max_gap})
+        raise APIError(
+            422,
+            "gap_too_long",
+            f"gap lengths must be within 1..{pipeline.max_gap}: {bad}",
+            {"frames": bad, "max": pipeline.max_gap},
+        )
     async with state.benchmark_lock:
         ms = await run_in_threadpool(run_benchmark, pipeline, runs, gaps)
     return BenchmarkResult(runs=runs, frames=gaps, clip_pair=list(CLIP_PAIR), ms=ms)

@@ -16,8 +16,12 @@ async def health() -> Health:
     return Health()
 
 
-@router.get("/ready", response_model=Ready, responses={503: {"model": Ready}},
-            summary="Readiness: 200 once the models are loaded and one warm-up inference passed")
+@router.get(
+    "/ready",
+    response_model=Ready,
+    responses={503: {"model": Ready}},
+    summary="Readiness: 200 once the models are loaded and one warm-up inference passed",
+)
 async def ready(state: State) -> Ready | JSONResponse:
     if state.ready:
         return Ready(ready=True)

@@ -58,20 +58,28 @@ def _count(state: Any, resp: InterpolateResponse) -> None:
         }
     },
 )
-async def interpolate(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> Response:
+async def interpolate(
+    request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State
+) -> Response:
     """The transition starts after the last frame of `before` and ends before the first frame of
     `after` (neither key frame is repeated). Send JSON, or multipart/form-data with files
     `before` and `after` (`curl -F before=@a.bvh -F after=@b.bvh`) and the options as fields."""
     mt = media_type(request)
     if mt == "multipart/form-data":
-        req = await read_interpolate_form(request, InterpolateRequest, settings.max_json_depth, settings.max_body_bytes)
+        req = await read_interpolate_form(
+            request, InterpolateRequest, settings.max_json_depth, settings.max_body_bytes
+        )
     elif is_json(mt):
         req = parse_model(await request.body(), InterpolateRequest, settings.max_json_depth)
     else:
-        raise APIError(415, "unsupported_media_type", f"send application/json or multipart/form-data, not {mt!r}")
+        raise APIError(
+            415, "unsupported_media_type", f"send application/json or multipart/form-data, not {mt!r}"
+        )
     # Concurrent requests are micro-batched; the CPU work runs in a worker thread, off the event
     # loop, so /health and other requests keep being served meanwhile.
-    out = await state.batcher.submit(req) if state.batcher is not None else pipeline.interpolate_batch([req])[0]
+    out = (
+        await state.batcher.submit(req) if state.batcher is not None else pipeline.interpolate_batch([req])[0]
+    )
     if isinstance(out, InternalError):
         raise out.original  # a 500 with the request id (service.middleware)
     if isinstance(out, Exception):
@@ -86,10 +94,15 @@ async def interpolate(request: Request, pipeline: PipelineDep, settings: Setting
     responses=_ERRORS,
     summary="Many transitions through one batched forward pass",
     openapi_extra={
-        "requestBody": {"required": True, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/BatchRequest"}}}}
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/BatchRequest"}}},
+        }
     },
 )
-async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State) -> Response:
+async def interpolate_batch(
+    request: Request, pipeline: PipelineDep, settings: SettingsDep, state: State
+) -> Response:
     """`{"items": [<interpolate body>, ...]}` -> `{"results": [...]}` in the same order. An item
     that fails (bad clip, unknown skeleton...) gets `{"error": {...}}` in its slot; the others
     still run."""
@@ -97,14 +110,33 @@ async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: S
         raise APIError(415, "unsupported_media_type", "send application/json")
     obj = load_json(await request.body(), settings.max_json_depth)
     if not isinstance(obj, dict) or set(obj) != {"items"} or not isinstance(obj["items"], list):
-        raise APIError(422, "validation_error", 'the batch body is {"items": [<interpolate body>, ...]}',
-                       [{"loc": ["body", "items"], "msg": "a list of interpolate bodies is required", "type": "missing"}])
+        raise APIError(
+            422,
+            "validation_error",
+            'the batch body is {"items": [<interpolate body>, ...]}',
+            [
+                {
+                    "loc": ["body", "items"],
+                    "msg": "a list of interpolate bodies is required",
+                    "type": "missing",
+                }
+            ],
+        )
     raw = obj["items"]
     if not raw:
-        raise APIError(422, "validation_error", "items is empty", [{"loc": ["body", "items"], "msg": "empty", "type": "too_short"}])
+        raise APIError(
+            422,
+            "validation_error",
+            "items is empty",
+            [{"loc": ["body", "items"], "msg": "empty", "type": "too_short"}],
+        )
     if len(raw) > settings.max_batch_items:
-        raise APIError(422, "too_many_items", f"{len(raw)} items, more than the limit of {settings.max_batch_items} "
-                       "(DMIN_MAX_BATCH_ITEMS)", {"items": len(raw), "limit": settings.max_batch_items})
+        raise APIError(
+            422,
+            "too_many_items",
+            f"{len(raw)} items, more than the limit of {settings.max_batch_items} (DMIN_MAX_BATCH_ITEMS)",
+            {"items": len(raw), "limit": settings.max_batch_items},
+        )
     reqs: list[InterpolateRequest | APIError] = []
     for i, item in enumerate(raw):
         try:
@@ -128,8 +160,14 @@ async def interpolate_batch(request: Request, pipeline: PipelineDep, settings: S
         o = next(it) if isinstance(r, InterpolateRequest) else r
         if isinstance(o, InternalError):
             log.error("batch item failed request_id=%s: %r", rid, o.original)
-            results.append(APIError(500, "internal_error", "internal server error in this item; quote the request id",
-                                    {"request_id": rid}).content(rid))
+            results.append(
+                APIError(
+                    500,
+                    "internal_error",
+                    "internal server error in this item; quote the request id",
+                    {"request_id": rid},
+                ).content(rid)
+            )
         elif isinstance(o, APIError):
             state.metrics.errors.labels(o.code).inc()
             results.append(o.content(rid))

@@ -19,7 +19,10 @@ router = APIRouter(tags=["interpolate"], dependencies=[Authorized])
     responses={c: {"model": ErrorResponse} for c in (400, 401, 413, 415, 422, 500, 503)},
     summary="How many frames the transition should have",
     openapi_extra={
-        "requestBody": {"required": True, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/LengthRequest"}}}}
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/LengthRequest"}}},
+        }
     },
 )
 async def predict_length(request: Request, pipeline: PipelineDep, settings: SettingsDep) -> LengthResponse:

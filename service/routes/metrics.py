@@ -11,7 +11,11 @@ from service.deps import Authorized, State
 router = APIRouter(tags=["model"], dependencies=[Authorized])
 
 
-@router.get("/metrics", response_class=Response, summary="Prometheus metrics: requests, latency, generator forward time",
-            responses={200: {"content": {"text/plain": {}}}})
+@router.get(
+    "/metrics",
+    response_class=Response,
+    summary="Prometheus metrics: requests, latency, generator forward time",
+    responses={200: {"content": {"text/plain": {}}}},
+)
 async def metrics(state: State) -> Response:
     return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)

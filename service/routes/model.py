@@ -13,8 +13,12 @@ from service.schemas import ModelInfo
 router = APIRouter(tags=["model"], dependencies=[Authorized])
 
 
-@router.get("/model", response_model=ModelInfo, responses={401: {"model": ErrorResponse}, 503: {"model": ErrorResponse}},
-            summary="Model metadata: skeleton, canvas, AIN classes, licence, limits in force")
+@router.get(
+    "/model",
+    response_model=ModelInfo,
+    responses={401: {"model": ErrorResponse}, 503: {"model": ErrorResponse}},
+    summary="Model metadata: skeleton, canvas, AIN classes, licence, limits in force",
+)
 async def model(pipeline: PipelineDep, settings: SettingsDep) -> ModelInfo:
     eng = pipeline.engine
     assert eng is not None
