@@ -216,6 +216,11 @@ def _render_cmd(args: argparse.Namespace) -> int:
     from service.engine import ModelLoadError
     from service.errors import APIError
 
+    try:
+        import matplotlib  # noqa: F401 - only checking that it is there
+    except ModuleNotFoundError:
+        sys.stderr.write("dmin render: needs matplotlib (pip install matplotlib, or the dev extra)\n")
+        return 2
     t0 = time.perf_counter()
     try:
         data = render_data(args.clip, args.start, args.gap, args.model, args.ik, args.context)

@@ -205,6 +205,11 @@ def test_blender_nla_strips(blender_python: str, service: str, tmp_path: Path) -
     res = _scenario(blender_python, service, tmp_path / "nla.json", BEFORE, AFTER, "--frames", "30", "--result", "NLA")
     assert res["answer"]["frames"] == 30 and res["answer"]["ik_applied"]
     _check(res, BEFORE, AFTER)
+    # The panel draws every setting and both operators.
+    for name in ("url", "dmin_token", "before_action", "after_action", "auto_gap", "frames", "method", "ik", "result",
+                 "joint_map", "bvh_path", "fps", "dmin.guess_joint_map", "dmin.interpolate"):
+        assert name in res["panel"], name
+    assert any(p.startswith("label:30 frames (requested)") for p in res["panel"])
     lay = res["layout"]
     assert lay["action"] is None  # the NLA plays, not an active action on top of it
     ((track, strips),) = lay["nla"]
@@ -220,7 +225,11 @@ def test_blender_action_joint_map_metres_auto_bvh(blender_python: str, service: 
     chosen by the AIN, one baked action, and the stitched BVH written."""
     bvh = tmp_path / "stitched.bvh"
     res = _scenario(blender_python, service, tmp_path / "act.json", BEFORE2, AFTER2, "--auto", "--result", "ACTION",
-                    "--scale", "0.01", "--rename", "--bvh", str(bvh))
+                    "--scale", "0.01", "--rename", "--bvh", str(bvh), "--bad-token-first")
+    # A refused call changes nothing and says why.
+    first = res["failed_first"]
+    assert first["result"] == ["CANCELLED"] and "bearer token" in first["last_result"] and "HTTP 401" in first["last_result"]
+    assert not any(a.startswith("DMIN") for a in first["actions"])
     assert res["answer"]["frames_source"] == "ain"
     assert res["guessed_joint_map"] == {v: k for k, v in res["renames"].items()}
     assert res["request"]["joint_map"] == res["guessed_joint_map"]

@@ -154,6 +154,12 @@ def test_preview_page_in_chromium(browser_tools: tuple[str, str], onnx_pair: tup
     assert m.num_frames == nb + 30 + na and res["download_name"].endswith(".bvh")
     np.testing.assert_allclose(m.lpos[:nb], read_bvh(BANDAI / BEFORE).lpos, atol=1e-4)
 
+    # The bundled pair, and the AIN's choice of length.
+    assert res["example_names"].startswith("walk.bvh (41 frames)") and res["frames_disabled_with_auto"]
+    a = res["auto"]
+    assert a["source"] == "ain" and "chosen by the AIN" in res["auto_status"]
+    assert a["segments"] == [41, a["frames"], 41] and a["numFrames"] == 82 + a["frames"]
+
     shot = out / "web-preview.png"
     assert shot.stat().st_size > 10_000
     keep = ROOT / "artifacts" / "web"

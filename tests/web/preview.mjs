@@ -130,6 +130,20 @@ try {
   result.download_name = download.suggestedFilename();
   result.download_path = path.join(args.out, "download.bvh");
   await download.saveAs(result.download_path);
+  // The bundled pair (GET /examples/*, with the token) and a gap chosen by the AIN.
+  await page.uncheck("#show-interp");
+  await page.click("#use-examples");
+  await page.waitForFunction(() => document.getElementById("clip-names").textContent.startsWith("walk.bvh"));
+  result.example_names = await page.textContent("#clip-names");
+  await page.check("#auto");
+  result.frames_disabled_with_auto = await page.isDisabled("#frames");
+  await page.click("#interpolate");
+  await page.waitForSelector("#status.ok, #status.error", { timeout: 60000 });
+  result.auto_status = await page.textContent("#status");
+  result.auto = await page.evaluate(() => {
+    const { clip, resp } = window.dminPreview.state.dmin;
+    return { source: resp.frames_source, frames: resp.frames, segments: clip.segments, numFrames: clip.numFrames };
+  });
   for (const c of Object.values(result.census)) delete c.sample;
 } finally {
   await browser.close();

@@ -33,7 +33,7 @@ class ServiceError(Exception):
         self.request_id = request_id
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback(host: str) -> bool:
     if host in ("localhost", ""):
         return True
     try:
@@ -54,7 +54,7 @@ def endpoint(base_url: str, path: str) -> str:
 def _opener(url: str) -> urllib.request.OpenerDirector:
     host = urllib.parse.urlsplit(url).hostname or ""
     # A system proxy must not swallow calls to a service on this machine.
-    if _is_loopback(host):
+    if is_loopback(host):
         return urllib.request.build_opener(urllib.request.ProxyHandler({}))
     return urllib.request.build_opener()
 

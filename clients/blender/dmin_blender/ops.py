@@ -34,7 +34,7 @@ def url_of(context: bpy.types.Context) -> str:
 def _check_online(url: str) -> None:
     # Blender's "Allow Online Access" governs the internet; a service on this machine is not.
     host = urllib.parse.urlsplit(url).hostname or ""
-    if not client._is_loopback(host) and not getattr(bpy.app, "online_access", True):
+    if not client.is_loopback(host) and not getattr(bpy.app, "online_access", True):
         raise client.ServiceError("online access is off (Preferences > System > Network); "
                                   "allow it, or run the service on this machine")
 

@@ -39,6 +39,43 @@ def rename(name: str) -> str:
     return "rig:" + base
 
 
+class FakeLayout:
+    """Stands in for ``UILayout`` to run the panel's ``draw`` headless: every property it draws
+    must exist on its data, every operator must be registered."""
+
+    def __init__(self, drawn: list[str]) -> None:
+        self.drawn = drawn
+        self.enabled = True
+
+    def column(self, **_: object) -> FakeLayout:
+        return self
+
+    row = box = column
+
+    def prop(self, data: object, name: str, **_: object) -> None:
+        assert name in data.bl_rna.properties, f"the panel draws a missing property {name!r}"
+        self.drawn.append(name)
+
+    def operator(self, idname: str, **_: object) -> None:
+        mod, op = idname.split(".")
+        assert hasattr(getattr(bpy.ops, mod), op) and getattr(getattr(bpy.ops, mod), op).poll() in (True, False)
+        self.drawn.append(idname)
+
+    def label(self, text: str = "", **_: object) -> None:
+        self.drawn.append(f"label:{text}")
+
+
+def draw_panel() -> list[str]:
+    from dmin_blender.ui import DMIN_PT_panel
+
+    assert DMIN_PT_panel.poll(bpy.context)
+    drawn: list[str] = []
+    # A Panel cannot be instantiated outside Blender's UI: call its draw on a stand-in.
+    shim = type("PanelShim", (), {"layout": FakeLayout(drawn)})()
+    DMIN_PT_panel.draw(shim, bpy.context)
+    return drawn
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--url", required=True)
@@ -54,6 +91,7 @@ def main() -> int:
     ap.add_argument("--rename", action="store_true")
     ap.add_argument("--bvh", default="")
     ap.add_argument("--token", default="")
+    ap.add_argument("--bad-token-first", action="store_true", help="first try with a wrong token (must fail cleanly)")
     args = ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])
     logging.basicConfig(level=logging.INFO)
 
@@ -105,6 +143,18 @@ def main() -> int:
         calls.append({"method": method, "path": path, "body": body, "answer": answer})
         return answer
 
+    failed_first = None
+    if args.bad_token_first:
+        bpy.context.window_manager.dmin_token = "wrong-" + args.token
+        try:
+            res = bpy.ops.dmin.interpolate()
+        except RuntimeError as exc:  # an operator that reports an error raises when called from Python
+            res = {"CANCELLED"}
+            log.info("refused as expected: %s", exc)
+        failed_first = {"result": sorted(res), "last_result": props.last_result,
+                        "actions": sorted(a.name for a in bpy.data.actions)}
+        bpy.context.window_manager.dmin_token = args.token
+
     client.request = recording
     try:
         res = bpy.ops.dmin.interpolate()
@@ -112,6 +162,7 @@ def main() -> int:
         client.request = real
     assert res == {"FINISHED"}, (res, props.last_result)
     call = next(c for c in calls if c["path"] == "/interpolate")
+    drawn = draw_panel()
 
     scene = bpy.context.scene
     f0, f1 = (int(round(x)) for x in act_b.frame_range)
@@ -137,6 +188,7 @@ def main() -> int:
         "request": call["body"], "answer": call["answer"], "layout": layout, "world": world,
         "bone_names": [b.name for b in arm_b.data.bones], "original_names": names0, "renames": renames,
         "guessed_joint_map": guessed, "last_result": props.last_result, "scale": args.scale,
+        "failed_first": failed_first, "panel": drawn,
         "fps": scene.render.fps / scene.render.fps_base, "seconds": time.perf_counter() - t0,
         "blender": bpy.app.version_string,
     }
