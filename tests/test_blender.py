@@ -143,7 +143,9 @@ def service(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFacto
 def _scenario(py: str, url: str, out: Path, before: str, after: str, *extra: str) -> dict:
     cmd = [py, str(SCENARIO), "--url", url, "--token", "t0ken", "--before", str(BANDAI / before),
            "--after", str(BANDAI / after), "--out", str(out), *extra]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=out.parent)
+    # Blender's user folder in the test's tmp dir: installing the extension touches nothing else.
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(out.parent / "blender-user")}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=out.parent, env=env)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     return json.loads(out.read_text())
 
@@ -202,7 +204,10 @@ BEFORE2, AFTER2 = "dataset-2_run_active_048.bvh", "dataset-2_walk-turn-left_exha
 
 @pytest.mark.slow
 def test_blender_nla_strips(blender_python: str, service: str, tmp_path: Path) -> None:
-    res = _scenario(blender_python, service, tmp_path / "nla.json", BEFORE, AFTER, "--frames", "30", "--result", "NLA")
+    res = _scenario(blender_python, service, tmp_path / "nla.json", BEFORE, AFTER, "--frames", "30", "--result", "NLA",
+                    "--install")
+    # Installed from its zip as an extension (Blender's own build tool validated the manifest).
+    assert res["addon_module"] == "bl_ext.user_default.dmin_blender"
     assert res["answer"]["frames"] == 30 and res["answer"]["ik_applied"]
     _check(res, BEFORE, AFTER)
     # The panel draws every setting and both operators.

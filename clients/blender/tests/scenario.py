@@ -13,8 +13,10 @@ compares them with forward kinematics of the answer and of the BVH files.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,10 +24,7 @@ from pathlib import Path
 import bpy
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-
-import dmin_blender  # noqa: E402
-from dmin_blender import client  # noqa: E402
+ADDON = HERE.parent / "dmin_blender"
 
 log = logging.getLogger("scenario")
 
@@ -65,15 +64,29 @@ class FakeLayout:
         self.drawn.append(f"label:{text}")
 
 
-def draw_panel() -> list[str]:
-    from dmin_blender.ui import DMIN_PT_panel
-
+def draw_panel(ui) -> list[str]:  # noqa: ANN001 - the add-on's ui module
+    DMIN_PT_panel = ui.DMIN_PT_panel  # noqa: N806 - a class
     assert DMIN_PT_panel.poll(bpy.context)
     drawn: list[str] = []
     # A Panel cannot be instantiated outside Blender's UI: call its draw on a stand-in.
     shim = type("PanelShim", (), {"layout": FakeLayout(drawn)})()
     DMIN_PT_panel.draw(shim, bpy.context)
     return drawn
+
+
+def install_extension(out_dir: Path) -> str:
+    """Build the extension zip with Blender's own tool (which validates blender_manifest.toml) and
+    install it as a user would (Install from Disk), enabled. Returns the package name."""
+    tool = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    r = subprocess.run([sys.executable, str(tool), "build", "--source-dir", str(ADDON), "--output-dir", str(out_dir)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    (zip_path,) = out_dir.glob("dmin_blender-*.zip")
+    res = bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="user_default", enable_on_install=True)
+    assert res == {"FINISHED"}, res
+    name = "bl_ext.user_default.dmin_blender"
+    assert name in bpy.context.preferences.addons, list(bpy.context.preferences.addons.keys())
+    return name
 
 
 def main() -> int:
@@ -91,6 +104,8 @@ def main() -> int:
     ap.add_argument("--rename", action="store_true")
     ap.add_argument("--bvh", default="")
     ap.add_argument("--token", default="")
+    ap.add_argument("--install", action="store_true",
+                    help="install the add-on as an extension zip (else: import it from the source tree and register)")
     ap.add_argument("--bad-token-first", action="store_true", help="first try with a wrong token (must fail cleanly)")
     args = ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])
     logging.basicConfig(level=logging.INFO)
@@ -113,7 +128,14 @@ def main() -> int:
                 # Renaming a bone also renames the F-curve paths of the armature's own action.
                 b.name = renames.setdefault(b.name, rename(b.name))
 
-    dmin_blender.register()
+    if args.install:
+        pkg_name = install_extension(Path(args.out).parent)
+    else:
+        sys.path.insert(0, str(ADDON.parent))
+        importlib.import_module("dmin_blender").register()
+        pkg_name = "dmin_blender"
+    client = importlib.import_module(pkg_name + ".client")
+    ui = importlib.import_module(pkg_name + ".ui")
     for ob in bpy.context.view_layer.objects:
         ob.select_set(ob is arm_b)
     bpy.context.view_layer.objects.active = arm_b
@@ -162,7 +184,7 @@ def main() -> int:
         client.request = real
     assert res == {"FINISHED"}, (res, props.last_result)
     call = next(c for c in calls if c["path"] == "/interpolate")
-    drawn = draw_panel()
+    drawn = draw_panel(ui)
 
     scene = bpy.context.scene
     f0, f1 = (int(round(x)) for x in act_b.frame_range)
@@ -188,7 +210,7 @@ def main() -> int:
         "request": call["body"], "answer": call["answer"], "layout": layout, "world": world,
         "bone_names": [b.name for b in arm_b.data.bones], "original_names": names0, "renames": renames,
         "guessed_joint_map": guessed, "last_result": props.last_result, "scale": args.scale,
-        "failed_first": failed_first, "panel": drawn,
+        "failed_first": failed_first, "panel": drawn, "addon_module": pkg_name,
         "fps": scene.render.fps / scene.render.fps_base, "seconds": time.perf_counter() - t0,
         "blender": bpy.app.version_string,
     }
