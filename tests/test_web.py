@@ -66,6 +66,37 @@ def test_static_modules_resolve_and_three_is_vendored() -> None:
         assert (pkg / "examples/jsm/controls/OrbitControls.js").read_bytes() == (STATIC / "OrbitControls.js").read_bytes()
 
 
+def test_page_bvh_code_matches_the_motion_core(tmp_path: Path) -> None:
+    """The page draws what the service means: service/static/bvh.js (run by node) gives the
+    joints' world positions that motion.kinematics.fk gives, End Sites included."""
+    node = shutil.which("node")
+    if node is None:
+        if os.environ.get("CI"):
+            pytest.fail("node not found: CI must run the page's BVH code")
+        pytest.skip("node not found")
+    from motion.kinematics import fk
+    from motion.quat import mul_vec
+
+    for name in (BEFORE, "dataset-2_walk-turn-left_exhausted_038.bvh"):
+        r = subprocess.run([node, str(WEB / "fk.mjs"), str(BANDAI / name)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        js = json.loads(r.stdout)
+        m = read_bvh(BANDAI / name)
+        grot, gpos = fk(m.lrot, m.lpos, m.parents)
+        got = np.asarray(js["positions"]).reshape(js["numFrames"], len(js["names"]), 3)
+        joints = [k for k, end in enumerate(js["isEnd"]) if not end]
+        assert [js["names"][k] for k in joints] == m.names and js["numFrames"] == m.num_frames
+        np.testing.assert_allclose(got[:, joints], gpos, atol=1e-3)
+        # End Sites: the tip past each leaf joint.
+        for k, end in enumerate(js["isEnd"]):
+            if end:
+                j = m.names.index(js["names"][k].removesuffix("_end"))
+                tip = gpos[:, j] + mul_vec(grot[:, j], np.asarray(m.end_sites[j]))
+                np.testing.assert_allclose(got[:, k], tip, atol=1e-3)
+        assert js["names"][js["trajectory"]] == "Hips"
+        assert js["frameTime"] == pytest.approx(m.frame_time)
+
+
 @pytest.fixture(scope="module")
 def client(onnx_pair: tuple[Path, Path]):  # noqa: ANN201
     settings = Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], api_token="tok", warmup=False)
