@@ -113,7 +113,13 @@ class DMIN_OT_interpolate(bpy.types.Operator):
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
         ob = context.active_object
-        return ob is not None and ob.type == "ARMATURE"
+        if ob is None or ob.type != "ARMATURE":
+            return False
+        if ob.mode == "EDIT":
+            # Edit bones are not written back to the rest pose until Edit Mode is left.
+            cls.poll_message_set("leave Edit Mode first")
+            return False
+        return True
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         ob = context.active_object
