@@ -68,6 +68,32 @@ def generator_bench(gen: Path, ain: Path, runs: int, threads: int) -> dict:
     return out
 
 
+def pipeline_cpu(gen: Path, ain: Path, runs: int) -> dict:
+    """CPU time (this thread) of the whole pipeline, BVH in and out, IK on, 30-frame gap: one
+    transition, and per transition in a batch of 32. Thread CPU time is what a call costs on a
+    free core, whatever else the machine runs."""
+    from service.engine import Engine
+    from service.pipeline import Pipeline
+    from service.schemas import BVHClip, InterpolateRequest
+
+    p = Pipeline(Engine(gen, ain))
+    before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
+    req = InterpolateRequest(
+        before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=30, ik=True, output="bvh"
+    )
+    out = {}
+    for batch in (1, 32):
+        reqs = [req] * batch
+        p.interpolate_batch(reqs)
+        ts = []
+        for _ in range(runs if batch == 1 else max(5, runs // 20)):
+            t = time.thread_time()
+            p.interpolate_batch(reqs)
+            ts.append(1000 * (time.thread_time() - t))
+        out[f"batch{batch}"] = pct(ts)
+    return out
+
+
 class Conn:
     """One keep-alive HTTP/1.1 connection; requests are pre-encoded bytes."""
 
@@ -176,6 +202,7 @@ def main() -> int:
         "models": {"generator": str(gen), "ain": str(ain)},
     }
     res["generator_ms"] = generator_bench(gen, ain, args.runs, s.ort_intra_op_threads)
+    res["pipeline_cpu_ms"] = pipeline_cpu(gen, ain, args.runs)
 
     port = free_port()
     env = {**os.environ, "DMIN_GENERATOR_PATH": str(gen), "DMIN_AIN_PATH": str(ain), "DMIN_API_TOKEN": ""}
@@ -231,6 +258,15 @@ def main() -> int:
         print(f"| generator forward, batch 1, gap {n} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
     x = g["gap30_batch32"]
     print(f"| generator forward, batch 32, gap 30 | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
+    pc = res["pipeline_cpu_ms"]
+    one = pc["batch1"]
+    print(
+        f"| pipeline CPU, 1 transition (in-process) | {one['p50']:.2f} | {one['p95']:.2f} | {one['p99']:.2f} | thread CPU time |"
+    )
+    b32 = {k: v / 32 for k, v in pc["batch32"].items() if k != "n"}
+    print(
+        f"| pipeline CPU per transition, batch of 32 | {b32['p50']:.2f} | {b32['p95']:.2f} | {b32['p99']:.2f} | thread CPU / 32 |"
+    )
     for k, label in (
         ("c1", "POST /interpolate, concurrency 1"),
         ("c16", "POST /interpolate, concurrency 16"),
