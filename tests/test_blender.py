@@ -205,14 +205,15 @@ BEFORE2, AFTER2 = "dataset-2_run_active_048.bvh", "dataset-2_walk-turn-left_exha
 @pytest.mark.slow
 def test_blender_nla_strips(blender_python: str, service: str, tmp_path: Path) -> None:
     res = _scenario(blender_python, service, tmp_path / "nla.json", BEFORE, AFTER, "--frames", "30", "--result", "NLA",
-                    "--install")
+                    "--install", "--import-with-addon")
     # Installed from its zip as an extension (Blender's own build tool validated the manifest).
     assert res["addon_module"] == "bl_ext.user_default.dmin_blender"
     assert res["answer"]["frames"] == 30 and res["answer"]["ik_applied"]
     _check(res, BEFORE, AFTER)
     # The panel draws every setting and both operators.
     for name in ("url", "dmin_token", "before_action", "after_action", "auto_gap", "frames", "method", "ik", "result",
-                 "joint_map", "bvh_path", "fps", "dmin.guess_joint_map", "dmin.interpolate"):
+                 "joint_map", "bvh_path", "fps", "dmin.guess_joint_map", "dmin.interpolate",
+                 "before_bvh", "after_bvh", "import_scale", "dmin.import_bvh_pair"):
         assert name in res["panel"], name
     assert any(p.startswith("label:30 frames (requested)") for p in res["panel"])
     lay = res["layout"]

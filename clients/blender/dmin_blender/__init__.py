@@ -28,6 +28,8 @@ _CLASSES = (
     ui.DMIN_ServiceSettings,
     ops.DMIN_OT_interpolate,
     ops.DMIN_OT_guess_joint_map,
+    ops.DMIN_OT_import_bvh_pair,
+    ui.DMIN_PT_import,
     ui.DMIN_PT_panel,
 )
 

@@ -261,3 +261,40 @@ class DMIN_OT_guess_joint_map(bpy.types.Operator):
         else:
             self.report({"INFO"}, f"{len(mapping)} bones renamed for the model; all {len(model)} model joints found")
         return {"FINISHED"}
+
+
+class DMIN_OT_import_bvh_pair(bpy.types.Operator):
+    """Import the two BVH files with Blender's importer (its defaults: forward -Z, up Y, one key
+    per frame; the scene takes the first file's frame rate) and set their actions up as Before
+    and After on the first file's armature"""
+
+    bl_idname = "dmin.import_bvh_pair"
+    bl_label = "Import BVH Pair"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        st = context.scene.dmin_service
+        paths = [bpy.path.abspath(st.before_bvh), bpy.path.abspath(st.after_bvh)]
+        missing = [p for p in paths if not p or not os.path.isfile(p)]
+        if missing:
+            self.report({"ERROR"}, f"choose two BVH files (not found: {', '.join(missing) or 'none chosen'})")
+            return {"CANCELLED"}
+        if not hasattr(bpy.ops.import_anim, "bvh"):
+            self.report({"ERROR"}, "enable Blender's BVH importer (Preferences > Add-ons > BioVision Motion Capture)")
+            return {"CANCELLED"}
+        obs = []
+        for k, path in enumerate(paths):
+            res = bpy.ops.import_anim.bvh(filepath=path, global_scale=st.import_scale, update_scene_fps=k == 0)
+            ob = context.view_layer.objects.active
+            if res != {"FINISHED"} or ob is None or ob.type != "ARMATURE" or ob.animation_data is None:
+                self.report({"ERROR"}, f"could not import {path}")
+                return {"CANCELLED"}
+            obs.append(ob)
+        before, after = obs
+        for ob in context.view_layer.objects:
+            ob.select_set(ob is before)
+        context.view_layer.objects.active = before
+        before.dmin.before_action = before.animation_data.action
+        before.dmin.after_action = after.animation_data.action
+        self.report({"INFO"}, f"{before.name} (active) and {after.name} imported; their actions are Before and After")
+        return {"FINISHED"}

@@ -45,6 +45,32 @@ class DMIN_ServiceSettings(bpy.types.PropertyGroup):
     url: StringProperty(name="Service", default=client.DEFAULT_URL, description="URL of the DMIN service")
     timeout: FloatProperty(name="Timeout", default=120.0, min=1.0, max=3600.0, unit="TIME_ABSOLUTE",
                            description="Seconds to wait for an answer")
+    before_bvh: StringProperty(name="Before BVH", subtype="FILE_PATH", default="",
+                               description="BVH file of the clip before the gap")
+    after_bvh: StringProperty(name="After BVH", subtype="FILE_PATH", default="",
+                              description="BVH file of the clip after the gap")
+    import_scale: FloatProperty(name="Scale", default=1.0, min=1e-4, soft_max=10.0,
+                                description="The BVH importer's scale (0.01: centimetre files in metres)")
+
+
+class DMIN_PT_import(bpy.types.Panel):
+    """Two BVH files -> two armatures with their actions, set up as Before and After."""
+
+    bl_label = "DMIN: BVH Pair"
+    bl_idname = "DMIN_PT_import"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "DMIN"
+    bl_order = 0
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context: bpy.types.Context) -> None:
+        st = context.scene.dmin_service
+        col = self.layout.column()
+        col.prop(st, "before_bvh")
+        col.prop(st, "after_bvh")
+        col.prop(st, "import_scale")
+        col.operator("dmin.import_bvh_pair", icon="IMPORT")
 
 
 class DMIN_PT_panel(bpy.types.Panel):
@@ -53,6 +79,7 @@ class DMIN_PT_panel(bpy.types.Panel):
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "DMIN"
+    bl_order = 1
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:

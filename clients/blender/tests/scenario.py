@@ -71,6 +71,7 @@ def draw_panel(ui) -> list[str]:  # noqa: ANN001 - the add-on's ui module
     # A Panel cannot be instantiated outside Blender's UI: call its draw on a stand-in.
     shim = type("PanelShim", (), {"layout": FakeLayout(drawn)})()
     DMIN_PT_panel.draw(shim, bpy.context)
+    ui.DMIN_PT_import.draw(shim, bpy.context)
     return drawn
 
 
@@ -106,28 +107,13 @@ def main() -> int:
     ap.add_argument("--token", default="")
     ap.add_argument("--install", action="store_true",
                     help="install the add-on as an extension zip (else: import it from the source tree and register)")
+    ap.add_argument("--import-with-addon", action="store_true", help="import the pair with the add-on's operator")
     ap.add_argument("--bad-token-first", action="store_true", help="first try with a wrong token (must fail cleanly)")
     args = ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])
     logging.basicConfig(level=logging.INFO)
 
     t0 = time.perf_counter()
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    imported = []
-    for k, path in enumerate((args.before, args.after)):
-        # The importer's defaults (forward -Z, up Y -> Blender's Z up), 1:1 frames, scene fps from the file.
-        res = bpy.ops.import_anim.bvh(filepath=path, global_scale=args.scale, update_scene_fps=k == 0)
-        assert res == {"FINISHED"}, res
-        imported.append(bpy.context.active_object)
-    arm_b, arm_a = imported
-    act_b, act_a = arm_b.animation_data.action, arm_a.animation_data.action
-    names0 = [b.name for b in arm_b.data.bones]
-    renames = {}
-    if args.rename:
-        for ob in imported:
-            for b in ob.data.bones:
-                # Renaming a bone also renames the F-curve paths of the armature's own action.
-                b.name = renames.setdefault(b.name, rename(b.name))
-
     if args.install:
         pkg_name = install_extension(Path(args.out).parent)
     else:
@@ -136,6 +122,34 @@ def main() -> int:
         pkg_name = "dmin_blender"
     client = importlib.import_module(pkg_name + ".client")
     ui = importlib.import_module(pkg_name + ".ui")
+
+    if args.import_with_addon:
+        # The add-on's own "Import BVH Pair": Blender's importer twice, Before and After set up.
+        st = bpy.context.scene.dmin_service
+        st.before_bvh, st.after_bvh, st.import_scale = args.before, args.after, args.scale
+        res = bpy.ops.dmin.import_bvh_pair()
+        assert res == {"FINISHED"}, res
+        arm_b = bpy.context.view_layer.objects.active
+        act_b, act_a = arm_b.dmin.before_action, arm_b.dmin.after_action
+        arm_a = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o is not arm_b)
+        imported = [arm_b, arm_a]
+    else:
+        imported = []
+        for k, path in enumerate((args.before, args.after)):
+            # The importer's defaults (forward -Z, up Y -> Blender's Z up), 1:1 frames, scene fps from the file.
+            res = bpy.ops.import_anim.bvh(filepath=path, global_scale=args.scale, update_scene_fps=k == 0)
+            assert res == {"FINISHED"}, res
+            imported.append(bpy.context.active_object)
+        arm_b, arm_a = imported
+        act_b, act_a = arm_b.animation_data.action, arm_a.animation_data.action
+    names0 = [b.name for b in arm_b.data.bones]
+    renames = {}
+    if args.rename:
+        for ob in imported:
+            for b in ob.data.bones:
+                # Renaming a bone also renames the F-curve paths of the armature's own action.
+                b.name = renames.setdefault(b.name, rename(b.name))
+
     for ob in bpy.context.view_layer.objects:
         ob.select_set(ob is arm_b)
     bpy.context.view_layer.objects.active = arm_b
