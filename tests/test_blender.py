@@ -141,13 +141,18 @@ def service(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFacto
 
 
 def _scenario(py: str, url: str, out: Path, before: str, after: str, *extra: str) -> dict:
-    cmd = [py, str(SCENARIO), "--url", url, "--token", "t0ken", "--before", str(BANDAI / before),
-           "--after", str(BANDAI / after), "--out", str(out), *extra]
+    cmd = [py, str(SCENARIO), "--url", url, "--token", "t0ken", "--before", str(_path(before)),
+           "--after", str(_path(after)), "--out", str(out), *extra]
     # Blender's user folder in the test's tmp dir: installing the extension touches nothing else.
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(out.parent / "blender-user")}
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=out.parent, env=env)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     return json.loads(out.read_text())
+
+
+def _path(name: str) -> Path:
+    """A Bandai fixture, or one of the service's bundled examples."""
+    return BANDAI / name if (BANDAI / name).is_file() else ROOT / "service" / "examples" / name
 
 
 def _world(res: dict, frames: range, names: list[str]) -> np.ndarray:
@@ -165,7 +170,7 @@ def _fk_answer(res: dict) -> tuple[list[str], np.ndarray]:
 
 
 def _fk_file(name: str) -> np.ndarray:
-    m = read_bvh(BANDAI / name)
+    m = read_bvh(_path(name))
     return fk(m.lrot, m.lpos, m.parents)[1]
 
 
@@ -175,7 +180,7 @@ def _check(res: dict, before: str, after: str) -> None:
     n = res["answer"]["frames"]
     assert lay["transition_last"] - lay["transition_first"] + 1 == n
     # The add-on read Blender's Bandai skeleton back as the file's OFFSETs (in Blender units).
-    file_b = read_bvh(BANDAI / before)
+    file_b = read_bvh(_path(before))
     sent = np.array([j["offset"] for j in res["request"]["before"]["skeleton"]["joints"]])
     np.testing.assert_allclose(sent, file_b.offsets * scale, atol=1e-3 * scale)
 
@@ -188,7 +193,7 @@ def _check(res: dict, before: str, after: str) -> None:
     assert err[:, cols].max() < tol, f"feet/hands off by {err[:, cols].max() / scale:.5f} cm"
     assert err.max() < tol, f"a joint off by {err.max() / scale:.5f} cm"
     # The transition moves (it is not the rest pose or one held frame).
-    assert np.ptp(ref[:, cols], axis=0).max() > 1.0 * scale
+    assert n == 1 or np.ptp(ref[:, cols], axis=0).max() > 1.0 * scale
 
     # Before and after play as their BVH files (after: on this armature, whose rest pose holds
     # another file's Hips OFFSET, so the add-on keyed a copy of it when needed).
@@ -248,3 +253,15 @@ def test_blender_action_joint_map_metres_auto_bvh(blender_python: str, service: 
     assert stitched.num_frames == fb.num_frames + n + fa.num_frames
     assert stitched.names == [res["renames"][x] for x in fb.names]
     np.testing.assert_allclose(stitched.lpos[: fb.num_frames, 1], fb.lpos[:, 1] * 0.01, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_blender_one_frame_gap(blender_python: str, service: str, tmp_path: Path) -> None:
+    """One transition frame: its strip cannot be shorter than a frame, and the after clip must
+    still start on the next frame (the bundled pair shares one rest pose: no copies)."""
+    res = _scenario(blender_python, service, tmp_path / "one.json", "walk.bvh", "wave.bvh", "--frames", "1")
+    assert res["answer"]["frames"] == 1
+    _check(res, "walk.bvh", "wave.bvh")
+    ((_, strips),) = res["layout"]["nla"]
+    assert [s[1] for s in strips] == ["walk", "DMIN walk \u2192 wave", "wave"]
+    assert [s[2] for s in strips] == [1.0, 42.0, 43.0]

@@ -183,7 +183,12 @@ class DMIN_OT_interpolate(bpy.types.Operator):
 
         if props.result == "NLA":
             trans, slot, bag = keys.new_action(f"DMIN {label}", ob)
-            keys.write_keys(bag, ob, target, t_frames, t_loc, t_rot, keyed_loc, prev_rot=b_rot[-1])
+            k_frames, k_loc, k_rot = t_frames, t_loc, t_rot
+            if n == 1:
+                # A strip is at least one frame long, so a one-key strip would also cover the
+                # after strip's first frame: key that frame too (the after clip's first pose).
+                k_frames, k_loc, k_rot = [*t_frames, a_start], [*t_loc, a_loc[0]], [*t_rot, a_rot[0]]
+            keys.write_keys(bag, ob, target, k_frames, k_loc, k_rot, keyed_loc, prev_rot=b_rot[-1])
             strips = []
             for src, locs, rots_, name in ((before, b_loc, b_rot, before.action.name), (after, a_loc, a_rot, after.action.name)):
                 if src.native:
