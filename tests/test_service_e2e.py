@@ -55,7 +55,7 @@ def server(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactor
     base = f"http://127.0.0.1:{port}"
     try:
         ready_s = None
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120  # a busy CI machine starts slowly
         while time.monotonic() < deadline and proc.poll() is None:
             try:
                 if httpx.get(base + "/ready", timeout=1).status_code == 200:

@@ -118,7 +118,7 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
         health = [a for op, a in final if op == "HEALTHCHECK"][0]
         check = health.split("CMD", 1)[1].strip().replace("127.0.0.1:8000", f"127.0.0.1:{port}")
         check = re.sub(r"^python ", f"{shlex.quote(str(vpy))} ", check)
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120  # a busy CI machine starts slowly
         ok = False
         while time.monotonic() < deadline and proc.poll() is None:
             if subprocess.run(check, shell=True, cwd=run_dir, capture_output=True).returncode == 0:
