@@ -28,7 +28,8 @@ def _client(onnx_pair: tuple[Path, Path], **kw: object) -> TestClient:
 
 
 def _wait_ready(c: TestClient) -> None:
-    for _ in range(200):
+    deadline = time.monotonic() + 60  # one warm-up inference; a busy CI machine is slow
+    while time.monotonic() < deadline:
         if c.get("/ready").status_code == 200:
             return
         time.sleep(0.02)
