@@ -35,7 +35,9 @@ def _session(path: Path, intra: int, inter: int) -> Any:
     import onnxruntime as ort  # heavy; only when a model is actually loaded
 
     if not path.is_file():
-        raise ModelLoadError(f"model file not found: {path}")
+        raise ModelLoadError(
+            f"model file not found: {path} (point DMIN_GENERATOR_PATH / DMIN_AIN_PATH at an export of `dmin export`)"
+        )
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
