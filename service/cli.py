@@ -88,6 +88,13 @@ def _serve(args: argparse.Namespace) -> int:
     from service.app import create_app
 
     settings = _settings(args)
+    for path in (settings.generator_path, settings.ain_path):
+        if not path.is_file():  # say it plainly, before uvicorn's startup traceback would
+            sys.stderr.write(
+                f"dmin serve: model file not found: {path}\n"
+                "  set DMIN_GENERATOR_PATH and DMIN_AIN_PATH to the files `dmin export` wrote\n"
+            )
+            return 2
     app = create_app(settings)
     # One process: the models are shared and RSS stays low; concurrency comes from the
     # micro-batcher and onnxruntime releasing the GIL.
