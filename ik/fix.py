@@ -136,6 +136,7 @@ def fix_legs(
     blend: int = BLEND,
     iterations: int = 10,
     tolerance: float = 0.01,
+    lock_interior: bool = True,
 ) -> tuple[Array, dict]:
     """Re-solve the legs of a generated transition toward the predicted foot and toe positions.
 
@@ -152,6 +153,9 @@ def fix_legs(
     foot_height, toe_height, speed, up: contact thresholds (:mod:`ik.contacts`).
     blend: frames of easing at the ends of a planted run.
     iterations, tolerance: for :func:`ik.ccd.ccd` (tolerance in cm).
+    lock_interior: also hold still the feet of contact runs inside the transition (not touching
+        a seam): their horizontal target is the run's mean position, eased in and out over
+        ``blend`` frames, so a predicted step does not slide.
 
     Returns (lrot_new (..., n, J, 4), info) with info:
         ``mean_error``, ``max_error``: foot and toe distance to target after IK (cm), over all
@@ -207,6 +211,8 @@ def fix_legs(
     ends = _at_run_end(np.stack([p_pred, p_pred[..., ::-1, :]]), run)
     offsets = plants - np.stack([ends[0], ends[1, ..., ::-1, :]])  # (2, ..., L, 2, n, 3)
     tgt = p_pred + np.sum(w[..., None] * offsets, axis=0)
+    if lock_interior:
+        tgt = _lock_interior(tgt, c_pred & (total <= 0.0), blend, up)
     tgt = np.moveaxis(tgt, -2, -4)  # (..., n, L, 2, 3)
 
     chains = [list(ch) for ch in legs.chains]
@@ -273,3 +279,35 @@ def _plant_weights(run: Array, seam: Array, other_seam: Array, other_known: bool
     full = np.where(other_seam[..., None], slide, release)
     w = np.where(r >= n, full, partial)
     return np.where((seam & (run > 0))[..., None], w, 0.0)
+
+
+def _lock_interior(tgt: Array, free: Array, blend: int, up: int) -> Array:
+    """Hold each contact run of ``free`` (..., n) at its mean horizontal position.
+
+    tgt (..., n, 3) targets; free: predicted contact frames that no seam plant covers. The
+    offset (mean - prediction) eases to zero over ``blend`` frames on both sides of a run. Runs
+    are few and short, so a loop over tracks is cheaper than vectorising the bookkeeping.
+    """
+    n = tgt.shape[-2]
+    flat_t = tgt.reshape(-1, n, 3).copy()
+    flat_f = free.reshape(-1, n)
+    horiz = [a for a in range(3) if a != up]
+    for i in np.flatnonzero(flat_f.sum(-1) >= 2):
+        f = flat_f[i]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], f.astype(np.int8), [0]])))
+        delta = np.zeros((n, 3))
+        weight = np.zeros(n)
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if b - a < 2:
+                continue
+            anchor = flat_t[i, a:b][:, horiz].mean(0)
+            delta[a:b, horiz] = anchor - flat_t[i, a:b][:, horiz]
+            weight[a:b] = 1.0
+            for k in range(1, blend + 1):
+                wk = 1.0 - _smoothstep(np.array(k / (blend + 1.0)))
+                for j, edge in ((a - k, a), (b - 1 + k, b - 1)):
+                    if 0 <= j < n and not f[j] and wk > weight[j]:
+                        weight[j] = wk
+                        delta[j, horiz] = delta[edge, horiz]
+        flat_t[i] += weight[:, None] * delta
+    return flat_t.reshape(tgt.shape)

@@ -395,3 +395,25 @@ def test_targets_already_met_leave_rotations_untouched():
     out, info = ccd(lrot, lpos, PARENTS, LEFT, targets, hinges=[5])
     np.testing.assert_array_equal(out, lrot)
     assert info["iterations"] == 0 and info["max_after"][6] < 1e-9
+
+
+def test_interior_contact_runs_are_held_still():
+    from ik.fix import _lock_interior
+
+    n = 30
+    t = np.zeros((1, n, 3))
+    t[0, :, 0] = np.arange(n) * 0.5  # a foot sliding 0.5 cm/frame along x
+    t[0, :, 1] = 3.0
+    free = np.zeros((1, n), dtype=bool)
+    free[0, 10:20] = True
+    out = _lock_interior(t, free, blend=3, up=1)
+    run = out[0, 10:20]
+    np.testing.assert_allclose(run[:, 0], t[0, 10:20, 0].mean())  # held at the run's mean
+    np.testing.assert_allclose(out[0, :, 1], 3.0)  # heights untouched
+    np.testing.assert_array_equal(out[0, :6], t[0, :6])  # beyond the easing: unchanged
+    np.testing.assert_array_equal(out[0, 24:], t[0, 24:])
+    assert np.abs(np.diff(out[0, 6:24, 0])).max() < 1.5  # eased, no pop
+    # A one-frame run is not a step.
+    free1 = np.zeros((1, n), dtype=bool)
+    free1[0, 5] = True
+    np.testing.assert_array_equal(_lock_interior(t, free1, 3, 1), t)
