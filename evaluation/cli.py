@@ -138,6 +138,12 @@ def run(args: argparse.Namespace) -> int:
         )
         md_parts.append(f"{len(windows)} test windows from {n_clips} clips.\n")
         md_parts.append(bm.markdown(table, gaps))
+        if "DMIN+IK" in methods:
+            ik_err = models.ik_error_table(methods["DMIN+IK"].ik_errors)  # type: ignore[attr-defined]
+            report["ik_target_error_cm"] = ik_err
+            md_parts.append("**IK: mean foot/toe distance to its target (cm), before -> after CCD**\n")
+            md_parts.append("| gap | before | after |\n| ---: | ---: | ---: |")
+            md_parts.append("\n".join(f"| {g} | {v['before_cm']:.3f} | {v['after_cm']:.3f} |" for g, v in ik_err.items()) + "\n")
         if args.plots:
             _plots(args.plots, table, gaps, windows, methods, results, parents, roles, names)
 

@@ -102,6 +102,7 @@ def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frame
     _, run = _generator(session, layout, batch_size)
     parents = np.asarray(layout.parents)
     chains = fix.LegChains.coerce(layout.legs)
+    errors: dict[int, list[tuple[float, float, int]]] = {}
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
         s, e = gap.start, gap.stop
@@ -112,6 +113,7 @@ def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frame
         # Batched: fix_legs takes any leading axes; legs are the image's leg columns, which are
         # in chains.joints order, in the windows' world frame (read_transition put them there).
         r_new, info = fix.fix_legs(r, p, parents, chains, legs, before, after)
+        errors.setdefault(e - s, []).append((info["mean_error_before"], info["mean_error"], len(r)))
         log.debug(
             "IK: foot/toe error %.3f -> %.3f cm",
             info.get("mean_error_before", np.nan),
@@ -119,7 +121,20 @@ def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frame
         )
         return np.asarray(r_new), p
 
+    method.ik_errors = errors  # type: ignore[attr-defined]  # per gap: (before, after, windows)
     return method
+
+
+def ik_error_table(errors: dict[int, list[tuple[float, float, int]]]) -> dict[int, dict[str, float]]:
+    """Window-weighted mean foot/toe distance to the IK targets (cm), before and after IK, per gap."""
+    out = {}
+    for gap, rows in sorted(errors.items()):
+        w = np.array([r[2] for r in rows], dtype=float)
+        out[gap] = {
+            "before_cm": float(np.average([r[0] for r in rows], weights=w)),
+            "after_cm": float(np.average([r[1] for r in rows], weights=w)),
+        }
+    return out
 
 
 def ain_classes(session: Any) -> list[int]:
