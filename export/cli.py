@@ -14,6 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ain", help="AIN checkpoint (best.pt of `dmin train ain`)")
     p.add_argument("--out", default="service/models", help="output folder for dmin-generator.onnx / dmin-ain.onnx")
     p.add_argument("--version", default="dev", help="model version string stored in the metadata")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the training data (stored in dmin.config)")
     p.add_argument("--random", metavar="BVH", help="instead: export small random-weight models for this BVH's skeleton (tests)")
     p.set_defaults(func=_run)
 
@@ -36,10 +37,10 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     if args.generator:
         g, layout, ck = load_generator(args.generator)
-        extra = {"train": ck.get("train_config"), "step": ck.get("step"), "wall_s": ck.get("wall_s")}
+        extra = {"fps": args.fps, "train": ck.get("train_config"), "step": ck.get("step"), "wall_s": ck.get("wall_s")}
         export_generator(g, layout, out / "dmin-generator.onnx", args.version, extra)
     if args.ain:
         a, layout, ck = load_ain(args.ain)
-        extra = {"train": ck.get("train_config"), "step": ck.get("step"), "val_accuracy": ck.get("val_accuracy")}
+        extra = {"fps": args.fps, "train": ck.get("train_config"), "step": ck.get("step"), "val_accuracy": ck.get("val_accuracy")}
         export_ain(a, layout, out / "dmin-ain.onnx", args.version, extra)
     return 0

@@ -45,7 +45,7 @@ def test_known_frames_kept_and_unit_quaternions(n):
 
 def test_untrained_generator_is_the_interpolation():
     """The output layer starts at zero, so training starts from the Interp baseline."""
-    g = Generator(GeneratorConfig(channels=16, max_channels=16)).eval()
+    g = Generator(GeneratorConfig(channels=16, max_channels=16, seam_frames=0)).eval()
     x, m = _canvas(30)
     with torch.no_grad():
         y = g(x, m)
@@ -98,3 +98,23 @@ def test_discriminator_is_patchgan():
 def test_ain_shapes():
     a = AIN(AINConfig(width=D)).eval()
     assert a(torch.randn(3, 20, D)).shape == (3, 5)
+
+
+def test_seams_are_velocity_matched():
+    """The first and last generated rows continue the context's velocity (root columns are
+    plain numbers, so exact), and rows far from the seams are left as the network made them."""
+    g = _perturbed(GeneratorConfig(channels=16, max_channels=16, seam_frames=5))
+    x, m = _canvas(40)
+    with torch.no_grad():
+        y = g(x, m)
+        plain = g.forward_raw(x, m)[0]
+    s = int(torch.nonzero(m[0, :, 0])[0])
+    e = s + 40
+    r = slice(4 * J, 4 * J + 3)
+    torch.testing.assert_close(y[0, s, r], 2 * x[0, s - 1, r] - x[0, s - 2, r])
+    torch.testing.assert_close(y[0, e - 1, r], 2 * x[0, e, r] - x[0, e + 1, r])
+    torch.testing.assert_close(y[0, s + 10 : e - 10], plain[0, s + 10 : e - 10])
+    gap = m[0, :, 0] > 0.5
+    assert torch.equal(y[0, ~gap], x[0, ~gap])
+    q = y[0, gap, : 4 * J].reshape(-1, J, 4)
+    torch.testing.assert_close(torch.linalg.vector_norm(q, dim=-1), torch.ones(q.shape[:2]), atol=1e-5, rtol=0)

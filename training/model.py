@@ -37,6 +37,7 @@ class GeneratorConfig:
     adain_channels: int = 32
     swish: bool = True
     arch: str = "hourglass"  # or "unet"
+    seam_frames: int = 5  # inference only: frames over which the seams are velocity-matched (0: off)
 
 
 @dataclass
@@ -189,9 +190,53 @@ class Generator(nn.Module):
     def forward(self, motion: Tensor, mask: Tensor, raw: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         """motion (B, T, D), mask (B, T, 2) -> (B, T, D); with raw=True also the network's
         normalised output before compositing (training goes through here so that
-        DistributedDataParallel sees the call)."""
+        DistributedDataParallel sees the call). Inference adds :meth:`match_seams`."""
         out = self.forward_raw(motion, mask)
-        return out if raw else out[0]
+        if raw:
+            return out
+        return self.match_seams(motion, out[0], mask[..., 0]) if self.cfg.seam_frames > 0 else out[0]
+
+    def match_seams(self, motion: Tensor, out: Tensor, gap: Tensor) -> Tensor:
+        """Velocity-match the transition to the context at both seams.
+
+        The first generated row is pulled toward the linear extrapolation of the last two
+        context rows before the gap, the last one toward the backward extrapolation of the
+        first two after it, with the correction fading out over ``seam_frames`` rows (the
+        inertialisation games use): the generated motion keeps its shape, and the seams lose
+        the velocity step that a per-frame loss leaves behind. motion/out (B, T, D), gap (B, T).
+        """
+        B, T, D = out.shape
+        j, k = self.cfg.num_joints, float(self.cfg.seam_frames)
+        nxt = F.pad(gap[:, 1:], (0, 1))
+        prv = F.pad(gap[:, :-1], (1, 0))
+        key_a = (1.0 - gap) * nxt  # row s - 1
+        key_b = (1.0 - gap) * prv  # row e
+        key_a2 = F.pad(key_a[:, 1:], (0, 1))  # row s - 2
+        key_b2 = F.pad(key_b[:, :-1], (1, 0))  # row e + 1
+        row = lambda m, x: (x * m.unsqueeze(-1)).sum(1, keepdim=True)  # noqa: E731
+        xa, xa2, xb, xb2 = row(key_a, motion), row(key_a2, motion), row(key_b, motion), row(key_b2, motion)
+        qa, qb = xa[..., : 4 * j].reshape(B, 1, j, 4), xb[..., : 4 * j].reshape(B, 1, j, 4)
+        sign = torch.where((qa * qb).sum(-1, keepdim=True) < 0.0, -1.0, 1.0)
+
+        def flip(x: Tensor) -> Tensor:
+            return torch.cat([(x[..., : 4 * j].reshape(B, 1, j, 4) * sign).reshape(B, 1, 4 * j), x[..., 4 * j :]], -1)
+
+        xb, xb2 = flip(xb), flip(xb2)
+        idx = torch.cumsum(gap, dim=1) * gap  # 1..n inside the gap
+        n = gap.sum(1, keepdim=True)
+        ridx = (n + 1.0 - idx) * gap  # n..1
+        first = row(gap * (idx == 1.0).to(gap.dtype), out)
+        last = row(gap * (ridx == 1.0).to(gap.dtype), out)
+        wa = (torch.clamp(1.0 - (idx - 1.0) / k, 0.0, 1.0) ** 2 * gap).unsqueeze(-1)
+        wb = (torch.clamp(1.0 - (ridx - 1.0) / k, 0.0, 1.0) ** 2 * gap).unsqueeze(-1)
+        # Short gaps: both corrections reach the same rows; share rather than add them.
+        share = torch.clamp(wa + wb, min=1.0)
+        res = out + (wa * (2.0 * xa - xa2 - first) + wb * (2.0 * xb - xb2 - last)) / share
+        q = res[..., : 4 * j].reshape(B, T, j, 4)
+        q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-6)
+        res = torch.cat([q.reshape(B, T, 4 * j), res[..., 4 * j :]], dim=-1)
+        g = gap.unsqueeze(-1)
+        return out * (1.0 - g) + res * g
 
 
 class Discriminator(nn.Module):
