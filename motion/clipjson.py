@@ -94,6 +94,13 @@ def motion_to_clip(m: Motion, positions: Literal["channels", "moving"] = "channe
     return clip
 
 
+# The clip form's fields; "trajectory" is accepted (and ignored) so that a response's transition
+# plus the before clip's skeleton and fps is a clip, as docs/service.md says.
+_CLIP_KEYS = frozenset(
+    ("skeleton", "fps", "root_positions", "rotations", "joint_positions", "end_sites", "trajectory")
+)
+
+
 def clip_to_motion(d: Any, limits: BVHLimits | None = None) -> Motion:
     """Validate a JSON clip and convert it to a :class:`Motion` (float64, unit, unrolled)."""
     limits = limits or DEFAULT_LIMITS
@@ -102,6 +109,10 @@ def clip_to_motion(d: Any, limits: BVHLimits | None = None) -> Motion:
     for key in ("skeleton", "fps", "root_positions", "rotations"):
         if key not in d:
             raise ClipError(key, "missing")
+    unknown = sorted(str(k) for k in d if k not in _CLIP_KEYS)
+    if unknown:
+        # A typo ("joint_position") must not be silently ignored.
+        raise ClipError(_key_path("", unknown[0]).lstrip("."), "unknown field (not in the clip form)")
 
     names, parent_names, offsets, channels = _skeleton(d["skeleton"], limits)
     num_joints = len(names)

@@ -1,0 +1,335 @@
+"""A corpus of hand-made bad requests, each with the status and error code it must get.
+
+Every case runs in-process against the real app (TestClient) with the bundled model pair. No
+case may produce a 5xx; each gets the error shape with the request id. A few valid-but-odd
+requests (non-unit quaternions, which docs/clip-format.md says are normalised) are here too,
+with their 200.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from motion.bvh import read_bvh
+from motion.clipjson import motion_to_clip
+from service.app import create_app
+from service.settings import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()
+WAVE = (ROOT / "service" / "examples" / "wave.bvh").read_text()
+BODY: dict[str, Any] = {"before": {"bvh": WALK}, "after": {"bvh": WAVE}, "frames": 20}
+TOKEN = "s3cret-token"
+
+
+def _clip(text: str) -> dict[str, Any]:
+    return motion_to_clip(read_bvh(text))
+
+
+WALK_CLIP = _clip(WALK)
+WAVE_CLIP = _clip(WAVE)
+_MOTION_AT = WALK.index("MOTION")
+_FIRST_ROW = WALK.index("\n", WALK.index("Frame Time:")) + 1
+
+
+def bvh(fn: Callable[[str], str]) -> dict[str, Any]:
+    """The body with ``before`` replaced by a mutated walk.bvh."""
+    return {**BODY, "before": {"bvh": fn(WALK)}}
+
+
+def clip(fn: Callable[[dict[str, Any]], None], which: str = "before") -> dict[str, Any]:
+    """The body in the JSON clip form with one clip broken in place by ``fn``."""
+    c = copy.deepcopy(WALK_CLIP if which == "before" else WAVE_CLIP)
+    fn(c)
+    body = {**BODY, "before": copy.deepcopy(WALK_CLIP), "after": copy.deepcopy(WAVE_CLIP)}
+    body[which] = c
+    return body
+
+
+def _row_edit(text: str, edit: Callable[[list[str]], list[str]]) -> str:
+    end = text.index("\n", _FIRST_ROW)
+    vals = text[_FIRST_ROW:end].split()
+    return text[:_FIRST_ROW] + " ".join(edit(vals)) + text[end:]
+
+
+def _set(c: dict[str, Any], path: tuple[Any, ...], value: Any) -> None:
+    for p in path[:-1]:
+        c = c[p]
+    c[path[-1]] = value
+
+
+def _nested(depth: int) -> bytes:
+    return b'{"before": ' + b"[" * depth + b"]" * depth + b"}"
+
+
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+# (id, client, method, path, request kwargs, status, code). client: "default", "token" (with
+# DMIN_API_TOKEN set), "small" (DMIN_MAX_BODY_BYTES=4096).
+# fmt: off
+CASES: list[tuple[str, str, str, str, dict[str, Any], int, str]] = [
+    # ---- malformed BVH, every kind motion.bvh names
+    ("bvh-empty", "default", "POST", "/interpolate", {"json": bvh(lambda t: "")}, 422, "invalid_bvh"),
+    ("bvh-not-bvh", "default", "POST", "/interpolate", {"json": bvh(lambda t: "hello")}, 422, "invalid_bvh"),
+    ("bvh-extra-close-brace", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t[:_MOTION_AT] + "}\n" + t[_MOTION_AT:])}, 422, "invalid_bvh"),
+    ("bvh-missing-close-brace", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t[: t.rindex("}", 0, _MOTION_AT)] + t[t.rindex("}", 0, _MOTION_AT) + 1:])},
+     422, "invalid_bvh"),
+    ("bvh-unknown-channel", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Zrotation", "Wrotation", 1))}, 422, "invalid_bvh"),
+    ("bvh-channel-twice", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Zrotation Xrotation", "Xrotation Xrotation", 1))}, 422, "invalid_bvh"),
+    ("bvh-channel-count-mismatch", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("CHANNELS 6", "CHANNELS 5", 1))}, 422, "invalid_bvh"),
+    ("bvh-seven-channels", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("CHANNELS 6 Xposition", "CHANNELS 7 Xposition Zposition", 1))},
+     422, "invalid_bvh"),
+    ("bvh-offset-two-numbers", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("OFFSET 15.7357 0.0 0.0", "OFFSET 15.7357 0.0", 1))}, 422, "invalid_bvh"),
+    ("bvh-too-few-values", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: _row_edit(t, lambda v: v[:-1]))}, 422, "invalid_bvh"),
+    ("bvh-too-many-values", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: _row_edit(t, lambda v: [*v, "1.0"]))}, 422, "invalid_bvh"),
+    ("bvh-non-numeric", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: _row_edit(t, lambda v: ["abc", *v[1:]]))}, 422, "invalid_bvh"),
+    ("bvh-nan", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: _row_edit(t, lambda v: ["nan", *v[1:]]))}, 422, "invalid_bvh"),
+    ("bvh-inf", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: _row_edit(t, lambda v: ["-inf", *v[1:]]))}, 422, "invalid_bvh"),
+    ("bvh-overflow", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: _row_edit(t, lambda v: ["1e999", *v[1:]]))}, 422, "invalid_bvh"),
+    ("bvh-zero-frames", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Frames:\t41", "Frames:\t0"))}, 422, "invalid_bvh"),
+    ("bvh-frames-count-high", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Frames:\t41", "Frames:\t42"))}, 422, "invalid_bvh"),
+    ("bvh-frames-count-low", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Frames:\t41", "Frames:\t40"))}, 422, "invalid_bvh"),
+    ("bvh-frames-over-limit", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Frames:\t41", "Frames:\t20001"))}, 422, "invalid_bvh"),
+    ("bvh-zero-frame-time", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Frame Time:\t0.0333333", "Frame Time:\t0"))}, 422, "invalid_bvh"),
+    ("bvh-negative-frame-time", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("Frame Time:\t0.0333333", "Frame Time:\t-0.0333333"))},
+     422, "invalid_bvh"),
+    ("bvh-duplicate-joint", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("JOINT Spine\n", "JOINT Hips\n", 1))}, 422, "invalid_bvh"),
+    ("bvh-keyword-as-name", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("JOINT Spine\n", "JOINT OFFSET\n", 1))}, 422, "invalid_bvh"),
+    ("bvh-truncated-hierarchy", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t[: _MOTION_AT // 2])}, 422, "invalid_bvh"),
+    ("bvh-truncated-motion", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t[: (_FIRST_ROW + len(t)) // 2])}, 422, "invalid_bvh"),
+    ("bvh-no-motion-section", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t[:_MOTION_AT])}, 422, "invalid_bvh"),
+    ("bvh-nul-bytes", "default", "POST", "/interpolate",
+     {"json": bvh(lambda t: t.replace("JOINT Spine", "JOINT Sp\x00ine", 1))}, 422, "invalid_bvh"),
+    ("bvh-binary-garbage-multipart", "default", "POST", "/interpolate",
+     {"files": {"before": ("a.bvh", bytes(range(256)) * 8), "after": ("b.bvh", WAVE)}}, 422, "invalid_bvh"),
+    ("bvh-garbage-text-multipart", "default", "POST", "/interpolate",
+     {"files": {"before": ("a.bvh", "HIERARCHY\n{{{{}}}}\x7f"), "after": ("b.bvh", WAVE)}}, 422, "invalid_bvh"),
+    # ---- skeletons and frame rates
+    ("wrong-skeleton-dmin", "default", "POST", "/interpolate",
+     {"json": {**BODY, "before": {"bvh": WALK.replace("JOINT Head\n", "JOINT Kopf\n")},
+               "after": {"bvh": WAVE.replace("JOINT Head\n", "JOINT Kopf\n")}}}, 422, "skeleton_mismatch"),
+    ("before-after-different-skeletons", "default", "POST", "/interpolate",
+     {"json": {**BODY, "method": "slerp", "after": {"bvh": WAVE.replace("JOINT Head\n", "JOINT Kopf\n")}}},
+     422, "skeleton_mismatch"),
+    ("before-after-different-fps", "default", "POST", "/interpolate",
+     {"json": {**BODY, "after": {"bvh": WAVE.replace("Frame Time:\t0.0333333", "Frame Time:\t0.0166667")}}},
+     422, "frame_rate_mismatch"),
+    ("fps-the-model-does-not-know", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: None) | {"before": {**WALK_CLIP, "fps": 60.0}, "after": {**WAVE_CLIP, "fps": 60.0}}},
+     422, "unsupported_frame_rate"),
+    # ---- JSON clips
+    ("clip-nan-literal", "default", "POST", "/interpolate",
+     {"content": json.dumps(clip(lambda c: _set(c, ("root_positions", 0, 0), float("nan")))),
+      "headers": {"content-type": "application/json"}}, 422, "invalid_clip"),
+    ("clip-inf-literal", "default", "POST", "/interpolate",
+     {"content": json.dumps(clip(lambda c: _set(c, ("rotations", 0, 0, 0), float("inf")))),
+      "headers": {"content-type": "application/json"}}, 422, "invalid_clip"),
+    ("clip-overflow-number", "default", "POST", "/interpolate",
+     {"content": json.dumps(clip(lambda c: _set(c, ("root_positions", 0, 1), 1.5))).replace("1.5", "1e999", 1),
+      "headers": {"content-type": "application/json"}}, 422, "invalid_clip"),
+    ("clip-number-as-string", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("root_positions", 0, 0), "1.0"))}, 422, "invalid_clip"),
+    ("clip-one-frame-is-padded", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: c.update(root_positions=c["root_positions"][:1], rotations=c["rotations"][:1],
+                                      joint_positions={k: v[:1] for k, v in c.get("joint_positions", {}).items()}))},
+     200, ""),  # docs/service.md "Short clips": the frame is repeated
+    ("clip-no-frames", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: c.update(root_positions=[], rotations=[], joint_positions={}))}, 422, "invalid_clip"),
+    ("clip-missing-fps", "default", "POST", "/interpolate", {"json": clip(lambda c: c.pop("fps"))}, 422, "invalid_clip"),
+    ("clip-zero-fps", "default", "POST", "/interpolate", {"json": clip(lambda c: c.update(fps=0))}, 422, "invalid_clip"),
+    ("clip-quaternion-three-numbers", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("rotations", 0, 0), [1.0, 0.0, 0.0]))}, 422, "invalid_clip"),
+    ("clip-quaternion-five-numbers", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("rotations", 0, 0), [1.0, 0.0, 0.0, 0.0, 0.0]))}, 422, "invalid_clip"),
+    ("clip-rotations-missing-joint", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("rotations", 0), c["rotations"][0][:-1]))}, 422, "invalid_clip"),
+    ("clip-rotations-flat", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: c.update(rotations=[1.0, 0.0, 0.0, 0.0]))}, 422, "invalid_clip"),
+    ("clip-frames-disagree", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: c.update(root_positions=c["root_positions"][:-1]))}, 422, "invalid_clip"),
+    ("clip-zero-quaternion", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("rotations", -1, 3), [0.0, 0.0, 0.0, 0.0]))}, 422, "invalid_clip"),
+    ("clip-non-unit-quaternion-is-normalised", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: c.update(rotations=[[[3 * x for x in q] for q in f] for f in c["rotations"]]))},
+     200, ""),
+    ("clip-unknown-parent", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("skeleton", "joints", 2, "parent"), "Nobody"))}, 422, "invalid_clip"),
+    ("clip-two-roots", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("skeleton", "joints", 2, "parent"), None))}, 422, "invalid_clip"),
+    ("clip-joint-not-object", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: _set(c, ("skeleton", "joints", 2), "Spine"))}, 422, "invalid_clip"),
+    ("clip-is-a-list", "default", "POST", "/interpolate", {"json": {**BODY, "before": [1, 2]}}, 422, "validation_error"),
+    # ---- gap length
+    ("gap-zero", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 0}}, 422, "validation_error"),
+    ("gap-negative", "default", "POST", "/interpolate", {"json": {**BODY, "frames": -5}}, 422, "validation_error"),
+    ("gap-above-max", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 91}}, 422, "gap_too_long"),
+    ("gap-huge", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 10**30}}, 422, "gap_too_long"),
+    ("gap-float", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 2.5}}, 422, "validation_error"),
+    ("gap-slerp-above-max", "default", "POST", "/interpolate",
+     {"json": {**BODY, "method": "slerp", "frames": 10_000}}, 422, "gap_too_long"),
+    # ---- bodies
+    ("body-over-limit", "small", "POST", "/interpolate", {"json": BODY}, 413, "body_too_large"),
+    ("body-over-limit-chunked", "small", "POST", "/interpolate",
+     {"content": iter([json.dumps(BODY).encode()]), "headers": {"content-type": "application/json"}},
+     413, "body_too_large"),
+    ("body-over-limit-batch", "small", "POST", "/interpolate/batch", {"json": {"items": [BODY]}},
+     413, "body_too_large"),
+    ("body-deeply-nested", "default", "POST", "/interpolate",
+     {"content": _nested(10_000), "headers": {"content-type": "application/json"}}, 400, "json_too_deep"),
+    ("body-deeply-nested-batch", "default", "POST", "/interpolate/batch",
+     {"content": b'{"items": ' + b"[" * 5000 + b"]" * 5000 + b"}", "headers": {"content-type": "application/json"}},
+     400, "json_too_deep"),
+    ("body-nested-joint-map", "default", "POST", "/interpolate",
+     {"json": {**BODY, "joint_map": {"a": {"b": "c"}}}}, 422, "validation_error"),
+    ("body-empty", "default", "POST", "/interpolate",
+     {"content": b"", "headers": {"content-type": "application/json"}}, 400, "empty_body"),
+    ("body-malformed-json", "default", "POST", "/interpolate",
+     {"content": b'{"before": ', "headers": {"content-type": "application/json"}}, 400, "malformed_json"),
+    ("body-json-array", "default", "POST", "/interpolate", {"json": [BODY]}, 422, "validation_error"),
+    ("body-not-utf8", "default", "POST", "/interpolate",
+     {"content": b'{"before": "\xff\xfe"}', "headers": {"content-type": "application/json"}},
+     400, "malformed_json"),
+    ("content-type-text", "default", "POST", "/interpolate",
+     {"content": json.dumps(BODY), "headers": {"content-type": "text/plain"}}, 415, "unsupported_media_type"),
+    ("content-type-xml", "default", "POST", "/interpolate",
+     {"content": b"<a/>", "headers": {"content-type": "application/xml"}}, 415, "unsupported_media_type"),
+    ("content-type-batch-form", "default", "POST", "/interpolate/batch",
+     {"data": {"items": "x"}}, 415, "unsupported_media_type"),
+    ("content-type-length-text", "default", "POST", "/predict-length",
+     {"content": json.dumps(BODY), "headers": {"content-type": "text/csv"}}, 415, "unsupported_media_type"),
+    # ---- unknown fields
+    ("unknown-top-level-field", "default", "POST", "/interpolate", {"json": {**BODY, "typo": 1}},
+     422, "validation_error"),
+    ("unknown-field-in-bvh-clip", "default", "POST", "/interpolate",
+     {"json": {**BODY, "before": {"bvh": WALK, "path": "/etc/passwd"}}}, 422, "invalid_clip"),
+    ("unknown-field-in-json-clip", "default", "POST", "/interpolate",
+     {"json": clip(lambda c: c.update(file="/etc/passwd"))}, 422, "invalid_clip"),
+    ("unknown-field-length", "default", "POST", "/predict-length",
+     {"json": {"before": BODY["before"], "after": BODY["after"], "frames": 3}}, 422, "validation_error"),
+    ("unknown-form-field", "default", "POST", "/interpolate",
+     {"files": {"before": ("a.bvh", WALK), "after": ("b.bvh", WAVE)}, "data": {"path": "/etc/passwd"}},
+     422, "validation_error"),
+    ("bad-method", "default", "POST", "/interpolate", {"json": {**BODY, "method": "magic"}}, 422, "validation_error"),
+    ("bad-output", "default", "POST", "/interpolate", {"json": {**BODY, "output": "fbx"}}, 422, "validation_error"),
+    ("joint-map-unknown-joint", "default", "POST", "/interpolate",
+     {"json": {**BODY, "joint_map": {"Nobody": "Head"}}}, 422, "invalid_joint_map"),
+    # ---- batches
+    ("batch-empty", "default", "POST", "/interpolate/batch", {"json": {"items": []}}, 422, "validation_error"),
+    ("batch-too-long", "default", "POST", "/interpolate/batch", {"json": {"items": [{}] * 65}},
+     422, "too_many_items"),
+    ("batch-items-not-list", "default", "POST", "/interpolate/batch", {"json": {"items": {"a": 1}}},
+     422, "validation_error"),
+    ("batch-extra-key", "default", "POST", "/interpolate/batch", {"json": {"items": [BODY], "x": 1}},
+     422, "validation_error"),
+    # ---- other routes
+    ("benchmark-too-many-runs", "default", "GET", "/benchmark", {"params": {"runs": 10_000}}, 422, "too_many_runs"),
+    ("benchmark-bad-frames", "default", "GET", "/benchmark", {"params": {"frames": "1,x"}}, 422, "validation_error"),
+    ("example-path-traversal", "default", "GET", "/examples/..%2F..%2Fsettings.py", {}, 404, "not_found"),
+    ("example-unknown", "default", "GET", "/examples/app.py", {}, 404, "not_found"),
+    ("length-bad-bvh", "default", "POST", "/predict-length",
+     {"json": {"before": {"bvh": "HIERARCHY"}, "after": BODY["after"]}}, 422, "invalid_bvh"),
+    # ---- auth
+    ("token-missing", "token", "POST", "/interpolate", {"json": BODY}, 401, "unauthorized"),
+    ("token-wrong", "token", "POST", "/interpolate", {"json": BODY, "headers": {"Authorization": "Bearer nope"}},
+     401, "unauthorized"),
+    ("token-prefix", "token", "POST", "/interpolate",
+     {"json": BODY, "headers": {"Authorization": f"Bearer {TOKEN[:-1]}"}}, 401, "unauthorized"),
+    ("token-wrong-scheme", "token", "POST", "/interpolate",
+     {"json": BODY, "headers": {"Authorization": f"Basic {TOKEN}"}}, 401, "unauthorized"),
+    ("token-missing-batch", "token", "POST", "/interpolate/batch", {"json": {"items": [BODY]}}, 401, "unauthorized"),
+    ("token-missing-model", "token", "GET", "/model", {}, 401, "unauthorized"),
+    ("token-ok-but-bad-body", "token", "POST", "/interpolate",
+     {"json": {**BODY, "frames": 0}, "headers": AUTH}, 422, "validation_error"),
+]
+# fmt: on
+
+
+def _make(onnx_pair: tuple[Path, Path], **kw: Any) -> TestClient:
+    settings = Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], **kw)
+    return TestClient(create_app(settings), raise_server_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def clients(onnx_pair: tuple[Path, Path]) -> Iterator[dict[str, TestClient]]:
+    kinds = {
+        "default": {},
+        "token": {"api_token": TOKEN},
+        "small": {"max_body_bytes": 4096, "warmup": False},
+    }
+    opened: dict[str, TestClient] = {}
+    try:
+        for name, kw in kinds.items():
+            c = _make(onnx_pair, **kw)
+            c.__enter__()
+            opened[name] = c
+        deadline = time.monotonic() + 60
+        while opened["default"].get("/ready").status_code != 200:
+            assert time.monotonic() < deadline, "never ready"
+            time.sleep(0.02)
+        yield opened
+    finally:
+        for c in opened.values():
+            c.__exit__(None, None, None)
+
+
+def test_corpus_is_big_enough() -> None:
+    assert len(CASES) >= 40
+    assert len({c[0] for c in CASES}) == len(CASES)
+
+
+@pytest.mark.parametrize(
+    "client_kind, method, path, kwargs, status, code", [c[1:] for c in CASES], ids=[c[0] for c in CASES]
+)
+def test_bad_request(
+    clients: dict[str, TestClient],
+    client_kind: str,
+    method: str,
+    path: str,
+    kwargs: dict[str, Any],
+    status: int,
+    code: str,
+) -> None:
+    c = clients[client_kind]
+    r = c.request(method, path, **kwargs)
+    assert r.status_code == status, r.text[:500]
+    if status == 200:
+        return
+    body = r.json()
+    assert set(body) == {"error"}, body
+    err = body["error"]
+    assert err["code"] == code, err
+    assert err["message"] and err["request_id"] == r.headers["x-request-id"]
+    # Nothing of the request's bulk is echoed back.
+    assert len(r.content) < 4096
