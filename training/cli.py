@@ -13,9 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     tsub = p.add_subparsers(dest="what", required=True)
 
     g = tsub.add_parser("generator", help="train the DMIN generator + PatchGAN")
-    _common(g, steps=12000, batch=32, out="runs/generator")
+    _common(g, steps=8500, batch=32, out="runs/generator")
     g.add_argument("--lr", type=float, default=5e-4)
-    g.add_argument("--lr-step", type=int, default=10000, help="halve the learning rate every N batches")
+    g.add_argument("--lr-step", type=int, default=3500, help="halve the learning rate every N batches (the paper: 10k of 100k; scaled to our 8.5k)")
     g.add_argument("--d-lr", type=float, default=2e-5)
     g.add_argument("--val-every", type=int, default=1000)
     g.add_argument("--max-minutes", type=float, default=0.0, help="stop with a checkpoint after this wall time")

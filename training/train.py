@@ -36,10 +36,10 @@ log = logging.getLogger(__name__)
 class TrainConfig:
     cache: str = ""
     out: str = "runs/generator"
-    steps: int = 12000
+    steps: int = 8500
     batch: int = 32  # global batch, split across processes
     lr: float = 5e-4
-    lr_step: int = 10000  # halve the learning rate every lr_step batches (the paper's schedule)
+    lr_step: int = 3500  # halve every lr_step batches (the paper: 10k of 100k batches; scaled to 8.5k)
     lr_gamma: float = 0.5
     warmup: int = 200
     d_lr: float = 2e-5
