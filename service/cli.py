@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -82,6 +83,10 @@ def _settings(args: argparse.Namespace):  # noqa: ANN202 - Settings, imported la
     return Settings(**over)
 
 
+def _exit_cleanly(signum: int, frame: object) -> None:
+    raise SystemExit(0)
+
+
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -96,6 +101,10 @@ def _serve(args: argparse.Namespace) -> int:
             )
             return 2
     app = create_app(settings)
+    # uvicorn shuts down gracefully on SIGTERM (in-flight requests finish) and then re-raises the
+    # signal; with the default handler the process would die of it (status -15). A handler
+    # that exits 0 makes a requested stop a clean one for supervisors (docker stop, systemd).
+    signal.signal(signal.SIGTERM, _exit_cleanly)
     # One process: the models are shared and RSS stays low; concurrency comes from the
     # micro-batcher and onnxruntime releasing the GIL.
     uvicorn.run(

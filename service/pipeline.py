@@ -55,6 +55,10 @@ _DEFAULT_CONTEXT = 10
 _POSITION_TOL = 1e-4
 
 
+class NonFiniteOutput(RuntimeError):
+    """A model returned NaN or infinity: a server fault (500), never a 200 with bad numbers."""
+
+
 class InternalError(Exception):
     """An unexpected failure of one item, kept with its traceback for the route to re-raise."""
 
@@ -209,6 +213,8 @@ class Pipeline:
         if it.error is not None:
             raise it.error
         probs = self.engine.predict(it.ctx[None])[0]
+        if not np.isfinite(probs).all():
+            raise NonFiniteOutput("the AIN returned non-finite probabilities")
         classes = self.engine.classes
         k = int(np.argmax(probs))
         return LengthResponse(
@@ -353,7 +359,10 @@ class Pipeline:
     # ------------------------------------------------------------------ models
     def _run_ain(self, items: list[_Item]) -> None:
         probs = self.engine.predict(np.stack([it.ctx for it in items]))
-        for it, k in zip(items, np.argmax(probs, axis=1), strict=True):
+        for it, p, k in zip(items, probs, np.argmax(probs, axis=1), strict=True):
+            if not np.isfinite(p).all():  # argmax of NaN is 0: a silent wrong answer
+                self._fail(it, NonFiniteOutput("the AIN returned non-finite probabilities"))
+                continue
             it.n, it.source = self._clamp(self.engine.classes[int(k)]), "ain"
 
     def _run_generator(self, items: list[_Item]) -> None:
@@ -366,6 +375,9 @@ class Pipeline:
             masks.append(mask)
         out = self.engine.generate(np.stack(canvases), np.stack(masks))
         for it, o in zip(items, out, strict=True):
+            if not np.isfinite(o).all():  # one item's NaN fails that item, not its batch
+                self._fail(it, NonFiniteOutput("the generator returned non-finite values"))
+                continue
             it.out = o
 
     # ------------------------------------------------------------------ decode, IK

@@ -1,0 +1,272 @@
+"""Faults: bad model files at start, SIGTERM under load, and exceptions inside inference.
+
+The start-up and SIGTERM cases run the real ``dmin serve`` as a subprocess on a free loopback
+port; the inference faults patch the engine's onnxruntime session in-process (there is no debug
+hook in the service, and none is added for this).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.engine import ModelLoadError
+from service.settings import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()
+WAVE = (ROOT / "service" / "examples" / "wave.bvh").read_text()
+BODY = {"before": {"bvh": WALK}, "after": {"bvh": WAVE}, "frames": 30}
+
+
+def _env(gen: Path, ain: Path, **extra: str) -> dict[str, str]:
+    return {
+        **os.environ,
+        "DMIN_GENERATOR_PATH": str(gen),
+        "DMIN_AIN_PATH": str(ain),
+        "DMIN_API_TOKEN": "",
+        **extra,
+    }
+
+
+def _serve(env: dict[str, str], port: int, out: Any) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=ROOT,
+        env=env,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+    )
+
+
+# ---------------------------------------------------------------- bad model files at start
+
+
+def _no_metadata_copy(src: Path, dst: Path) -> Path:
+    onnx = pytest.importorskip("onnx")
+    m = onnx.load(str(src))
+    del m.metadata_props[:]
+    onnx.save(m, str(dst))
+    return dst
+
+
+def _bad_file(src: Path, folder: Path, fault: str) -> Path:
+    bad = folder / f"bad-{fault}-{src.name}"
+    if fault == "missing":
+        pass
+    elif fault == "garbage":
+        bad.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif fault == "truncated":
+        bad.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
+    elif fault == "empty":
+        bad.write_bytes(b"")
+    elif fault == "directory":
+        bad.mkdir()
+    elif fault == "no-metadata":
+        _no_metadata_copy(src, bad)
+    elif fault == "other-skeleton":
+        onnx = pytest.importorskip("onnx")
+        m = onnx.load(str(src))
+        props = {p.key: p for p in m.metadata_props}
+        lay = json.loads(props["dmin.layout"].value)
+        lay["names"] = [n + "_x" for n in lay["names"]]
+        props["dmin.layout"].value = json.dumps(lay)
+        onnx.save(m, str(bad))
+    return bad
+
+
+def _dmin_serve(env: dict[str, str], port: int) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+# Each subprocess start costs seconds on a busy CI machine: three kinds run as `dmin serve`
+# (the CLI's own check, and two failures inside the lifespan), the rest in-process below.
+@pytest.mark.parametrize(
+    "which, fault, words",
+    [
+        ("generator", "missing", "not found"),
+        ("generator", "garbage", "cannot load"),
+        ("generator", "no-metadata", "dmin.layout"),
+    ],
+)
+def test_dmin_serve_exits_non_zero_naming_the_file(
+    onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int, which: str, fault: str, words: str
+) -> None:
+    gen, ain = onnx_pair
+    bad = _bad_file(gen if which == "generator" else ain, tmp_path, fault)
+    r = _dmin_serve(_env(bad if which == "generator" else gen, bad if which == "ain" else ain), free_port)
+    out = r.stdout + r.stderr
+    assert r.returncode != 0, out[-2000:]
+    assert str(bad) in out and words in out, out[-2000:]
+    assert "Uvicorn running" not in out  # it never listened
+
+
+@pytest.mark.parametrize(
+    "which, fault, words",
+    [
+        ("generator", "truncated", "cannot load"),
+        ("generator", "empty", "cannot load"),
+        ("generator", "directory", "not found"),
+        ("ain", "missing", "not found"),
+        ("ain", "garbage", "cannot load"),
+        ("ain", "other-skeleton", "different skeletons"),
+    ],
+)
+def test_bad_model_file_fails_the_lifespan(
+    onnx_pair: tuple[Path, Path], tmp_path: Path, which: str, fault: str, words: str
+) -> None:
+    gen, ain = onnx_pair
+    bad = _bad_file(gen if which == "generator" else ain, tmp_path, fault)
+    settings = Settings(
+        generator_path=bad if which == "generator" else gen, ain_path=bad if which == "ain" else ain
+    )
+    with pytest.raises(ModelLoadError) as info, TestClient(create_app(settings)):
+        pass
+    msg = str(info.value)
+    assert words in msg and (fault == "other-skeleton" or str(bad) in msg), msg
+
+
+# ---------------------------------------------------------------- SIGTERM under load
+
+
+def test_sigterm_under_load_drops_nothing(
+    onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int
+) -> None:
+    base = f"http://127.0.0.1:{free_port}"
+    log = tmp_path / "server.log"
+    with open(log, "wb") as out:
+        proc = _serve(_env(*onnx_pair), free_port, out)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            try:
+                if httpx.get(base + "/ready", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.05)
+
+        n = 8
+        barrier = threading.Barrier(n + 1, timeout=60)
+        results: list[Any] = [None] * n
+        # Slow enough to be in flight when SIGTERM lands, short enough for the 5 s grace.
+        slow = {"items": [BODY] * 3}
+
+        def worker(i: int) -> None:
+            with httpx.Client(base_url=base, timeout=60) as c:
+                try:
+                    for _ in range(2):  # warm, keep-alive connection
+                        c.post("/interpolate", json={**BODY, "frames": 5}).raise_for_status()
+                    barrier.wait()
+                    r = c.post("/interpolate/batch", json=slow)
+                    ok = r.status_code == 200 and all("error" not in x for x in r.json()["results"])
+                    results[i] = ok or r.status_code
+                except Exception as exc:  # noqa: BLE001 - recorded, asserted below
+                    results[i] = repr(exc)
+
+        threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(n)]
+        for t in threads:
+            t.start()
+        barrier.wait()
+        time.sleep(0.3)  # the requests are on the wire and being served
+        proc.send_signal(signal.SIGTERM)
+        for t in threads:
+            t.join(60)
+        rc = proc.wait(30)
+        assert results == [True] * n, (results, log.read_text()[-3000:])
+        assert rc == 0, log.read_text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+# ---------------------------------------------------------------- faults inside inference
+
+
+class _Boom:
+    """Stands in for an onnxruntime session whose ``run`` fails (or returns NaN)."""
+
+    def __init__(self, real: Any, mode: str) -> None:
+        self.real, self.mode = real, mode
+
+    def run(self, names: Any, feeds: Any) -> Any:
+        if self.mode == "raise":
+            raise RuntimeError("simulated onnxruntime failure /secret/path")
+        out = self.real.run(names, feeds)
+        return [np.full_like(out[0], np.nan)]
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.real, name)
+
+
+@pytest.fixture(scope="module")
+def client(onnx_pair: tuple[Path, Path]) -> Iterator[TestClient]:
+    settings = Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], warmup=False)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        yield c
+
+
+def _is_500(r: httpx.Response, rid: str) -> None:
+    assert r.status_code == 500, r.text[:500]
+    e = r.json()["error"]
+    assert e["code"] == "internal_error" and e["request_id"] == rid == r.headers["x-request-id"]
+    assert "secret" not in r.text and "Traceback" not in r.text
+
+
+@pytest.mark.parametrize("mode", ["raise", "nan"])
+@pytest.mark.parametrize("session", ["_gen", "_ain"])
+def test_inference_fault_is_500_and_the_next_request_succeeds(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch, session: str, mode: str
+) -> None:
+    engine = client.app.state.dmin.engine
+    monkeypatch.setattr(engine, session, _Boom(getattr(engine, session), mode))
+    # The generator runs for frames=N; the AIN when frames is left to it.
+    body = BODY if session == "_gen" else {**BODY, "frames": None}
+    rid = f"fault-{session}-{mode}"
+    _is_500(client.post("/interpolate", json=body, headers={"x-request-id": rid}), rid)
+    if session == "_ain":
+        length = {"before": BODY["before"], "after": BODY["after"]}
+        _is_500(client.post("/predict-length", json=length, headers={"x-request-id": rid}), rid)
+    res = client.post("/interpolate/batch", json={"items": [body, {"before": 1}]})
+    assert res.status_code == 200
+    first, second = res.json()["results"]
+    assert first["error"]["code"] == "internal_error" and second["error"]["code"] == "validation_error"
+    monkeypatch.undo()
+    for b in (BODY, {**BODY, "frames": None}):
+        r = client.post("/interpolate", json=b)
+        assert r.status_code == 200, r.text[:500]
+        assert np.isfinite(np.asarray(r.json()["transition"]["rotations"])).all()
+    assert client.get("/health").status_code == 200
+
+
+def test_copy_of_shipped_models_serves(onnx_pair: tuple[Path, Path], tmp_path: Path) -> None:
+    """The start-up checks do not depend on the file's location or name."""
+    gen, ain = tmp_path / "g.onnx", tmp_path / "a.onnx"
+    shutil.copy(onnx_pair[0], gen)
+    shutil.copy(onnx_pair[1], ain)
+    with TestClient(create_app(Settings(generator_path=gen, ain_path=ain, warmup=False))) as c:
+        assert c.post("/interpolate", json=BODY).status_code == 200
