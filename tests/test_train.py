@@ -15,6 +15,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from motion.dataset import prepare  # noqa: E402
+from training.model import AINConfig, GeneratorConfig  # noqa: E402
 from training.train import (  # noqa: E402
     AINTrainConfig,
     TrainConfig,
@@ -24,7 +25,6 @@ from training.train import (  # noqa: E402
     train_ain,
     train_generator,
 )
-from training.model import AINConfig, GeneratorConfig  # noqa: E402
 
 FIX = Path(__file__).parent / "fixtures" / "bandai"
 ROOT = Path(__file__).resolve().parent.parent
