@@ -18,7 +18,7 @@ import logging
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -212,6 +212,7 @@ class Pipeline:
         self._prepare([it])
         if it.error is not None:
             raise it.error
+        assert it.ctx is not None  # set by _prepare
         probs = self.engine.predict(it.ctx[None])[0]
         if not np.isfinite(probs).all():
             raise NonFiniteOutput("the AIN returned non-finite probabilities")
@@ -310,6 +311,7 @@ class Pipeline:
             raise APIError(
                 503, "model_unavailable", "no model is loaded; only method 'slerp' with frames works"
             )
+        assert it.before is not None  # set by _parse
         b = it.before.motion
         try:
             match = match_skeleton(b, self.engine.layout, it.req.joint_map)
@@ -338,10 +340,12 @@ class Pipeline:
         todo = [it for it in items if it.error is None]
         if not todo:
             return
+        assert self.engine is not None  # _match fails every item without an engine
         lay = self.engine.layout
         c = lay.context
         rs, ps = [], []
         for it in todo:
+            assert it.match is not None and it.before is not None and it.after is not None
             o, s = it.match.order, it.match.scale
             b, a = it.before.motion, it.after.motion
             b_r, b_p = _pad_context(b.lrot[-c:, o], b.lpos[-c:, o] * s, c, at_start=True)
@@ -354,11 +358,13 @@ class Pipeline:
             it.ctx = img[k]
             it.xf = Rigid(xf.rot[k], xf.pos[k])
             it.ref_lpos = ref_lpos[k]
+            assert it.match is not None
             it.ctx_legs = legs[k] / it.match.scale  # clip size, for the IK
 
     # ------------------------------------------------------------------ models
     def _run_ain(self, items: list[_Item]) -> None:
-        probs = self.engine.predict(np.stack([it.ctx for it in items]))
+        assert self.engine is not None  # items reach here only after _prepare
+        probs = self.engine.predict(np.stack([cast(Array, it.ctx) for it in items]))
         for it, p, k in zip(items, probs, np.argmax(probs, axis=1), strict=True):
             if not np.isfinite(p).all():  # argmax of NaN is 0: a silent wrong answer
                 self._fail(it, NonFiniteOutput("the AIN returned non-finite probabilities"))
@@ -366,10 +372,12 @@ class Pipeline:
             it.n, it.source = self._clamp(self.engine.classes[int(k)]), "ain"
 
     def _run_generator(self, items: list[_Item]) -> None:
+        assert self.engine is not None  # items reach here only after _prepare
         lay = self.engine.layout
         c = lay.context
         canvases, masks = [], []
         for it in items:
+            assert it.ctx is not None and it.n is not None  # set by _prepare and _parse/_run_ain
             canvas, mask, it.gap = place(it.ctx[:c], it.ctx[c:], it.n, lay.canvas)
             canvases.append(canvas)
             masks.append(mask)
@@ -387,24 +395,26 @@ class Pipeline:
             if it.req.method == "slerp":
                 self._guard(it, self._slerp)
             else:
+                assert it.n is not None  # set by _parse or _run_ain
                 groups[it.n].append(it)
         lay = self.engine.layout if self.engine is not None else None
         for _, group in groups.items():
             # read_transition on a group of equal gap length.
-            imgs = np.stack([it.out[it.gap[0] : it.gap[1]] for it in group])
-            lrot, lpos, legs = decode(imgs, lay, np.stack([it.ref_lpos for it in group]))
-            inv = Rigid(
-                np.stack([it.xf.rot for it in group]), np.stack([it.xf.pos for it in group])
-            ).inverse()
+            assert lay is not None  # dmin items exist only with an engine
+            imgs = np.stack([cast(Array, it.out)[it.gap[0] : it.gap[1]] for it in group])
+            lrot, lpos, legs = decode(imgs, lay, np.stack([cast(Array, it.ref_lpos) for it in group]))
+            xfs = [cast(Rigid, it.xf) for it in group]
+            inv = Rigid(np.stack([xf.rot for xf in xfs]), np.stack([xf.pos for xf in xfs])).inverse()
             lrot, lpos = apply(lrot, lpos, inv)
             legs = quat.mul_vec(inv.rot[:, None, None, :], legs) + inv.pos[:, None, None, :]
             lrot = quat.unroll(lrot, axis=1)
-            scale = np.array([it.match.scale for it in group])[:, None, None, None]
+            scale = np.array([cast(Match, it.match).scale for it in group])[:, None, None, None]
             lpos, legs = lpos / scale, legs / scale  # back to the clip's size
             for k, it in enumerate(group):
                 it.lrot, it.lpos, it.legs = lrot[k], lpos[k], legs[k]
 
     def _slerp(self, it: _Item) -> None:
+        assert it.before is not None and it.after is not None and it.n is not None
         b, a, n = it.before.motion, it.after.motion, it.n
         lrot = np.concatenate([b.lrot[-1:], np.repeat(b.lrot[-1:], n, 0), a.lrot[:1]])[None]
         lpos = np.concatenate([b.lpos[-1:], np.repeat(b.lpos[-1:], n, 0), a.lpos[:1]])[None]
@@ -414,18 +424,20 @@ class Pipeline:
     def _ik(self, items: list[_Item]) -> None:
         from ik.fix import fix_legs
 
+        assert self.engine is not None  # IK runs on dmin items, which need an engine
         lay = self.engine.layout
         c = lay.context
         parents = np.asarray(lay.parents)
         groups: dict[int, list[_Item]] = defaultdict(list)
         for it in items:
+            assert it.n is not None
             groups[it.n].append(it)
         for _, group in groups.items():
-            lrot = np.stack([it.lrot for it in group])
-            lpos = np.stack([it.lpos for it in group])
-            legs = np.stack([it.legs for it in group])
+            lrot = np.stack([cast(Array, it.lrot) for it in group])
+            lpos = np.stack([cast(Array, it.lpos) for it in group])
+            legs = np.stack([cast(Array, it.legs) for it in group])
             # The context's own leg positions let the IK keep the feet that are planted at a seam.
-            gpos = np.stack([it.ctx_legs for it in group])
+            gpos = np.stack([cast(Array, it.ctx_legs) for it in group])
             fixed, _ = fix_legs(lrot, lpos, parents, lay.legs, legs, gpos[:, :c], gpos[:, c:])
             for k, it in enumerate(group):
                 it.lrot = fixed[k]
@@ -433,8 +445,11 @@ class Pipeline:
 
     # ------------------------------------------------------------------ output
     def _response(self, it: _Item) -> InterpolateResponse:
+        assert it.before is not None and it.lrot is not None and it.lpos is not None
+        assert it.n is not None
         b = it.before.motion
         if it.match is not None:
+            assert self.engine is not None  # a match is made only against an engine
             inv = it.match.inverse
             it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
             root = int(it.match.order[self.engine.layout.root])
@@ -444,12 +459,14 @@ class Pipeline:
         traj = world_positions(it.lrot, it.lpos, b.parents, root)
         # The clip form's "moving" rule: joints whose positions differ from their OFFSET.
         off = np.abs(it.lpos[:, 1:] - b.offsets[None, 1:]).max(axis=(0, 2))
-        moving = [j + 1 for j in np.flatnonzero(off > _POSITION_TOL) if b.has_positions(j + 1)]
+        moving = [
+            j + 1 for j in np.flatnonzero(off > _POSITION_TOL) if b.has_positions(cast(int, j + 1))
+        ]
         # model_construct: the arrays are ours and already the right shape; validating ~10^4
         # floats again (and converting them to lists) costs milliseconds.
         return InterpolateResponse.model_construct(
             frames=it.n,
-            frames_source=it.source,
+            frames_source=cast(Literal["request", "ain"], it.source),
             method=it.req.method,
             fps=round(b.fps, 6),
             joints=list(b.names),
@@ -457,10 +474,12 @@ class Pipeline:
             ik_applied=it.ik_applied,
             # numpy arrays, not lists: service.jsonio writes them to JSON directly.
             transition=Transition.model_construct(
-                root_positions=np.round(it.lpos[:, 0], _DECIMALS),
-                rotations=np.round(it.lrot, _DECIMALS),
-                joint_positions={b.names[j]: np.round(it.lpos[:, j], _DECIMALS) for j in moving},
-                trajectory=np.round(traj, _DECIMALS),
+                root_positions=cast(Any, np.round(it.lpos[:, 0], _DECIMALS)),
+                rotations=cast(Any, np.round(it.lrot, _DECIMALS)),
+                joint_positions={
+                    b.names[j]: cast(Any, np.round(it.lpos[:, j], _DECIMALS)) for j in moving
+                },
+                trajectory=cast(Any, np.round(traj, _DECIMALS)),
             ),
             bvh=bvh,
             timing_ms=Timing(),
@@ -469,6 +488,7 @@ class Pipeline:
     def _bvh(self, it: _Item) -> str:
         """The transition (or before + transition + after) in the before clip's skeleton."""
         b, a = it.before, it.after
+        assert b is not None and a is not None and it.lrot is not None and it.lpos is not None
         ctx = it.req.include_context
         if b.bvh is not None:
             skel = b.bvh.skeleton
