@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -97,7 +98,9 @@ def onnx_predictor(
     """The AIN (an onnxruntime session) as a predictor. Its input is the motion image of the
     context frames, (B, 2C, D), built per window by ``motion.image.make_window`` and
     ``context_image`` exactly as the service builds it."""
-    from motion.image import context_image, make_window
+    from motion.image import Layout, context_image, make_window
+
+    lay = cast(Layout, layout)
 
     def predict(lrot: Array, lpos: Array) -> Array:
         c = context
@@ -106,7 +109,7 @@ def onnx_predictor(
         img = np.stack(
             [
                 context_image(
-                    make_window(lrot[b, :c], lpos[b, :c], lrot[b, c:], lpos[b, c:], 1, layout), layout
+                    make_window(lrot[b, :c], lpos[b, :c], lrot[b, c:], lpos[b, c:], 1, lay), lay
                 )
                 for b in range(len(lrot))
             ]
@@ -164,7 +167,7 @@ def ain_markdown(results: dict[str, dict[str, object]], classes: list[int]) -> s
         lines.append("")
         lines.append("| true \\ pred | " + " | ".join(str(c) for c in classes) + " |")
         lines.append("| --- |" + " ---: |" * len(classes))
-        for c, row in zip(classes, r["confusion"], strict=True):  # type: ignore[arg-type]
+        for c, row in zip(classes, cast(Any, r["confusion"]), strict=True):
             lines.append(f"| {c} | " + " | ".join(str(v) for v in row) + " |")
         lines.append("")
     return "\n".join(lines)

@@ -21,7 +21,7 @@ import logging
 import os
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 from tqdm import tqdm
@@ -247,8 +247,8 @@ def compute_train_stats(
         s2 = (flat**2).sum(0) if s2 is None else s2 + (flat**2).sum(0)
         count += len(flat)
         heights.append(flat[:, list(roles.feet), 1].astype(np.float32))
-    mean = s1 / count
-    std = np.sqrt(np.maximum(s2 / count - mean**2, 0.0))
+    mean = cast(np.ndarray, s1) / count  # set by the loop over the (non-empty) batches
+    std = np.sqrt(np.maximum(cast(np.ndarray, s2) / count - mean**2, 0.0))
     h = np.concatenate(heights, axis=0)
     contact = np.percentile(h, CONTACT_PERCENTILE, axis=0) + CONTACT_MARGIN
     return TrainStats(mean, std, contact, len(clips), fingerprint)

@@ -205,7 +205,7 @@ def write_gif(data: RenderData, out: Path, fps: float | None = None, size: tuple
     fps = fps or 1.0 / data.frame_time
     anim = FuncAnimation(fig, draw, frames=n, interval=1000.0 / fps, blit=False)
     out.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(out), writer=PillowWriter(fps=fps))
+    anim.save(str(out), writer=PillowWriter(fps=fps))  # type: ignore[arg-type]  # stubs say int; a float works
     plt.close(fig)
     return out
 

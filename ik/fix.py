@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -77,7 +78,7 @@ class LegChains:
             chains = tuple(tuple(names.index(n) for n in leg) for leg in legs)
         except ValueError as e:
             raise ValueError(f"leg joint not in the skeleton: {e}") from None
-        return cls(chains, ("left", "right")[: len(chains)] if len(chains) <= 2 else tuple(map(str, range(len(chains)))))
+        return cls(cast("tuple[tuple[int, int, int, int], ...]", chains), ("left", "right")[: len(chains)] if len(chains) <= 2 else tuple(map(str, range(len(chains)))))
 
     @classmethod
     def coerce(cls, legs: LegChains | Sequence[Sequence[int]]) -> LegChains:
@@ -86,7 +87,7 @@ class LegChains:
             return legs
         chains = tuple(tuple(int(j) for j in c) for c in legs)
         names = ("left", "right") if len(chains) == 2 else tuple(str(i) for i in range(len(chains)))
-        return cls(chains, names)
+        return cls(cast("tuple[tuple[int, int, int, int], ...]", chains), names)
 
     @property
     def joints(self) -> tuple[int, ...]:

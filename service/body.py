@@ -22,7 +22,7 @@ M = TypeVar("M", bound=BaseModel)
 try:  # twice as fast as json.loads on a batch body full of BVH strings
     from orjson import loads as _loads
 except ModuleNotFoundError:  # pragma: no cover
-    _loads = json.loads
+    _loads = json.loads  # type: ignore[assignment]  # same call, orjson's stub is narrower
 
 _DELTA = np.zeros(256, dtype=np.int8)
 _DELTA[ord("[")] = _DELTA[ord("{")] = 1

@@ -16,7 +16,7 @@ from fastapi.responses import Response
 try:
     import orjson
 except ModuleNotFoundError:  # pragma: no cover - orjson is a dependency; keep working without it
-    orjson = None
+    orjson = None  # type: ignore[assignment]  # optional-module fallback
 
 
 def _default(o: Any) -> Any:
