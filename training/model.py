@@ -123,6 +123,9 @@ class AdaINBranch(nn.Module):
 
 
 class Generator(nn.Module):
+    mean: Tensor  # buffers, registered in __init__
+    std: Tensor
+
     def __init__(self, cfg: GeneratorConfig) -> None:
         super().__init__()
         self.cfg = cfg
@@ -137,6 +140,7 @@ class Generator(nn.Module):
         self.out = nn.Conv1d(c + (cfg.adain_channels if cfg.adain else 0), d, 3, padding=1)
         # Start as the interpolation baseline: the network only learns the correction.
         nn.init.zeros_(self.out.weight)
+        assert self.out.bias is not None  # Conv1d(bias=True)
         nn.init.zeros_(self.out.bias)
 
     def set_normalisation(self, mean: Tensor, std: Tensor) -> None:
@@ -259,6 +263,9 @@ class Discriminator(nn.Module):
 
 class AIN(nn.Module):
     """Three conv-bn-relu blocks and a fully connected layer: gap-length class from context."""
+
+    mean: Tensor  # buffers, registered in __init__
+    std: Tensor
 
     def __init__(self, cfg: AINConfig) -> None:
         super().__init__()
