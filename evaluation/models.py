@@ -113,7 +113,9 @@ def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frame
         # Batched: fix_legs takes any leading axes; legs are the image's leg columns, which are
         # in chains.joints order, in the windows' world frame (read_transition put them there).
         r_new, info = fix.fix_legs(r, p, parents, chains, legs, before, after)
-        errors.setdefault(e - s, []).append((info["mean_error_before"], info["mean_error"], len(r)))
+        errors.setdefault(e - s, []).append(
+            (info.get("mean_error_before", np.nan), info.get("mean_error", np.nan), len(r))
+        )
         log.debug(
             "IK: foot/toe error %.3f -> %.3f cm",
             info.get("mean_error_before", np.nan),
