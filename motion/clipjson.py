@@ -134,7 +134,7 @@ def clip_to_motion(d: Any, limits: BVHLimits | None = None) -> Motion:
     order = _tree_order(parents, roots[0], names)
 
     fps = d["fps"]
-    if not _is_number(fps) or not math.isfinite(fps) or fps <= 0:
+    if not _is_number(fps) or not _finite(fps) or fps <= 0:
         raise ClipError("fps", f"expected a positive number, got {_show(fps)}")
 
     rot = _array(d["rotations"], "rotations", (None, num_joints, 4), ("frames", "joints", "numbers"))
@@ -143,11 +143,16 @@ def clip_to_motion(d: Any, limits: BVHLimits | None = None) -> Motion:
         raise ClipError("rotations", "no frames")
     if num_frames > limits.max_frames:
         raise ClipError("rotations", f"{num_frames} frames, more than the limit of {limits.max_frames}")
-    norms = np.linalg.norm(rot, axis=-1)
+    # Scaled by the largest component first: the norm of (1e308, 1e308, 0, 0) overflows to
+    # inf, and dividing by it would turn a valid rotation into a zero quaternion.
+    scale = np.abs(rot).max(axis=-1, initial=0.0)
+    unit = rot / np.where(scale > 0, scale, 1.0)[..., None]
+    unit_norms = np.linalg.norm(unit, axis=-1)
+    norms = unit_norms * scale
     if (norms < _ZERO).any():
         f, j = np.argwhere(norms < _ZERO)[0]
         raise ClipError(f"rotations[{f}][{j}]", "zero-length quaternion")
-    rot = rot / norms[..., None]
+    rot = unit / unit_norms[..., None]
 
     root_pos = _array(d["root_positions"], "root_positions", (num_frames, 3), ("frames", "numbers"))
     lpos = np.repeat(offsets[None], num_frames, axis=0)
@@ -228,6 +233,14 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool | np.bool_)
 
 
+def _finite(v: Any) -> bool:
+    """math.isfinite without its OverflowError: a JSON integer of 400 digits is not a float."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _key_path(base: str, key: Any) -> str:
     return f"{base}.{key}" if isinstance(key, str) and _IDENT.match(key) else f"{base}[{key!r}]"
 
@@ -275,7 +288,7 @@ def _skeleton(sk: Any, limits: BVHLimits) -> tuple[list[str], list[str | None], 
             if not isinstance(ch, Sequence) or isinstance(ch, str):
                 raise ClipError(cpath, f"expected a list of channel names, got {_kind(ch)}")
             for k, c in enumerate(ch):
-                if c not in _VALID_CHANNELS:
+                if not isinstance(c, str) or c not in _VALID_CHANNELS:
                     raise ClipError(f"{cpath}[{k}]", f"unknown channel name {_show(c)}")
             if len(set(ch)) != len(ch):
                 raise ClipError(cpath, "a channel appears twice")
@@ -350,7 +363,7 @@ def _diagnose(value: Any, path: str, shape: tuple[int | None, ...], what: tuple[
         for k, v in enumerate(value):
             if not _is_number(v):
                 raise ClipError(f"{path}[{k}]", f"expected a number, got {_show(v)}")
-            if not math.isfinite(v):
+            if not _finite(v):
                 raise ClipError(f"{path}[{k}]", f"{v} is not finite (NaN and infinity are not allowed)")
         return
     if not isinstance(value, Sequence | np.ndarray) or isinstance(value, str):

@@ -159,6 +159,12 @@ CASES: list[tuple[str, str, str, str, dict[str, Any], int, str]] = [
     ("clip-overflow-number", "default", "POST", "/interpolate",
      {"content": json.dumps(clip(lambda c: _set(c, ("root_positions", 0, 1), 1.5))).replace("1.5", "1e999", 1),
       "headers": {"content-type": "application/json"}}, 422, "invalid_clip"),
+    ("clip-fps-400-digit-integer", "default", "POST", "/interpolate",  # was a 500 (OverflowError)
+     {"content": json.dumps(clip(lambda c: c.update(fps=12345))).replace("12345", "9" * 400, 1),
+      "headers": {"content-type": "application/json"}}, 422, "invalid_clip"),
+    ("clip-channel-name-a-list", "default", "POST", "/interpolate",  # was a 500 (TypeError)
+     {"json": clip(lambda c: _set(c, ("skeleton", "joints", 1, "channels"), [["Xrotation"]]))},
+     422, "invalid_clip"),
     ("clip-number-as-string", "default", "POST", "/interpolate",
      {"json": clip(lambda c: _set(c, ("root_positions", 0, 0), "1.0"))}, 422, "invalid_clip"),
     ("clip-one-frame-is-padded", "default", "POST", "/interpolate",

@@ -1,0 +1,260 @@
+"""Fuzzing the two parsers a request reaches: motion.bvh (BVH text) and motion.clipjson (the
+JSON clip form). Whatever the input, only BVHError / ClipError may come out, and each parse is
+bounded in time.
+
+tests/test_bvh.py already fuzzes the BVH reader with random bytes and single-character edits of
+a tiny file; here the inputs are token-level: real Bandai clips (tests/fixtures/bandai) cut,
+with tokens swapped, dropped, duplicated or replaced by huge numbers, braces nested deep, and
+JSON clips generated or taken from a real file with one field broken. CI runs ~200 examples
+in all; ``scripts/fuzz_long.py`` runs the same checks for as many cases as you ask.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from motion.bvh import BVHError, BVHLimits, read_bvh
+from motion.clipjson import ClipError, clip_to_motion, motion_to_clip
+
+ROOT = Path(__file__).resolve().parent.parent
+BANDAI = Path(__file__).resolve().parent / "fixtures" / "bandai"
+EXAMPLES = ROOT / "service" / "examples"
+# Seconds one parse may take on a loaded CI machine; real clips parse in a few ms.
+PARSE_BOUND_S = 2.0
+LIMITS = BVHLimits()
+
+
+def _real_texts() -> list[str]:
+    files = sorted(BANDAI.glob("*.bvh")) or sorted(EXAMPLES.glob("*.bvh"))
+    out = []
+    for f in files[:3]:
+        text = f.read_text()
+        # Keep the hierarchy and the first 12 frames: the same grammar, a fraction of the time.
+        head, motion = text.split("MOTION", 1)
+        lines = motion.strip().splitlines()
+        rows = lines[2:14]
+        out.append(f"{head}MOTION\nFrames: {len(rows)}\n{lines[1]}\n" + "\n".join(rows) + "\n")
+    return out
+
+
+REAL = _real_texts()
+REAL_CLIPS = [motion_to_clip(read_bvh(t)) for t in REAL[:2]]
+
+HUGE = ["1e308", "1e309", "-1e999", "9" * 400, "nan", "inf", "-0", "0x10", "1_000", "１２"]
+KEYWORDS = [
+    "{",
+    "}",
+    "ROOT",
+    "JOINT",
+    "End",
+    "Site",
+    "OFFSET",
+    "CHANNELS",
+    "MOTION",
+    "Frames:",
+    "Frame",
+    "Time:",
+]
+
+
+# ---------------------------------------------------------------- strategies
+
+
+@st.composite
+def mutated_bvh(draw: st.DrawFn) -> str:
+    """A real clip with 1-4 token-level edits, maybe cut short."""
+    text = draw(st.sampled_from(REAL))
+    tokens = text.split(" ")
+    for _ in range(draw(st.integers(1, 4))):
+        i = draw(st.integers(0, len(tokens) - 1))
+        op = draw(st.sampled_from(["swap", "drop", "dup", "huge", "keyword", "newline"]))
+        if op == "swap":
+            j = draw(st.integers(0, len(tokens) - 1))
+            tokens[i], tokens[j] = tokens[j], tokens[i]
+        elif op == "drop":
+            del tokens[i]
+        elif op == "dup":
+            tokens.insert(i, tokens[i])
+        elif op == "huge":
+            tokens[i] = draw(st.sampled_from(HUGE))
+        elif op == "keyword":
+            tokens[i] = draw(st.sampled_from(KEYWORDS))
+        else:
+            tokens[i] = tokens[i] + "\n"
+        if not tokens:
+            break
+    out = " ".join(tokens)
+    if draw(st.booleans()):
+        out = out[: draw(st.integers(0, len(out)))]
+    return out
+
+
+@st.composite
+def nested_bvh(draw: st.DrawFn) -> str:
+    """Joints nested deeper than any skeleton, or braces with nothing in them."""
+    depth = draw(st.integers(1, 3000))
+    if draw(st.booleans()):
+        body = "".join(
+            f"JOINT j{k}\n{{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n" for k in range(depth)
+        )
+        tail = "}\n" * draw(st.integers(0, depth + 1))
+        return "HIERARCHY\nROOT r\n{\nOFFSET 0 0 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n" + body + tail
+    return "HIERARCHY\nROOT r\n" + "{" * depth + "}" * draw(st.integers(0, depth))
+
+
+_json_leaf = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=8),
+)
+json_values = st.recursive(
+    _json_leaf,
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=6), inner, max_size=5),
+    max_leaves=40,
+)
+
+_CLIP_KEYS = ["skeleton", "fps", "root_positions", "rotations", "joint_positions", "end_sites"]
+
+
+@st.composite
+def broken_clip(draw: st.DrawFn) -> Any:
+    """A real clip (JSON form) with one field, somewhere down its tree, replaced or removed."""
+    clip = copy.deepcopy(draw(st.sampled_from(REAL_CLIPS)))
+    node: Any = clip
+    key: Any = draw(st.sampled_from([k for k in _CLIP_KEYS if k in clip]))
+    parent: Any = clip
+    for _ in range(draw(st.integers(0, 4))):
+        child = parent[key]
+        if isinstance(child, dict) and child:
+            parent, key = child, draw(st.sampled_from(sorted(child)))
+        elif isinstance(child, list) and child:
+            parent, key = child, draw(st.integers(0, len(child) - 1))
+        else:
+            break
+    node = parent
+    if draw(st.integers(0, 4)) == 0 and isinstance(node, dict):
+        del node[key]
+    else:
+        node[key] = draw(
+            st.one_of(
+                json_values,
+                st.sampled_from([float("nan"), float("inf"), -1e308, 1e308, 0, [], {}, "", [[[]]]]),
+                st.just(_deep(draw(st.integers(50, 2000)))),
+            )
+        )
+    return clip
+
+
+def _deep(n: int) -> Any:
+    v: Any = [1.0, 0.0, 0.0, 0.0]
+    for _ in range(n):
+        v = [v]
+    return v
+
+
+# ---------------------------------------------------------------- checks (shared with scripts/fuzz_long.py)
+
+
+def check_bvh(text: str | bytes) -> None:
+    t0 = time.perf_counter()
+    try:
+        m = read_bvh(text, limits=LIMITS) if isinstance(text, str) else read_bvh(text)
+    except BVHError as e:
+        assert e.message
+    else:
+        assert np.isfinite(m.lrot).all() and np.isfinite(m.lpos).all()
+        assert m.num_frames >= 1 and m.frame_time > 0
+    dt = time.perf_counter() - t0
+    assert dt < PARSE_BOUND_S, f"parse took {dt:.2f} s"
+
+
+def check_clip(obj: Any) -> None:
+    t0 = time.perf_counter()
+    try:
+        m = clip_to_motion(obj)
+    except ClipError as e:
+        assert str(e)
+    else:
+        assert np.isfinite(m.lrot).all() and np.isfinite(m.lpos).all()
+        np.testing.assert_allclose(np.linalg.norm(m.lrot, axis=-1), 1.0, atol=1e-6)
+        assert math.isfinite(m.frame_time) and m.frame_time > 0
+    dt = time.perf_counter() - t0
+    assert dt < PARSE_BOUND_S, f"validation took {dt:.2f} s"
+
+
+def check_clip_json(raw: str) -> None:
+    """The way the service sees a clip: JSON text first (orjson/json), then the validator."""
+    try:
+        obj = json.loads(raw)
+    except (ValueError, RecursionError):
+        return
+    check_clip(obj)
+
+
+# ---------------------------------------------------------------- CI tests (~200 examples)
+
+_FAST = settings(
+    max_examples=50,
+    deadline=int(PARSE_BOUND_S * 1000),
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    database=None,
+)
+
+
+def test_real_texts_parse() -> None:
+    assert REAL and REAL_CLIPS
+    for t in REAL:
+        assert read_bvh(t).num_frames == 12
+
+
+@_FAST
+@given(mutated_bvh())
+def test_mutated_real_bvh(text: str) -> None:
+    check_bvh(text)
+
+
+@settings(_FAST, max_examples=20)
+@given(nested_bvh())
+def test_nested_bvh(text: str) -> None:
+    check_bvh(text)
+
+
+@settings(_FAST, max_examples=30)
+@given(json_values)
+def test_generated_json_clip(obj: Any) -> None:
+    check_clip(obj)
+    check_clip({"skeleton": obj, "fps": 30, "root_positions": obj, "rotations": obj})
+
+
+@_FAST
+@given(broken_clip())
+def test_real_clip_one_field_broken(obj: Any) -> None:
+    check_clip(obj)
+
+
+@settings(_FAST, max_examples=20)
+@given(st.binary(max_size=400), st.sampled_from(REAL))
+def test_bytes_spliced_into_real_bvh(junk: bytes, text: str) -> None:
+    raw = text.encode()
+    at = len(raw) // 3
+    check_bvh(raw[:at] + junk + raw[at:])
+
+
+def test_huge_deep_inputs_are_bounded() -> None:
+    check_bvh("HIERARCHY\nROOT r\n" + "{" * 200_000)
+    check_clip({"skeleton": {"joints": _deep(5000)}, "fps": 30, "root_positions": [], "rotations": []})
+    check_clip({**REAL_CLIPS[0], "rotations": _deep(5000)})
+    with pytest.raises(ClipError):
+        clip_to_motion({**REAL_CLIPS[0], "fps": 10**400})
