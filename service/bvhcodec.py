@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from motion import quat
-from motion.bvh import BVHLimits, read_bvh
+from motion.bvh import BVHLimits, parse_bvh
 from motion.clip import POSITION_CHANNELS, Motion
 
 Array = np.ndarray
@@ -157,7 +157,9 @@ class BVHCodec:
     def _slow(
         self, text: str, limits: BVHLimits, header: str | None, keep: tuple[str, int] | None = None
     ) -> ParsedBVH:
-        motion = read_bvh(text, limits)  # raises BVHError naming the problem
+        # parse_bvh, never read_bvh: a one-line str is a *path* to read_bvh, and this text comes
+        # from a request (docs/security.md).
+        motion = parse_bvh(text, limits)  # raises BVHError naming the problem
         if header is None:
             m = _MOTION.search(text)
             header = text[: m.start()] if m else ""

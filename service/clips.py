@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from motion.bvh import BVHError, BVHLimits, read_bvh
+from motion.bvh import BVHError, BVHLimits, parse_bvh
 from motion.clip import POSITION_CHANNELS, Motion
 from motion.image import Layout
 from service.errors import APIError
@@ -40,7 +40,8 @@ def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: Clip
         m = clip
     elif isinstance(clip, BVHClip):
         try:
-            m = read_bvh(clip.bvh, limits.bvh()) if clip.bvh.strip() else _empty(which)
+            # parse_bvh: request text is never taken for a path (read_bvh would).
+            m = parse_bvh(clip.bvh, limits.bvh()) if clip.bvh.strip() else _empty(which)
         except BVHError as exc:
             raise APIError(
                 422,

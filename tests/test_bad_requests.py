@@ -339,3 +339,25 @@ def test_bad_request(
     assert err["message"] and err["request_id"] == r.headers["x-request-id"]
     # Nothing of the request's bulk is echoed back.
     assert len(r.content) < 4096
+
+
+@pytest.mark.parametrize(
+    "path", [str(ROOT / "service" / "examples" / "walk.bvh"), "/etc/passwd", "service/examples/wave.bvh"]
+)
+def test_bvh_text_is_never_a_path(clients: dict[str, TestClient], path: str) -> None:
+    """motion.bvh.read_bvh takes a one-line str for a file name; the service must not (it used
+    to: a request could read any BVH on the server, and the first line of any other file)."""
+    c = clients["default"]
+    secret = Path(path if path.startswith("/") else ROOT / path)
+    first = secret.read_text().splitlines()[0] if secret.is_file() else "HIERARCHY"
+    for kw in (
+        {"json": {**BODY, "before": {"bvh": path}}},
+        {"json": {"before": {"bvh": path}, "after": BODY["after"]}},
+        {"files": {"before": ("a.bvh", path), "after": ("b.bvh", WAVE)}},
+    ):
+        url = "/predict-length" if "frames" not in kw.get("json", {"frames": 1}) else "/interpolate"
+        r = c.post(url, **kw)
+        assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_bvh", r.text[:300]
+        assert "HIERARCHY" in r.json()["error"]["message"]  # "expected 'HIERARCHY' at the start"
+        if first != "HIERARCHY":
+            assert first not in r.text
