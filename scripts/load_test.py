@@ -152,7 +152,10 @@ def main(argv: list[str] | None = None) -> int:
         rss_start = rss_mb(proc.pid)
         phase["measure"] = True
         t0 = time.perf_counter()
-        time.sleep(args.seconds)
+        series = [round(rss_start, 1)]
+        while (left := args.seconds - (time.perf_counter() - t0)) > 0:
+            time.sleep(min(10.0, left))
+            series.append(round(rss_mb(proc.pid), 1))  # every 10 s: a leak climbs, a warm-up flattens
         phase["measure"] = False
         wall = time.perf_counter() - t0
         rss_end = rss_mb(proc.pid)
@@ -174,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             "routes": {k: {"n": len(v), "p50_ms": ms(v, 50), "p99_ms": ms(v, 99)} for k, v in lat.items()},
             "ready_s": round(ready_s, 2),
             "rss_mb": {"ready": round(rss_ready, 1), "start": round(rss_start, 1), "end": round(rss_end, 1)},
+            "rss_series_mb": series,
             "rss_growth_pct": round(100 * (rss_end - rss_start) / rss_start, 1),
             "cpus": os.cpu_count(),
             "loadavg_1m": round(os.getloadavg()[0], 2),
