@@ -102,3 +102,31 @@ def test_torchrun_two_processes(cache, tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     _, _, ck = load_generator(out / "last.pt")
     assert ck["step"] == 3
+
+
+def test_tiny_train_export_serve(cache, tmp_path):
+    """The whole path on the fixtures: train both nets a few steps, export, serve, interpolate."""
+    from fastapi.testclient import TestClient
+
+    from export.onnx import export_ain, export_generator
+    from service.app import create_app
+    from service.settings import Settings
+
+    train_generator(_cfg(cache, tmp_path / "g", 2), GeneratorConfig(**vars(TINY)))
+    cfg = AINTrainConfig(cache=str(cache), out=str(tmp_path / "a"), steps=2, batch=8, val_every=2, val_windows=8, threads=1)
+    train_ain(cfg, AINConfig(channels=8, classes=(5, 25, 45)))
+    g, layout, _ = load_generator(tmp_path / "g" / "last.pt")
+    a, _, _ = load_ain(tmp_path / "a" / "last.pt")
+    gp = export_generator(g, layout, tmp_path / "m" / "dmin-generator.onnx", "tiny", {"fps": 30})
+    ap = export_ain(a, layout, tmp_path / "m" / "dmin-ain.onnx", "tiny", {"fps": 30})
+    with TestClient(create_app(Settings(generator_path=gp, ain_path=ap))) as client:
+        assert client.get("/model").status_code == 200
+        before = (FIX / "dataset-2_walk_normal_010.bvh").read_text()
+        after = (FIX / "dataset-2_run_active_048.bvh").read_text()
+        r = client.post("/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["frames_source"] == "ain" and body["frames"] in (5, 25, 45)
+        rot = np.asarray(body["transition"]["rotations"])
+        assert rot.shape == (body["frames"], 22, 4)
+        np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
