@@ -34,6 +34,11 @@ class ClipLimits:
         return BVHLimits(max_joints=self.max_joints, max_frames=self.max_frames, max_bytes=self.max_bytes)
 
 
+def bvh_error(which: str, exc: BVHError) -> APIError:
+    """The 422 for a BVH that does not parse, naming the clip and the line."""
+    return APIError(422, "invalid_bvh", f"{which}: {exc}", {"clip": which, "line": exc.line, "reason": exc.message})
+
+
 def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: ClipLimits) -> Motion:
     """A request clip (BVH text or the JSON clip form) -> Motion; ``which`` names it in errors."""
     if isinstance(clip, Motion):
@@ -43,12 +48,7 @@ def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: Clip
             # parse_bvh: request text is never taken for a path (read_bvh would).
             m = parse_bvh(clip.bvh, limits.bvh()) if clip.bvh.strip() else _empty(which)
         except BVHError as exc:
-            raise APIError(
-                422,
-                "invalid_bvh",
-                f"{which}: {exc}",
-                {"clip": which, "line": exc.line, "reason": exc.message},
-            ) from None
+            raise bvh_error(which, exc) from None
     elif isinstance(clip, dict):
         m = _from_json_form(clip, which, limits.bvh())
     else:  # pragma: no cover - pydantic rules this out

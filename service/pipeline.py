@@ -29,7 +29,7 @@ from motion.canonical import Rigid, apply
 from motion.clip import Motion
 from motion.image import decode, place
 from service.bvhcodec import BVHCodec, ParsedBVH
-from service.clips import ClipLimits, Match, check_pair, match_skeleton, parse_clip
+from service.clips import ClipLimits, Match, bvh_error, check_pair, match_skeleton, parse_clip
 from service.engine import Engine
 from service.errors import APIError
 from service.schemas import (
@@ -270,12 +270,7 @@ class Pipeline:
             try:
                 p = self.codec.read(text, self.limits.bvh(), keep)
             except BVHError as exc:
-                raise APIError(
-                    422,
-                    "invalid_bvh",
-                    f"{which}: {exc}",
-                    {"clip": which, "line": exc.line, "reason": exc.message},
-                ) from None
+                raise bvh_error(which, exc) from None
             parse_clip(p.motion, which, self.limits)  # the shared size checks
             return Clip(p.motion, p.total, p.start, p)
         m = parse_clip(clip, which, self.limits)
