@@ -18,7 +18,7 @@ import onnx
 import torch
 
 from motion.image import Layout, place
-from training.model import AIN, AINConfig, Generator, GeneratorConfig
+from training.model import AIN, AINConfig, Generator, GeneratorConfig, config_dict
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +91,7 @@ def export_generator(model: Generator, layout: Layout, path: str | Path, version
         "dmin.model_version": version,
         "dmin.training_data": TRAINING_DATA,
         "dmin.license": LICENSE,
-        "dmin.config": json.dumps({"model": _cfg(model.cfg), **(extra or {})}),
+        "dmin.config": json.dumps({"model": config_dict(model.cfg), **(extra or {})}),
         "dmin.inputs": json.dumps({"motion": "(B, T, D) raw motion image", "mask": "(B, T, 2) gap rows, real context rows"}),
     }
     _set_metadata(path, meta)
@@ -114,17 +114,11 @@ def export_ain(model: AIN, layout: Layout, path: str | Path, version: str, extra
         "dmin.model_version": version,
         "dmin.training_data": TRAINING_DATA,
         "dmin.license": LICENSE,
-        "dmin.config": json.dumps({"model": _cfg(model.cfg), **(extra or {})}),
+        "dmin.config": json.dumps({"model": config_dict(model.cfg), **(extra or {})}),
     }
     _set_metadata(path, meta)
     log.info("wrote %s (%.1f MB)", path, path.stat().st_size / 1e6)
     return path
-
-
-def _cfg(cfg: GeneratorConfig | AINConfig) -> dict:
-    from dataclasses import asdict
-
-    return asdict(cfg)
 
 
 def random_models(layout: Layout, out_dir: str | Path, seed: int = 0) -> tuple[Path, Path]:

@@ -130,3 +130,19 @@ def test_tiny_train_export_serve(cache, tmp_path):
         rot = np.asarray(body["transition"]["rotations"])
         assert rot.shape == (body["frames"], 22, 4)
         np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
+
+
+def test_fast_window_equals_cut_window(cache):
+    """The training sampler's FK-free window is the service's canonical window."""
+    from motion.dataset import load_cache
+    from motion.image import Layout
+    from training.data import WindowSampler, cut_window, fast_window
+
+    c = load_cache(cache)
+    layout = Layout.from_skeleton(c.names, c.parents, c.offsets)
+    sampler = WindowSampler(c.lrot, c.lpos, c.clip_start, c.clip_len, layout, seed=3)
+    for n in (1, 17, sampler.max_gap):
+        s, need = sampler.draw(n)
+        lr, lp = c.lrot[s : s + need].astype(float), c.lpos[s : s + need].astype(float)
+        for a, b in zip(cut_window(lr, lp, 0, n, layout), fast_window(c.lrot, c.lpos, sampler.gpos, s, n, layout), strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-3)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
 
 _LOSSES = ("mask", "overlap", "smooth", "bpe", "ssim", "grot", "adv", "pos")
 
@@ -84,5 +83,3 @@ def _run_ain(args: argparse.Namespace) -> int:
     train_ain(cfg, AINConfig(classes=tuple(int(c) for c in args.classes.split(","))))
     return 0
 
-
-__all__ = ["register", "fields"]

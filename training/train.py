@@ -182,7 +182,7 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
     disc = Discriminator(layout.width).to(d.device)
     opt_g = torch.optim.Adam(g.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     opt_d = torch.optim.Adam(disc.parameters(), lr=cfg.d_lr, betas=(0.5, 0.999))
-    step, best = 0, math.inf
+    step, best, wall = 0, math.inf, 0.0
     ck_path = out / "last.pt"
     if cfg.resume and ck_path.exists():
         ck = torch.load(ck_path, map_location=d.device, weights_only=False)
@@ -192,6 +192,7 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
         opt_d.load_state_dict(ck["opt_d"])
         step, best = ck["step"], ck["best_val"]
         pos_std_np = ck["pos_std"]
+        wall = float(ck.get("wall_s", 0.0))
         log.info("resumed from %s at step %d", ck_path, step)
     else:
         mean, std = normalisation(tr)
@@ -204,7 +205,7 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
     pos_std = torch.from_numpy(pos_std_np).to(d.device)
     gm: nn.Module = nn.parallel.DistributedDataParallel(g) if d.world > 1 else g
     dm: nn.Module = nn.parallel.DistributedDataParallel(disc) if d.world > 1 else disc
-    val = tuple(x.to(d.device) for x in _to(fixed_windows(va, cfg.val_windows), d.device))
+    val = _to(fixed_windows(va, cfg.val_windows), d.device)
     w = cfg.weights
     per_rank = max(1, cfg.batch // d.world)
 
@@ -226,11 +227,8 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
             path,
         )
 
-    wall = 0.0
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
-        if cfg.resume and ck_path.exists():
-            wall = float(torch.load(ck_path, map_location="cpu", weights_only=False).get("wall_s", 0.0))
     log_file = (out / "log.csv").open("a", newline="") if d.main else None
     writer = None
     t0 = time.perf_counter()
