@@ -285,30 +285,44 @@ def _plant_weights(run: Array, seam: Array, other_seam: Array, other_known: bool
 def _lock_interior(tgt: Array, free: Array, blend: int, up: int) -> Array:
     """Hold each contact run of ``free`` (..., n) at its mean horizontal position.
 
-    tgt (..., n, 3) targets; free: predicted contact frames that no seam plant covers. The
-    offset (mean - prediction) eases to zero over ``blend`` frames on both sides of a run. Runs
-    are few and short, so a loop over tracks is cheaper than vectorising the bookkeeping.
+    tgt (..., n, 3) targets; free: predicted contact frames that no seam plant covers. Runs of
+    two or more frames are held at their mean; the offset (mean - prediction) at a run's edge
+    frame eases to zero over ``blend`` frames outside it (never into another contact frame);
+    where two runs' easing meet, the larger weight wins (the earlier run on a tie). Vectorised
+    over tracks and frames: a batch of transitions costs about what one does.
     """
     n = tgt.shape[-2]
-    flat_t = tgt.reshape(-1, n, 3).copy()
-    flat_f = free.reshape(-1, n)
-    horiz = [a for a in range(3) if a != up]
-    for i in np.flatnonzero(flat_f.sum(-1) >= 2):
-        f = flat_f[i]
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], f.astype(np.int8), [0]])))
-        delta = np.zeros((n, 3))
-        weight = np.zeros(n)
-        for a, b in zip(edges[::2], edges[1::2], strict=True):
-            if b - a < 2:
-                continue
-            anchor = flat_t[i, a:b][:, horiz].mean(0)
-            delta[a:b, horiz] = anchor - flat_t[i, a:b][:, horiz]
-            weight[a:b] = 1.0
-            for k in range(1, blend + 1):
-                wk = 1.0 - _smoothstep(np.array(k / (blend + 1.0)))
-                for j, edge in ((a - k, a), (b - 1 + k, b - 1)):
-                    if 0 <= j < n and not f[j] and wk > weight[j]:
-                        weight[j] = wk
-                        delta[j, horiz] = delta[edge, horiz]
-        flat_t[i] += weight[:, None] * delta
-    return flat_t.reshape(tgt.shape)
+    t = np.array(tgt, dtype=np.float64).reshape(-1, n, 3)
+    f = np.asarray(free, dtype=bool).reshape(-1, n)
+    if n < 2 or not f.any():
+        return t.reshape(tgt.shape)
+    tracks = len(f)
+    idx = np.arange(n)
+    edge0 = np.zeros((tracks, 1), dtype=bool)
+    starts = f & ~np.concatenate([edge0, f[:, :-1]], axis=1)
+    ends = f & ~np.concatenate([f[:, 1:], edge0], axis=1)  # last frame of a run
+    # Run bounds [a, b] of the run through each contact frame.
+    a = np.maximum.accumulate(np.where(starts, idx, 0), axis=1)
+    b = np.minimum.accumulate(np.where(ends, idx, n)[:, ::-1], axis=1)[:, ::-1]
+    b = np.minimum(b, n - 1)
+    length = b - a + 1
+    held = f & (length >= 2)
+    horiz = [ax for ax in range(3) if ax != up]
+    h = t[..., horiz]  # (tracks, n, 2)
+    cs = np.concatenate([np.zeros((tracks, 1, len(horiz))), np.cumsum(h, axis=1)], axis=1)
+    mean = (np.take_along_axis(cs, (b + 1)[..., None], 1) - np.take_along_axis(cs, a[..., None], 1)) / length[..., None]
+    delta = np.where(held[..., None], mean - h, 0.0)
+    # Easing: the nearest held run's edge on each side of a free frame.
+    far = n + blend + 1
+    left = np.maximum.accumulate(np.where(ends & held, idx, -far), axis=1)
+    right = np.minimum.accumulate(np.where(starts & held, idx, n + far)[:, ::-1], axis=1)[:, ::-1]
+    ease = 1.0 - _smoothstep(np.arange(blend + 1) / (blend + 1.0))  # by distance 0..blend
+    dl, dr = idx - left, right - idx
+    wl = np.where((dl >= 1) & (dl <= blend), ease[np.clip(dl, 0, blend)], 0.0)
+    wr = np.where((dr >= 1) & (dr <= blend), ease[np.clip(dr, 0, blend)], 0.0)
+    from_left = wl >= wr
+    edge = np.clip(np.where(from_left, left, right), 0, n - 1)
+    weight = np.where(held, 1.0, np.where(f, 0.0, np.where(from_left, wl, wr)))
+    shift = np.where(held[..., None], delta, np.take_along_axis(delta, edge[..., None], 1))
+    t[..., horiz] = h + weight[..., None] * shift
+    return t.reshape(tgt.shape)

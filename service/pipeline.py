@@ -168,15 +168,21 @@ class Pipeline:
         return out
 
     def interpolate_batch(
-        self, reqs: list[InterpolateRequest], t0s: list[float] | None = None
+        self,
+        reqs: list[InterpolateRequest],
+        t0s: list[float] | None = None,
+        share_clips: bool = False,
     ) -> list[InterpolateResponse | Exception]:
         """One result per request: the response, an APIError (client mistake) or an
         InternalError (a fault, logged here). ``t0s``: when each request arrived (for its
-        total; default now)."""
+        total; default now). ``share_clips``: items that send the same clip text parse it once
+        (the items of one /interpolate/batch body: a tool that builds transitions between the
+        clips of a library sends each clip many times)."""
         now = time.perf_counter()
         items = [_Item(r, now if t0s is None else t0s[k]) for k, r in enumerate(reqs)]
+        memo: dict[tuple, Clip | APIError] | None = {} if share_clips else None
         for it in items:
-            self._guard(it, self._parse)
+            self._guard(it, lambda it: self._parse(it, memo))
         self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
         self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
         self._batched(items, self._run_generator, "generator", lambda it: it.req.method == "dmin")
@@ -276,14 +282,31 @@ class Pipeline:
         m = parse_clip(clip, which, self.limits)
         return Clip(m, m.num_frames)
 
-    def _parse(self, it: _Item) -> None:
+    def _shared_clip(
+        self, clip: Any, which: str, keep: tuple[str, int] | None, memo: dict[tuple, Clip | APIError] | None
+    ) -> Clip:
+        if memo is None or not isinstance(clip, BVHClip):
+            return self._parse_clip(clip, which, keep)
+        key = (which, keep, clip.bvh)
+        hit = memo.get(key)
+        if hit is None:
+            try:
+                hit = self._parse_clip(clip, which, keep)
+            except APIError as exc:
+                hit = exc
+            memo[key] = hit
+        if isinstance(hit, APIError):
+            raise hit
+        return hit  # read-only from here on: items copy what they change
+
+    def _parse(self, it: _Item, memo: dict[tuple, Clip | APIError] | None = None) -> None:
         t = time.perf_counter()
         req = it.req
         # Only the frames the model reads are converted, unless the output repeats the clips.
         full = req.output == "bvh" and req.include_context
         c = self.context
-        it.before = self._parse_clip(req.before, "before", None if full else ("last", c))
-        it.after = self._parse_clip(req.after, "after", None if full else ("first", c))
+        it.before = self._shared_clip(req.before, "before", None if full else ("last", c), memo)
+        it.after = self._shared_clip(req.after, "after", None if full else ("first", c), memo)
         check_pair(it.before.motion, it.after.motion)
         if req.frames is not None:
             if req.frames > self.max_gap:

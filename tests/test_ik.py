@@ -417,3 +417,46 @@ def test_interior_contact_runs_are_held_still():
     free1 = np.zeros((1, n), dtype=bool)
     free1[0, 5] = True
     np.testing.assert_array_equal(_lock_interior(t, free1, 3, 1), t)
+
+
+def _lock_interior_loop(tgt: np.ndarray, free: np.ndarray, blend: int, up: int) -> np.ndarray:
+    """The first, per-track loop implementation of ik.fix._lock_interior: the reference."""
+    from ik.fix import _smoothstep
+
+    n = tgt.shape[-2]
+    flat_t = tgt.reshape(-1, n, 3).copy()
+    flat_f = free.reshape(-1, n)
+    horiz = [a for a in range(3) if a != up]
+    for i in np.flatnonzero(flat_f.sum(-1) >= 2):
+        f = flat_f[i]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], f.astype(np.int8), [0]])))
+        delta = np.zeros((n, 3))
+        weight = np.zeros(n)
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if b - a < 2:
+                continue
+            anchor = flat_t[i, a:b][:, horiz].mean(0)
+            delta[a:b, horiz] = anchor - flat_t[i, a:b][:, horiz]
+            weight[a:b] = 1.0
+            for k in range(1, blend + 1):
+                wk = 1.0 - _smoothstep(np.array(k / (blend + 1.0)))
+                for j, edge in ((a - k, a), (b - 1 + k, b - 1)):
+                    if 0 <= j < n and not f[j] and wk > weight[j]:
+                        weight[j] = wk
+                        delta[j, horiz] = delta[edge, horiz]
+        flat_t[i] += weight[:, None] * delta
+    return flat_t.reshape(tgt.shape)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lock_interior_vectorised_matches_the_loop(seed):
+    from ik.fix import _lock_interior
+
+    rng = np.random.default_rng(seed)
+    for n, blend in ((1, 4), (2, 4), (7, 2), (30, 4), (45, 0), (60, 6)):
+        tgt = rng.normal(size=(3, 2, 2, n, 3)) * 10.0
+        # Contact runs of all lengths, touching both ends, with one-frame runs between.
+        free = rng.random((3, 2, 2, n)) < rng.uniform(0.2, 0.8)
+        out = _lock_interior(tgt, free, blend, up=1)
+        np.testing.assert_allclose(out, _lock_interior_loop(tgt, free, blend, 1), rtol=0, atol=1e-12)
+        assert out.shape == tgt.shape

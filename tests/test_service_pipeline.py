@@ -169,6 +169,32 @@ def test_batch_equals_singles(pipeline: Pipeline) -> None:
         assert _same_rotation(a, b) < (1e-3 if r.ik else 1e-5)  # float32 batched kernels
 
 
+def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypatch: pytest.MonkeyPatch) -> None:
+    bad = BVHClip(bvh=WALK.replace("Frames:", "Frames: x", 1))
+    reqs = [
+        _req(frames=30, output="bvh"),
+        _req(frames=10, include_context=True, output="bvh"),  # needs every frame: its own parse
+        _req(frames=45, before=BVHClip(bvh=WAVE), after=BVHClip(bvh=WALK)),
+        _req(frames=30, before=bad),
+        _req(frames=30, before=bad),
+        _req(frames=30, output="bvh"),
+    ]
+    alone = pipeline.interpolate_batch(reqs)
+    calls = []
+    real = pipeline.codec.read
+    monkeypatch.setattr(pipeline.codec, "read", lambda *a, **k: calls.append(a[2:]) or real(*a, **k))
+    shared = pipeline.interpolate_batch(reqs, share_clips=True)
+    # walk/wave as before/after with the 10-frame keep, the same with every frame (include_context),
+    # wave as before, walk as after, and the bad clip: 7 reads for 12 clips.
+    assert len(calls) == 7
+    for a, b in zip(alone, shared, strict=True):
+        if isinstance(a, Exception):
+            assert isinstance(b, APIError) and isinstance(a, APIError) and a.code == b.code and a.message == b.message
+            continue
+        assert not isinstance(b, Exception)
+        assert b.bvh == a.bvh
+        np.testing.assert_array_equal(np.asarray(b.transition.rotations), np.asarray(a.transition.rotations))
+
 def test_unit_quaternions_and_seams(pipeline: Pipeline) -> None:
     resp = pipeline.interpolate(_req(frames=20))
     rot = np.asarray(resp.transition.rotations)
