@@ -7,8 +7,10 @@ DMIN_AIN_PATH), then measures, with bounded loops that stop by themselves:
 2. POST /interpolate, BVH in and out, 30-frame gap, IK on: latency at concurrency 1, and
    throughput and latency at concurrency 16 (a minimal asyncio HTTP/1.1 keep-alive client, so
    that the load generator costs little CPU beside the server);
-3. POST /interpolate/batch with 32 items against one item;
-4. start-to-ready time and the server's RSS after the runs.
+3. POST /interpolate/batch with 32 items against one item: 32 copies of the pair (the items
+   share their clips, which the route parses once), and 32 distinct pairs (each clip text
+   differs in one number, so that nothing is shared);
+4. start-to-ready time and the server's RSS after the runs (every process with --workers).
 
 Prints a Markdown table and writes the numbers as JSON (--out). Only 127.0.0.1 is contacted.
 """
@@ -159,10 +161,47 @@ async def run_load(port: int, raw: bytes, concurrency: int, total: int, max_s: f
     }
 
 
+def descendants(pid: int) -> list[int]:
+    """pid and every process below it (uvicorn workers, multiprocessing's resource tracker)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                todo += [int(c) for c in (task / "children").read_text().split()]
+            except OSError:
+                pass
+    return out
+
+
 def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process (its threads included)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User + system CPU seconds of a process and its descendants (threads included)."""
+    total = 0.0
+    for p in descendants(pid):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def distinct_items(item: dict, n: int) -> list[dict]:
+    """n copies of a BVH item whose clip texts all differ (the first frame's first number is
+    nudged by k * 1e-4 cm), at the same size, so that no item can share another's parse."""
+
+    def nudge(text: str, k: int) -> str:
+        head, motion = text.split("Frame Time:", 1)
+        time_line, first, rest = motion.split("\n", 2)
+        vals = first.split()
+        vals[0] = f"{float(vals[0]) + k * 1e-4:.6f}"
+        return f"{head}Frame Time:{time_line}\n{' '.join(vals)}\n{rest}"
+
+    return [
+        {**item, "before": {"bvh": nudge(item["before"]["bvh"], k)}, "after": {"bvh": nudge(item["after"]["bvh"], k)}}
+        for k in range(n)
+    ]
 
 
 def free_port() -> int:
@@ -186,6 +225,7 @@ def main() -> int:
     )
     ap.add_argument("--max-seconds", type=float, default=30.0)
     ap.add_argument("--out", type=Path, default=None, help="write the numbers as JSON")
+    ap.add_argument("--workers", type=int, default=1, help="server processes (DMIN_WORKERS)")
     args = ap.parse_args()
 
     from service.settings import Settings
@@ -205,7 +245,14 @@ def main() -> int:
     res["pipeline_cpu_ms"] = pipeline_cpu(gen, ain, args.runs)
 
     port = free_port()
-    env = {**os.environ, "DMIN_GENERATOR_PATH": str(gen), "DMIN_AIN_PATH": str(ain), "DMIN_API_TOKEN": ""}
+    env = {
+        **os.environ,
+        "DMIN_GENERATOR_PATH": str(gen),
+        "DMIN_AIN_PATH": str(ain),
+        "DMIN_API_TOKEN": "",
+        "DMIN_WORKERS": str(args.workers),
+    }
+    res["workers"] = args.workers
     t0 = time.perf_counter()
     proc = subprocess.Popen(
         [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
@@ -222,12 +269,23 @@ def main() -> int:
                     break
             except OSError:
                 time.sleep(0.02)
+        if args.workers > 1:
+            # /ready answered by one worker; wait until every worker has one model pair loaded.
+            for _ in range(300):
+                if len(descendants(proc.pid)) >= args.workers + 1 and all(
+                    rss_mb(p) > 100 for p in descendants(proc.pid)[1:][-args.workers :]
+                ):
+                    break
+                time.sleep(0.02)
         res["start_to_ready_s"] = time.perf_counter() - t0
         before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
         item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "ik": True, "output": "bvh"}
         one = request_bytes("/interpolate", json.dumps(item).encode(), port)
         batch1 = request_bytes("/interpolate/batch", json.dumps({"items": [item]}).encode(), port)
         batch32 = request_bytes("/interpolate/batch", json.dumps({"items": [item] * 32}).encode(), port)
+        distinct32 = request_bytes(
+            "/interpolate/batch", json.dumps({"items": distinct_items(item, 32)}).encode(), port
+        )
         asyncio.run(run_load(port, one, 1, 20, 10))  # warm
         for key, conc, total in (("c1", 1, args.runs), ("c16", 16, args.load)):
             c0 = cpu_s(proc.pid)
@@ -238,8 +296,13 @@ def main() -> int:
             )
         res["batch1"] = asyncio.run(run_load(port, batch1, 1, 30, args.max_seconds))
         res["batch32"] = asyncio.run(run_load(port, batch32, 1, 30, args.max_seconds))
+        res["distinct32"] = asyncio.run(run_load(port, distinct32, 1, 30, args.max_seconds))
         res["batch32_over_1"] = res["batch32"]["p50"] / res["batch1"]["p50"]
-        res["rss_mb"] = rss_mb(proc.pid)
+        res["distinct32_over_1"] = res["distinct32"]["p50"] / res["batch1"]["p50"]
+        procs = descendants(proc.pid)
+        res["rss_mb_per_process"] = {str(p): rss_mb(p) for p in procs}
+        res["rss_mb"] = max(res["rss_mb_per_process"].values())
+        res["rss_mb_total"] = sum(res["rss_mb_per_process"].values())
         with urllib.request.urlopen(base + "/benchmark?runs=50&frames=15,30,60", timeout=120) as r:
             res["benchmark_route"] = json.load(r)["ms"]
     finally:
@@ -278,13 +341,15 @@ def main() -> int:
         )
     for k, label in (
         ("batch1", "POST /interpolate/batch, 1 item"),
-        ("batch32", "POST /interpolate/batch, 32 items"),
+        ("batch32", "POST /interpolate/batch, 32 items (one pair 32 times)"),
+        ("distinct32", "POST /interpolate/batch, 32 items (32 distinct pairs)"),
     ):
         x = res[k]
         print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
     print(
-        f"\nbatch of 32 / one: {res['batch32_over_1']:.1f}x; start to ready {res['start_to_ready_s']:.2f} s; "
-        f"RSS {res['rss_mb']:.0f} MB"
+        f"\nworkers {args.workers}; batch of 32 / one: {res['batch32_over_1']:.1f}x (distinct pairs "
+        f"{res['distinct32_over_1']:.1f}x); start to ready {res['start_to_ready_s']:.2f} s; "
+        f"RSS largest process {res['rss_mb']:.0f} MB, all processes {res['rss_mb_total']:.0f} MB"
     )
     r30 = res["benchmark_route"]["30"]
     print("GET /benchmark, gap 30 (ms p50): " + ", ".join(f"{k} {v['p50']:.2f}" for k, v in r30.items()))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -26,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--host", default=None, help="bind address (default DMIN_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default DMIN_PORT or 8000)")
+    p.add_argument("--workers", type=int, default=None, help="server processes (default DMIN_WORKERS or 1)")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser(
@@ -76,6 +78,7 @@ def _settings(args: argparse.Namespace):  # noqa: ANN202 - Settings, imported la
         ("ain_path", "ain"),
         ("host", "host"),
         ("port", "port"),
+        ("workers", "workers"),
     ):
         v = getattr(args, attr, None)
         if v is not None:
@@ -90,8 +93,6 @@ def _exit_cleanly(signum: int, frame: object) -> None:
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service.app import create_app
-
     settings = _settings(args)
     for path in (settings.generator_path, settings.ain_path):
         if not path.is_file():  # say it plainly, before uvicorn's startup traceback would
@@ -100,21 +101,27 @@ def _serve(args: argparse.Namespace) -> int:
                 "  set DMIN_GENERATOR_PATH and DMIN_AIN_PATH to the files `dmin export` wrote\n"
             )
             return 2
-    app = create_app(settings)
     # uvicorn shuts down gracefully on SIGTERM (in-flight requests finish) and then re-raises the
     # signal; with the default handler the process would die of it (status -15). A handler
     # that exits 0 makes a requested stop a clean one for supervisors (docker stop, systemd).
     signal.signal(signal.SIGTERM, _exit_cleanly)
-    # One process: the models are shared and RSS stays low; concurrency comes from the
-    # micro-batcher and onnxruntime releasing the GIL.
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level.lower(),
-        access_log=False,
-        timeout_graceful_shutdown=5,
-    )
+    common: dict = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level.lower(),
+        "access_log": False,
+        "timeout_graceful_shutdown": 5,
+    }
+    if settings.workers == 1:
+        # One process: concurrency comes from the micro-batcher and onnxruntime releasing the GIL.
+        from service.app import create_app
+
+        uvicorn.run(create_app(settings), **common)
+        return 0
+    # Worker processes build their app from the environment: pass the command-line overrides on.
+    for key in ("generator_path", "ain_path", "host", "port"):
+        os.environ[f"DMIN_{key.upper()}"] = str(getattr(settings, key))
+    uvicorn.run("service.app:create_app", factory=True, workers=settings.workers, **common)
     return 0
 
 

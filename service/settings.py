@@ -44,6 +44,11 @@ class Settings(BaseSettings):
     max_batch_items: int = Field(64, ge=1, description="items in one /interpolate/batch request")
     max_benchmark_runs: int = Field(200, ge=1, description="bound on GET /benchmark?runs=N")
 
+    # Python work (parsing, IK, JSON) holds the GIL, so one process tops out near one core's
+    # worth of requests; each worker is a process with its own sessions (~150 MB each).
+    workers: int = Field(
+        1, ge=1, le=64, description="server processes (uvicorn workers); 2 on a 2-core machine about doubles throughput"
+    )
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     api_token: SecretStr | None = Field(

@@ -151,13 +151,21 @@ def test_bad_model_file_fails_the_lifespan(
 # ---------------------------------------------------------------- SIGTERM under load
 
 
+def _children(pid: int) -> list[int]:
+    found = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
+@pytest.mark.parametrize("workers", [1, 2])
 def test_sigterm_under_load_drops_nothing(
-    onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int
+    onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int, workers: int
 ) -> None:
     base = f"http://127.0.0.1:{free_port}"
     log = tmp_path / "server.log"
     with open(log, "wb") as out:
-        proc = _serve(_env(*onnx_pair), free_port, out)
+        proc = _serve(_env(*onnx_pair, DMIN_WORKERS=str(workers)), free_port, out)
     try:
         deadline = time.monotonic() + 120
         while True:
@@ -192,12 +200,18 @@ def test_sigterm_under_load_drops_nothing(
             t.start()
         barrier.wait()
         time.sleep(0.3)  # the requests are on the wire and being served
+        kids = _children(proc.pid)
         proc.send_signal(signal.SIGTERM)
         for t in threads:
             t.join(60)
         rc = proc.wait(30)
         assert results == [True] * n, (results, log.read_text()[-3000:])
         assert rc == 0, log.read_text()[-3000:]
+        # Worker processes (and multiprocessing's resource tracker) go with the server.
+        if workers > 1:
+            assert len(kids) >= workers
+        time.sleep(0.5)
+        assert not [k for k in kids if Path(f"/proc/{k}").exists() and "zombie" not in Path(f"/proc/{k}/status").read_text()]
     finally:
         if proc.poll() is None:
             proc.kill()
