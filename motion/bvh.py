@@ -551,6 +551,69 @@ def write_bvh(m: Motion, precision: int = 6) -> str:
     out.append("MOTION")
     out.append(f"Frames: {num_frames}")
     out.append(f"Frame Time: {m.frame_time:.10g}")
-    row = " ".join([f"%.{precision}f"] * data.shape[1])
-    out.extend(row % tuple(r) for r in data.tolist())
+    out.extend(format_rows(data, precision))
     return "\n".join(out) + "\n"
+
+
+_FAST_ABS = 1e6  # below this, |x| * 10**precision is exact to ~1e-4 of a unit in the last digit
+_TIE = 1e-3  # closer than this to a rounding tie: let Python's correctly rounded printf decide
+
+
+def format_rows(values: Array, precision: int = 6) -> list[str]:
+    """Rows of fixed-point numbers joined by single spaces, (R, C) -> R strings: the same text
+    as ``" ".join(["%.6f"] * C) % tuple(row)`` (tested to the character, "-0.000000" included).
+
+    Writing frames is most of the cost of a BVH answer, and Python's % formatting is ~0.4 us a
+    number. Here the digits are built with numpy integer arithmetic for a whole block at once;
+    the few numbers that fall within ``_TIE`` of a rounding tie (where the product with
+    10**precision could round the other way) or are too large for that product to be exact
+    are formatted by Python instead, so the result is always printf's."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 2:
+        raise ValueError(f"values must be (rows, columns), got {v.shape}")
+    rows, cols = v.shape
+    if rows == 0:
+        return []
+    if cols == 0:
+        return [""] * rows
+    fmt = f"%.{precision}f"
+    a = np.abs(v)
+    if not (0 <= precision <= 9 and np.isfinite(v).all() and a.max() * 10**precision < 2.0**52):
+        row = " ".join([fmt] * cols)
+        return [row % tuple(r) for r in v.tolist()]
+    scale = 10**precision
+    s = a * scale
+    q = np.rint(s)
+    slow = np.flatnonzero((np.abs(s - np.floor(s) - 0.5) < _TIE) | (a >= _FAST_ABS))
+    if slow.size:
+        q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
+    # Integers below 2**53 as float64: exact, and float division vectorises where int64's does not.
+    ip = np.floor(q / scale)
+    fp = q - ip * scale
+    nd = 1 + np.searchsorted(10.0 ** np.arange(1, 13), ip, side="right")  # integer digits
+    most = int(nd.max())
+    width = 1 + most + (precision + 1 if precision else 0) + 1  # sign, digits, point, separator
+    chars = np.zeros((width, rows, cols), dtype=np.uint8)  # by position: contiguous writes; 0: none
+    end = width - 1
+    # Digit k of n is floor(n / 10**k) - 10 floor(n / 10**(k + 1)) (float % is ~10x slower).
+    low = fp
+    for k in range(precision):
+        high = np.floor(fp / 10 ** (k + 1))
+        chars[end - 1 - k] = 48 + low - 10 * high
+        low = high
+    point = end - 1 - precision
+    if precision:
+        chars[point] = 46
+    first = point - 1 if precision else end - 1  # the units digit
+    low = ip
+    for k in range(most):
+        high = np.floor(ip / 10 ** (k + 1))
+        digit = 48 + low - 10 * high
+        chars[first - k] = digit if k == 0 else np.where(k < nd, digit, 0)
+        low = high
+    r, c = np.nonzero(np.signbit(v))
+    chars[first - nd[r, c], r, c] = 45
+    chars[end] = 32
+    chars[end, :, -1] = 10
+    buf = np.ascontiguousarray(chars.transpose(1, 2, 0)).reshape(-1)
+    return buf[buf != 0].tobytes().decode("ascii").split("\n")[:rows]

@@ -11,9 +11,9 @@ frames on each side). Whenever the fast path meets anything unusual it hands the
 ``read_bvh``, so errors always come from the one reader.
 
 Writing reuses the client's own header text verbatim and writes the frames with the column
-layout and number format of :func:`motion.bvh.write_bvh`; columns that are constant over the
-written frames (the position channels of non-root joints in the Bandai layout) are formatted
-once. Context frames written back (``include_context``) are the client's own lines, verbatim.
+layout and number format of :func:`motion.bvh.write_bvh` (both through
+:func:`motion.bvh.format_rows`). Context frames written back (``include_context``) are the
+client's own lines, verbatim.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from motion import quat
-from motion.bvh import BVHLimits, parse_bvh
+from motion.bvh import BVHLimits, format_rows, parse_bvh
 from motion.clip import POSITION_CHANNELS, Motion
 
 Array = np.ndarray
@@ -228,16 +228,7 @@ class BVHCodec:
             for k, j in enumerate(js):
                 euler[int(j)] = angles[:, k, : len(order)]
         cols = [lpos[:, j, a] if kind == "pos" else euler[j][:, a] for j, kind, a in skel.write_cols]
-        data = np.stack(cols, axis=1)
-        f = f"%.{precision}f"
-        const = np.all(data == data[:1], axis=0) if n > 1 else np.zeros(data.shape[1], bool)
-        # Constant columns are formatted once, into the row template ('%' cannot occur in them).
-        parts = [(f % data[0, k]) if const[k] else f for k in range(data.shape[1])]
-        row = " ".join(parts)
-        var = data[:, ~const]
-        if var.shape[1] == 0:
-            return [row] * n
-        return [row % tuple(r) for r in var.tolist()]
+        return format_rows(np.stack(cols, axis=1), precision)
 
     def write(self, skel: Skeleton, frame_time: float, lines: list[str]) -> str:
         head = skel.header.rstrip("\n")

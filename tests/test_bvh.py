@@ -463,3 +463,27 @@ def test_mutations_raise_only_bvh_error(data):
         return
     assert np.isfinite(m.lrot).all() and np.isfinite(m.lpos).all()
     np.testing.assert_allclose(np.linalg.norm(m.lrot, axis=-1), 1.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [1e-7, 1e-3, 1.0, 180.0, 1e4, 3e6, 1e11])
+@pytest.mark.parametrize("precision", [0, 3, 6, 9])
+def test_format_rows_is_printf(scale: float, precision: int) -> None:
+    from motion.bvh import format_rows
+
+    rng = np.random.default_rng(int(scale * 7) % 1000 + precision)
+    v = rng.normal(size=(23, 57)) * scale
+    v[0, :8] = [-0.0, 0.0, -1e-9, 1e-9, 0.5, -0.5, 2.5e-7, -999999.9999995]
+    v[1] = np.round(v[1] * 2 * 10**precision) / (2 * 10**precision)  # exact binary ties
+    v[2] = np.round(v[2])
+    row = " ".join([f"%.{precision}f"] * v.shape[1])
+    assert format_rows(v, precision) == [row % tuple(r) for r in v.tolist()]
+
+
+def test_format_rows_edges() -> None:
+    from motion.bvh import format_rows
+
+    assert format_rows(np.zeros((0, 4))) == []
+    assert format_rows(np.zeros((2, 0))) == ["", ""]
+    assert format_rows(np.array([[np.nan, np.inf, -np.inf, 1e300]])) == ["nan inf -inf " + f"{1e300:.6f}"]
+    with pytest.raises(ValueError):
+        format_rows(np.zeros(3))
