@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -25,6 +26,7 @@ Array = np.ndarray
 
 DEFAULT_CLASSES = [5, 25, 45, 65, 85]
 DEFAULT_FPS = 30.0
+WIDE_BATCH = 8  # explicit batches from this size use the all-cores session
 
 
 class ModelLoadError(RuntimeError):
@@ -99,6 +101,10 @@ class Engine:
     ain_path: Path
     intra_threads: int = 1
     inter_threads: int = 1
+    # A second generator session for explicit batches (POST /interpolate/batch): a batch of 32
+    # is one long call that has the machine to itself, so it may use every core. 1: no second
+    # session; 0: one thread per core.
+    batch_threads: int = 1
     on_generator: Any = None  # callable(seconds, batch) -> None, for the metrics histogram
     on_ain: Any = None
     layout: Layout = field(init=False)
@@ -111,6 +117,10 @@ class Engine:
         self.generator_path = Path(self.generator_path)
         self.ain_path = Path(self.ain_path)
         self._gen = _session(self.generator_path, self.intra_threads, self.inter_threads)
+        wide = self.batch_threads or (os.cpu_count() or 1)
+        self._gen_wide = (
+            _session(self.generator_path, wide, self.inter_threads) if wide != max(self.intra_threads, 1) else None
+        )
         self._ain = _session(self.ain_path, self.intra_threads, self.inter_threads)
         gmeta, ameta = _meta(self._gen), _meta(self._ain)
         if "dmin.layout" not in gmeta:
@@ -159,14 +169,16 @@ class Engine:
     def ready(self) -> bool:
         return self._warm.is_set()
 
-    def generate(self, canvas: Array, mask: Array) -> Array:
-        """canvas (B, T, D), mask (B, T, 2) float32 -> (B, T, D)."""
+    def generate(self, canvas: Array, mask: Array, wide: bool = False) -> Array:
+        """canvas (B, T, D), mask (B, T, 2) float32 -> (B, T, D). ``wide``: an explicit batch,
+        run on the all-cores session when there is one and the batch is big enough to split."""
         t0 = time.perf_counter()
         feeds = {
             self._gen_in[0]: np.ascontiguousarray(canvas, dtype=np.float32),
             self._gen_in[1]: np.ascontiguousarray(mask, dtype=np.float32),
         }
-        out = self._gen.run([self._gen_out], feeds)[0]
+        session = self._gen_wide if wide and self._gen_wide is not None and len(canvas) >= WIDE_BATCH else self._gen
+        out = session.run([self._gen_out], feeds)[0]
         if self.on_generator is not None:
             self.on_generator(time.perf_counter() - t0, len(canvas))
         return out
@@ -194,6 +206,9 @@ class Engine:
         mask[0, mid - 25 : mid - 15, 1] = 1.0
         mask[0, mid + 15 : mid + 25, 1] = 1.0
         out = self.generate(canvas, mask)
+        if self._gen_wide is not None:
+            wide = self.generate(np.repeat(canvas, WIDE_BATCH, 0), np.repeat(mask, WIDE_BATCH, 0), wide=True)
+            out = np.concatenate([out, wide])
         probs = self.predict(canvas[:, : 2 * lay.context])
         if not np.all(np.isfinite(out)) or not np.all(np.isfinite(probs)):
             raise ModelLoadError("warm-up inference produced non-finite values")

@@ -172,12 +172,14 @@ class Pipeline:
         reqs: list[InterpolateRequest],
         t0s: list[float] | None = None,
         share_clips: bool = False,
+        wide: bool = False,
     ) -> list[InterpolateResponse | Exception]:
         """One result per request: the response, an APIError (client mistake) or an
         InternalError (a fault, logged here). ``t0s``: when each request arrived (for its
         total; default now). ``share_clips``: items that send the same clip text parse it once
         (the items of one /interpolate/batch body: a tool that builds transitions between the
-        clips of a library sends each clip many times)."""
+        clips of a library sends each clip many times). ``wide``: an explicit batch, whose
+        forward pass may use every core (:meth:`Engine.generate`)."""
         now = time.perf_counter()
         items = [_Item(r, now if t0s is None else t0s[k]) for k, r in enumerate(reqs)]
         memo: dict[tuple, Clip | APIError] | None = {} if share_clips else None
@@ -185,7 +187,9 @@ class Pipeline:
             self._guard(it, lambda it: self._parse(it, memo))
         self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
         self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
-        self._batched(items, self._run_generator, "generator", lambda it: it.req.method == "dmin")
+        self._batched(
+            items, lambda todo: self._run_generator(todo, wide), "generator", lambda it: it.req.method == "dmin"
+        )
         self._batched(items, self._decode, "decode", lambda it: True)
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
         out: list[InterpolateResponse | Exception] = []
@@ -389,7 +393,7 @@ class Pipeline:
                 continue
             it.n, it.source = self._clamp(self.engine.classes[int(k)]), "ain"
 
-    def _run_generator(self, items: list[_Item]) -> None:
+    def _run_generator(self, items: list[_Item], wide: bool = False) -> None:
         assert self.engine is not None  # items reach here only after _prepare
         lay = self.engine.layout
         c = lay.context
@@ -399,7 +403,7 @@ class Pipeline:
             canvas, mask, it.gap = place(it.ctx[:c], it.ctx[c:], it.n, lay.canvas)
             canvases.append(canvas)
             masks.append(mask)
-        out = self.engine.generate(np.stack(canvases), np.stack(masks))
+        out = self.engine.generate(np.stack(canvases), np.stack(masks), wide=wide)
         for it, o in zip(items, out, strict=True):
             if not np.isfinite(o).all():  # one item's NaN fails that item, not its batch
                 self._fail(it, NonFiniteOutput("the generator returned non-finite values"))

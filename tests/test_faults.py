@@ -277,6 +277,25 @@ def test_inference_fault_is_500_and_the_next_request_succeeds(
     assert client.get("/health").status_code == 200
 
 
+@pytest.mark.parametrize("mode", ["raise", "nan"])
+def test_fault_in_the_all_cores_session_fails_its_batch_items_only(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch, mode: str
+) -> None:
+    from service.engine import WIDE_BATCH
+
+    engine = client.app.state.dmin.engine
+    if engine._gen_wide is None:
+        pytest.skip("one core: no second session")
+    monkeypatch.setattr(engine, "_gen_wide", _Boom(engine._gen_wide, mode))
+    assert client.post("/interpolate", json=BODY).status_code == 200  # single requests: the other session
+    res = client.post("/interpolate/batch", json={"items": [BODY] * WIDE_BATCH})
+    assert res.status_code == 200
+    assert all(r["error"]["code"] == "internal_error" for r in res.json()["results"])
+    monkeypatch.undo()
+    res = client.post("/interpolate/batch", json={"items": [BODY] * WIDE_BATCH})
+    assert all("error" not in r for r in res.json()["results"])
+
+
 def test_copy_of_shipped_models_serves(onnx_pair: tuple[Path, Path], tmp_path: Path) -> None:
     """The start-up checks do not depend on the file's location or name."""
     gen, ain = tmp_path / "g.onnx", tmp_path / "a.onnx"
