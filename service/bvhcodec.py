@@ -49,6 +49,7 @@ class Skeleton:
     pos_dst: Array
     rot_groups: tuple[tuple[str, Array, Array], ...]  # (order, joints, (k, len(order)) columns)
     write_cols: tuple[tuple[int, str, int], ...]  # per column: (joint, "pos"|"rot", axis or slot)
+    write_index: Array  # per column: its index in [lpos (F, 3 J) | Euler angles (F, 3 J)]
 
     def matches(self, m: Motion) -> bool:
         t = self.template
@@ -108,6 +109,9 @@ def _skeleton(m: Motion, header: str) -> Skeleton:
         pos_dst=np.array(pos_dst, dtype=np.int64),
         rot_groups=tuple((o, np.array(js), np.array(cs)) for o, (js, cs) in groups.items()),
         write_cols=tuple(wcols),
+        write_index=np.array(
+            [3 * j + a if kind == "pos" else 3 * (len(m.names) + j) + a for j, kind, a in wcols], dtype=np.int64
+        ),
     )
 
 
@@ -220,15 +224,14 @@ class BVHCodec:
         n = len(lrot)
         if n == 0:
             return []
-        euler: dict[int, Array] = {}
+        nj = lrot.shape[1]
+        euler = np.zeros((n, nj, 3))
         for order, js, _ in skel.rot_groups:
             # Partial layouts: decompose with the missing axes last (as write_bvh does).
             full = order + "".join(a for a in "XYZ" if a not in order)
-            angles = quat.to_euler(lrot[:, js], full)
-            for k, j in enumerate(js):
-                euler[int(j)] = angles[:, k, : len(order)]
-        cols = [lpos[:, j, a] if kind == "pos" else euler[j][:, a] for j, kind, a in skel.write_cols]
-        return format_rows(np.stack(cols, axis=1), precision)
+            euler[:, js, : len(order)] = quat.to_euler(lrot[:, js], full)[..., : len(order)]
+        src = np.concatenate([np.asarray(lpos, dtype=np.float64).reshape(n, 3 * nj), euler.reshape(n, 3 * nj)], axis=1)
+        return format_rows(src[:, skel.write_index], precision)
 
     def write(self, skel: Skeleton, frame_time: float, lines: list[str]) -> str:
         head = skel.header.rstrip("\n")
