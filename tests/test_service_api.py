@@ -199,7 +199,8 @@ def test_unsupported_media_type(client: TestClient) -> None:
 
 def test_body_limit(onnx_pair: tuple[Path, Path]) -> None:
     with _client(onnx_pair, max_body_bytes=4096) as c:
-        _error(c.post("/interpolate", json=BODY), 413, "body_too_large")
+        _error(c.post("/interpolate", json=BODY), 413, "body_too_large")  # by Content-Length, even before ready
+        _wait_ready(c)  # a streamed body is counted as the route reads it, after the readiness check
 
         def chunks() -> Iterator[bytes]:  # no Content-Length: counted as it streams
             for _ in range(10):

@@ -3,6 +3,8 @@ checkpoint alone, resume, AIN, and a 2-process DistributedDataParallel run on CP
 
 from __future__ import annotations
 
+import time
+
 import csv
 import os
 import subprocess
@@ -121,6 +123,10 @@ def test_tiny_train_export_serve(cache, tmp_path):
     ap = export_ain(a, layout, tmp_path / "m" / "dmin-ain.onnx", "tiny", {"fps": 30})
     with TestClient(create_app(Settings(generator_path=gp, ain_path=ap))) as client:
         assert client.get("/model").status_code == 200
+        deadline = time.monotonic() + 60  # the warm-up runs in the background
+        while client.get("/ready").status_code != 200:
+            assert time.monotonic() < deadline, client.get("/ready").text
+            time.sleep(0.02)
         before = (FIX / "dataset-2_walk_normal_010.bvh").read_text()
         after = (FIX / "dataset-2_run_active_048.bvh").read_text()
         r = client.post("/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}})
