@@ -3,12 +3,11 @@ checkpoint alone, resume, AIN, and a 2-process DistributedDataParallel run on CP
 
 from __future__ import annotations
 
-import time
-
 import csv
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
