@@ -12,6 +12,7 @@ import logging
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ Array = np.ndarray
 
 DEFAULT_CLASSES = [5, 25, 45, 65, 85]
 DEFAULT_FPS = 30.0
-WIDE_BATCH = 8  # explicit batches from this size use the all-cores session
+WIDE_BATCH = 8  # explicit batches from this size are split across threads
 
 
 class ModelLoadError(RuntimeError):
@@ -101,9 +102,10 @@ class Engine:
     ain_path: Path
     intra_threads: int = 1
     inter_threads: int = 1
-    # A second generator session for explicit batches (POST /interpolate/batch): a batch of 32
-    # is one long call that has the machine to itself, so it may use every core. 1: no second
-    # session; 0: one thread per core.
+    # Explicit batches (POST /interpolate/batch) are one long call that has the machine to
+    # itself: their forward pass runs as this many chunks in parallel threads on the same
+    # session (onnxruntime's own intra-op threads do not split these small convolutions; the
+    # chunks do, bit for bit the same result). 1: off; 0: one per core.
     batch_threads: int = 1
     on_generator: Any = None  # callable(seconds, batch) -> None, for the metrics histogram
     on_ain: Any = None
@@ -117,10 +119,8 @@ class Engine:
         self.generator_path = Path(self.generator_path)
         self.ain_path = Path(self.ain_path)
         self._gen = _session(self.generator_path, self.intra_threads, self.inter_threads)
-        wide = self.batch_threads or (os.cpu_count() or 1)
-        self._gen_wide = (
-            _session(self.generator_path, wide, self.inter_threads) if wide != max(self.intra_threads, 1) else None
-        )
+        self._split = self.batch_threads or (os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(self._split, thread_name_prefix="dmin-batch") if self._split > 1 else None
         self._ain = _session(self.ain_path, self.intra_threads, self.inter_threads)
         gmeta, ameta = _meta(self._gen), _meta(self._ain)
         if "dmin.layout" not in gmeta:
@@ -171,17 +171,22 @@ class Engine:
 
     def generate(self, canvas: Array, mask: Array, wide: bool = False) -> Array:
         """canvas (B, T, D), mask (B, T, 2) float32 -> (B, T, D). ``wide``: an explicit batch,
-        run on the all-cores session when there is one and the batch is big enough to split."""
+        split into parallel chunks when it is big enough (``batch_threads``)."""
         t0 = time.perf_counter()
-        feeds = {
-            self._gen_in[0]: np.ascontiguousarray(canvas, dtype=np.float32),
-            self._gen_in[1]: np.ascontiguousarray(mask, dtype=np.float32),
-        }
-        session = self._gen_wide if wide and self._gen_wide is not None and len(canvas) >= WIDE_BATCH else self._gen
-        out = session.run([self._gen_out], feeds)[0]
+        canvas = np.ascontiguousarray(canvas, dtype=np.float32)
+        mask = np.ascontiguousarray(mask, dtype=np.float32)
+        if wide and self._pool is not None and len(canvas) >= WIDE_BATCH:
+            parts = np.array_split(np.arange(len(canvas)), self._split)
+            runs = [self._pool.submit(self._run_generator, canvas[p], mask[p]) for p in parts]
+            out = np.concatenate([r.result() for r in runs])
+        else:
+            out = self._run_generator(canvas, mask)
         if self.on_generator is not None:
             self.on_generator(time.perf_counter() - t0, len(canvas))
         return out
+
+    def _run_generator(self, canvas: Array, mask: Array) -> Array:
+        return self._gen.run([self._gen_out], {self._gen_in[0]: canvas, self._gen_in[1]: mask})[0]
 
     def predict(self, context: Array) -> Array:
         """context (B, 2C, D) -> probabilities (B, K)."""
@@ -206,9 +211,6 @@ class Engine:
         mask[0, mid - 25 : mid - 15, 1] = 1.0
         mask[0, mid + 15 : mid + 25, 1] = 1.0
         out = self.generate(canvas, mask)
-        if self._gen_wide is not None:
-            wide = self.generate(np.repeat(canvas, WIDE_BATCH, 0), np.repeat(mask, WIDE_BATCH, 0), wide=True)
-            out = np.concatenate([out, wide])
         probs = self.predict(canvas[:, : 2 * lay.context])
         if not np.all(np.isfinite(out)) or not np.all(np.isfinite(probs)):
             raise ModelLoadError("warm-up inference produced non-finite values")

@@ -31,11 +31,11 @@ class Settings(BaseSettings):
     ort_inter_op_threads: int = Field(
         1, ge=0, le=64, description="onnxruntime inter-op threads (0: ORT default)"
     )
-    ort_batch_threads: int = Field(
+    batch_threads: int = Field(
         0,
         ge=0,
         le=64,
-        description="intra-op threads of the generator for POST /interpolate/batch calls of 8 or more items (0: one per core; 1: no second session)",
+        description="threads that run chunks of a POST /interpolate/batch forward pass (8+ items) in parallel (0: one per core; 1: off)",
     )
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
     batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")

@@ -42,7 +42,7 @@ class ServiceState:
             s.ain_path,
             intra_threads=s.ort_intra_op_threads,
             inter_threads=s.ort_inter_op_threads,
-            batch_threads=s.ort_batch_threads,
+            batch_threads=s.batch_threads,
             on_generator=lambda sec, b: m.generator.labels(m.batch_label(b)).observe(sec),
             on_ain=lambda sec: m.ain.observe(sec),
         )

@@ -278,22 +278,21 @@ def test_inference_fault_is_500_and_the_next_request_succeeds(
 
 
 @pytest.mark.parametrize("mode", ["raise", "nan"])
-def test_fault_in_the_all_cores_session_fails_its_batch_items_only(
+def test_fault_in_a_split_batch_fails_its_items_only(
     client: TestClient, monkeypatch: pytest.MonkeyPatch, mode: str
 ) -> None:
     from service.engine import WIDE_BATCH
 
     engine = client.app.state.dmin.engine
-    if engine._gen_wide is None:
-        pytest.skip("one core: no second session")
-    monkeypatch.setattr(engine, "_gen_wide", _Boom(engine._gen_wide, mode))
-    assert client.post("/interpolate", json=BODY).status_code == 200  # single requests: the other session
-    res = client.post("/interpolate/batch", json={"items": [BODY] * WIDE_BATCH})
+    monkeypatch.setattr(engine, "_gen", _Boom(engine._gen, mode))
+    res = client.post("/interpolate/batch", json={"items": [BODY] * WIDE_BATCH + [{"before": 1}]})
     assert res.status_code == 200
-    assert all(r["error"]["code"] == "internal_error" for r in res.json()["results"])
+    codes = [r["error"]["code"] for r in res.json()["results"]]
+    assert codes == ["internal_error"] * WIDE_BATCH + ["validation_error"]
     monkeypatch.undo()
     res = client.post("/interpolate/batch", json={"items": [BODY] * WIDE_BATCH})
     assert all("error" not in r for r in res.json()["results"])
+    assert client.post("/interpolate", json=BODY).status_code == 200
 
 
 def test_copy_of_shipped_models_serves(onnx_pair: tuple[Path, Path], tmp_path: Path) -> None:

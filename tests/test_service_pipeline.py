@@ -169,25 +169,24 @@ def test_batch_equals_singles(pipeline: Pipeline) -> None:
         assert _same_rotation(a, b) < (1e-3 if r.ik else 1e-5)  # float32 batched kernels
 
 
-def test_all_cores_session_gives_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
+def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
     from service.engine import WIDE_BATCH
 
-    e = Engine(*onnx_pair, batch_threads=2)
-    assert e._gen_wide is not None and Engine(*onnx_pair)._gen_wide is None
+    e = Engine(*onnx_pair, batch_threads=3)
     e.warm_up()
-    calls = []
-    real = e._gen_wide.run
-    e._gen_wide = type("Spy", (), {"run": lambda self, *a: calls.append(1) or real(*a)})()
+    sizes: list[int] = []
+    real = e._run_generator
+    e._run_generator = lambda c, m: sizes.append(len(c)) or real(c, m)  # type: ignore[method-assign]
     p = Pipeline(e)
-    reqs = [_req(frames=n) for n in (5, 30, 45, 90)] * (WIDE_BATCH // 4)
-    narrow = p.interpolate_batch(reqs)
-    assert not calls
-    wide = p.interpolate_batch(reqs, wide=True)
-    assert len(calls) == 1
-    small = p.interpolate_batch(reqs[: WIDE_BATCH - 1], wide=True)  # too small to split
-    assert len(calls) == 1 and len(small) == WIDE_BATCH - 1
-    for a, b in zip(narrow, wide, strict=True):
-        assert _same_rotation(np.asarray(a.transition.rotations), np.asarray(b.transition.rotations)) < 1e-3
+    reqs = [_req(frames=n) for n in (5, 30, 45, 90)] * (WIDE_BATCH // 4) + [_req(frames=7)]
+    whole = p.interpolate_batch(reqs)
+    assert sizes == [len(reqs)]
+    split = p.interpolate_batch(reqs, wide=True)
+    assert sorted(sizes[1:]) == [3, 3, 3]  # 9 items in 3 parallel chunks
+    p.interpolate_batch(reqs[: WIDE_BATCH - 1], wide=True)  # too small to split
+    assert sizes[-1] == WIDE_BATCH - 1
+    for a, b in zip(whole, split, strict=True):
+        np.testing.assert_array_equal(np.asarray(a.transition.rotations), np.asarray(b.transition.rotations))
 
 
 def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypatch: pytest.MonkeyPatch) -> None:

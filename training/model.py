@@ -28,10 +28,11 @@ class GeneratorConfig:
     width: int = 115  # D, image columns
     num_joints: int = 22
     canvas: int = 112
-    channels: int = 96  # hourglass width at full resolution
+    # The shipped 1.1.0 widths (32/64/96/96/96): sized for a <= 3 ms forward pass on one CPU core.
+    channels: int = 32  # hourglass width at full resolution
     levels: int = 4  # down-sampling steps (canvas must be divisible by 2**levels)
-    growth: float = 1.5  # channel growth per level
-    max_channels: int = 192
+    growth: float = 2.0  # channel growth per level
+    max_channels: int = 96
     blocks: int = 1  # ResBlocks per level and branch
     adain: bool = True
     adain_channels: int = 32
