@@ -25,6 +25,7 @@ import platform
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -253,14 +254,16 @@ def main() -> int:
         "DMIN_WORKERS": str(args.workers),
     }
     res["workers"] = args.workers
+    log_path = Path(tempfile.mkstemp(prefix="dmin-bench-", suffix=".log")[1])
     t0 = time.perf_counter()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+            cwd=ROOT,
+            env=env,
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+        )
     try:
         base = f"http://127.0.0.1:{port}"
         for _ in range(600):
@@ -269,14 +272,12 @@ def main() -> int:
                     break
             except OSError:
                 time.sleep(0.02)
-        if args.workers > 1:
-            # /ready answered by one worker; wait until every worker has one model pair loaded.
-            for _ in range(300):
-                if len(descendants(proc.pid)) >= args.workers + 1 and all(
-                    rss_mb(p) > 100 for p in descendants(proc.pid)[1:][-args.workers :]
-                ):
-                    break
-                time.sleep(0.02)
+        # /ready is answered by whichever worker accepts; each process logs its own warm-up.
+        for _ in range(3000):
+            if log_path.read_text(errors="replace").count("warm-up done; ready") >= args.workers:
+                break
+            time.sleep(0.01)
+        res["start_to_all_ready_s"] = time.perf_counter() - t0
         res["start_to_ready_s"] = time.perf_counter() - t0
         before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
         item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "ik": True, "output": "bvh"}
@@ -308,6 +309,7 @@ def main() -> int:
     finally:
         proc.terminate()
         proc.wait(10)
+        log_path.unlink(missing_ok=True)
     res["machine"]["load_avg_after"] = os.getloadavg()
 
     g = res["generator_ms"]
@@ -348,7 +350,8 @@ def main() -> int:
         print(f"| {label} | {x['p50']:.2f} | {x['p95']:.2f} | {x['p99']:.2f} | |")
     print(
         f"\nworkers {args.workers}; batch of 32 / one: {res['batch32_over_1']:.1f}x (distinct pairs "
-        f"{res['distinct32_over_1']:.1f}x); start to ready {res['start_to_ready_s']:.2f} s; "
+        f"{res['distinct32_over_1']:.1f}x); start to ready {res['start_to_ready_s']:.2f} s "
+        f"(every worker {res['start_to_all_ready_s']:.2f} s); "
         f"RSS largest process {res['rss_mb']:.0f} MB, all processes {res['rss_mb_total']:.0f} MB"
     )
     r30 = res["benchmark_route"]["30"]

@@ -40,6 +40,10 @@ Interp baseline and works on any skeleton. Errors always have the shape
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
+    if not logging.getLogger().handlers:
+        # A uvicorn worker process (DMIN_WORKERS > 1) starts here, not in `dmin`'s main(): its
+        # own log lines (request ids of 500s, warm-up) need the same handler.
+        logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     state = ServiceState(settings)
 
     @asynccontextmanager

@@ -97,6 +97,7 @@ class _Item:
     lpos: Array | None = None
     legs: Array | None = None
     ik_applied: bool = False
+    lines: list[str] | None = None  # the transition's BVH frame lines, when output is bvh
     error: Exception | None = None
 
 
@@ -192,6 +193,7 @@ class Pipeline:
         )
         self._batched(items, self._decode, "decode", lambda it: True)
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
+        self._batched(items, self._frame_lines, "output", lambda it: it.req.output == "bvh")
         out: list[InterpolateResponse | Exception] = []
         for it in items:
             if it.error is None:
@@ -466,14 +468,38 @@ class Pipeline:
                 it.ik_applied = True
 
     # ------------------------------------------------------------------ output
+    def _frame_lines(self, items: list[_Item]) -> None:
+        """BVH frame lines of the transitions, one Euler conversion and one formatting pass per
+        skeleton for the whole batch (frames are independent: the same lines as item by item)."""
+        groups: dict[int, list[_Item]] = defaultdict(list)
+        for it in items:
+            assert it.before is not None
+            if it.before.bvh is not None:
+                groups[id(it.before.bvh.skeleton)].append(it)
+        for group in groups.values():
+            skel = cast(ParsedBVH, cast(Clip, group[0].before).bvh).skeleton
+            rots, poss = [], []
+            for it in group:
+                assert it.lrot is not None and it.lpos is not None
+                # Back in the clip's joint order, as the response will be.
+                inv = it.match.inverse if it.match is not None and it.req.method == "dmin" else slice(None)
+                rots.append(it.lrot[:, inv])
+                poss.append(it.lpos[:, inv])
+            lines = self.codec.frame_lines(skel, np.concatenate(rots), np.concatenate(poss))
+            k = 0
+            for it, r in zip(group, rots, strict=True):
+                it.lines = lines[k : k + len(r)]
+                k += len(r)
+
     def _response(self, it: _Item) -> InterpolateResponse:
         assert it.before is not None and it.lrot is not None and it.lpos is not None
         assert it.n is not None
         b = it.before.motion
         if it.match is not None:
             assert self.engine is not None  # a match is made only against an engine
-            inv = it.match.inverse
-            it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
+            if it.req.method == "dmin":  # model joint order -> the clip's (slerp works in the clip's)
+                inv = it.match.inverse
+                it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
             root = int(it.match.order[self.engine.layout.root])
         else:
             root = trajectory_joint(b)
@@ -514,7 +540,7 @@ class Pipeline:
         ctx = it.req.include_context
         if b.bvh is not None:
             skel = b.bvh.skeleton
-            lines = self.codec.frame_lines(skel, it.lrot, it.lpos)
+            lines = it.lines if it.lines is not None else self.codec.frame_lines(skel, it.lrot, it.lpos)
             if ctx:
                 # The clips' own frame lines, verbatim: the seams reproduce the input exactly.
                 after = (

@@ -430,3 +430,52 @@ def test_rotations_are_unit(pipeline: Pipeline) -> None:
     resp = pipeline.interpolate(_req(frames=5, method="slerp"))
     rot = np.asarray(resp.transition.rotations)
     np.testing.assert_allclose(quat.normalize(rot), rot, atol=1e-6)
+
+
+def _children_reversed(text: str) -> tuple[str, list[int]]:
+    """The same clip written with every joint's children in reverse order: another joint order,
+    the same hierarchy. Returns the BVH and, per new joint, its old index."""
+    from dataclasses import replace
+
+    m = read_bvh(text)
+    kids = {j: [k for k in range(m.num_joints) if m.parents[k] == j] for j in range(m.num_joints)}
+    order: list[int] = []
+
+    def dfs(j: int) -> None:
+        order.append(j)
+        for k in reversed(kids[j]):
+            dfs(k)
+
+    dfs(0)
+    new = {o: i for i, o in enumerate(order)}
+    p = replace(
+        m,
+        names=[m.names[o] for o in order],
+        parents=np.array([-1 if m.parents[o] < 0 else new[int(m.parents[o])] for o in order]),
+        offsets=m.offsets[order],
+        channels=[m.channels[o] for o in order],
+        lrot=m.lrot[:, order],
+        lpos=m.lpos[:, order],
+        end_sites={new[j]: v for j, v in m.end_sites.items()},
+    )
+    return write_bvh(p), order
+
+
+@pytest.mark.parametrize("method", ["dmin", "slerp"])
+def test_other_joint_order_gives_the_same_transition(pipeline: Pipeline, method: str) -> None:
+    """A clip whose joints come in another order (same names and hierarchy) gets the same
+    transition, in its own order, whether the AIN or the request sets the length (a slerp
+    transition with an AIN length was once permuted as if it were in the model's order)."""
+    before, order = _children_reversed(WALK)
+    after, _ = _children_reversed(WAVE)
+    assert order != sorted(order)
+    ref = pipeline.interpolate(_req(frames=None, method=method, output="bvh"))
+    for frames in (None, ref.frames):
+        got = pipeline.interpolate(
+            _req(before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=frames, method=method, output="bvh")
+        )
+        assert got.frames == ref.frames and got.joints == [ref.joints[o] for o in order]
+        want = np.asarray(ref.transition.rotations)[:, order]
+        assert _same_rotation(np.asarray(got.transition.rotations), want) < 1e-5
+        back = read_bvh(got.bvh)
+        assert _same_rotation(back.lrot, read_bvh(ref.bvh).lrot[:, order]) < 1e-6
