@@ -587,19 +587,23 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
     slow = np.flatnonzero((np.abs(s - np.floor(s) - 0.5) < _TIE) | (a >= _FAST_ABS))
     if slow.size:
         q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
-    # Integers below 2**53 as float64: exact, and float division vectorises where int64's does not.
-    ip = np.floor(q / scale)
-    fp = q - ip * scale
-    nd = 1 + np.searchsorted(10.0 ** np.arange(1, 13), ip, side="right")  # integer digits
-    most = int(nd.max())
+    # Integer digits: numpy divides integer arrays by a scalar with multiply-shift (libdivide),
+    # several times faster than float floor division, and int32 faster again.
+    qi = q.astype(np.int64)
+    ip = qi // scale
+    fp = (qi - ip * scale).astype(np.int32)
+    top = int(ip.max())
+    most = len(str(top))  # integer digits of the longest number
+    ip = ip.astype(np.int32) if top < 2**31 else ip
+    nd = 1 + sum((ip >= 10**k).astype(np.int64) for k in range(1, most))  # integer digits
     width = 1 + most + (precision + 1 if precision else 0) + 1  # sign, digits, point, separator
     chars = np.zeros((width, rows, cols), dtype=np.uint8)  # by position: contiguous writes; 0: none
     end = width - 1
-    # Digit k of n is floor(n / 10**k) - 10 floor(n / 10**(k + 1)) (float % is ~10x slower).
+    # Digit k of n: n // 10**k - 10 (n // 10**(k + 1)), peeled off one division at a time.
     low = fp
     for k in range(precision):
-        high = np.floor(fp / 10 ** (k + 1))
-        chars[end - 1 - k] = 48 + low - 10 * high
+        high = low // 10
+        chars[end - 1 - k] = low - high * 10 + 48
         low = high
     point = end - 1 - precision
     if precision:
@@ -607,10 +611,11 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
     first = point - 1 if precision else end - 1  # the units digit
     low = ip
     for k in range(most):
-        high = np.floor(ip / 10 ** (k + 1))
-        digit = 48 + low - 10 * high
+        high = low // 10
+        digit = low - high * 10 + 48
         chars[first - k] = digit if k == 0 else np.where(k < nd, digit, 0)
         low = high
+    nd = np.broadcast_to(np.asarray(nd, dtype=np.int64), (rows, cols))  # a plain 1 when all are < 10
     r, c = np.nonzero(np.signbit(v))
     chars[first - nd[r, c], r, c] = 45
     chars[end] = 32

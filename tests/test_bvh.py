@@ -482,8 +482,19 @@ def test_format_rows_is_printf(scale: float, precision: int) -> None:
 def test_format_rows_edges() -> None:
     from motion.bvh import format_rows
 
+    assert format_rows(np.array([[-0.5, 0.25], [1.0, -2.0]])) == ["-0.500000 0.250000", "1.000000 -2.000000"]
+    assert format_rows(np.array([[-0.25]]), 0) == ["-0"]
     assert format_rows(np.zeros((0, 4))) == []
     assert format_rows(np.zeros((2, 0))) == ["", ""]
     assert format_rows(np.array([[np.nan, np.inf, -np.inf, 1e300]])) == ["nan inf -inf " + f"{1e300:.6f}"]
     with pytest.raises(ValueError):
         format_rows(np.zeros(3))
+
+
+@pytest.mark.parametrize("scale", [1e-7, 0.3, 3.0])
+def test_format_rows_small_numbers_only(scale: float) -> None:
+    from motion.bvh import format_rows
+
+    v = np.random.default_rng(3).normal(size=(9, 31)) * scale  # one integer digit everywhere
+    row = " ".join(["%.6f"] * v.shape[1])
+    assert format_rows(v) == [row % tuple(r) for r in v.tolist()]
