@@ -44,6 +44,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # A uvicorn worker process (DMIN_WORKERS > 1) starts here, not in `dmin`'s main(): its
         # own log lines (request ids of 500s, warm-up) need the same handler.
         logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    if settings.malloc_arenas:
+        limit_malloc_arenas(settings.malloc_arenas)
     state = ServiceState(settings)
 
     @asynccontextmanager
@@ -99,6 +101,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     app.add_middleware(ObservabilityMiddleware, metrics=state.metrics)
     return app
+
+
+_M_ARENA_MAX = -8  # glibc <malloc.h>
+
+
+def limit_malloc_arenas(n: int) -> bool:
+    """Cap glibc's malloc arenas for the threads created from now on (``mallopt``; the same as
+    MALLOC_ARENA_MAX=n in the environment). Under load at concurrency 32 this keeps the server
+    at ~215 MB instead of ~310 MB (docs/benchmarks.md, "Load"). False where there is no glibc."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl, macOS: no mallopt
+        return False
+    return bool(mallopt(_M_ARENA_MAX, int(n)))
 
 
 def _openapi_schema(app: FastAPI) -> dict[str, Any]:

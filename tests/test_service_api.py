@@ -342,3 +342,18 @@ def test_missing_model_fails_at_start(tmp_path: Path) -> None:
     app = create_app(Settings(generator_path=tmp_path / "none.onnx", ain_path=tmp_path / "none2.onnx"))
     with pytest.raises(Exception, match="not found"), TestClient(app):
         pass
+
+
+def test_malloc_arenas_are_capped_at_start(onnx_pair: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    import platform
+
+    import service.app as app_module
+
+    calls: list[int] = []
+    monkeypatch.setattr(app_module, "limit_malloc_arenas", lambda n: calls.append(n) or True)
+    create_app(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1]))
+    create_app(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], malloc_arenas=0))
+    assert calls == [2]  # the default; 0 leaves glibc alone
+    monkeypatch.undo()
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert app_module.limit_malloc_arenas(2) is True
