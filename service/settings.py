@@ -39,7 +39,9 @@ class Settings(BaseSettings):
     )
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
     batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")
-    max_micro_batch: int = Field(32, ge=1, le=256, description="most concurrent requests run as one batch")
+    # Small enough that the two batcher workers alternate (one's Python work overlaps the other's
+    # onnxruntime call): at concurrency 16, 8 serves ~131 req/s against ~124 with 32.
+    max_micro_batch: int = Field(8, ge=1, le=256, description="most concurrent requests run as one batch")
 
     # Limits (each violation is a 4xx naming the limit).
     max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="request body size (413 above)")
