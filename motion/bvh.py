@@ -595,7 +595,9 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
     top = int(ip.max())
     most = len(str(top))  # integer digits of the longest number
     ip = ip.astype(np.int32) if top < 2**31 else ip
-    nd = 1 + sum((ip >= 10**k).astype(np.int64) for k in range(1, most))  # integer digits
+    nd = np.ones(ip.shape, dtype=np.int64)  # integer digits
+    for k in range(1, most):
+        nd += ip >= 10**k
     width = 1 + most + (precision + 1 if precision else 0) + 1  # sign, digits, point, separator
     chars = np.zeros((width, rows, cols), dtype=np.uint8)  # by position: contiguous writes; 0: none
     end = width - 1
@@ -615,7 +617,6 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
         digit = low - high * 10 + 48
         chars[first - k] = digit if k == 0 else np.where(k < nd, digit, 0)
         low = high
-    nd = np.broadcast_to(np.asarray(nd, dtype=np.int64), (rows, cols))  # a plain 1 when all are < 10
     r, c = np.nonzero(np.signbit(v))
     chars[first - nd[r, c], r, c] = 45
     chars[end] = 32

@@ -22,8 +22,6 @@ import asyncio
 import json
 import os
 import platform
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,6 +34,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 EXAMPLES = ROOT / "service" / "examples"
+
+from service.localserver import descendants, free_port, rss_mb, start, stop, wait_ready  # noqa: E402
 
 
 def pct(values: list[float]) -> dict[str, float]:
@@ -162,18 +162,6 @@ async def run_load(port: int, raw: bytes, concurrency: int, total: int, max_s: f
     }
 
 
-def descendants(pid: int) -> list[int]:
-    """pid and every process below it (uvicorn workers, multiprocessing's resource tracker)."""
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        out.append(p)
-        for task in Path(f"/proc/{p}/task").glob("*"):
-            try:
-                todo += [int(c) for c in (task / "children").read_text().split()]
-            except OSError:
-                pass
-    return out
 
 
 def cpu_s(pid: int) -> float:
@@ -205,17 +193,8 @@ def distinct_items(item: dict, n: int) -> list[dict]:
     ]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def main() -> int:
@@ -257,28 +236,17 @@ def main() -> int:
     log_path = Path(tempfile.mkstemp(prefix="dmin-bench-", suffix=".log")[1])
     t0 = time.perf_counter()
     with open(log_path, "wb") as log_file:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-            cwd=ROOT,
-            env=env,
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-        )
+        proc = start(port, env, log_file)
     try:
         base = f"http://127.0.0.1:{port}"
-        for _ in range(600):
-            try:
-                if urllib.request.urlopen(base + "/ready", timeout=1).status == 200:
-                    break
-            except OSError:
-                time.sleep(0.02)
+        wait_ready(base, proc, 120, log_path)
+        res["start_to_ready_s"] = time.perf_counter() - t0
         # /ready is answered by whichever worker accepts; each process logs its own warm-up.
         for _ in range(3000):
             if log_path.read_text(errors="replace").count("warm-up done; ready") >= args.workers:
                 break
             time.sleep(0.01)
         res["start_to_all_ready_s"] = time.perf_counter() - t0
-        res["start_to_ready_s"] = time.perf_counter() - t0
         before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
         item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "ik": True, "output": "bvh"}
         one = request_bytes("/interpolate", json.dumps(item).encode(), port)
@@ -307,8 +275,7 @@ def main() -> int:
         with urllib.request.urlopen(base + "/benchmark?runs=50&frames=15,30,60", timeout=120) as r:
             res["benchmark_route"] = json.load(r)["ms"]
     finally:
-        proc.terminate()
-        proc.wait(10)
+        stop(proc)
         log_path.unlink(missing_ok=True)
     res["machine"]["load_avg_after"] = os.getloadavg()
 

@@ -20,7 +20,6 @@ import argparse
 import itertools
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -36,18 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 EXAMPLES = ROOT / "service" / "examples"
 
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from service.localserver import free_port, rss_mb, start, stop, wait_ready  # noqa: E402
 
 
 def requests_mix() -> list[tuple[str, str, dict[str, Any]]]:
@@ -95,27 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     env = {**os.environ, "DMIN_API_TOKEN": ""}
-    log = open(os.devnull, "wb")  # noqa: SIM115 - closed at the end
     t_start = time.perf_counter()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    proc = start(port, env, subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                sys.stderr.write("load_test: the server did not become ready\n")
-                return 2
-            try:
-                if httpx.get(base + "/ready", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
+        try:
+            wait_ready(base, proc, 120)
+        except RuntimeError:
+            sys.stderr.write("load_test: the server did not become ready\n")
+            return 2
         ready_s = time.perf_counter() - t_start
         rss_ready = rss_mb(proc.pid)
 
@@ -183,13 +158,7 @@ def main(argv: list[str] | None = None) -> int:
             "loadavg_1m": round(os.getloadavg()[0], 2),
         }
     finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        log.close()
+        stop(proc, 15)
 
     sys.stdout.write(json.dumps(result, indent=2) + "\n")
     if args.out:

@@ -111,15 +111,11 @@ def limit_malloc_arenas(n: int) -> bool:
     MALLOC_ARENA_MAX=n in the environment). Under load at concurrency 32 this keeps the server
     at ~215 MB instead of ~310 MB (docs/benchmarks.md, "Load"). False where there is no glibc."""
     import ctypes
-    import ctypes.util
 
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # musl, macOS: no mallopt
+    # The process's own symbols (libc included): no ctypes.util.find_library, which runs
+    # ldconfig in a subprocess at every start.
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is None:  # macOS, Windows: no mallopt
         return False
     return bool(mallopt(_M_ARENA_MAX, int(n)))
 

@@ -48,7 +48,6 @@ class Skeleton:
     pos_src: Array
     pos_dst: Array
     rot_groups: tuple[tuple[str, Array, Array], ...]  # (order, joints, (k, len(order)) columns)
-    write_cols: tuple[tuple[int, str, int], ...]  # per column: (joint, "pos"|"rot", axis or slot)
     write_index: Array  # per column: its index in [lpos (F, 3 J) | Euler angles (F, 3 J)]
 
     def matches(self, m: Motion) -> bool:
@@ -82,7 +81,7 @@ class ParsedBVH:
 def _skeleton(m: Motion, header: str) -> Skeleton:
     pos_src, pos_dst = [], []
     groups: dict[str, tuple[list[int], list[list[int]]]] = {}
-    wcols = []
+    write = []  # per column: its index in [lpos (F, 3 J) | Euler angles (F, 3 J)]
     col = 0
     for j, chans in enumerate(m.channels):
         order, rcols = "", []
@@ -90,9 +89,9 @@ def _skeleton(m: Motion, header: str) -> Skeleton:
             if c in POSITION_CHANNELS:
                 pos_src.append(col)
                 pos_dst.append(3 * j + _AXIS[c[0]])
-                wcols.append((j, "pos", _AXIS[c[0]]))
+                write.append(3 * j + _AXIS[c[0]])
             else:
-                wcols.append((j, "rot", len(order)))
+                write.append(3 * (len(m.names) + j) + len(order))
                 order += c[0]
                 rcols.append(col)
             col += 1
@@ -108,10 +107,7 @@ def _skeleton(m: Motion, header: str) -> Skeleton:
         pos_src=np.array(pos_src, dtype=np.int64),
         pos_dst=np.array(pos_dst, dtype=np.int64),
         rot_groups=tuple((o, np.array(js), np.array(cs)) for o, (js, cs) in groups.items()),
-        write_cols=tuple(wcols),
-        write_index=np.array(
-            [3 * j + a if kind == "pos" else 3 * (len(m.names) + j) + a for j, kind, a in wcols], dtype=np.int64
-        ),
+        write_index=np.array(write, dtype=np.int64),
     )
 
 

@@ -27,7 +27,7 @@ Array = np.ndarray
 
 DEFAULT_CLASSES = [5, 25, 45, 65, 85]
 DEFAULT_FPS = 30.0
-WIDE_BATCH = 8  # explicit batches from this size are split across threads
+SPLIT_BATCH = 8  # explicit batches from this size are split across threads
 
 
 class ModelLoadError(RuntimeError):
@@ -169,13 +169,13 @@ class Engine:
     def ready(self) -> bool:
         return self._warm.is_set()
 
-    def generate(self, canvas: Array, mask: Array, wide: bool = False) -> Array:
-        """canvas (B, T, D), mask (B, T, 2) float32 -> (B, T, D). ``wide``: an explicit batch,
-        split into parallel chunks when it is big enough (``batch_threads``)."""
+    def generate(self, canvas: Array, mask: Array, split: bool = False) -> Array:
+        """canvas (B, T, D), mask (B, T, 2) float32 -> (B, T, D). ``split``: an explicit batch,
+        run as parallel chunks when it is big enough (``batch_threads``)."""
         t0 = time.perf_counter()
         canvas = np.ascontiguousarray(canvas, dtype=np.float32)
         mask = np.ascontiguousarray(mask, dtype=np.float32)
-        if wide and self._pool is not None and len(canvas) >= WIDE_BATCH:
+        if split and self._pool is not None and len(canvas) >= SPLIT_BATCH:
             parts = np.array_split(np.arange(len(canvas)), self._split)
             runs = [self._pool.submit(self._run_generator, canvas[p], mask[p]) for p in parts]
             out = np.concatenate([r.result() for r in runs])

@@ -172,27 +172,27 @@ class Pipeline:
         self,
         reqs: list[InterpolateRequest],
         t0s: list[float] | None = None,
-        share_clips: bool = False,
-        wide: bool = False,
+        batch_request: bool = False,
     ) -> list[InterpolateResponse | Exception]:
         """One result per request: the response, an APIError (client mistake) or an
         InternalError (a fault, logged here). ``t0s``: when each request arrived (for its
-        total; default now). ``share_clips``: items that send the same clip text parse it once
-        (the items of one /interpolate/batch body: a tool that builds transitions between the
-        clips of a library sends each clip many times). ``wide``: an explicit batch, whose
-        forward pass may use every core (:meth:`Engine.generate`)."""
+        total; default now). ``batch_request``: the items of one /interpolate/batch body, not
+        separate requests micro-batched together: items that send the same clip text parse it
+        once (a tool that builds transitions between the clips of a library sends each clip many
+        times), and the forward pass may use every core (:meth:`Engine.generate`)."""
         now = time.perf_counter()
         items = [_Item(r, now if t0s is None else t0s[k]) for k, r in enumerate(reqs)]
-        memo: dict[tuple, Clip | APIError] | None = {} if share_clips else None
+        memo: dict[tuple, Clip | APIError] | None = {} if batch_request else None
         for it in items:
             self._guard(it, lambda it: self._parse(it, memo))
         self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
         self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
         self._batched(
-            items, lambda todo: self._run_generator(todo, wide), "generator", lambda it: it.req.method == "dmin"
+            items, lambda todo: self._run_generator(todo, batch_request), "generator", lambda it: it.req.method == "dmin"
         )
         self._batched(items, self._decode, "decode", lambda it: True)
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
+        self._batched(items, self._to_clip_order, "output", lambda it: it.req.method == "dmin")
         self._batched(items, self._frame_lines, "output", lambda it: it.req.output == "bvh")
         out: list[InterpolateResponse | Exception] = []
         for it in items:
@@ -395,7 +395,7 @@ class Pipeline:
                 continue
             it.n, it.source = self._clamp(self.engine.classes[int(k)]), "ain"
 
-    def _run_generator(self, items: list[_Item], wide: bool = False) -> None:
+    def _run_generator(self, items: list[_Item], split: bool = False) -> None:
         assert self.engine is not None  # items reach here only after _prepare
         lay = self.engine.layout
         c = lay.context
@@ -405,7 +405,7 @@ class Pipeline:
             canvas, mask, it.gap = place(it.ctx[:c], it.ctx[c:], it.n, lay.canvas)
             canvases.append(canvas)
             masks.append(mask)
-        out = self.engine.generate(np.stack(canvases), np.stack(masks), wide=wide)
+        out = self.engine.generate(np.stack(canvases), np.stack(masks), split=split)
         for it, o in zip(items, out, strict=True):
             if not np.isfinite(o).all():  # one item's NaN fails that item, not its batch
                 self._fail(it, NonFiniteOutput("the generator returned non-finite values"))
@@ -468,6 +468,15 @@ class Pipeline:
                 it.ik_applied = True
 
     # ------------------------------------------------------------------ output
+    @staticmethod
+    def _to_clip_order(items: list[_Item]) -> None:
+        """Generated transitions leave the model's joint order (decode, IK) for the clip's; a
+        slerp transition is made in the clip's order to begin with."""
+        for it in items:
+            assert it.match is not None and it.lrot is not None and it.lpos is not None  # dmin items
+            inv = it.match.inverse
+            it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
+
     def _frame_lines(self, items: list[_Item]) -> None:
         """BVH frame lines of the transitions, one Euler conversion and one formatting pass per
         skeleton for the whole batch (frames are independent: the same lines as item by item)."""
@@ -478,13 +487,8 @@ class Pipeline:
                 groups[id(it.before.bvh.skeleton)].append(it)
         for group in groups.values():
             skel = cast(ParsedBVH, cast(Clip, group[0].before).bvh).skeleton
-            rots, poss = [], []
-            for it in group:
-                assert it.lrot is not None and it.lpos is not None
-                # Back in the clip's joint order, as the response will be.
-                inv = it.match.inverse if it.match is not None and it.req.method == "dmin" else slice(None)
-                rots.append(it.lrot[:, inv])
-                poss.append(it.lpos[:, inv])
+            rots = [cast(Array, it.lrot) for it in group]
+            poss = [cast(Array, it.lpos) for it in group]
             lines = self.codec.frame_lines(skel, np.concatenate(rots), np.concatenate(poss))
             k = 0
             for it, r in zip(group, rots, strict=True):
@@ -497,9 +501,6 @@ class Pipeline:
         b = it.before.motion
         if it.match is not None:
             assert self.engine is not None  # a match is made only against an engine
-            if it.req.method == "dmin":  # model joint order -> the clip's (slerp works in the clip's)
-                inv = it.match.inverse
-                it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
             root = int(it.match.order[self.engine.layout.root])
         else:
             root = trajectory_joint(b)

@@ -9,7 +9,6 @@ hold the last context frame) and a linear AIN. Both are only for plumbing tests.
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +31,9 @@ def bandai_dir() -> Path:
 
 @pytest.fixture
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    from service.localserver import free_port as pick
+
+    return pick()
 
 
 def _stand_in_pair(folder: Path, skeleton_bvh: Path) -> tuple[Path, Path]:

@@ -26,6 +26,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.engine import ModelLoadError
+from service.localserver import descendants, start, wait_ready
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,16 +43,6 @@ def _env(gen: Path, ain: Path, **extra: str) -> dict[str, str]:
         "DMIN_API_TOKEN": "",
         **extra,
     }
-
-
-def _serve(env: dict[str, str], port: int, out: Any) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        env=env,
-        stdout=out,
-        stderr=subprocess.STDOUT,
-    )
 
 
 # ---------------------------------------------------------------- bad model files at start
@@ -151,13 +142,6 @@ def test_bad_model_file_fails_the_lifespan(
 # ---------------------------------------------------------------- SIGTERM under load
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        found += [int(c) for c in (task / "children").read_text().split()]
-    return found
-
-
 @pytest.mark.parametrize("workers", [1, 2])
 def test_sigterm_under_load_drops_nothing(
     onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int, workers: int
@@ -165,17 +149,9 @@ def test_sigterm_under_load_drops_nothing(
     base = f"http://127.0.0.1:{free_port}"
     log = tmp_path / "server.log"
     with open(log, "wb") as out:
-        proc = _serve(_env(*onnx_pair, DMIN_WORKERS=str(workers)), free_port, out)
+        proc = start(free_port, _env(*onnx_pair, DMIN_WORKERS=str(workers)), out)
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
-            try:
-                if httpx.get(base + "/ready", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
+        wait_ready(base, proc, 120, log)
 
         n = 8
         barrier = threading.Barrier(n + 1, timeout=60)
@@ -200,7 +176,7 @@ def test_sigterm_under_load_drops_nothing(
             t.start()
         barrier.wait()
         time.sleep(0.3)  # the requests are on the wire and being served
-        kids = _children(proc.pid)
+        kids = descendants(proc.pid)[1:]
         proc.send_signal(signal.SIGTERM)
         for t in threads:
             t.join(60)
@@ -281,16 +257,16 @@ def test_inference_fault_is_500_and_the_next_request_succeeds(
 def test_fault_in_a_split_batch_fails_its_items_only(
     client: TestClient, monkeypatch: pytest.MonkeyPatch, mode: str
 ) -> None:
-    from service.engine import WIDE_BATCH
+    from service.engine import SPLIT_BATCH
 
     engine = client.app.state.dmin.engine
     monkeypatch.setattr(engine, "_gen", _Boom(engine._gen, mode))
-    res = client.post("/interpolate/batch", json={"items": [BODY] * WIDE_BATCH + [{"before": 1}]})
+    res = client.post("/interpolate/batch", json={"items": [BODY] * SPLIT_BATCH + [{"before": 1}]})
     assert res.status_code == 200
     codes = [r["error"]["code"] for r in res.json()["results"]]
-    assert codes == ["internal_error"] * WIDE_BATCH + ["validation_error"]
+    assert codes == ["internal_error"] * SPLIT_BATCH + ["validation_error"]
     monkeypatch.undo()
-    res = client.post("/interpolate/batch", json={"items": [BODY] * WIDE_BATCH})
+    res = client.post("/interpolate/batch", json={"items": [BODY] * SPLIT_BATCH})
     assert all("error" not in r for r in res.json()["results"])
     assert client.post("/interpolate", json=BODY).status_code == 200
 

@@ -4,9 +4,6 @@ Bandai BVH pair in BVH, multipart and JSON clip form."""
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,26 +13,15 @@ import pytest
 
 from motion.bvh import read_bvh
 from motion.clipjson import motion_to_clip
+from service.localserver import local_server, rss_mb
 
 ROOT = Path(__file__).resolve().parent.parent
 BEFORE = "dataset-2_walk_normal_010.bvh"
 AFTER = "dataset-2_wave-left-hand_active_011.bvh"
 
 
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 @pytest.fixture(scope="module")
 def server(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     env = {
         **os.environ,
         "DMIN_GENERATOR_PATH": str(onnx_pair[0]),
@@ -43,36 +29,8 @@ def server(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactor
         "DMIN_API_TOKEN": "",
     }
     log = tmp_path_factory.mktemp("server") / "server.log"
-    with open(log, "wb") as out:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "dmin.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-            cwd=ROOT,
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        ready_s = None
-        deadline = time.monotonic() + 120  # a busy CI machine starts slowly
-        while time.monotonic() < deadline and proc.poll() is None:
-            try:
-                if httpx.get(base + "/ready", timeout=1).status_code == 200:
-                    ready_s = time.perf_counter() - t0
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
-        assert ready_s is not None, log.read_text()
-        yield {"base": base, "pid": proc.pid, "ready_s": ready_s, "log": log}
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    with local_server(env, log) as srv:  # a busy CI machine starts slowly: 120 s to be ready
+        yield {"base": srv.base, "pid": srv.proc.pid, "ready_s": srv.ready_s, "log": log}
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +56,7 @@ def test_starts_fast_and_small(server: dict) -> None:
     assert r.status_code == 200 and r.json() == {"status": "ok"}
     # RSS <= 250 MB after warm-up is a property of the process, so it is asserted; ready <= 3 s
     # is a speed, measured by scripts/bench_service.py (a shared CI machine can take far longer).
-    assert _rss_mb(server["pid"]) <= 250, _rss_mb(server["pid"])
+    assert rss_mb(server["pid"]) <= 250, rss_mb(server["pid"])
 
 
 def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:

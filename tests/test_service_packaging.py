@@ -8,7 +8,6 @@ import os
 import re
 import shlex
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -16,6 +15,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
+
+from service.localserver import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKERFILE = (ROOT / "Dockerfile").read_text()
@@ -48,12 +49,6 @@ def test_dockerfile_shape() -> None:
     assert cmd.replace(" ", "") == '["dmin","serve","--host","0.0.0.0"]'
     installs = [a for op, a in final if op == "RUN" and "pip install" in a]
     assert installs and "[" not in installs[0]  # base install only: no extras, so no torch
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.mark.slow
@@ -99,7 +94,7 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
     assert probe.returncode != 0, "the base install must not bring torch"
 
     # CMD, bound to loopback instead of 0.0.0.0 (tests talk to 127.0.0.1 only).
-    port = _free_port()
+    port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("DMIN_")}
     env["DMIN_PORT"] = str(port)
     if len(shipped) < 2:  # the lead ships service/models/*.onnx; until then the test pair

@@ -170,7 +170,7 @@ def test_batch_equals_singles(pipeline: Pipeline) -> None:
 
 
 def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
-    from service.engine import WIDE_BATCH
+    from service.engine import SPLIT_BATCH
 
     e = Engine(*onnx_pair, batch_threads=3)
     e.warm_up()
@@ -178,13 +178,13 @@ def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
     real = e._run_generator
     e._run_generator = lambda c, m: sizes.append(len(c)) or real(c, m)  # type: ignore[method-assign]
     p = Pipeline(e)
-    reqs = [_req(frames=n) for n in (5, 30, 45, 90)] * (WIDE_BATCH // 4) + [_req(frames=7)]
+    reqs = [_req(frames=n) for n in (5, 30, 45, 90)] * (SPLIT_BATCH // 4) + [_req(frames=7)]
     whole = p.interpolate_batch(reqs)
     assert sizes == [len(reqs)]
-    split = p.interpolate_batch(reqs, wide=True)
+    split = p.interpolate_batch(reqs, batch_request=True)
     assert sorted(sizes[1:]) == [3, 3, 3]  # 9 items in 3 parallel chunks
-    p.interpolate_batch(reqs[: WIDE_BATCH - 1], wide=True)  # too small to split
-    assert sizes[-1] == WIDE_BATCH - 1
+    p.interpolate_batch(reqs[: SPLIT_BATCH - 1], batch_request=True)  # too small to split
+    assert sizes[-1] == SPLIT_BATCH - 1
     for a, b in zip(whole, split, strict=True):
         np.testing.assert_array_equal(np.asarray(a.transition.rotations), np.asarray(b.transition.rotations))
 
@@ -203,7 +203,7 @@ def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypa
     calls = []
     real = pipeline.codec.read
     monkeypatch.setattr(pipeline.codec, "read", lambda *a, **k: calls.append(a[2:]) or real(*a, **k))
-    shared = pipeline.interpolate_batch(reqs, share_clips=True)
+    shared = pipeline.interpolate_batch(reqs, batch_request=True)
     # walk/wave as before/after with the 10-frame keep, the same with every frame (include_context),
     # wave as before, walk as after, and the bad clip: 7 reads for 12 clips.
     assert len(calls) == 7

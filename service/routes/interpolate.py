@@ -149,7 +149,7 @@ async def interpolate_batch(
         import time
 
         t0 = time.perf_counter()
-        out = pipeline.interpolate_batch(valid, share_clips=True, wide=True) if valid else []
+        out = pipeline.interpolate_batch(valid, batch_request=True) if valid else []
         return out, 1000.0 * (time.perf_counter() - t0)
 
     outs, total = await run_in_threadpool(run)
