@@ -52,13 +52,13 @@ class Settings(BaseSettings):
     max_batch_items: int = Field(64, ge=1, description="items in one /interpolate/batch request")
     max_benchmark_runs: int = Field(200, ge=1, description="bound on GET /benchmark?runs=N")
 
-    # glibc gives every thread that allocates its own malloc arena (up to 8 per core): the
-    # request threads then keep ~100 MB of freed memory each in their own arenas under load.
+    # glibc gives the threads that allocate their own malloc arenas (up to 8 per core), which
+    # keep freed memory: under load at concurrency 32, ~90 MB in all (docs/benchmarks.md, Load).
     malloc_arenas: int = Field(
         2, ge=0, le=64, description="glibc malloc arenas (M_ARENA_MAX) of the server process; 0: glibc's default"
     )
     # Python work (parsing, IK, JSON) holds the GIL, so one process tops out near one core's
-    # worth of requests; each worker is a process with its own sessions (~150 MB each).
+    # worth of requests; each worker is a process with its own sessions (~140-190 MB each).
     workers: int = Field(
         1, ge=1, le=64, description="server processes (uvicorn workers); 2 on a 2-core machine about doubles throughput"
     )
