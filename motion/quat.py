@@ -201,12 +201,14 @@ def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
         raise ValueError(f"angles must have shape (..., {len(order)}), got {angles.shape}")
     half = angles * (np.pi / 360.0) if degrees else angles * 0.5
     s = np.sin(half)
-    if half.size and np.abs(half).max() <= np.pi / 2:
-        # cos >= 0 here, and (1 - s)(1 + s) keeps c^2 + s^2 == 1 to rounding: this halves the
-        # cost of the trigonometry, the bulk of this function.
-        c = np.sqrt((1.0 - s) * (1.0 + s))
-    else:
-        c = np.cos(half)
+    # Where cos >= 0 (half angles within +-90 degrees, every angle of a BVH in the usual ranges)
+    # sqrt((1 - s)(1 + s)) keeps c^2 + s^2 == 1 to rounding at half the cost of np.cos, the bulk
+    # of this function. Chosen per element, so that a value never depends on its neighbours
+    # (clips converted together equal clips converted one by one).
+    c = np.sqrt((1.0 - s) * (1.0 + s))
+    wide = np.abs(half) > np.pi / 2
+    if wide.any():
+        c[wide] = np.cos(half[wide])
     w = c[..., 0]
     zero = np.zeros_like(w)
     comps = [w, zero, zero, zero]

@@ -24,11 +24,12 @@ import threading
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
 
 from motion import quat
-from motion.bvh import BVHLimits, format_rows, parse_bvh
+from motion.bvh import BVHError, BVHLimits, format_rows, parse_bvh
 from motion.clip import POSITION_CHANNELS, Motion
 
 Array = np.ndarray
@@ -36,6 +37,11 @@ Array = np.ndarray
 _MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
 _HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*(\d+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+try:
+    from orjson import loads as _loads
+except ModuleNotFoundError:  # pragma: no cover - orjson is a dependency
+    _loads = None  # type: ignore[assignment]  # optional-module fallback
 
 
 @dataclass(frozen=True)
@@ -111,20 +117,84 @@ def _skeleton(m: Motion, header: str) -> Skeleton:
     )
 
 
-def _to_motion(skel: Skeleton, values: Array, frame_time: float) -> Motion:
-    """(F, C) channel values -> Motion, exactly as motion.bvh builds it."""
+def _to_motions(skel: Skeleton, values: Array, frame_times: list[float]) -> list[Motion]:
+    """(G, F, C) channel values of G clips of one skeleton -> G Motions, exactly as motion.bvh
+    builds each (every step is elementwise or per clip, so batching changes no bit). One numpy
+    pass for the whole group: ~10 numpy calls whatever G, where clip by clip costs ~0.3 ms each."""
     t = skel.template
-    f, nj = len(values), len(t.names)
-    lpos = np.repeat(t.offsets[None], f, axis=0)
+    g, f, nj = values.shape[0], values.shape[1], len(t.names)
+    lpos = np.broadcast_to(t.offsets, (g, f, nj, 3)).copy()
     if skel.pos_src.size:
-        lpos.reshape(f, nj * 3)[:, skel.pos_dst] = values[:, skel.pos_src]
-    lrot = quat.eye((f, nj))
+        lpos.reshape(g, f, nj * 3)[..., skel.pos_dst] = values[..., skel.pos_src]
+    lrot = quat.eye((g, f, nj))
     for order, js, cols in skel.rot_groups:
-        lrot[:, js] = quat.from_euler(values[:, cols], order)
-    lrot = quat.unroll(lrot, axis=0)
-    return replace(
-        t, names=list(t.names), channels=list(t.channels), lrot=lrot, lpos=lpos, frame_time=frame_time
-    )
+        lrot[:, :, js] = quat.from_euler(values[..., cols], order)
+    lrot = quat.unroll(lrot, axis=1)
+    return [
+        replace(
+            t, names=list(t.names), channels=list(t.channels), lrot=lrot[k], lpos=lpos[k], frame_time=ft
+        )
+        for k, ft in enumerate(frame_times)
+    ]
+
+
+# A frame line in JSON's number grammar (a subset of the BVH reader's) with single spaces is a
+# JSON array once the spaces are commas: orjson then checks and converts every number of the
+# block at ~2x np.loadtxt's speed (tested to the bit against it). Anything else (tabs, runs of
+# spaces, "+1", ".5", blank lines...) goes to np.loadtxt as before.
+_NUMERIC = b"0123456789.-+eE \n"
+
+
+def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int) -> Array | None:
+    """Rows [start, stop) of the (total, num_channels) block as float64, or None when this
+    reader cannot vouch for the whole block (then np.loadtxt reads it)."""
+    if _loads is None:
+        return None
+    try:
+        b = block.encode("ascii")
+    except UnicodeEncodeError:
+        return None
+    if b.translate(None, _NUMERIC):
+        return None  # a character no number has (tabs among them): np.loadtxt decides
+    b = b.strip()
+    if b" \n" in b:
+        b = b.replace(b" \n", b"\n")  # writers that end every line with a space
+    s = b"[[" + b.replace(b"\n", b"],[").replace(b" ", b",") + b"]]"
+    try:
+        rows = _loads(s)
+    except ValueError:
+        return None
+    if len(rows) != total or set(map(len, rows)) != {num_channels}:
+        return None
+    keep = rows[start:stop]
+    out = np.array(keep, dtype=np.float64)
+    # JSON reads "-0" as the integer 0, BVH readers as -0.0: a kept integer zero (rare: writers
+    # print floats) may have lost its sign.
+    for r, c in zip(*np.nonzero(out == 0.0), strict=True):
+        if type(keep[r][c]) is int:
+            return None
+    return out
+
+
+def _loadtxt_rows(block: str) -> Array | None:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
+        return None
+
+
+@dataclass
+class _Pending:
+    """A clip whose frames are read but not yet converted to quaternions."""
+
+    skeleton: Skeleton
+    rows: Array  # (stop - start, C)
+    frame_time: float
+    total: int
+    start: int
+    block: str
 
 
 class BVHCodec:
@@ -136,7 +206,42 @@ class BVHCodec:
     # ------------------------------------------------------------------ reading
     def read(self, text: str, limits: BVHLimits, keep: tuple[str, int] | None = None) -> ParsedBVH:
         """Parse BVH text. ``keep``: None for every frame, ("last", k) or ("first", k) for only
-        those (the rest of the block is still checked for its line count and characters)."""
+        those (the rest of the block is still checked, every number of it)."""
+        out = self.read_many([(text, keep)], limits)[0]
+        if isinstance(out, BVHError):
+            raise out
+        return out
+
+    def read_many(
+        self, jobs: list[tuple[str, tuple[str, int] | None]], limits: BVHLimits
+    ) -> list[ParsedBVH | BVHError]:
+        """:meth:`read` for many (text, keep) pairs: each result is a ParsedBVH or the BVHError
+        that clip raised. Clips of one skeleton that keep as many frames become quaternions
+        together (:func:`_to_motions`)."""
+        out: list[ParsedBVH | BVHError | None] = [None] * len(jobs)
+        pending: dict[tuple[int, int], list[tuple[int, _Pending]]] = {}
+        for i, (text, keep) in enumerate(jobs):
+            try:
+                p = self._read_one(text, limits, keep)
+            except BVHError as exc:
+                out[i] = exc
+                continue
+            if isinstance(p, ParsedBVH):
+                out[i] = p
+            else:
+                pending.setdefault((id(p.skeleton), len(p.rows)), []).append((i, p))
+        for group in pending.values():
+            skel = group[0][1].skeleton
+            motions = _to_motions(
+                skel, np.stack([p.rows for _, p in group]), [p.frame_time for _, p in group]
+            )
+            for (i, p), m in zip(group, motions, strict=True):
+                out[i] = ParsedBVH(m, skel, p.total, p.start, block=p.block)
+        return cast(list[ParsedBVH | BVHError], out)
+
+    def _read_one(
+        self, text: str, limits: BVHLimits, keep: tuple[str, int] | None
+    ) -> ParsedBVH | _Pending:
         if "\r" in text:
             text = text.replace("\r\n", "\n").replace("\r", "\n")
         if text.startswith("\ufeff"):
@@ -179,7 +284,7 @@ class BVHCodec:
 
     def _read_frames(
         self, skel: Skeleton, text: str, pos: int, limits: BVHLimits, keep: tuple[str, int] | None
-    ) -> ParsedBVH | None:
+    ) -> _Pending | None:
         h = _HEAD.match(text, pos)
         if h is None:
             return None
@@ -193,19 +298,17 @@ class BVHCodec:
         if not (np.isfinite(frame_time) and frame_time > 0):
             return None
         block = text[h.end() :].strip()
+        start, stop = _span(total, keep)
         # Every frame is read as numbers (a bad line anywhere is an error, even in frames the
         # transition does not use); anything unusual is read_bvh's to judge and report.
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                values = np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
-        except ValueError:
-            return None
-        if values.shape != (total, skel.num_channels) or not np.isfinite(values).all():
-            return None
-        start, stop = _span(total, keep)
-        # Only the frames the request needs become quaternions.
-        return ParsedBVH(_to_motion(skel, values[start:stop], frame_time), skel, total, start, block=block)
+        rows = _json_rows(block, total, skel.num_channels, start, stop)
+        if rows is None:
+            values = _loadtxt_rows(block)
+            if values is None or values.shape != (total, skel.num_channels) or not np.isfinite(values).all():
+                return None
+            rows = values[start:stop]
+        # Only the frames the request needs become quaternions (in read_many).
+        return _Pending(skel, rows, frame_time, total, start, block)
 
     # ------------------------------------------------------------------ writing
     def skeleton_of(self, m: Motion) -> Skeleton | None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from evaluation.baselines import interp
 from motion import quat
-from motion.bvh import write_bvh
+from motion.bvh import BVHError, write_bvh
 from motion.canonical import Rigid, apply
 from motion.clip import Motion
 from motion.image import decode, place
@@ -140,6 +140,13 @@ def world_positions(lrot: Array, lpos: Array, parents: Array, j: int) -> Array:
     return pos
 
 
+_ROLES = ("before", "after")
+
+
+def _clips_of(req: InterpolateRequest) -> tuple[Any, Any]:
+    return req.before, req.after
+
+
 class Pipeline:
     """Runs transitions with one :class:`Engine` (None: only method 'slerp' with frames given)."""
 
@@ -182,9 +189,7 @@ class Pipeline:
         times), and the forward pass may use every core (:meth:`Engine.generate`)."""
         now = time.perf_counter()
         items = [_Item(r, now if t0s is None else t0s[k]) for k, r in enumerate(reqs)]
-        memo: dict[tuple, Clip | APIError] | None = {} if batch_request else None
-        for it in items:
-            self._guard(it, lambda it: self._parse(it, memo))
+        self._parse_all(items, share=batch_request)
         self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
         self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
         self._batched(
@@ -220,7 +225,7 @@ class Pipeline:
         if self.engine is None:
             raise APIError(503, "model_unavailable", "no model is loaded")
         it = _Item(InterpolateRequest(before=before, after=after, joint_map=joint_map), time.perf_counter())
-        self._parse(it)
+        self._parse_all([it], share=False)
         self._prepare([it])
         if it.error is not None:
             raise it.error
@@ -272,47 +277,77 @@ class Pipeline:
         return int(min(max(n, 1), self.max_gap))
 
     # ------------------------------------------------------------------ parse
-    def _parse_clip(self, clip: Any, which: str, keep: tuple[str, int] | None) -> Clip:
-        if isinstance(clip, BVHClip):
-            from motion.bvh import BVHError
-
-            text = clip.bvh
-            if not text.strip():
-                raise APIError(422, "invalid_bvh", f"{which}: the BVH text is empty", {"clip": which})
-            try:
-                p = self.codec.read(text, self.limits.bvh(), keep)
-            except BVHError as exc:
-                raise bvh_error(which, exc) from None
-            parse_clip(p.motion, which, self.limits)  # the shared size checks
-            return Clip(p.motion, p.total, p.start, p)
-        m = parse_clip(clip, which, self.limits)
-        return Clip(m, m.num_frames)
-
-    def _shared_clip(
-        self, clip: Any, which: str, keep: tuple[str, int] | None, memo: dict[tuple, Clip | APIError] | None
-    ) -> Clip:
-        if memo is None or not isinstance(clip, BVHClip):
-            return self._parse_clip(clip, which, keep)
-        key = (which, keep, clip.bvh)
-        hit = memo.get(key)
-        if hit is None:
-            try:
-                hit = self._parse_clip(clip, which, keep)
-            except APIError as exc:
-                hit = exc
-            memo[key] = hit
-        if isinstance(hit, APIError):
-            raise hit
-        return hit  # read-only from here on: items copy what they change
-
-    def _parse(self, it: _Item, memo: dict[tuple, Clip | APIError] | None = None) -> None:
-        t = time.perf_counter()
-        req = it.req
+    def _keeps(self, req: InterpolateRequest) -> tuple[tuple[str, int] | None, tuple[str, int] | None]:
         # Only the frames the model reads are converted, unless the output repeats the clips.
-        full = req.output == "bvh" and req.include_context
-        c = self.context
-        it.before = self._shared_clip(req.before, "before", None if full else ("last", c), memo)
-        it.after = self._shared_clip(req.after, "after", None if full else ("first", c), memo)
+        if req.output == "bvh" and req.include_context:
+            return None, None
+        return ("last", self.context), ("first", self.context)
+
+    def _parse_all(self, items: list[_Item], share: bool) -> None:
+        """Parse every item's clips. The BVH texts of all items go through one
+        :meth:`BVHCodec.read_many` (clips of one skeleton become quaternions together);
+        ``share``: items that send the same clip text (in the same role) parse it once."""
+        t = time.perf_counter()
+        jobs: list[tuple[str, tuple[str, int] | None]] = []  # (BVH text, keep) to read
+        slot: dict[tuple, int] = {}  # -> index in jobs
+        wanted: list[tuple[_Item, list[int | None]]] = []  # per item: job of before, of after
+        for it in items:
+            if it.error is not None:
+                continue
+            ks: list[int | None] = []
+            for clip, which, keep in zip(_clips_of(it.req), _ROLES, self._keeps(it.req), strict=True):
+                if not isinstance(clip, BVHClip) or not clip.bvh.strip():
+                    ks.append(None)  # the JSON clip form, or an empty text (reported by _parse)
+                    continue
+                key = (which, keep, clip.bvh) if share else (id(it), which)
+                if key not in slot:
+                    slot[key] = len(jobs)
+                    jobs.append((clip.bvh, keep))
+                ks.append(slot[key])
+            wanted.append((it, ks))
+        read = self.codec.read_many(jobs, self.limits.bvh()) if jobs else []
+        # One Clip (or error) per job, shared by the items that sent that text: read-only from
+        # here on (items copy what they change).
+        clips: dict[int, Clip | APIError] = {}
+        for it, ks in wanted:
+            got = [self._clip(read, clips, k, which) for k, which in zip(ks, _ROLES, strict=True)]
+            self._guard(it, lambda it, got=got: self._parse(it, got))
+        ms = 1000.0 * (time.perf_counter() - t)
+        for it, _ in wanted:
+            it.timing["parse"] = round(ms, 3)
+
+    def _clip(
+        self, read: list[ParsedBVH | BVHError], clips: dict[int, Clip | APIError], k: int | None, which: str
+    ) -> Clip | APIError | None:
+        if k is None:
+            return None
+        c = clips.get(k)
+        if c is None:
+            r = read[k]
+            try:
+                if isinstance(r, BVHError):
+                    raise bvh_error(which, r)
+                parse_clip(r.motion, which, self.limits)  # the shared size checks
+                c = Clip(r.motion, r.total, r.start, r)
+            except APIError as exc:
+                c = exc
+            clips[k] = c
+        return c
+
+    def _parse(self, it: _Item, parsed: list[Clip | APIError | None]) -> None:
+        req = it.req
+        clips: list[Clip] = []
+        for clip, which, got in zip(_clips_of(req), _ROLES, parsed, strict=True):
+            if isinstance(got, APIError):
+                raise got
+            if got is not None:
+                clips.append(got)
+            elif isinstance(clip, BVHClip):
+                raise APIError(422, "invalid_bvh", f"{which}: the BVH text is empty", {"clip": which})
+            else:
+                m = parse_clip(clip, which, self.limits)
+                clips.append(Clip(m, m.num_frames))
+        it.before, it.after = clips
         check_pair(it.before.motion, it.after.motion)
         if req.frames is not None:
             if req.frames > self.max_gap:
@@ -323,7 +358,6 @@ class Pipeline:
                     {"frames": req.frames, "max": self.max_gap},
                 )
             it.n, it.source = req.frames, "request"
-        self._add(it, "parse", t)
 
     # ------------------------------------------------------------------ prepare
     def _needs_window(self, it: _Item) -> bool:

@@ -12,7 +12,7 @@ from motion import quat
 from motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
 from motion.image import Layout, context_image, make_window, read_transition
 from service.body import json_depth
-from service.bvhcodec import BVHCodec
+from service.bvhcodec import BVHCodec, _json_rows, _loadtxt_rows
 from service.clips import ClipLimits, check_pair, match_skeleton
 from service.engine import Engine
 from service.errors import APIError
@@ -120,6 +120,85 @@ def test_codec_garbage_in_an_unread_frame_is_an_error() -> None:
         codec.read("\n".join(lines), BVHLimits(), ("last", 10))
 
 
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)  # -0.0 != 0.0 here
+
+
+def test_json_rows_equal_loadtxt_to_the_bit() -> None:
+    rng = np.random.default_rng(7)
+    v = rng.standard_normal((40, 12)) * 10.0 ** rng.integers(-8, 9, (40, 12))
+    v[0, :4] = [0.0, -0.0, 1e300, -5e-324]
+    fmts = ["%.6f", "%r", "%.17g", "%e", "%.3E", "%d"]
+    for k, fmt in enumerate(fmts):
+        lines = []
+        for r, row in enumerate(v):
+            vals = [(fmt % x) if fmt != "%r" else repr(float(x)) for x in row]
+            if fmt == "%d":
+                vals = [str(int(x)) if abs(x) < 1e18 and int(x) != 0 else "1" for x in row]
+            vals = ["0.0" if x in ("0", "-0") else x for x in vals]  # integer zeros: tested below
+            lines.append(" ".join(vals) + (" " if (r + k) % 2 else ""))  # trailing spaces too
+        block = "\n".join(lines)
+        ref = _loadtxt_rows(block)
+        assert ref is not None
+        got = _json_rows(block, 40, 12, 0, 40)
+        assert got is not None, fmt
+        np.testing.assert_array_equal(_bits(got), _bits(ref))
+        np.testing.assert_array_equal(_bits(_json_rows(block, 40, 12, 30, 40)), _bits(ref[30:]))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "block",
+    [
+        "1.0\t2.0\n3.0 4.0",  # tab
+        "1.0  2.0\n3.0 4.0",  # two spaces
+        "+1.0 2.0\n3.0 4.0",  # numbers JSON does not have, but BVH readers do
+        ".5 2.0\n3.0 4.0",
+        "5. 2.0\n3.0 4.0",
+        "01 2.0\n3.0 4.0",
+        "-0 2.0\n3.0 4.0",  # JSON's -0 is the integer 0
+        "1.0 2.0\n\n3.0 4.0",  # a blank line
+        "1.0 2.0\n3.0 4.0 5.0",  # a long line
+        "1.0 nan\n3.0 4.0",
+        "1.0 1e999\n3.0 4.0",
+        "1.0 2.0\n3.0 4,0",
+        "1.0 \u00b2\n3.0 4.0",
+        "1.0 2.0 3.0 4.0",
+        "[1.0, 2.0]\n3.0 4.0",
+    ],
+)
+def test_json_rows_hands_anything_else_to_loadtxt(block: str) -> None:
+    assert _json_rows(block, 2, 2, 0, 2) is None
+
+
+def test_json_rows_integers_and_exponents() -> None:
+    block = "1e-0 -2\n3E+2 -0.0\n-0 7"
+    ref = _loadtxt_rows(block)
+    np.testing.assert_array_equal(_bits(_json_rows(block, 3, 2, 0, 2)), _bits(ref[:2]))  # type: ignore[arg-type,index]
+    assert _json_rows(block, 3, 2, 1, 3) is None  # the integer -0 is kept: loadtxt keeps its sign
+
+
+def test_read_many_equals_read_one_by_one() -> None:
+    texts = [Path(p).read_text() for p in FIXTURE_BVHS] + [WAVE, WALK.replace("Frames:", "Frames: x", 1)]
+    jobs = [(t, k) for t in texts for k in (None, ("last", 10), ("first", 10))]
+    codec = BVHCodec()
+    for t in texts[:-1]:
+        codec.read(t, BVHLimits())  # the headers are cached: the batched path
+    many = codec.read_many(jobs, BVHLimits())
+    for (text, keep), got in zip(jobs, many, strict=True):
+        try:
+            one = BVHCodec().read(text, BVHLimits(), keep)  # a fresh codec: read_bvh's path
+        except BVHError as exc:
+            assert isinstance(got, BVHError) and str(got) == str(exc)
+            continue
+        assert not isinstance(got, BVHError)
+        assert (got.total, got.start) == (one.total, one.start)
+        np.testing.assert_array_equal(got.motion.lpos, one.motion.lpos)
+        assert _same_rotation(got.motion.lrot, one.motion.lrot) < 1e-15
+        # a clip converted with others equals that clip converted alone, to the bit
+        alone = codec.read(text, BVHLimits(), keep)
+        np.testing.assert_array_equal(_bits(got.motion.lrot), _bits(alone.motion.lrot))
+
+
 # ---------------------------------------------------------------- context images, decode
 
 
@@ -200,9 +279,9 @@ def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypa
         _req(frames=30, output="bvh"),
     ]
     alone = pipeline.interpolate_batch(reqs)
-    calls = []
-    real = pipeline.codec.read
-    monkeypatch.setattr(pipeline.codec, "read", lambda *a, **k: calls.append(a[2:]) or real(*a, **k))
+    calls: list[tuple] = []
+    real = pipeline.codec.read_many
+    monkeypatch.setattr(pipeline.codec, "read_many", lambda jobs, lim: calls.extend(jobs) or real(jobs, lim))
     shared = pipeline.interpolate_batch(reqs, batch_request=True)
     # walk/wave as before/after with the 10-frame keep, the same with every frame (include_context),
     # wave as before, walk as after, and the bad clip: 7 reads for 12 clips.
@@ -479,3 +558,13 @@ def test_other_joint_order_gives_the_same_transition(pipeline: Pipeline, method:
         assert _same_rotation(np.asarray(got.transition.rotations), want) < 1e-5
         back = read_bvh(got.bvh)
         assert _same_rotation(back.lrot, read_bvh(ref.bvh).lrot[:, order]) < 1e-6
+
+
+@pytest.mark.parametrize("path", FIXTURE_BVHS, ids=lambda p: Path(p).name)
+def test_real_files_take_the_json_reader(path: str) -> None:
+    text = Path(path).read_text().replace("\r\n", "\n")
+    block = text.split("Frame Time:", 1)[1].split("\n", 1)[1].strip()
+    m = read_bvh(text)
+    rows = _json_rows(block, m.num_frames, sum(len(c) for c in m.channels), 0, m.num_frames)
+    assert rows is not None
+    np.testing.assert_array_equal(_bits(rows), _bits(_loadtxt_rows(block)))  # type: ignore[arg-type]
