@@ -12,7 +12,7 @@ import logging
 import os
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -121,6 +121,10 @@ class Engine:
         self._gen = _session(self.generator_path, self.intra_threads, self.inter_threads)
         self._split = self.batch_threads or (os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(self._split, thread_name_prefix="dmin-batch") if self._split > 1 else None
+        # One thread for forward passes that overlap the caller's own work (:meth:`submit`).
+        self._background = (
+            ThreadPoolExecutor(1, thread_name_prefix="dmin-forward") if self._split > 1 else None
+        )
         self._ain = _session(self.ain_path, self.intra_threads, self.inter_threads)
         gmeta, ameta = _meta(self._gen), _meta(self._ain)
         if "dmin.layout" not in gmeta:
@@ -184,6 +188,23 @@ class Engine:
         if self.on_generator is not None:
             self.on_generator(time.perf_counter() - t0, len(canvas))
         return out
+
+    @property
+    def can_overlap(self) -> bool:
+        """Whether :meth:`submit` runs beside the caller (more than one core for batches)."""
+        return self._background is not None
+
+    def submit(self, canvas: Array, mask: Array) -> Future[tuple[Array, float]]:
+        """:meth:`generate` in a background thread -> (output, seconds it took). onnxruntime
+        releases the GIL, so the caller's Python work runs meanwhile on another core."""
+        assert self._background is not None, "submit needs batch_threads != 1"
+
+        def run() -> tuple[Array, float]:
+            t = time.perf_counter()
+            out = self.generate(canvas, mask)
+            return out, time.perf_counter() - t
+
+        return self._background.submit(run)
 
     def _run_generator(self, canvas: Array, mask: Array) -> Array:
         return self._gen.run([self._gen_out], {self._gen_in[0]: canvas, self._gen_in[1]: mask})[0]

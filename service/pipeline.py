@@ -50,6 +50,10 @@ Array = np.ndarray
 # numbers make a smaller, faster response.
 _DECIMALS = 6
 _DEFAULT_CONTEXT = 10
+# Explicit batches of at least this many items run as a pipeline of chunks of about this size
+# (Pipeline._chunks): measured on 2 cores, 32 items as 2 chunks 120 ms, 3 chunks 119, 4 chunks
+# 124, 8 chunks 142 (every chunk pays the numpy calls' fixed cost once), one batch 141.
+PIPELINE_CHUNK = 16
 # Position channels closer than this to their OFFSET are left out of transition.joint_positions
 # (Bandai's non-root joints differ from theirs by ~1e-5 cm).
 _POSITION_TOL = 1e-4
@@ -189,17 +193,51 @@ class Pipeline:
         times), and the forward pass may use every core (:meth:`Engine.generate`)."""
         now = time.perf_counter()
         items = [_Item(r, now if t0s is None else t0s[k]) for k, r in enumerate(reqs)]
-        self._parse_all(items, share=batch_request)
+        memo: dict[tuple, Clip | APIError] | None = {} if batch_request else None
+        results: dict[int, InterpolateResponse | Exception] = {}
+        chunks = self._chunks(items) if batch_request else [items]
+        if len(chunks) == 1:
+            self._front(items, memo)
+            self._batched(
+                items, lambda todo: self._run_generator(todo, batch_request), "generator", self._generates
+            )
+            self._back(items, results)
+        else:
+            # A long batch as a pipeline of chunks: while onnxruntime runs one chunk's forward
+            # pass in the engine's background thread (it releases the GIL), this thread parses
+            # and prepares the next chunk and finishes the previous one.
+            running: tuple[list[_Item], Any] | None = None
+            for chunk in chunks:
+                self._front(chunk, memo)
+                started = self._submit_generator(chunk)
+                if running is not None:
+                    self._collect_generator(*running)
+                    self._back(running[0], results)
+                running = (chunk, started)
+            assert running is not None
+            self._collect_generator(*running)
+            self._back(running[0], results)
+        return [results[id(it)] for it in items]
+
+    def _chunks(self, items: list[_Item]) -> list[list[_Item]]:
+        n = len(items)
+        if self.engine is None or not self.engine.can_overlap or n < PIPELINE_CHUNK:
+            return [items]
+        k = max(2, round(n / PIPELINE_CHUNK))
+        return [items[i * n // k : (i + 1) * n // k] for i in range(k)]
+
+    def _front(self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None) -> None:
+        """Everything before the generator: parse, the context windows, the AIN."""
+        self._parse_all(items, memo)
         self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
         self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
-        self._batched(
-            items, lambda todo: self._run_generator(todo, batch_request), "generator", lambda it: it.req.method == "dmin"
-        )
+
+    def _back(self, items: list[_Item], results: dict[int, InterpolateResponse | Exception]) -> None:
+        """Everything after the generator, up to each item's response (or error)."""
         self._batched(items, self._decode, "decode", lambda it: True)
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
         self._batched(items, self._to_clip_order, "output", lambda it: it.req.method == "dmin")
         self._batched(items, self._frame_lines, "output", lambda it: it.req.output == "bvh")
-        out: list[InterpolateResponse | Exception] = []
         for it in items:
             if it.error is None:
                 t = time.perf_counter()
@@ -212,12 +250,11 @@ class Pipeline:
                     if self.on_stage is not None:
                         for stage, v in it.timing.items():
                             self.on_stage(stage, v / 1000.0)
-                    out.append(resp)
+                    results[id(it)] = resp
                     continue
                 except Exception as exc:  # noqa: BLE001 - reported per item
                     self._fail(it, exc)
-            out.append(it.error)  # type: ignore[arg-type]
-        return out
+            results[id(it)] = cast(Exception, it.error)
 
     def predict_length(
         self, before: Any, after: Any, joint_map: dict[str, str] | None = None
@@ -225,7 +262,7 @@ class Pipeline:
         if self.engine is None:
             raise APIError(503, "model_unavailable", "no model is loaded")
         it = _Item(InterpolateRequest(before=before, after=after, joint_map=joint_map), time.perf_counter())
-        self._parse_all([it], share=False)
+        self._parse_all([it], None)
         self._prepare([it])
         if it.error is not None:
             raise it.error
@@ -283,56 +320,50 @@ class Pipeline:
             return None, None
         return ("last", self.context), ("first", self.context)
 
-    def _parse_all(self, items: list[_Item], share: bool) -> None:
+    def _parse_all(self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None) -> None:
         """Parse every item's clips. The BVH texts of all items go through one
-        :meth:`BVHCodec.read_many` (clips of one skeleton become quaternions together);
-        ``share``: items that send the same clip text (in the same role) parse it once."""
+        :meth:`BVHCodec.read_many` (clips of one skeleton become quaternions together). With a
+        ``memo`` (the items of one batch body), items that send the same clip text in the same
+        role parse it once."""
         t = time.perf_counter()
+        store: dict[tuple, Clip | APIError] = memo if memo is not None else {}
         jobs: list[tuple[str, tuple[str, int] | None]] = []  # (BVH text, keep) to read
-        slot: dict[tuple, int] = {}  # -> index in jobs
-        wanted: list[tuple[_Item, list[int | None]]] = []  # per item: job of before, of after
+        todo: dict[tuple, tuple[int, str]] = {}  # clip key -> (index in jobs, role)
+        wanted: list[tuple[_Item, list[tuple | None]]] = []  # per item: keys of before, after
         for it in items:
             if it.error is not None:
                 continue
-            ks: list[int | None] = []
+            keys: list[tuple | None] = []
             for clip, which, keep in zip(_clips_of(it.req), _ROLES, self._keeps(it.req), strict=True):
                 if not isinstance(clip, BVHClip) or not clip.bvh.strip():
-                    ks.append(None)  # the JSON clip form, or an empty text (reported by _parse)
+                    keys.append(None)  # the JSON clip form, or an empty text (reported by _parse)
                     continue
-                key = (which, keep, clip.bvh) if share else (id(it), which)
-                if key not in slot:
-                    slot[key] = len(jobs)
+                key = (which, keep, clip.bvh) if memo is not None else (id(it), which)
+                if key not in store and key not in todo:
+                    todo[key] = (len(jobs), which)
                     jobs.append((clip.bvh, keep))
-                ks.append(slot[key])
-            wanted.append((it, ks))
+                keys.append(key)
+            wanted.append((it, keys))
         read = self.codec.read_many(jobs, self.limits.bvh()) if jobs else []
-        # One Clip (or error) per job, shared by the items that sent that text: read-only from
-        # here on (items copy what they change).
-        clips: dict[int, Clip | APIError] = {}
-        for it, ks in wanted:
-            got = [self._clip(read, clips, k, which) for k, which in zip(ks, _ROLES, strict=True)]
+        # One Clip (or error) per text, shared by the items that sent it: read-only from here on
+        # (items copy what they change).
+        for key, (j, which) in todo.items():
+            store[key] = self._clip(read[j], which)
+        for it, keys in wanted:
+            got = [None if k is None else store[k] for k in keys]
             self._guard(it, lambda it, got=got: self._parse(it, got))
         ms = 1000.0 * (time.perf_counter() - t)
         for it, _ in wanted:
             it.timing["parse"] = round(ms, 3)
 
-    def _clip(
-        self, read: list[ParsedBVH | BVHError], clips: dict[int, Clip | APIError], k: int | None, which: str
-    ) -> Clip | APIError | None:
-        if k is None:
-            return None
-        c = clips.get(k)
-        if c is None:
-            r = read[k]
-            try:
-                if isinstance(r, BVHError):
-                    raise bvh_error(which, r)
-                parse_clip(r.motion, which, self.limits)  # the shared size checks
-                c = Clip(r.motion, r.total, r.start, r)
-            except APIError as exc:
-                c = exc
-            clips[k] = c
-        return c
+    def _clip(self, r: ParsedBVH | BVHError, which: str) -> Clip | APIError:
+        try:
+            if isinstance(r, BVHError):
+                raise bvh_error(which, r)
+            parse_clip(r.motion, which, self.limits)  # the shared size checks
+            return Clip(r.motion, r.total, r.start, r)
+        except APIError as exc:
+            return exc
 
     def _parse(self, it: _Item, parsed: list[Clip | APIError | None]) -> None:
         req = it.req
@@ -429,7 +460,11 @@ class Pipeline:
                 continue
             it.n, it.source = self._clamp(self.engine.classes[int(k)]), "ain"
 
-    def _run_generator(self, items: list[_Item], split: bool = False) -> None:
+    @staticmethod
+    def _generates(it: _Item) -> bool:
+        return it.req.method == "dmin"
+
+    def _canvases(self, items: list[_Item]) -> tuple[Array, Array]:
         assert self.engine is not None  # items reach here only after _prepare
         lay = self.engine.layout
         c = lay.context
@@ -439,12 +474,48 @@ class Pipeline:
             canvas, mask, it.gap = place(it.ctx[:c], it.ctx[c:], it.n, lay.canvas)
             canvases.append(canvas)
             masks.append(mask)
-        out = self.engine.generate(np.stack(canvases), np.stack(masks), split=split)
+        return np.stack(canvases), np.stack(masks)
+
+    def _take_outputs(self, items: list[_Item], out: Array) -> None:
         for it, o in zip(items, out, strict=True):
             if not np.isfinite(o).all():  # one item's NaN fails that item, not its batch
                 self._fail(it, NonFiniteOutput("the generator returned non-finite values"))
                 continue
             it.out = o
+
+    def _run_generator(self, items: list[_Item], split: bool = False) -> None:
+        assert self.engine is not None  # items reach here only after _prepare
+        canvas, mask = self._canvases(items)
+        self._take_outputs(items, self.engine.generate(canvas, mask, split=split))
+
+    def _submit_generator(self, items: list[_Item]) -> tuple[list[_Item], Any] | None:
+        """Start the forward pass of ``items`` in the engine's background thread."""
+        todo = [it for it in items if it.error is None and self._generates(it)]
+        if not todo:
+            return None
+        assert self.engine is not None  # _chunks pipelines only with an engine
+        try:
+            canvas, mask = self._canvases(todo)
+        except Exception as exc:  # noqa: BLE001 - fails these items only
+            for it in todo:
+                self._fail(it, exc)
+            return None
+        return todo, self.engine.submit(canvas, mask)
+
+    def _collect_generator(self, chunk: list[_Item], started: tuple[list[_Item], Any] | None) -> None:
+        if started is None:
+            return
+        todo, future = started
+        try:
+            out, seconds = future.result()
+            self._take_outputs(todo, out)
+        except Exception as exc:  # noqa: BLE001 - a failed forward pass fails its items only
+            for it in todo:
+                if it.error is None:
+                    self._fail(it, exc)
+            return
+        for it in todo:
+            it.timing["generator"] = round(1000.0 * seconds, 3)
 
     # ------------------------------------------------------------------ decode, IK
     def _decode(self, items: list[_Item]) -> None:

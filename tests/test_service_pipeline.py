@@ -268,6 +268,47 @@ def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
         np.testing.assert_array_equal(np.asarray(a.transition.rotations), np.asarray(b.transition.rotations))
 
 
+def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
+    from service.pipeline import PIPELINE_CHUNK
+
+    e = Engine(*onnx_pair, batch_threads=2)
+    e.warm_up()
+    assert e.can_overlap
+    chunks: list[int] = []
+    real = e.submit
+    e.submit = lambda c, m: chunks.append(len(c)) or real(c, m)  # type: ignore[method-assign]
+    p = Pipeline(e)
+    bad = BVHClip(bvh=WALK.replace("Frames:", "Frames: x", 1))
+    kinds = [
+        _req(frames=30, ik=False, output="bvh"),
+        _req(frames=None, ik=False),  # the AIN chooses
+        _req(frames=12, method="slerp"),
+        _req(frames=45, ik=False, before=BVHClip(bvh=WAVE), after=BVHClip(bvh=WALK)),
+        _req(frames=30, before=bad),
+        _req(frames=20, ik=False, include_context=True, output="bvh"),
+        _req(frames=30),  # with IK
+    ]
+    reqs = (kinds * PIPELINE_CHUNK)[: 2 * PIPELINE_CHUNK + 3]
+    whole = p.interpolate_batch(reqs)  # separate requests: one batch, never pipelined
+    assert chunks == []
+    piped = p.interpolate_batch(reqs, batch_request=True)
+    assert len(chunks) == 2 and sum(chunks) == sum(r.method == "dmin" and r.before != bad for r in reqs)
+    for r, a, b in zip(reqs, whole, piped, strict=True):
+        if isinstance(a, Exception):
+            assert isinstance(a, APIError) and isinstance(b, APIError) and (a.code, a.message) == (b.code, b.message)
+            continue
+        assert not isinstance(b, Exception)
+        assert (a.frames, a.frames_source, a.method) == (b.frames, b.frames_source, b.method)
+        ra, rb = np.asarray(a.transition.rotations), np.asarray(b.transition.rotations)
+        if r.ik and r.method == "dmin":
+            # CCD stops when its whole batch meets the tolerance: chunks agree to that.
+            assert _same_rotation(ra, rb) < 1e-3
+        else:
+            np.testing.assert_array_equal(ra, rb)
+            assert a.bvh == b.bvh
+        assert b.timing_ms.generator is not None or r.method == "slerp"
+
+
 def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypatch: pytest.MonkeyPatch) -> None:
     bad = BVHClip(bvh=WALK.replace("Frames:", "Frames: x", 1))
     reqs = [
