@@ -166,14 +166,12 @@ def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int)
         return None
     if len(rows) != total or set(map(len, rows)) != {num_channels}:
         return None
-    keep = rows[start:stop]
-    out = np.array(keep, dtype=np.float64)
-    # JSON reads "-0" as the integer 0, BVH readers as -0.0: a kept integer zero (rare: writers
-    # print floats) may have lost its sign.
-    for r, c in zip(*np.nonzero(out == 0.0), strict=True):
-        if type(keep[r][c]) is int:
-            return None
-    return out
+    # JSON reads "-0" as the integer 0, BVH readers as -0.0: a kept frame with that token (rare:
+    # writers print floats) goes to np.loadtxt. Tokens are single-space separated here.
+    lines = b.split(b"\n", stop)[start:stop]
+    if b" -0 " in b" " + b" ".join(lines) + b" ":
+        return None
+    return np.array(rows[start:stop], dtype=np.float64)
 
 
 def _loadtxt_rows(block: str) -> Array | None:
@@ -246,17 +244,20 @@ class BVHCodec:
             text = text.replace("\r\n", "\n").replace("\r", "\n")
         if text.startswith("\ufeff"):
             text = text[1:]
-        m = _MOTION.search(text) if len(text) <= limits.max_bytes else None
-        if m is None:
+        if len(text) > limits.max_bytes:
             return self._slow(text, limits, None)
-        header = text[: m.start()]
+        at = text.find("\nMOTION\n") + 1  # the usual spelling; the regex for anything else
+        m = _MOTION.search(text) if at == 0 else None
+        if at == 0 and m is None:
+            return self._slow(text, limits, None)
+        header, end = (text[:at], at + 6) if at else (text[: m.start()], m.end())  # type: ignore[union-attr]
         with self._lock:
             skel = self._cache.get(header)
             if skel is not None:
                 self._cache.move_to_end(header)
         if skel is None or len(skel.template.names) > limits.max_joints:
             return self._slow(text, limits, header, keep)
-        fast = self._read_frames(skel, text, m.end(), limits, keep)
+        fast = self._read_frames(skel, text, end, limits, keep)
         return fast if fast is not None else self._slow(text, limits, header, keep)
 
     def _slow(
