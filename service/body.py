@@ -79,15 +79,49 @@ def parse_model(body: bytes, model: type[M], depth_limit: int) -> M:
         raise from_validation_error(exc) from None
 
 
+# Bodies up to this size get the byte-level depth check before parsing; larger ones are parsed
+# first (orjson refuses nesting deeper than 1024 by itself, without deep recursion) and their
+# parsed containers counted, which for a batch of BVH texts is ~100 objects instead of a scan of
+# megabytes (4 ms for a 32-item batch). A large body with many containers (the JSON clip form)
+# still gets the byte-level check.
+_WALK_FROM = 1 << 20
+_WALK_BUDGET = 20_000
+
+
+def _depth_of(obj: Any, budget: int) -> int | None:
+    """The nesting depth of parsed JSON, or None once more than ``budget`` containers were seen."""
+    depth, stack, seen = 0, [(obj, 1)], 0
+    while stack:
+        o, d = stack.pop()
+        children = o.values() if isinstance(o, dict) else o if isinstance(o, list) else None
+        if children is None:
+            continue
+        seen += 1
+        if seen > budget:
+            return None
+        depth = max(depth, d)
+        stack.extend((c, d + 1) for c in children if isinstance(c, dict | list))
+    return depth
+
+
 def load_json(body: bytes, depth_limit: int) -> Any:
-    """Bytes -> Python objects, with the depth check first."""
+    """Bytes -> Python objects, 400 when malformed or nested deeper than ``depth_limit``."""
     if not body.strip():
         raise APIError(400, "empty_body", "the request body is empty; send a JSON object")
-    check_depth(body, depth_limit)
+    if len(body) < _WALK_FROM:
+        check_depth(body, depth_limit)
     try:
-        return _loads(body)
+        obj = _loads(body)
     except (ValueError, RecursionError) as exc:
+        check_depth(body, depth_limit)  # orjson's own depth limit is one way to get here
         raise APIError(400, "malformed_json", f"request body is not valid JSON: {exc}") from None
+    if len(body) >= _WALK_FROM:
+        depth = _depth_of(obj, _WALK_BUDGET)
+        if depth is None:
+            check_depth(body, depth_limit)
+        elif depth > depth_limit:
+            check_depth(body, depth_limit)  # the same error as the byte-level check, from it
+    return obj
 
 
 def validate(obj: Any, model: type[M], loc: tuple[str, ...] = ("body",)) -> M:

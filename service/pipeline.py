@@ -50,10 +50,12 @@ Array = np.ndarray
 # numbers make a smaller, faster response.
 _DECIMALS = 6
 _DEFAULT_CONTEXT = 10
-# Explicit batches of at least this many items run as a pipeline of chunks of about this size
-# (Pipeline._chunks): measured on 2 cores, 32 items as 2 chunks 120 ms, 3 chunks 119, 4 chunks
-# 124, 8 chunks 142 (every chunk pays the numpy calls' fixed cost once), one batch 141.
-PIPELINE_CHUNK = 16
+# Explicit batches of PIPELINE_MIN items or more run as a pipeline of chunks (Pipeline._chunks):
+# a small first chunk, so that the first forward pass starts early, then chunks of about
+# PIPELINE_CHUNK. Measured on 2 cores, 32 distinct items (ms): one batch 139; 16+16 122;
+# 11+11+10 118; 6+13+13 113; 10+10+8+4 127 (every chunk pays the numpy calls' fixed cost).
+PIPELINE_MIN = 16
+PIPELINE_CHUNK = 13
 # Position channels closer than this to their OFFSET are left out of transition.joint_positions
 # (Bandai's non-root joints differ from theirs by ~1e-5 cm).
 _POSITION_TOL = 1e-4
@@ -221,10 +223,12 @@ class Pipeline:
 
     def _chunks(self, items: list[_Item]) -> list[list[_Item]]:
         n = len(items)
-        if self.engine is None or not self.engine.can_overlap or n < PIPELINE_CHUNK:
+        if self.engine is None or not self.engine.can_overlap or n < PIPELINE_MIN:
             return [items]
-        k = max(2, round(n / PIPELINE_CHUNK))
-        return [items[i * n // k : (i + 1) * n // k] for i in range(k)]
+        first = min(8, max(4, round(n / 5)))
+        rest = n - first
+        k = -(-rest // PIPELINE_CHUNK)
+        return [items[:first]] + [items[first + i * rest // k : first + (i + 1) * rest // k] for i in range(k)]
 
     def _front(self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None) -> None:
         """Everything before the generator: parse, the context windows, the AIN."""

@@ -11,7 +11,7 @@ import pytest
 from motion import quat
 from motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
 from motion.image import Layout, context_image, make_window, read_transition
-from service.body import json_depth
+from service.body import _WALK_BUDGET, _WALK_FROM, _depth_of, json_depth, load_json
 from service.bvhcodec import BVHCodec, _json_rows, _loadtxt_rows
 from service.clips import ClipLimits, check_pair, match_skeleton
 from service.engine import Engine
@@ -269,7 +269,7 @@ def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
 
 
 def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
-    from service.pipeline import PIPELINE_CHUNK
+    from service.pipeline import PIPELINE_MIN
 
     e = Engine(*onnx_pair, batch_threads=2)
     e.warm_up()
@@ -288,11 +288,11 @@ def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None
         _req(frames=20, ik=False, include_context=True, output="bvh"),
         _req(frames=30),  # with IK
     ]
-    reqs = (kinds * PIPELINE_CHUNK)[: 2 * PIPELINE_CHUNK + 3]
+    reqs = (kinds * PIPELINE_MIN)[: PIPELINE_MIN + 3]
     whole = p.interpolate_batch(reqs)  # separate requests: one batch, never pipelined
     assert chunks == []
     piped = p.interpolate_batch(reqs, batch_request=True)
-    assert len(chunks) == 2 and sum(chunks) == sum(r.method == "dmin" and r.before != bad for r in reqs)
+    assert len(chunks) >= 2 and sum(chunks) == sum(r.method == "dmin" and r.before != bad for r in reqs)
     for r, a, b in zip(reqs, whole, piped, strict=True):
         if isinstance(a, Exception):
             assert isinstance(a, APIError) and isinstance(b, APIError) and (a.code, a.message) == (b.code, b.message)
@@ -544,6 +544,28 @@ def test_json_depth_matches_the_parsed_structure() -> None:
     for _ in range(500):
         o = gen(6)
         assert json_depth(json.dumps(o).encode()) == depth(o)
+        assert _depth_of(o, 10_000) == depth(o)
+    assert _depth_of([[1], [2], [3]], 3) is None  # over its budget of containers
+
+
+def test_load_json_of_a_large_body_checks_depth_after_parsing() -> None:
+    import json
+
+    pad = "x" * _WALK_FROM
+    ok = json.dumps({"items": [[[1]]], "pad": pad}).encode()
+    assert load_json(ok, 4)["items"] == [[[1]]]
+    for body in (
+        json.dumps({"items": [[[[[1]]]]], "pad": pad}).encode(),  # walked
+        json.dumps({"items": [[[[[1]]]]] + [[]] * _WALK_BUDGET, "pad": pad}).encode(),  # too many to walk
+        b'{"items": ' + b"[" * 2000 + b"]" * 2000 + b', "pad": "' + pad.encode() + b'"}',  # beyond orjson's own limit
+    ):
+        with pytest.raises(APIError) as err:
+            load_json(body, 4)
+        assert err.value.code == "json_too_deep" and err.value.status == 400
+        assert err.value.details == {"depth": json_depth(body), "limit": 4}
+    with pytest.raises(APIError) as err:
+        load_json(ok[:-2], 4)
+    assert err.value.code == "malformed_json"
 
 
 def test_rotations_are_unit(pipeline: Pipeline) -> None:
