@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, cast
 
@@ -87,6 +88,7 @@ class Clip:
 class _Item:
     req: InterpolateRequest
     t0: float
+    index: int = 0  # in the request list
     timing: dict[str, float] = field(default_factory=dict)
     before: Clip | None = None
     after: Clip | None = None
@@ -186,15 +188,19 @@ class Pipeline:
         reqs: list[InterpolateRequest],
         t0s: list[float] | None = None,
         batch_request: bool = False,
+        on_result: Callable[[int, InterpolateResponse | Exception], None] | None = None,
     ) -> list[InterpolateResponse | Exception]:
         """One result per request: the response, an APIError (client mistake) or an
         InternalError (a fault, logged here). ``t0s``: when each request arrived (for its
         total; default now). ``batch_request``: the items of one /interpolate/batch body, not
         separate requests micro-batched together: items that send the same clip text parse it
         once (a tool that builds transitions between the clips of a library sends each clip many
-        times), and the forward pass may use every core (:meth:`Engine.generate`)."""
+        times), and the forward pass may use every core (:meth:`Engine.generate`).
+        ``on_result(k, result)``: called in this thread as soon as item k is done (a long batch
+        finishes in chunks: the caller's own work on a result, such as serialising it, then
+        overlaps the next chunk's forward pass)."""
         now = time.perf_counter()
-        items = [_Item(r, now if t0s is None else t0s[k]) for k, r in enumerate(reqs)]
+        items = [_Item(r, now if t0s is None else t0s[k], index=k) for k, r in enumerate(reqs)]
         memo: dict[tuple, Clip | APIError] | None = {} if batch_request else None
         results: dict[int, InterpolateResponse | Exception] = {}
         chunks = self._chunks(items) if batch_request else [items]
@@ -203,7 +209,7 @@ class Pipeline:
             self._batched(
                 items, lambda todo: self._run_generator(todo, batch_request), "generator", self._generates
             )
-            self._back(items, results)
+            self._back(items, results, on_result)
         else:
             # A long batch as a pipeline of chunks: while onnxruntime runs one chunk's forward
             # pass in the engine's background thread (it releases the GIL), this thread parses
@@ -214,11 +220,11 @@ class Pipeline:
                 started = self._submit_generator(chunk)
                 if running is not None:
                     self._collect_generator(*running)
-                    self._back(running[0], results)
+                    self._back(running[0], results, on_result)
                 running = (chunk, started)
             assert running is not None
             self._collect_generator(*running)
-            self._back(running[0], results)
+            self._back(running[0], results, on_result)
         return [results[id(it)] for it in items]
 
     def _chunks(self, items: list[_Item]) -> list[list[_Item]]:
@@ -236,7 +242,12 @@ class Pipeline:
         self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
         self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
 
-    def _back(self, items: list[_Item], results: dict[int, InterpolateResponse | Exception]) -> None:
+    def _back(
+        self,
+        items: list[_Item],
+        results: dict[int, InterpolateResponse | Exception],
+        on_result: Callable[[int, InterpolateResponse | Exception], None] | None,
+    ) -> None:
         """Everything after the generator, up to each item's response (or error)."""
         self._batched(items, self._decode, "decode", lambda it: True)
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
@@ -255,10 +266,12 @@ class Pipeline:
                         for stage, v in it.timing.items():
                             self.on_stage(stage, v / 1000.0)
                     results[id(it)] = resp
-                    continue
                 except Exception as exc:  # noqa: BLE001 - reported per item
                     self._fail(it, exc)
-            results[id(it)] = cast(Exception, it.error)
+            if it.error is not None:
+                results[id(it)] = it.error
+            if on_result is not None:
+                on_result(it.index, results[id(it)])
 
     def predict_length(
         self, before: Any, after: Any, joint_map: dict[str, str] | None = None

@@ -291,7 +291,11 @@ def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None
     reqs = (kinds * PIPELINE_MIN)[: PIPELINE_MIN + 3]
     whole = p.interpolate_batch(reqs)  # separate requests: one batch, never pipelined
     assert chunks == []
-    piped = p.interpolate_batch(reqs, batch_request=True)
+    handed: list[tuple[int, object]] = []
+    piped = p.interpolate_batch(reqs, batch_request=True, on_result=lambda k, r: handed.append((k, r)))
+    # every result handed over once, chunk by chunk, as the very object returned
+    assert sorted(k for k, _ in handed) == list(range(len(reqs)))
+    assert all(piped[k] is r for k, r in handed)
     assert len(chunks) >= 2 and sum(chunks) == sum(r.method == "dmin" and r.before != bad for r in reqs)
     for r, a, b in zip(reqs, whole, piped, strict=True):
         if isinstance(a, Exception):

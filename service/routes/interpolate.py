@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from service.body import is_json, load_json, media_type, parse_model, read_interpolate_form, validate
 from service.deps import Authorized, PipelineDep, SettingsDep, State
 from service.errors import APIError, ErrorResponse, request_id_of
-from service.jsonio import JSONBytes, interpolate_payload
+from service.jsonio import JSONBytes, dumps, interpolate_payload
 from service.pipeline import InternalError
 from service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
 
@@ -145,33 +145,44 @@ async def interpolate_batch(
             reqs.append(exc)
     valid = [r for r in reqs if isinstance(r, InterpolateRequest)]
 
+    # Each transition is serialised as soon as its chunk is done, in the pipeline's thread, while
+    # the next chunk's forward pass runs (Pipeline.interpolate_batch's on_result).
+    encoded: dict[int, bytes] = {}
+
+    def ready(k: int, o: InterpolateResponse | Exception) -> None:
+        if not isinstance(o, Exception):
+            encoded[k] = dumps(interpolate_payload(o))
+
     def run() -> tuple[list[Any], float]:
         import time
 
         t0 = time.perf_counter()
-        out = pipeline.interpolate_batch(valid, batch_request=True) if valid else []
+        out = pipeline.interpolate_batch(valid, batch_request=True, on_result=ready) if valid else []
         return out, 1000.0 * (time.perf_counter() - t0)
 
     outs, total = await run_in_threadpool(run)
-    it = iter(outs)
+    it = iter(enumerate(outs))
     rid = request_id_of(request)
-    results: list[dict[str, Any]] = []
+    results: list[bytes] = []
     for r in reqs:
-        o = next(it) if isinstance(r, InterpolateRequest) else r
+        k, o = next(it) if isinstance(r, InterpolateRequest) else (-1, r)
         if isinstance(o, InternalError):
             log.error("batch item failed request_id=%s: %r", rid, o.original)
             results.append(
-                APIError(
-                    500,
-                    "internal_error",
-                    "internal server error in this item; quote the request id",
-                    {"request_id": rid},
-                ).content(rid)
+                dumps(
+                    APIError(
+                        500,
+                        "internal_error",
+                        "internal server error in this item; quote the request id",
+                        {"request_id": rid},
+                    ).content(rid)
+                )
             )
         elif isinstance(o, APIError):
             state.metrics.errors.labels(o.code).inc()
-            results.append(o.content(rid))
+            results.append(dumps(o.content(rid)))
         else:
             _count(state, o)
-            results.append(interpolate_payload(o))
-    return JSONBytes({"results": results, "timing_ms": Timing(total=round(total, 3)).model_dump()})
+            results.append(encoded[k] if k in encoded else dumps(interpolate_payload(o)))
+    timing = dumps(Timing(total=round(total, 3)).model_dump())
+    return JSONBytes(b'{"results":[' + b",".join(results) + b'],"timing_ms":' + timing + b"}")
