@@ -14,17 +14,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from ik import LegChains, ccd, fix_legs, joint_positions
+from motion import quat
 
-from ik import LegChains, ccd, fix_legs, joint_positions  # noqa: E402
-from motion import quat  # noqa: E402
-
-DEFAULT_BVH = "/work/data/Bandai-Namco-Research-Motiondataset-2/data/dataset-2_walk_normal_001.bvh"
+DEFAULT_BVH = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "bandai", "dataset-2_walk_normal_010.bvh")
 
 # A Y-up, 22-joint skeleton with the Bandai hierarchy and bone lengths (cm).
 SYN_NAMES = [

@@ -30,12 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from service.localserver import descendants, free_port, rss_mb, start, stop, wait_ready
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 EXAMPLES = ROOT / "service" / "examples"
-
-from service.localserver import descendants, free_port, rss_mb, start, stop, wait_ready  # noqa: E402
 
 
 def pct(values: list[float]) -> dict[str, float]:

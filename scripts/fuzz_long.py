@@ -13,19 +13,29 @@ and the script exits 1. The summary (cases, time, slowest parse) goes to stdout;
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
+from hypothesis import HealthCheck, given, seed, settings
+from hypothesis import strategies as st
 
-import test_fuzz as fz  # noqa: E402
-from hypothesis import HealthCheck, given, seed, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _load_test_fuzz() -> Any:
+    # The strategies and checks are the test suite's own (tests/ is not a package).
+    spec = importlib.util.spec_from_file_location("test_fuzz", ROOT / "tests" / "test_fuzz.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+fz = _load_test_fuzz()
 
 # (name, strategy, check, share of the cases)
 PLAN: list[tuple[str, Any, Any, float]] = [

@@ -30,12 +30,11 @@ from typing import Any
 import httpx
 import numpy as np
 
+from service.localserver import free_port, rss_mb, start, stop, wait_ready
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 EXAMPLES = ROOT / "service" / "examples"
-
-from service.localserver import free_port, rss_mb, start, stop, wait_ready  # noqa: E402
 
 
 def requests_mix() -> list[tuple[str, str, dict[str, Any]]]:

@@ -23,13 +23,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from web.liveserver import live_server  # tests/ is on sys.path (pytest's rootdir insertion)
 
 from motion.bvh import read_bvh
 from motion.clipjson import clip_to_motion
 from motion.kinematics import fk
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from web.liveserver import live_server  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 ADDON = ROOT / "clients" / "blender" / "dmin_blender"

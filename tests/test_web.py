@@ -15,19 +15,16 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from web.liveserver import live_server  # tests/ is on sys.path (pytest's rootdir insertion)
 
 from motion.bvh import read_bvh
 from service.app import create_app
 from service.settings import Settings
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from web.liveserver import live_server  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 STATIC = ROOT / "service" / "static"
