@@ -168,7 +168,7 @@ def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int)
         return None
     # JSON reads "-0" as the integer 0, BVH readers as -0.0: a kept frame with that token (rare:
     # writers print floats) goes to np.loadtxt. Tokens are single-space separated here.
-    lines = b.split(b"\n", stop)[start:stop]
+    lines = b.rsplit(b"\n", total - start)[1:] if stop == total and start else b.split(b"\n", stop)[start:stop]
     if b" -0 " in b" " + b" ".join(lines) + b" ":
         return None
     return np.array(rows[start:stop], dtype=np.float64)

@@ -106,6 +106,7 @@ class _Item:
     legs: Array | None = None
     ik_applied: bool = False
     lines: list[str] | None = None  # the transition's BVH frame lines, when output is bvh
+    rounded: tuple | None = None  # (rotations, positions, trajectory, its joint) for the response
     error: Exception | None = None
 
 
@@ -253,6 +254,7 @@ class Pipeline:
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
         self._batched(items, self._to_clip_order, "output", lambda it: it.req.method == "dmin")
         self._batched(items, self._frame_lines, "output", lambda it: it.req.output == "bvh")
+        self._batched(items, self._rounded, "output", lambda it: True)
         for it in items:
             if it.error is None:
                 t = time.perf_counter()
@@ -352,7 +354,7 @@ class Pipeline:
                 continue
             keys: list[tuple | None] = []
             for clip, which, keep in zip(_clips_of(it.req), _ROLES, self._keeps(it.req), strict=True):
-                if not isinstance(clip, BVHClip) or not clip.bvh.strip():
+                if not isinstance(clip, BVHClip) or not clip.bvh or clip.bvh.isspace():
                     keys.append(None)  # the JSON clip form, or an empty text (reported by _parse)
                     continue
                 key = (which, keep, clip.bvh) if memo is not None else (id(it), which)
@@ -617,17 +619,37 @@ class Pipeline:
                 it.lines = lines[k : k + len(r)]
                 k += len(r)
 
+    def _root(self, it: _Item) -> int:
+        assert it.before is not None
+        if it.match is not None:
+            assert self.engine is not None  # a match is made only against an engine
+            return int(it.match.order[self.engine.layout.root])
+        return trajectory_joint(it.before.motion)
+
+    def _rounded(self, items: list[_Item]) -> None:
+        """The response arrays (rounded rotations, positions and the trajectory), one numpy
+        pass per group of equal shape and skeleton (elementwise: the same as item by item)."""
+        groups: dict[tuple, list[_Item]] = defaultdict(list)
+        for it in items:
+            assert it.before is not None and it.lrot is not None
+            groups[(it.lrot.shape, id(it.before.motion.parents), self._root(it))].append(it)
+        for (_, _, root), group in groups.items():
+            parents = cast(Clip, group[0].before).motion.parents
+            lrot = np.stack([cast(Array, it.lrot) for it in group])
+            lpos = np.stack([cast(Array, it.lpos) for it in group])
+            traj = np.round(world_positions(lrot, lpos, parents, root), _DECIMALS)
+            rot, pos = np.round(lrot, _DECIMALS), np.round(lpos, _DECIMALS)
+            for k, it in enumerate(group):
+                it.rounded = (rot[k], pos[k], traj[k], root)
+
     def _response(self, it: _Item) -> InterpolateResponse:
         assert it.before is not None and it.lrot is not None and it.lpos is not None
         assert it.n is not None
         b = it.before.motion
-        if it.match is not None:
-            assert self.engine is not None  # a match is made only against an engine
-            root = int(it.match.order[self.engine.layout.root])
-        else:
-            root = trajectory_joint(b)
+        if it.rounded is None:
+            self._rounded([it])
+        rot, pos, traj, root = cast(tuple[Array, Array, Array, int], it.rounded)
         bvh = self._bvh(it) if it.req.output == "bvh" else None
-        traj = world_positions(it.lrot, it.lpos, b.parents, root)
         # The clip form's "moving" rule: joints whose positions differ from their OFFSET.
         off = np.abs(it.lpos[:, 1:] - b.offsets[None, 1:]).max(axis=(0, 2))
         moving = [
@@ -645,12 +667,10 @@ class Pipeline:
             ik_applied=it.ik_applied,
             # numpy arrays, not lists: service.jsonio writes them to JSON directly.
             transition=Transition.model_construct(
-                root_positions=cast(Any, np.round(it.lpos[:, 0], _DECIMALS)),
-                rotations=cast(Any, np.round(it.lrot, _DECIMALS)),
-                joint_positions={
-                    b.names[j]: cast(Any, np.round(it.lpos[:, j], _DECIMALS)) for j in moving
-                },
-                trajectory=cast(Any, np.round(traj, _DECIMALS)),
+                root_positions=cast(Any, pos[:, 0]),
+                rotations=cast(Any, rot),
+                joint_positions={b.names[j]: cast(Any, pos[:, j]) for j in moving},
+                trajectory=cast(Any, traj),
             ),
             bvh=bvh,
             timing_ms=Timing(),
