@@ -185,4 +185,9 @@ async def interpolate_batch(
             _count(state, o)
             results.append(encoded[k] if k in encoded else dumps(interpolate_payload(o)))
     timing = dumps(Timing(total=round(total, 3)).model_dump())
-    return JSONBytes(b'{"results":[' + b",".join(results) + b'],"timing_ms":' + timing + b"}")
+    # One join: the body is megabytes, and each + would copy it again.
+    parts = [b'{"results":[']
+    for k, r in enumerate(results):
+        parts += (b",", r) if k else (r,)
+    parts += (b'],"timing_ms":', timing, b"}")
+    return JSONBytes(b"".join(parts))
