@@ -47,7 +47,9 @@ def skew(v: Array) -> Array:
 
 def apply(m: Array, v: Array) -> Array:
     """m (..., 3, 3) @ v (..., 3) -> (..., 3)."""
-    return (m @ v[..., None])[..., 0]
+    # einsum, not m @ v[..., None]: matmul's per-matrix overhead makes it ~2.5x slower from a
+    # few hundred matrices on (a batch of transitions), and no faster for one.
+    return np.einsum("...ij,...j->...i", m, v)
 
 
 def apply_t(m: Array, v: Array) -> Array:
