@@ -187,7 +187,7 @@ async def interpolate_batch(
     timing = dumps(Timing(total=round(total, 3)).model_dump())
     # One join: the body is megabytes, and each + would copy it again.
     parts = [b'{"results":[']
-    for k, r in enumerate(results):
-        parts += (b",", r) if k else (r,)
+    for k, part in enumerate(results):
+        parts += (b",", part) if k else (part,)
     parts += (b'],"timing_ms":', timing, b"}")
     return JSONBytes(b"".join(parts))
