@@ -1,9 +1,12 @@
-"""Request bodies read by hand: nesting depth is checked *before* any JSON parser runs, and one
+"""Request bodies read by hand: nesting depth is checked before a recursive parser runs, and one
 route takes either JSON or multipart/form-data.
 
 The depth check is a few numpy passes over the bytes (strings found from their unescaped
 quotes, then a cumulative sum over the brackets outside them): ~0.1 ms on a typical body, linear
-on a 16 MB hostile one, where a Python loop over the bytes would take seconds.
+on a 16 MB hostile one, where a Python loop over the bytes would take seconds. Pydantic's parser
+always gets it first. orjson (:func:`load_json`, the batch route) refuses nesting deeper than
+1024 by itself, without recursing on the C stack, so a body of a megabyte or more is parsed
+first and its containers counted instead, which is cheaper for a batch of BVH texts.
 """
 
 from __future__ import annotations
