@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
@@ -59,6 +60,7 @@ class Metrics:
         self.ain = Histogram(
             "dmin_ain_forward_seconds", "AIN forward pass time", buckets=_LATENCY_BUCKETS, registry=r
         )
+        self._stages: dict[str, Any] = {}
         self.stage = Histogram(
             "dmin_pipeline_stage_seconds",
             "pipeline time per stage",
@@ -76,6 +78,13 @@ class Metrics:
             buckets=(1, 2, 4, 8, 16, 32, 64),
             registry=r,
         )
+
+    def observe_stage(self, stage: str, seconds: float) -> None:
+        # The labelled child once per stage: a batch observes ~8 stages per transition.
+        child = self._stages.get(stage)
+        if child is None:
+            child = self._stages[stage] = self.stage.labels(stage)
+        child.observe(seconds)
 
     def batch_label(self, b: int) -> str:
         # Bounded label values: exact for small batches, bucketed above.

@@ -423,7 +423,7 @@ class Pipeline:
         b = it.before.motion
         try:
             match = match_skeleton(b, self.engine.layout, it.req.joint_map)
-            if not np.isclose(b.fps, self.engine.fps, rtol=1e-3):
+            if abs(b.fps - self.engine.fps) > 1e-3 * abs(self.engine.fps):  # np.isclose's rtol test
                 raise APIError(
                     422,
                     "unsupported_frame_rate",

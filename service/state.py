@@ -50,7 +50,7 @@ class ServiceState:
             self.engine,
             self.limits(),
             s.max_gap,
-            on_stage=lambda stage, sec: m.stage.labels(stage).observe(sec),
+            on_stage=m.observe_stage,
         )
         self.batcher = Batcher(
             self.pipeline,
