@@ -229,6 +229,9 @@ class Pipeline:
         return [results[id(it)] for it in items]
 
     def _chunks(self, items: list[_Item]) -> list[list[_Item]]:
+        """How an explicit batch is pipelined: [items] (whole) below PIPELINE_MIN or without a
+        background thread for the forward pass, else a first chunk of 4-8 and then chunks of
+        about PIPELINE_CHUNK."""
         n = len(items)
         if self.engine is None or not self.engine.can_overlap or n < PIPELINE_MIN:
             return [items]
@@ -273,7 +276,10 @@ class Pipeline:
             if it.error is not None:
                 results[id(it)] = it.error
             if on_result is not None:
-                on_result(it.index, results[id(it)])
+                try:
+                    on_result(it.index, results[id(it)])
+                except Exception:  # noqa: BLE001 - the caller's hook; the result stands
+                    log.exception("on_result failed for item %d", it.index)
 
     def predict_length(
         self, before: Any, after: Any, joint_map: dict[str, str] | None = None

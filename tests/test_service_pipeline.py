@@ -313,6 +313,18 @@ def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None
         assert b.timing_ms.generator is not None or r.method == "slerp"
 
 
+def test_a_failing_result_hook_changes_no_result(pipeline: Pipeline) -> None:
+    def boom(k: int, r: object) -> None:
+        raise RuntimeError("hook")
+
+    reqs = [_req(frames=12), _req(frames=5, method="slerp")]
+    plain = pipeline.interpolate_batch(reqs)
+    hooked = pipeline.interpolate_batch(reqs, on_result=boom)
+    for a, b in zip(plain, hooked, strict=True):
+        assert not isinstance(b, Exception)
+        np.testing.assert_array_equal(np.asarray(a.transition.rotations), np.asarray(b.transition.rotations))  # type: ignore[union-attr]
+
+
 def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypatch: pytest.MonkeyPatch) -> None:
     bad = BVHClip(bvh=WALK.replace("Frames:", "Frames: x", 1))
     reqs = [
