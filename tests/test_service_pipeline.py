@@ -171,10 +171,10 @@ def test_json_rows_hands_anything_else_to_loadtxt(block: str) -> None:
 
 
 def test_json_rows_integers_and_exponents() -> None:
-    block = "1e-0 -2\n3E+2 -0.0\n-0 7"
+    block = "1e-0 -2\n3E+2 -0.0\n12345678901234567890123 -18446744073709551617\n-0 7"
     ref = _loadtxt_rows(block)
-    np.testing.assert_array_equal(_bits(_json_rows(block, 3, 2, 0, 2)), _bits(ref[:2]))  # type: ignore[arg-type,index]
-    assert _json_rows(block, 3, 2, 1, 3) is None  # the integer -0 is kept: loadtxt keeps its sign
+    np.testing.assert_array_equal(_bits(_json_rows(block, 4, 2, 0, 3)), _bits(ref[:3]))  # type: ignore[arg-type,index]
+    assert _json_rows(block, 4, 2, 2, 4) is None  # the integer -0 is kept: loadtxt keeps its sign
 
 
 def test_read_many_equals_read_one_by_one() -> None:
