@@ -258,3 +258,50 @@ def test_huge_deep_inputs_are_bounded() -> None:
     check_clip({**REAL_CLIPS[0], "rotations": _deep(5000)})
     with pytest.raises(ClipError):
         clip_to_motion({**REAL_CLIPS[0], "fps": 10**400})
+
+
+# ---------------------------------------------------------------- the service's frame reader
+
+FRAME_TOKENS = [
+    "+1.5", ".5", "5.", "-0", "0", "-0.0", "1e-0", "1E5", "00.5", "12345678901234567890123",
+    "1.2.3", "--1", "1e", "e5", "-", ".", "nan", "inf", "1e400", "1e-400", "0x1", "1,5", "[1]",
+    "true", "\t", "  ", " \n", "\n\n", "", "7",
+]
+
+
+@st.composite
+def mutated_frames(draw: st.DrawFn) -> str:
+    """A real clip with 1-3 tokens of its frame block replaced by number-like or broken text."""
+    text = draw(st.sampled_from(REAL))
+    head, block = text.split("Frame Time:", 1)
+    time_line, frames = block.split("\n", 1)
+    tokens = frames.split(" ")
+    for _ in range(draw(st.integers(1, 3))):
+        i = draw(st.integers(0, len(tokens) - 1))
+        tokens[i] = draw(st.sampled_from(FRAME_TOKENS)) + ("\n" if tokens[i].endswith("\n") else "")
+    return f"{head}Frame Time:{time_line}\n" + " ".join(tokens)
+
+
+@_FAST
+@given(mutated_frames(), st.sampled_from([None, ("last", 5), ("first", 5)]))
+def test_codec_frames_read_like_read_bvh(text: str, keep: Any) -> None:
+    """The service's fast frame reader (orjson, np.loadtxt) accepts and rejects exactly what
+    read_bvh does, with its message, and reads the same numbers."""
+    from service.bvhcodec import BVHCodec
+
+    codec = BVHCodec()
+    codec.read(REAL[0], LIMITS)  # cache the header: the fast path
+    codec.read(REAL[1], LIMITS)
+    codec.read(REAL[2], LIMITS)
+    try:
+        ref = read_bvh(text)
+    except BVHError as exc:
+        with pytest.raises(BVHError) as got:
+            codec.read(text, LIMITS, keep)
+        assert str(got.value) == str(exc)
+        return
+    p = codec.read(text, LIMITS, keep)
+    lo, hi = p.start, p.start + p.motion.num_frames
+    np.testing.assert_array_equal(p.motion.lpos.view(np.int64), ref.lpos[lo:hi].view(np.int64))
+    dots = np.abs(np.sum(p.motion.lrot * ref.lrot[lo:hi], axis=-1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-12)  # the same rotations (sign unrolled per read)
