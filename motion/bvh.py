@@ -372,19 +372,24 @@ def _channel_list(toks: _Tokens, line: int, joint: str) -> tuple[str, ...]:
     return tuple(names)
 
 
-def _parse_values(block: str, first_line: int, num_frames: int, num_channels: int) -> Array:
-    """The (F, C) motion values. ``first_line`` is the line number of ``block``'s first line."""
+def load_values(block: str, num_frames: int, num_channels: int) -> Array | None:
+    """The (F, C) numbers of a motion block (``np.loadtxt``, C speed), or None when the block is
+    not exactly that many finite numbers; :func:`parse_bvh` then says what is wrong."""
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "input contained no data" is reported below
+            warnings.simplefilter("ignore")  # "input contained no data": the shape check says it
             values = np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
     except ValueError:
-        values = None
-    if (
-        values is None
-        or values.shape != (num_frames, num_channels)
-        or not np.isfinite(values).all()
-    ):
+        return None
+    if values.shape != (num_frames, num_channels) or not np.isfinite(values).all():
+        return None
+    return values
+
+
+def _parse_values(block: str, first_line: int, num_frames: int, num_channels: int) -> Array:
+    """The (F, C) motion values. ``first_line`` is the line number of ``block``'s first line."""
+    values = load_values(block, num_frames, num_channels)
+    if values is None:
         _diagnose_values(block, first_line, num_frames, num_channels)
         # The fast path and the diagnosis disagree only for exotic numbers loadtxt refuses.
         raise BVHError("the motion block could not be parsed", first_line)

@@ -120,10 +120,8 @@ def load_json(body: bytes, depth_limit: int) -> Any:
         raise APIError(400, "malformed_json", f"request body is not valid JSON: {exc}") from None
     if len(body) >= _WALK_FROM:
         depth = _depth_of(obj, _WALK_BUDGET)
-        if depth is None:
-            check_depth(body, depth_limit)
-        elif depth > depth_limit:
-            check_depth(body, depth_limit)  # the same error as the byte-level check, from it
+        if depth is None or depth > depth_limit:
+            check_depth(body, depth_limit)  # too many to walk, or too deep: the byte-level check's error
     return obj
 
 

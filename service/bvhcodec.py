@@ -18,10 +18,8 @@ client's own lines, verbatim.
 
 from __future__ import annotations
 
-import io
 import re
 import threading
-import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 from typing import cast
@@ -29,7 +27,7 @@ from typing import cast
 import numpy as np
 
 from motion import quat
-from motion.bvh import BVHError, BVHLimits, format_rows, parse_bvh
+from motion.bvh import BVHError, BVHLimits, format_rows, load_values, parse_bvh
 from motion.clip import POSITION_CHANNELS, Motion
 
 Array = np.ndarray
@@ -174,15 +172,6 @@ def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int)
     return np.array(rows[start:stop], dtype=np.float64)
 
 
-def _loadtxt_rows(block: str) -> Array | None:
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
-    except ValueError:
-        return None
-
-
 @dataclass
 class _Pending:
     """A clip whose frames are read but not yet converted to quaternions."""
@@ -247,10 +236,13 @@ class BVHCodec:
         if len(text) > limits.max_bytes:
             return self._slow(text, limits, None)
         at = text.find("\nMOTION\n") + 1  # the usual spelling; the regex for anything else
-        m = _MOTION.search(text) if at == 0 else None
-        if at == 0 and m is None:
-            return self._slow(text, limits, None)
-        header, end = (text[:at], at + 6) if at else (text[: m.start()], m.end())  # type: ignore[union-attr]
+        if at:
+            header, end = text[:at], at + len("MOTION")
+        else:
+            m = _MOTION.search(text)
+            if m is None:
+                return self._slow(text, limits, None)
+            header, end = text[: m.start()], m.end()
         with self._lock:
             skel = self._cache.get(header)
             if skel is not None:
@@ -304,8 +296,8 @@ class BVHCodec:
         # transition does not use); anything unusual is read_bvh's to judge and report.
         rows = _json_rows(block, total, skel.num_channels, start, stop)
         if rows is None:
-            values = _loadtxt_rows(block)
-            if values is None or values.shape != (total, skel.num_channels) or not np.isfinite(values).all():
+            values = load_values(block, total, skel.num_channels)
+            if values is None:
                 return None
             rows = values[start:stop]
         # Only the frames the request needs become quaternions (in read_many).

@@ -203,7 +203,7 @@ class Pipeline:
         now = time.perf_counter()
         items = [_Item(r, now if t0s is None else t0s[k], index=k) for k, r in enumerate(reqs)]
         memo: dict[tuple, Clip | APIError] | None = {} if batch_request else None
-        results: dict[int, InterpolateResponse | Exception] = {}
+        results: list[InterpolateResponse | Exception | None] = [None] * len(items)  # by index
         chunks = self._chunks(items) if batch_request else [items]
         if len(chunks) == 1:
             self._front(items, memo)
@@ -215,18 +215,18 @@ class Pipeline:
             # A long batch as a pipeline of chunks: while onnxruntime runs one chunk's forward
             # pass in the engine's background thread (it releases the GIL), this thread parses
             # and prepares the next chunk and finishes the previous one.
-            running: tuple[list[_Item], Any] | None = None
+            running: tuple[list[_Item], Any] | None = None  # (chunk, its forward pass)
             for chunk in chunks:
                 self._front(chunk, memo)
                 started = self._submit_generator(chunk)
                 if running is not None:
-                    self._collect_generator(*running)
+                    self._collect_generator(running[1])
                     self._back(running[0], results, on_result)
                 running = (chunk, started)
             assert running is not None
-            self._collect_generator(*running)
+            self._collect_generator(running[1])
             self._back(running[0], results, on_result)
-        return [results[id(it)] for it in items]
+        return cast(list[InterpolateResponse | Exception], results)  # _back fills every slot
 
     def _chunks(self, items: list[_Item]) -> list[list[_Item]]:
         """How an explicit batch is pipelined: [items] (whole) below PIPELINE_MIN or without a
@@ -249,37 +249,40 @@ class Pipeline:
     def _back(
         self,
         items: list[_Item],
-        results: dict[int, InterpolateResponse | Exception],
+        results: list[InterpolateResponse | Exception | None],
         on_result: Callable[[int, InterpolateResponse | Exception], None] | None,
     ) -> None:
-        """Everything after the generator, up to each item's response (or error)."""
+        """Everything after the generator, up to each item's response (or error), into
+        ``results`` at the item's index."""
         self._batched(items, self._decode, "decode", lambda it: True)
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
         self._batched(items, self._to_clip_order, "output", lambda it: it.req.method == "dmin")
         self._batched(items, self._frame_lines, "output", lambda it: it.req.output == "bvh")
         self._batched(items, self._rounded, "output", lambda it: True)
         for it in items:
-            if it.error is None:
-                t = time.perf_counter()
-                try:
-                    resp = self._response(it)
-                    self._add(it, "output", t)
-                    resp.timing_ms = Timing(
-                        **it.timing, total=round(1000.0 * (time.perf_counter() - it.t0), 3)
-                    )
-                    if self.on_stage is not None:
-                        for stage, v in it.timing.items():
-                            self.on_stage(stage, v / 1000.0)
-                    results[id(it)] = resp
-                except Exception as exc:  # noqa: BLE001 - reported per item
-                    self._fail(it, exc)
-            if it.error is not None:
-                results[id(it)] = it.error
+            out = self._finish(it)
+            results[it.index] = out
             if on_result is not None:
                 try:
-                    on_result(it.index, results[id(it)])
+                    on_result(it.index, out)
                 except Exception:  # noqa: BLE001 - the caller's hook; the result stands
                     log.exception("on_result failed for item %d", it.index)
+
+    def _finish(self, it: _Item) -> InterpolateResponse | Exception:
+        """The item's response with its timings, or its error."""
+        if it.error is None:
+            t = time.perf_counter()
+            try:
+                resp = self._response(it)
+                self._add(it, "output", t)
+                resp.timing_ms = Timing(**it.timing, total=round(1000.0 * (time.perf_counter() - it.t0), 3))
+                if self.on_stage is not None:
+                    for stage, v in it.timing.items():
+                        self.on_stage(stage, v / 1000.0)
+                return resp
+            except Exception as exc:  # noqa: BLE001 - reported per item
+                self._fail(it, exc)
+        return cast(Exception, it.error)
 
     def predict_length(
         self, before: Any, after: Any, joint_map: dict[str, str] | None = None
@@ -527,7 +530,8 @@ class Pipeline:
             return None
         return todo, self.engine.submit(canvas, mask)
 
-    def _collect_generator(self, chunk: list[_Item], started: tuple[list[_Item], Any] | None) -> None:
+    def _collect_generator(self, started: tuple[list[_Item], Any] | None) -> None:
+        """Wait for a forward pass started by :meth:`_submit_generator` and take its output."""
         if started is None:
             return
         todo, future = started
@@ -652,9 +656,7 @@ class Pipeline:
         assert it.before is not None and it.lrot is not None and it.lpos is not None
         assert it.n is not None
         b = it.before.motion
-        if it.rounded is None:
-            self._rounded([it])
-        rot, pos, traj, root = cast(tuple[Array, Array, Array, int], it.rounded)
+        rot, pos, traj, root = cast(tuple[Array, Array, Array, int], it.rounded)  # set by _rounded
         bvh = self._bvh(it) if it.req.output == "bvh" else None
         # The clip form's "moving" rule: joints whose positions differ from their OFFSET.
         off = np.abs(it.lpos[:, 1:] - b.offsets[None, 1:]).max(axis=(0, 2))
@@ -689,7 +691,7 @@ class Pipeline:
         ctx = it.req.include_context
         if b.bvh is not None:
             skel = b.bvh.skeleton
-            lines = it.lines if it.lines is not None else self.codec.frame_lines(skel, it.lrot, it.lpos)
+            lines = cast(list[str], it.lines)  # set by _frame_lines
             if ctx:
                 # The clips' own frame lines, verbatim: the seams reproduce the input exactly.
                 after = (

@@ -12,7 +12,7 @@ from motion import quat
 from motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
 from motion.image import Layout, context_image, make_window, read_transition
 from service.body import _WALK_BUDGET, _WALK_FROM, _depth_of, json_depth, load_json
-from service.bvhcodec import BVHCodec, _json_rows, _loadtxt_rows
+from service.bvhcodec import BVHCodec, _json_rows
 from service.clips import ClipLimits, check_pair, match_skeleton
 from service.engine import Engine
 from service.errors import APIError
@@ -118,6 +118,13 @@ def test_codec_garbage_in_an_unread_frame_is_an_error() -> None:
     lines[i] = lines[i].replace("0.000000", "zero", 1)
     with pytest.raises(BVHError, match="not a number"):
         codec.read("\n".join(lines), BVHLimits(), ("last", 10))
+
+
+def _loadtxt_rows(block: str) -> np.ndarray:
+    """The reference: np.loadtxt as motion.bvh calls it."""
+    import io
+
+    return np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
 
 
 def _bits(a: np.ndarray) -> np.ndarray:

@@ -18,10 +18,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--d-lr", type=float, default=2e-5)
     g.add_argument("--val-every", type=int, default=1000)
     g.add_argument("--max-minutes", type=float, default=0.0, help="stop with a checkpoint after this wall time")
-    g.add_argument("--channels", type=int, default=32, help="hourglass width at full resolution")
-    g.add_argument("--levels", type=int, default=4)
-    g.add_argument("--growth", type=float, default=2.0, help="channel growth per level")
-    g.add_argument("--max-channels", type=int, default=96)
+    # Widths default to GeneratorConfig's (the shipped model's), which this module does not
+    # import: it would pull in torch for `dmin --help`.
+    g.add_argument("--channels", type=int, default=None, help="hourglass width at full resolution")
+    g.add_argument("--levels", type=int, default=None, help="down-sampling steps")
+    g.add_argument("--growth", type=float, default=None, help="channel growth per level")
+    g.add_argument("--max-channels", type=int, default=None)
     g.add_argument("--no-adain", action="store_true", help="ablation: without the AdaIN branch")
     g.add_argument("--relu", action="store_true", help="ablation: ReLU instead of Swish in the residual blocks")
     g.add_argument("--unet", action="store_true", help="ablation: u-net merges (concat) instead of the hourglass")
@@ -64,9 +66,9 @@ def _run_generator(args: argparse.Namespace) -> int:
         d_lr=args.d_lr, gan=not args.no_gan, max_minutes=args.max_minutes, val_every=args.val_every, seed=args.seed, threads=args.threads,
         device=args.device, resume=not args.no_resume, weights=weights,
     )  # fmt: skip
+    widths = {k: getattr(args, k) for k in ("channels", "levels", "growth", "max_channels") if getattr(args, k) is not None}
     mc = GeneratorConfig(
-        channels=args.channels, levels=args.levels, growth=args.growth, max_channels=args.max_channels,
-        adain=not args.no_adain, swish=not args.relu, arch="unet" if args.unet else "hourglass",
+        **widths, adain=not args.no_adain, swish=not args.relu, arch="unet" if args.unet else "hourglass",
     )  # fmt: skip
     train_generator(cfg, mc)
     return 0

@@ -185,9 +185,5 @@ async def interpolate_batch(
             _count(state, o)
             results.append(encoded[k] if k in encoded else dumps(interpolate_payload(o)))
     timing = dumps(Timing(total=round(total, 3)).model_dump())
-    # One join: the body is megabytes, and each + would copy it again.
-    parts = [b'{"results":[']
-    for k, part in enumerate(results):
-        parts += (b",", part) if k else (part,)
-    parts += (b'],"timing_ms":', timing, b"}")
-    return JSONBytes(b"".join(parts))
+    # Joins, not +: the body is megabytes, and each + would copy it again.
+    return JSONBytes(b"".join((b'{"results":[', b",".join(results), b'],"timing_ms":', timing, b"}")))
