@@ -13,9 +13,17 @@ from dataclasses import dataclass
 from typing import Any, cast
 
 import numpy as np
-
-from evaluation.benchmark import CONTEXT, STRIDE, TEST, CacheLike, Roles, gather_windows, spread, window_index
-from motion.kinematics import fk
+from dmin.evaluation.benchmark import (
+    CONTEXT,
+    STRIDE,
+    TEST,
+    CacheLike,
+    Roles,
+    gather_windows,
+    spread,
+    window_index,
+)
+from dmin.motion.kinematics import fk
 
 Array = np.ndarray
 # A gap-length predictor: context frames lrot (B, 2C, J, 4), lpos (B, 2C, J, 3) (C before the
@@ -98,7 +106,7 @@ def onnx_predictor(
     """The AIN (an onnxruntime session) as a predictor. Its input is the motion image of the
     context frames, (B, 2C, D), built per window by ``motion.image.make_window`` and
     ``context_image`` exactly as the service builds it."""
-    from motion.image import Layout, context_image, make_window
+    from dmin.motion.image import Layout, context_image, make_window
 
     lay = cast(Layout, layout)
 

@@ -12,8 +12,7 @@ benchmark overwrites the gap frames before calling it, so a method that peeks se
 from __future__ import annotations
 
 import numpy as np
-
-from motion import quat
+from dmin.motion import quat
 
 Array = np.ndarray
 

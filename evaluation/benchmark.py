@@ -24,12 +24,11 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
 
 import numpy as np
+from dmin.evaluation import metrics
+from dmin.motion import quat
+from dmin.motion.canonical import canonicalize
+from dmin.motion.kinematics import fk
 from tqdm import tqdm
-
-from evaluation import metrics
-from motion import quat
-from motion.canonical import canonicalize
-from motion.kinematics import fk
 
 Array = np.ndarray
 Method = Callable[[Array, Array, slice], tuple[Array, Array]]

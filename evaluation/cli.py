@@ -54,15 +54,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _load_cache(path: str) -> Any:
-    from motion.dataset import load_cache
+    from dmin.motion.dataset import load_cache
 
     return load_cache(path)
 
 
 def run(args: argparse.Namespace) -> int:
-    from evaluation import ain as ain_eval
-    from evaluation import benchmark as bm
-    from evaluation.baselines import BASELINES
+    from dmin.evaluation import ain as ain_eval
+    from dmin.evaluation import benchmark as bm
+    from dmin.evaluation.baselines import BASELINES
 
     if not args.cache:
         sys.stderr.write("dmin evaluate: give --cache FILE or set DMIN_CACHE\n")
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
             sessions["ain"] = ort.InferenceSession(args.ain, opts, providers=providers)
 
     if not args.skip_benchmark:
-        from evaluation import models
+        from dmin.evaluation import models
 
         methods: dict[str, bm.Method] = dict(BASELINES)
         if args.model:
@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
             _plots(args.plots, table, gaps, windows, methods, results, parents, roles, names)
 
     if args.ain or args.ain_baseline:
-        from evaluation import models
+        from dmin.evaluation import models
 
         predictors: dict[str, ain_eval.Predictor] = {}
         classes = list(ain_eval.DEFAULT_CLASSES)
@@ -181,8 +181,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _plots(out_dir, table, gaps, windows, methods, results, parents, roles, names) -> None:  # noqa: ANN001
     """Figures; the example transition is drawn at the longest gap evaluated."""
-    from evaluation import benchmark as bm
-    from evaluation import plots
+    from dmin.evaluation import benchmark as bm
+    from dmin.evaluation import plots
 
     g = max(gaps)
     res = results[g]

@@ -16,8 +16,7 @@ get exactly the number a single batch over all windows would give.
 from __future__ import annotations
 
 import numpy as np
-
-from motion import quat
+from dmin.motion import quat
 
 Array = np.ndarray
 

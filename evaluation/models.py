@@ -11,9 +11,8 @@ import logging
 from typing import Any
 
 import numpy as np
-
-from evaluation.benchmark import Method
-from motion import quat
+from dmin.evaluation.benchmark import Method
+from dmin.motion import quat
 
 Array = np.ndarray
 
@@ -27,7 +26,7 @@ def read_metadata(session: Any) -> dict[str, str]:
 
 def layout_of(session: Any) -> Any:
     """The :class:`motion.image.Layout` stored in the model's ``dmin.layout`` metadata."""
-    from motion.image import Layout
+    from dmin.motion.image import Layout
 
     meta = read_metadata(session)
     if "dmin.layout" not in meta:
@@ -55,7 +54,7 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
     functions the service uses, so the benchmark scores what a request would get; only the
     network runs batched.
     """
-    from motion.image import make_window, read_transition
+    from dmin.motion.image import make_window, read_transition
 
     def run(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array, Array]:
         c = layout.context
@@ -97,7 +96,7 @@ def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frame
     """The "DMIN+IK" method: the generator, then ``ik.fix.fix_legs`` re-solving both legs (CCD)
     toward the generated foot and toe positions, with feet planted at a seam held where the
     context left them (``before_frames`` context frames on each side give the seams a speed)."""
-    from ik import fix  # the CCD IK package; imported here so the benchmark runs without it
+    from dmin.ik import fix  # the CCD IK package; imported here so the benchmark runs without it
 
     _, run = _generator(session, layout, batch_size)
     parents = np.asarray(layout.parents)
@@ -144,7 +143,7 @@ def ain_classes(session: Any) -> list[int]:
     meta = read_metadata(session)
     if "dmin.classes" in meta:
         return [int(c) for c in json.loads(meta["dmin.classes"])]
-    from evaluation.ain import DEFAULT_CLASSES
+    from dmin.evaluation.ain import DEFAULT_CLASSES
 
     log.warning("the AIN has no dmin.classes metadata; assuming %s", list(DEFAULT_CLASSES))
     return list(DEFAULT_CLASSES)

@@ -12,9 +12,8 @@ import os
 from collections.abc import Mapping
 
 import numpy as np
-
-from evaluation.benchmark import CONTEXT, GROUND_TRUTH, GT_METRICS, METRICS, Roles
-from motion.kinematics import fk
+from dmin.evaluation.benchmark import CONTEXT, GROUND_TRUTH, GT_METRICS, METRICS, Roles
+from dmin.motion.kinematics import fk
 
 Array = np.ndarray
 

@@ -59,7 +59,7 @@ class RenderData:
 
 
 def _models(model: Path | None) -> tuple[Path, Path]:
-    from service.settings import Settings
+    from dmin.service.settings import Settings
 
     s = Settings()
     if model is None:
@@ -81,13 +81,13 @@ def _transition(resp: object, m: object) -> tuple[Array, Array]:
 
 def render_data(clip: Path, start: int | None, gap: int, model: Path | None = None, ik: bool = True,
                 context: int = SHOWN_CONTEXT) -> RenderData:
-    from motion.bvh import read_bvh
-    from motion.clipjson import motion_to_clip
-    from motion.kinematics import fk
-    from service.clips import ClipLimits
-    from service.engine import Engine
-    from service.pipeline import Pipeline
-    from service.schemas import InterpolateRequest
+    from dmin.motion.bvh import read_bvh
+    from dmin.motion.clipjson import motion_to_clip
+    from dmin.motion.kinematics import fk
+    from dmin.service.clips import ClipLimits
+    from dmin.service.engine import Engine
+    from dmin.service.pipeline import Pipeline
+    from dmin.service.schemas import InterpolateRequest
 
     m = read_bvh(clip)
     f = m.num_frames
@@ -213,8 +213,8 @@ def write_gif(data: RenderData, out: Path, fps: float | None = None, size: tuple
 def _render_cmd(args: argparse.Namespace) -> int:
     import sys
 
-    from service.engine import ModelLoadError
-    from service.errors import APIError
+    from dmin.service.engine import ModelLoadError
+    from dmin.service.errors import APIError
 
     try:
         import matplotlib  # noqa: F401 - only checking that it is there

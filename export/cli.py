@@ -22,10 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from export.onnx import export_ain, export_generator, random_models
-    from motion.bvh import read_bvh_file
-    from motion.image import Layout
-    from training.train import load_ain, load_generator
+    from dmin.export.onnx import export_ain, export_generator, random_models
+    from dmin.motion.bvh import read_bvh_file
+    from dmin.motion.image import Layout
+    from dmin.training.train import load_ain, load_generator
 
     out = Path(args.out)
     if args.random:

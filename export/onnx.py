@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 import onnx
 import torch
-
-from motion.image import Layout, place
-from training.model import AIN, AINConfig, Generator, GeneratorConfig, config_dict
+from dmin.motion.image import Layout, place
+from dmin.training.model import AIN, AINConfig, Generator, GeneratorConfig, config_dict
 
 log = logging.getLogger(__name__)
 

@@ -4,9 +4,9 @@
 step the service and the benchmark run on a generated transition.
 """
 
-from ik.ccd import ccd
-from ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, TOE_HEIGHT, contacts, horizontal_speed
-from ik.fix import BANDAI_LEGS, LegChains, fix_legs, joint_positions
+from dmin.ik.ccd import ccd
+from dmin.ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, TOE_HEIGHT, contacts, horizontal_speed
+from dmin.ik.fix import BANDAI_LEGS, LegChains, fix_legs, joint_positions
 
 __all__ = [
     "BANDAI_LEGS",

@@ -37,9 +37,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from ik import _mat
-from motion import quat
+from dmin.ik import _mat
+from dmin.motion import quat
 
 Array = np.ndarray
 

@@ -33,10 +33,9 @@ from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
-
-from ik import _mat
-from ik.ccd import _bases, _local_matrices, ccd
-from ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, TOE_HEIGHT, contacts
+from dmin.ik import _mat
+from dmin.ik.ccd import _bases, _local_matrices, ccd
+from dmin.ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, TOE_HEIGHT, contacts
 
 Array = np.ndarray
 

@@ -36,9 +36,8 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-
-from motion import quat
-from motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
+from dmin.motion import quat
+from dmin.motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
 
 Array = np.ndarray
 

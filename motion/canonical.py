@@ -15,9 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from motion import quat
-from motion.kinematics import fk
+from dmin.motion import quat
+from dmin.motion.kinematics import fk
 
 Array = np.ndarray
 

@@ -31,10 +31,9 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
-
-from motion import quat
-from motion.bvh import DEFAULT_LIMITS, BVHLimits
-from motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
+from dmin.motion import quat
+from dmin.motion.bvh import DEFAULT_LIMITS, BVHLimits
+from dmin.motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
 
 Array = np.ndarray
 

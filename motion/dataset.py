@@ -34,9 +34,8 @@ from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
-
-from motion.bvh import BVHError, read_bvh_file
-from motion.clip import Motion
+from dmin.motion.bvh import BVHError, read_bvh_file
+from dmin.motion.clip import Motion
 
 Array = np.ndarray
 

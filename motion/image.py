@@ -21,10 +21,9 @@ import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-
-from motion import quat
-from motion.canonical import Rigid, apply, canonicalize
-from motion.kinematics import fk
+from dmin.motion import quat
+from dmin.motion.canonical import Rigid, apply, canonicalize
+from dmin.motion.kinematics import fk
 
 Array = np.ndarray
 

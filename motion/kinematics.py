@@ -9,8 +9,7 @@ channels where a joint has them); ``grot``/``gpos`` the same in world space.
 from __future__ import annotations
 
 import numpy as np
-
-from motion import quat
+from dmin.motion import quat
 
 Array = np.ndarray
 

@@ -17,7 +17,7 @@ import statistics
 import time
 from pathlib import Path
 
-from motion.bvh import read_bvh, write_bvh
+from dmin.motion.bvh import read_bvh, write_bvh
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path("/work/data/Bandai-Namco-Research-Motiondataset-2/data/dataset-2_walk_normal_001.bvh")

@@ -17,9 +17,8 @@ import os
 import time
 
 import numpy as np
-
-from ik import LegChains, ccd, fix_legs, joint_positions
-from motion import quat
+from dmin.ik import LegChains, ccd, fix_legs, joint_positions
+from dmin.motion import quat
 
 DEFAULT_BVH = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "bandai", "dataset-2_walk_normal_010.bvh")
 
@@ -60,7 +59,7 @@ def synthetic_walk(frames: int) -> tuple[list[str], np.ndarray, np.ndarray, np.n
 
 def load(args: argparse.Namespace) -> tuple[str, list[str], np.ndarray, np.ndarray, np.ndarray]:
     if not args.synthetic and os.path.exists(args.bvh):
-        from motion.bvh import read_bvh_file
+        from dmin.motion.bvh import read_bvh_file
 
         m = read_bvh_file(args.bvh)
         return os.path.basename(args.bvh), m.names, m.parents, m.lrot, m.lpos

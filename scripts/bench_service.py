@@ -29,8 +29,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-
-from service.localserver import descendants, free_port, rss_mb, start, stop, wait_ready
+from dmin.service.localserver import descendants, free_port, rss_mb, start, stop, wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -48,9 +47,9 @@ def pct(values: list[float]) -> dict[str, float]:
 
 
 def generator_bench(gen: Path, ain: Path, runs: int, threads: int) -> dict:
-    from motion.bvh import read_bvh
-    from motion.image import make_window
-    from service.engine import Engine
+    from dmin.motion.bvh import read_bvh
+    from dmin.motion.image import make_window
+    from dmin.service.engine import Engine
 
     e = Engine(gen, ain, intra_threads=threads)
     e.warm_up()
@@ -74,9 +73,9 @@ def pipeline_cpu(gen: Path, ain: Path, runs: int) -> dict:
     """CPU time (this thread) of the whole pipeline, BVH in and out, IK on, 30-frame gap: one
     transition, and per transition in a batch of 32. Thread CPU time is what a call costs on a
     free core, whatever else the machine runs."""
-    from service.engine import Engine
-    from service.pipeline import Pipeline
-    from service.schemas import BVHClip, InterpolateRequest
+    from dmin.service.engine import Engine
+    from dmin.service.pipeline import Pipeline
+    from dmin.service.schemas import BVHClip, InterpolateRequest
 
     p = Pipeline(Engine(gen, ain))
     before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
@@ -207,7 +206,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1, help="server processes (DMIN_WORKERS)")
     args = ap.parse_args()
 
-    from service.settings import Settings
+    from dmin.service.settings import Settings
 
     s = Settings()
     gen, ain = s.generator_path, s.ain_path

@@ -29,8 +29,7 @@ from typing import Any
 
 import httpx
 import numpy as np
-
-from service.localserver import free_port, rss_mb, start, stop, wait_ready
+from dmin.service.localserver import free_port, rss_mb, start, stop, wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -38,8 +37,8 @@ EXAMPLES = ROOT / "service" / "examples"
 
 
 def requests_mix() -> list[tuple[str, str, dict[str, Any]]]:
-    from motion.bvh import read_bvh
-    from motion.clipjson import motion_to_clip
+    from dmin.motion.bvh import read_bvh
+    from dmin.motion.clipjson import motion_to_clip
 
     walk, wave = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
     body = {"before": {"bvh": walk}, "after": {"bvh": wave}, "frames": 30}

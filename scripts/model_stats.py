@@ -9,8 +9,7 @@ from __future__ import annotations
 import argparse
 
 import torch
-
-from training.train import load_ain, load_generator
+from dmin.training.train import load_ain, load_generator
 
 
 def flops(model: torch.nn.Module, *inputs: torch.Tensor) -> int:

@@ -13,22 +13,21 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+from dmin.service import __version__
+from dmin.service.bench import CLIP_PAIR
+from dmin.service.deps import require_token
+from dmin.service.errors import APIError, install_handlers
+from dmin.service.middleware import BodyLimitMiddleware, ObservabilityMiddleware
+from dmin.service.routes import benchmark, health, interpolate, length, metrics, model, ui
+from dmin.service.schemas import BatchRequest, InterpolateRequest, LengthRequest
+from dmin.service.settings import EXAMPLES_DIR, Settings, get_settings
+from dmin.service.state import ServiceState
 from fastapi import Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
-
-from service import __version__
-from service.bench import CLIP_PAIR
-from service.deps import require_token
-from service.errors import APIError, install_handlers
-from service.middleware import BodyLimitMiddleware, ObservabilityMiddleware
-from service.routes import benchmark, health, interpolate, length, metrics, model, ui
-from service.schemas import BatchRequest, InterpolateRequest, LengthRequest
-from service.settings import EXAMPLES_DIR, Settings, get_settings
-from service.state import ServiceState
 
 log = logging.getLogger(__name__)
 

@@ -16,10 +16,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from dmin.service.pipeline import Pipeline
+from dmin.service.schemas import InterpolateRequest, InterpolateResponse
 from fastapi.concurrency import run_in_threadpool
-
-from service.pipeline import Pipeline
-from service.schemas import InterpolateRequest, InterpolateResponse
 
 log = logging.getLogger(__name__)
 

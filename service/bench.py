@@ -7,10 +7,9 @@ import time
 from functools import lru_cache
 
 import numpy as np
-
-from service.pipeline import Pipeline
-from service.schemas import BVHClip, InterpolateRequest
-from service.settings import EXAMPLES_DIR
+from dmin.service.pipeline import Pipeline
+from dmin.service.schemas import BVHClip, InterpolateRequest
+from dmin.service.settings import EXAMPLES_DIR
 
 CLIP_PAIR = ("walk.bvh", "wave.bvh")
 

@@ -15,10 +15,9 @@ import json
 from typing import Any, TypeVar
 
 import numpy as np
+from dmin.service.errors import APIError, from_validation_error
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
-
-from service.errors import APIError, from_validation_error
 
 M = TypeVar("M", bound=BaseModel)
 

@@ -25,10 +25,9 @@ from dataclasses import dataclass, replace
 from typing import cast
 
 import numpy as np
-
-from motion import quat
-from motion.bvh import BVHError, BVHLimits, format_rows, load_values, parse_bvh
-from motion.clip import POSITION_CHANNELS, Motion
+from dmin.motion import quat
+from dmin.motion.bvh import BVHError, BVHLimits, format_rows, load_values, parse_bvh
+from dmin.motion.clip import POSITION_CHANNELS, Motion
 
 Array = np.ndarray
 

@@ -70,7 +70,7 @@ def _model_args(p: argparse.ArgumentParser) -> None:
 
 
 def _settings(args: argparse.Namespace):  # noqa: ANN202 - Settings, imported lazily
-    from service.settings import Settings
+    from dmin.service.settings import Settings
 
     over = {}
     for key, attr in (
@@ -114,21 +114,21 @@ def _serve(args: argparse.Namespace) -> int:
     }
     if settings.workers == 1:
         # One process: concurrency comes from the micro-batcher and onnxruntime releasing the GIL.
-        from service.app import create_app
+        from dmin.service.app import create_app
 
         uvicorn.run(create_app(settings), **common)
         return 0
     # Worker processes build their app from the environment: pass the command-line overrides on.
     for key in ("generator_path", "ain_path", "host", "port"):
         os.environ[f"DMIN_{key.upper()}"] = str(getattr(settings, key))
-    uvicorn.run("service.app:create_app", factory=True, workers=settings.workers, **common)
+    uvicorn.run("dmin.service.app:create_app", factory=True, workers=settings.workers, **common)
     return 0
 
 
 def _pipeline(args: argparse.Namespace, need_model: bool):  # noqa: ANN202
-    from service.clips import ClipLimits
-    from service.engine import Engine, ModelLoadError
-    from service.pipeline import Pipeline
+    from dmin.service.clips import ClipLimits
+    from dmin.service.engine import Engine, ModelLoadError
+    from dmin.service.pipeline import Pipeline
 
     s = _settings(args)
     engine = None
@@ -160,7 +160,7 @@ def _joint_map(path: Path | None) -> dict[str, str] | None:
 
 
 def _fail(exc: Exception) -> int:
-    from service.errors import APIError
+    from dmin.service.errors import APIError
 
     if isinstance(exc, APIError):
         sys.stderr.write(f"dmin: {exc.message}\n")
@@ -171,10 +171,9 @@ def _fail(exc: Exception) -> int:
 
 
 def _interpolate(args: argparse.Namespace) -> int:
+    from dmin.service.errors import APIError
+    from dmin.service.schemas import BVHClip, InterpolateRequest
     from pydantic import ValidationError
-
-    from service.errors import APIError
-    from service.schemas import BVHClip, InterpolateRequest
 
     # slerp with an explicit length needs no model at all.
     pipeline = _pipeline(args, need_model=not (args.method == "slerp" and args.frames is not None))
@@ -207,8 +206,8 @@ def _interpolate(args: argparse.Namespace) -> int:
 
 
 def _predict_length(args: argparse.Namespace) -> int:
-    from service.errors import APIError
-    from service.schemas import BVHClip
+    from dmin.service.errors import APIError
+    from dmin.service.schemas import BVHClip
 
     pipeline = _pipeline(args, need_model=True)
     try:

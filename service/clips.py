@@ -10,12 +10,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from motion.bvh import BVHError, BVHLimits, parse_bvh
-from motion.clip import POSITION_CHANNELS, Motion
-from motion.image import Layout
-from service.errors import APIError
-from service.schemas import BVHClip
+from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh
+from dmin.motion.clip import POSITION_CHANNELS, Motion
+from dmin.motion.image import Layout
+from dmin.service.errors import APIError
+from dmin.service.schemas import BVHClip
 
 Array = np.ndarray
 
@@ -78,7 +77,7 @@ def _empty(which: str) -> Motion:
 
 def _from_json_form(obj: dict[str, Any], which: str, limits: BVHLimits) -> Motion:
     try:
-        from motion import clipjson
+        from dmin.motion import clipjson
     except ModuleNotFoundError:  # the JSON clip form ships with motion.clipjson
         raise APIError(
             422, "unsupported_clip_form", f"{which}: the JSON clip form is not available in this build"

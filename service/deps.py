@@ -9,13 +9,12 @@ from __future__ import annotations
 import hmac
 from typing import Annotated
 
+from dmin.service.errors import APIError
+from dmin.service.pipeline import Pipeline
+from dmin.service.settings import Settings
+from dmin.service.state import ServiceState
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-
-from service.errors import APIError
-from service.pipeline import Pipeline
-from service.settings import Settings
-from service.state import ServiceState
 
 _bearer = HTTPBearer(auto_error=False, description="DMIN_API_TOKEN, when the server sets one")
 

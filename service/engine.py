@@ -18,8 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from motion.image import Layout
+from dmin.motion.image import Layout
 
 log = logging.getLogger(__name__)
 

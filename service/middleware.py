@@ -17,12 +17,11 @@ import re
 import time
 from typing import Any
 
+from dmin.service.errors import APIError, BodyTooLarge, error_content
+from dmin.service.metrics import Metrics
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import APIError, BodyTooLarge, error_content
-from service.metrics import Metrics
-
-log = logging.getLogger("service.request")
+log = logging.getLogger("dmin.service.request")
 
 _SAFE_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 # Request ids: a random per-process prefix and a counter (uuid4 per request showed up in

@@ -22,18 +22,17 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, cast
 
 import numpy as np
-
-from evaluation.baselines import interp
-from motion import quat
-from motion.bvh import BVHError, write_bvh
-from motion.canonical import Rigid, apply
-from motion.clip import Motion
-from motion.image import decode, place
-from service.bvhcodec import BVHCodec, ParsedBVH
-from service.clips import ClipLimits, Match, bvh_error, check_pair, match_skeleton, parse_clip
-from service.engine import Engine
-from service.errors import APIError
-from service.schemas import (
+from dmin.evaluation.baselines import interp
+from dmin.motion import quat
+from dmin.motion.bvh import BVHError, write_bvh
+from dmin.motion.canonical import Rigid, apply
+from dmin.motion.clip import Motion
+from dmin.motion.image import decode, place
+from dmin.service.bvhcodec import BVHCodec, ParsedBVH
+from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, match_skeleton, parse_clip
+from dmin.service.engine import Engine
+from dmin.service.errors import APIError
+from dmin.service.schemas import (
     BVHClip,
     InterpolateRequest,
     InterpolateResponse,
@@ -41,7 +40,7 @@ from service.schemas import (
     Timing,
     Transition,
 )
-from service.window import context_images
+from dmin.service.window import context_images
 
 log = logging.getLogger(__name__)
 
@@ -580,7 +579,7 @@ class Pipeline:
         it.lrot, it.lpos = r[0], p[0]
 
     def _ik(self, items: list[_Item]) -> None:
-        from ik.fix import fix_legs
+        from dmin.ik.fix import fix_legs
 
         assert self.engine is not None  # IK runs on dmin items, which need an engine
         lay = self.engine.layout

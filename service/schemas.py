@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
+from dmin.service.errors import ErrorBody
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
-
-from service.errors import ErrorBody
 
 
 class BVHClip(BaseModel):

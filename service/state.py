@@ -7,12 +7,12 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
-from service.batcher import Batcher
-from service.clips import ClipLimits
-from service.engine import Engine
-from service.metrics import Metrics
-from service.pipeline import Pipeline
-from service.settings import Settings
+from dmin.service.batcher import Batcher
+from dmin.service.clips import ClipLimits
+from dmin.service.engine import Engine
+from dmin.service.metrics import Metrics
+from dmin.service.pipeline import Pipeline
+from dmin.service.settings import Settings
 
 log = logging.getLogger(__name__)
 

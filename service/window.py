@@ -13,10 +13,9 @@ what a request pays for.
 from __future__ import annotations
 
 import numpy as np
-
-from motion import quat
-from motion.canonical import UP, Rigid
-from motion.image import Layout
+from dmin.motion import quat
+from dmin.motion.canonical import UP, Rigid
+from dmin.motion.image import Layout
 
 Array = np.ndarray
 

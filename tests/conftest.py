@@ -31,17 +31,16 @@ def bandai_dir() -> Path:
 
 @pytest.fixture
 def free_port() -> int:
-    from service.localserver import free_port as pick
+    from dmin.service.localserver import free_port as pick
 
     return pick()
 
 
 def _stand_in_pair(folder: Path, skeleton_bvh: Path) -> tuple[Path, Path]:
     onnx = pytest.importorskip("onnx")
+    from dmin.motion.bvh import read_bvh
+    from dmin.motion.image import Layout
     from onnx import TensorProto, helper, numpy_helper
-
-    from motion.bvh import read_bvh
-    from motion.image import Layout
 
     m = read_bvh(skeleton_bvh)
     layout = Layout.from_skeleton(m.names, m.parents, m.offsets)

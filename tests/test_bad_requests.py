@@ -16,12 +16,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from dmin.motion.bvh import read_bvh
+from dmin.motion.clipjson import motion_to_clip
+from dmin.service.app import create_app
+from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
-
-from motion.bvh import read_bvh
-from motion.clipjson import motion_to_clip
-from service.app import create_app
-from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()

@@ -23,11 +23,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dmin.motion.bvh import read_bvh
+from dmin.motion.clipjson import clip_to_motion
+from dmin.motion.kinematics import fk
 from web.liveserver import live_server  # tests/ is on sys.path (pytest's rootdir insertion)
-
-from motion.bvh import read_bvh
-from motion.clipjson import clip_to_motion
-from motion.kinematics import fk
 
 ROOT = Path(__file__).resolve().parent.parent
 ADDON = ROOT / "clients" / "blender" / "dmin_blender"

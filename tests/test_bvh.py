@@ -8,13 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dmin.motion import quat
+from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh, read_bvh, read_bvh_file, write_bvh
+from dmin.motion.clip import Motion
+from dmin.motion.kinematics import fk
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from motion import quat
-from motion.bvh import BVHError, BVHLimits, parse_bvh, read_bvh, read_bvh_file, write_bvh
-from motion.clip import Motion
-from motion.kinematics import fk
 
 FIXTURES = Path(__file__).parent / "fixtures"
 BANDAI = sorted((FIXTURES / "bandai").glob("*.bvh"))
@@ -468,7 +467,7 @@ def test_mutations_raise_only_bvh_error(data):
 @pytest.mark.parametrize("scale", [1e-7, 1e-3, 1.0, 180.0, 1e4, 3e6, 1e11])
 @pytest.mark.parametrize("precision", [0, 3, 6, 9])
 def test_format_rows_is_printf(scale: float, precision: int) -> None:
-    from motion.bvh import format_rows
+    from dmin.motion.bvh import format_rows
 
     rng = np.random.default_rng(int(scale * 7) % 1000 + precision)
     v = rng.normal(size=(23, 57)) * scale
@@ -480,7 +479,7 @@ def test_format_rows_is_printf(scale: float, precision: int) -> None:
 
 
 def test_format_rows_edges() -> None:
-    from motion.bvh import format_rows
+    from dmin.motion.bvh import format_rows
 
     assert format_rows(np.array([[-0.5, 0.25], [1.0, -2.0]])) == ["-0.500000 0.250000", "1.000000 -2.000000"]
     assert format_rows(np.array([[-0.25]]), 0) == ["-0"]
@@ -493,7 +492,7 @@ def test_format_rows_edges() -> None:
 
 @pytest.mark.parametrize("scale", [1e-7, 0.3, 3.0])
 def test_format_rows_small_numbers_only(scale: float) -> None:
-    from motion.bvh import format_rows
+    from dmin.motion.bvh import format_rows
 
     v = np.random.default_rng(3).normal(size=(9, 31)) * scale  # one integer digit everywhere
     row = " ".join(["%.6f"] * v.shape[1])

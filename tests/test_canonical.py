@@ -6,11 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from motion import quat
-from motion.bvh import read_bvh_file
-from motion.canonical import UP, apply, canonicalize, reference
-from motion.kinematics import fk
+from dmin.motion import quat
+from dmin.motion.bvh import read_bvh_file
+from dmin.motion.canonical import UP, apply, canonicalize, reference
+from dmin.motion.kinematics import fk
 
 FIXTURES = Path(__file__).parent / "fixtures" / "bandai"
 WALK = FIXTURES / "dataset-2_walk_normal_010.bvh"

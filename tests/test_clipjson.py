@@ -9,12 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from motion import quat
-from motion.bvh import BVHLimits, read_bvh, read_bvh_file, write_bvh
-from motion.clip import Motion
-from motion.clipjson import ClipError, clip_to_motion, motion_to_clip
-from motion.kinematics import fk
+from dmin.motion import quat
+from dmin.motion.bvh import BVHLimits, read_bvh, read_bvh_file, write_bvh
+from dmin.motion.clip import Motion
+from dmin.motion.clipjson import ClipError, clip_to_motion, motion_to_clip
+from dmin.motion.kinematics import fk
 
 FIXTURES = Path(__file__).parent / "fixtures" / "bandai"
 BANDAI = sorted(FIXTURES.glob("*.bvh"))

@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from motion import quat
-from motion.bvh import read_bvh_file
-from motion.dataset import TEST, TRAIN, VALIDATION, load_cache, prepare, register, split_of, take_id
-from motion.kinematics import fk
+from dmin.motion import quat
+from dmin.motion.bvh import read_bvh_file
+from dmin.motion.dataset import TEST, TRAIN, VALIDATION, load_cache, prepare, register, split_of, take_id
+from dmin.motion.kinematics import fk
 
 FIXTURES = Path(__file__).parent / "fixtures" / "bandai"
 BANDAI = sorted(FIXTURES.glob("*.bvh"))
@@ -60,7 +59,7 @@ def test_take_ids_and_splits():
 @pytest.mark.parametrize("workers", [1, 2])
 def test_prepare_and_load(src, tmp_path, caplog, workers):
     out = tmp_path / "cache.npz"
-    with caplog.at_level(logging.WARNING, logger="motion.dataset"):
+    with caplog.at_level(logging.WARNING, logger="dmin.motion.dataset"):
         counts = prepare(src, out, workers=workers, progress=False)
     assert counts == {"clips": 4, "frames": 414, "skipped": 2, "train": 3, "validation": 0, "test": 1}
     assert "other_skeleton_003" in caplog.text and "zz_broken_007" in caplog.text

@@ -10,10 +10,9 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-from evaluation import ain, baselines, benchmark, metrics
-from motion import quat
-from motion.kinematics import fk
+from dmin.evaluation import ain, baselines, benchmark, metrics
+from dmin.motion import quat
+from dmin.motion.kinematics import fk
 
 # A 3-joint chain: joint 0 carries the trajectory (moving position channels), joints 1 and 2
 # hang off it left and right (they stand in for the hips in the canonical frame).
@@ -435,7 +434,7 @@ def _args(**kw) -> argparse.Namespace:  # noqa: ANN003
 
 
 def test_cli_baselines(tmp_path, monkeypatch, capsys) -> None:  # noqa: ANN001
-    from evaluation import cli
+    from dmin.evaluation import cli
 
     cache = _bandai_like_cache()
     cache_file = tmp_path / "cache.npz"
@@ -458,7 +457,7 @@ def test_cli_baselines(tmp_path, monkeypatch, capsys) -> None:  # noqa: ANN001
 
 
 def test_cli_ain_baseline_only(tmp_path, monkeypatch) -> None:  # noqa: ANN001
-    from evaluation import cli
+    from dmin.evaluation import cli
 
     cache = _bandai_like_cache()
     monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
@@ -470,7 +469,7 @@ def test_cli_ain_baseline_only(tmp_path, monkeypatch) -> None:  # noqa: ANN001
 
 
 def test_cli_requires_cache(monkeypatch) -> None:  # noqa: ANN001
-    from evaluation import cli
+    from dmin.evaluation import cli
 
     monkeypatch.delenv("DMIN_CACHE", raising=False)
     assert cli.run(_args()) == 2
@@ -515,8 +514,8 @@ def _identity_onnx(
 
 def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN001
     pytest.importorskip("onnxruntime")
-    image = pytest.importorskip("motion.image")
-    from evaluation import cli
+    image = pytest.importorskip("dmin.motion.image")
+    from dmin.evaluation import cli
 
     cache = _bandai_like_cache()
     layout = image.Layout.from_skeleton(cache.names, cache.parents, cache.offsets)
@@ -536,22 +535,22 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN
     monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
     out = tmp_path / "out"
     # A stand-in IK that records its calls and changes nothing: DMIN+IK must then equal DMIN.
-    import ik
 
     calls = []
 
-    import ik.fix as real_fix
+    import dmin.ik
+    import dmin.ik.fix as real_fix
 
     def fix_legs(lrot, lpos, parents, legs, targets, before, after):  # noqa: ANN001, ANN202
         calls.append((lrot.shape, targets.shape, legs.chains, before.shape, after.shape))
         return lrot, {}
 
-    stub = types.ModuleType("ik.fix")
+    stub = types.ModuleType("dmin.ik.fix")
     stub.fix_legs = fix_legs
     stub.LegChains = real_fix.LegChains
     stub.joint_positions = real_fix.joint_positions
-    monkeypatch.setitem(sys.modules, "ik.fix", stub)
-    monkeypatch.setattr(ik, "fix", stub, raising=False)
+    monkeypatch.setitem(sys.modules, "dmin.ik.fix", stub)
+    monkeypatch.setattr(dmin.ik, "fix", stub, raising=False)
     rc = cli.run(
         _args(
             cache=str(cache_file),

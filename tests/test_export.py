@@ -13,10 +13,10 @@ torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
-from export.onnx import export_ain, export_generator  # noqa: E402
-from motion.bvh import read_bvh_file  # noqa: E402
-from motion.image import Layout, place  # noqa: E402
-from training.model import AIN, AINConfig, Generator, GeneratorConfig  # noqa: E402
+from dmin.export.onnx import export_ain, export_generator  # noqa: E402
+from dmin.motion.bvh import read_bvh_file  # noqa: E402
+from dmin.motion.image import Layout, place  # noqa: E402
+from dmin.training.model import AIN, AINConfig, Generator, GeneratorConfig  # noqa: E402
 
 FIX = Path(__file__).parent / "fixtures" / "bandai"
 

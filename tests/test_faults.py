@@ -22,12 +22,11 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from dmin.service.app import create_app
+from dmin.service.engine import ModelLoadError
+from dmin.service.localserver import descendants, start, wait_ready
+from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
-
-from service.app import create_app
-from service.engine import ModelLoadError
-from service.localserver import descendants, start, wait_ready
-from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()
@@ -257,7 +256,7 @@ def test_inference_fault_is_500_and_the_next_request_succeeds(
 def test_fault_in_a_split_batch_fails_its_items_only(
     client: TestClient, monkeypatch: pytest.MonkeyPatch, mode: str
 ) -> None:
-    from service.engine import SPLIT_BATCH
+    from dmin.service.engine import SPLIT_BATCH
 
     engine = client.app.state.dmin.engine
     monkeypatch.setattr(engine, "_gen", _Boom(engine._gen, mode))

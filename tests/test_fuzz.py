@@ -20,11 +20,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+from dmin.motion.bvh import BVHError, BVHLimits, read_bvh
+from dmin.motion.clipjson import ClipError, clip_to_motion, motion_to_clip
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from motion.bvh import BVHError, BVHLimits, read_bvh
-from motion.clipjson import ClipError, clip_to_motion, motion_to_clip
 
 ROOT = Path(__file__).resolve().parent.parent
 BANDAI = Path(__file__).resolve().parent / "fixtures" / "bandai"
@@ -287,7 +286,7 @@ def mutated_frames(draw: st.DrawFn) -> str:
 def test_codec_frames_read_like_read_bvh(text: str, keep: Any) -> None:
     """The service's fast frame reader (orjson, np.loadtxt) accepts and rejects exactly what
     read_bvh does, with its message, and reads the same numbers."""
-    from service.bvhcodec import BVHCodec
+    from dmin.service.bvhcodec import BVHCodec
 
     codec = BVHCodec()
     codec.read(REAL[0], LIMITS)  # cache the header: the fast path

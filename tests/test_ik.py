@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from ik import LegChains, ccd, contacts, fix_legs, horizontal_speed, joint_positions
-from ik.fix import _plant_weights
-from motion import quat
-from motion.kinematics import fk
+from dmin.ik import LegChains, ccd, contacts, fix_legs, horizontal_speed, joint_positions
+from dmin.ik.fix import _plant_weights
+from dmin.motion import quat
+from dmin.motion.kinematics import fk
 
 # A small biped, Y up, centimetres: 0 root (trajectory), 1 pelvis, 2 spine, 3 head; left leg
 # 4 hip, 5 knee, 6 foot, 7 toes; right leg 8..11. Knees bend about their local X axis.
@@ -398,7 +397,7 @@ def test_targets_already_met_leave_rotations_untouched():
 
 
 def test_interior_contact_runs_are_held_still():
-    from ik.fix import _lock_interior
+    from dmin.ik.fix import _lock_interior
 
     n = 30
     t = np.zeros((1, n, 3))
@@ -421,7 +420,7 @@ def test_interior_contact_runs_are_held_still():
 
 def _lock_interior_loop(tgt: np.ndarray, free: np.ndarray, blend: int, up: int) -> np.ndarray:
     """The first, per-track loop implementation of ik.fix._lock_interior: the reference."""
-    from ik.fix import _smoothstep
+    from dmin.ik.fix import _smoothstep
 
     n = tgt.shape[-2]
     flat_t = tgt.reshape(-1, n, 3).copy()
@@ -450,7 +449,7 @@ def _lock_interior_loop(tgt: np.ndarray, free: np.ndarray, blend: int, up: int) 
 
 @pytest.mark.parametrize("seed", range(6))
 def test_lock_interior_vectorised_matches_the_loop(seed):
-    from ik.fix import _lock_interior
+    from dmin.ik.fix import _lock_interior
 
     rng = np.random.default_rng(seed)
     for n, blend in ((1, 4), (2, 4), (7, 2), (30, 4), (45, 0), (60, 6)):

@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from motion.bvh import read_bvh_file
-from motion.image import Layout, LayoutError, decode, encode, make_window, place, read_transition
-from motion.kinematics import fk
+from dmin.motion.bvh import read_bvh_file
+from dmin.motion.image import Layout, LayoutError, decode, encode, make_window, place, read_transition
+from dmin.motion.kinematics import fk
 
 FIX = Path(__file__).parent / "fixtures" / "bandai"
 
@@ -83,7 +82,7 @@ def test_window_with_ground_truth_reproduces_clip(walk):
     m, layout = walk
     n = 30
     w = make_window(m.lrot[:10], m.lpos[:10], m.lrot[10 + n : 20 + n], m.lpos[10 + n : 20 + n], n, layout)
-    from motion.canonical import apply
+    from dmin.motion.canonical import apply
 
     lr, lp = apply(m.lrot[: 20 + n], m.lpos[: 20 + n], w.xf)
     img = encode(lr, lp, layout, ref=9)

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-
-from motion import quat
-from motion.bvh import read_bvh
-from motion.kinematics import children_of, fk, fk_rot, ik_rot
+from dmin.motion import quat
+from dmin.motion.bvh import read_bvh
+from dmin.motion.kinematics import children_of, fk, fk_rot, ik_rot
 
 PARENTS = np.array([-1, 0, 1])
 OFFSETS = np.array([[1.0, 2.0, 3.0], [0.0, 10.0, 0.0], [0.0, 10.0, 0.0]])

@@ -8,8 +8,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from motion.image import place  # noqa: E402
-from training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig  # noqa: E402
+from dmin.motion.image import place  # noqa: E402
+from dmin.training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig  # noqa: E402
 
 J, D, T = 22, 4 * 22 + 27, 112
 

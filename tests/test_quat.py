@@ -6,11 +6,10 @@ import itertools
 
 import numpy as np
 import pytest
+from dmin.motion import quat
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
-
-from motion import quat
 
 ORDERS = ["".join(p) for p in itertools.permutations("XYZ")]
 

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dmin.evaluation.render import render_data
+from dmin.motion.bvh import read_bvh
+from dmin.motion.kinematics import fk
 
 from dmin.cli import main
-from evaluation.render import render_data
-from motion.bvh import read_bvh
-from motion.kinematics import fk
 
 ROOT = Path(__file__).resolve().parent.parent
 CLIP = ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_walk_normal_010.bvh"

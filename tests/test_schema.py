@@ -13,11 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from dmin.service.app import _openapi_schema, create_app
+from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
-
-from service.app import _openapi_schema, create_app
-from service.settings import Settings
 
 schemathesis = pytest.importorskip("schemathesis")
 from schemathesis.checks import not_a_server_error  # noqa: E402

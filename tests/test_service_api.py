@@ -9,12 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dmin.motion.bvh import read_bvh
+from dmin.motion.clipjson import clip_to_motion, motion_to_clip
+from dmin.service.app import create_app
+from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
-
-from motion.bvh import read_bvh
-from motion.clipjson import clip_to_motion, motion_to_clip
-from service.app import create_app
-from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()
@@ -347,7 +346,7 @@ def test_missing_model_fails_at_start(tmp_path: Path) -> None:
 def test_malloc_arenas_are_capped_at_start(onnx_pair: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch) -> None:
     import platform
 
-    import service.app as app_module
+    import dmin.service.app as app_module
 
     calls: list[int] = []
     monkeypatch.setattr(app_module, "limit_malloc_arenas", lambda n: calls.append(n) or True)

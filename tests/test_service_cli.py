@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dmin.motion.bvh import read_bvh
 
 from dmin.cli import main
-from motion.bvh import read_bvh
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = ROOT / "service" / "examples" / "walk.bvh"

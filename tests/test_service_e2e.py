@@ -10,10 +10,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-
-from motion.bvh import read_bvh
-from motion.clipjson import motion_to_clip
-from service.localserver import local_server, rss_mb
+from dmin.motion.bvh import read_bvh
+from dmin.motion.clipjson import motion_to_clip
+from dmin.service.localserver import local_server, rss_mb
 
 ROOT = Path(__file__).resolve().parent.parent
 BEFORE = "dataset-2_walk_normal_010.bvh"
@@ -83,7 +82,7 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
 
 def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
     """Interp puts frame k of n at t = k / (n + 1) between the keys: 0 and 1 are the keys."""
-    from motion import quat
+    from dmin.motion import quat
 
     before, after = pair
     a, b = read_bvh(before), read_bvh(after)

@@ -15,8 +15,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
-from service.localserver import free_port
+from dmin.service.localserver import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKERFILE = (ROOT / "Dockerfile").read_text()
@@ -77,8 +76,11 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
     whl = sorted(wheels.glob("*.whl"))
     assert len(whl) == 1
     names = zipfile.ZipFile(whl[0]).namelist()
-    assert "service/examples/walk.bvh" in names and "service/examples/LICENSE.md" in names
-    shipped = [n for n in names if n.startswith("service/models/") and n.endswith(".onnx")]
+    assert "dmin/service/examples/walk.bvh" in names and "dmin/service/examples/LICENSE.md" in names
+    shipped = [n for n in names if n.startswith("dmin/service/models/") and n.endswith(".onnx")]
+    # One import namespace: nothing but dmin/ (and the dist-info) at the wheel's top level.
+    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert tops == {"dmin"}, tops
 
     # The final stage's install line, in a fresh venv.
     venv = tmp_path / "venv"

@@ -7,18 +7,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from motion import quat
-from motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
-from motion.image import Layout, context_image, make_window, read_transition
-from service.body import _WALK_BUDGET, _WALK_FROM, _depth_of, json_depth, load_json
-from service.bvhcodec import BVHCodec, _json_rows
-from service.clips import ClipLimits, check_pair, match_skeleton
-from service.engine import Engine
-from service.errors import APIError
-from service.pipeline import Pipeline
-from service.schemas import BVHClip, InterpolateRequest
-from service.window import context_images
+from dmin.motion import quat
+from dmin.motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
+from dmin.motion.image import Layout, context_image, make_window, read_transition
+from dmin.service.body import _WALK_BUDGET, _WALK_FROM, _depth_of, json_depth, load_json
+from dmin.service.bvhcodec import BVHCodec, _json_rows
+from dmin.service.clips import ClipLimits, check_pair, match_skeleton
+from dmin.service.engine import Engine
+from dmin.service.errors import APIError
+from dmin.service.pipeline import Pipeline
+from dmin.service.schemas import BVHClip, InterpolateRequest
+from dmin.service.window import context_images
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "service" / "examples"
@@ -221,7 +220,7 @@ def test_context_images_equal_make_window() -> None:
         np.testing.assert_allclose(xf.rot[k], w.xf.rot, atol=1e-12)
         np.testing.assert_allclose(xf.pos[k], w.xf.pos, atol=1e-9)
         np.testing.assert_allclose(ref_lpos[k], w.ref_lpos, atol=1e-9)
-    from motion.kinematics import fk
+    from dmin.motion.kinematics import fk
 
     _, gpos = fk(r[0], p[0], lay.parents)
     np.testing.assert_allclose(legs[0], gpos[:, lay.leg_joints], atol=1e-9)
@@ -256,7 +255,7 @@ def test_batch_equals_singles(pipeline: Pipeline) -> None:
 
 
 def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
-    from service.engine import SPLIT_BATCH
+    from dmin.service.engine import SPLIT_BATCH
 
     e = Engine(*onnx_pair, batch_threads=3)
     e.warm_up()
@@ -276,7 +275,7 @@ def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
 
 
 def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
-    from service.pipeline import PIPELINE_MIN
+    from dmin.service.pipeline import PIPELINE_MIN
 
     e = Engine(*onnx_pair, batch_threads=2)
     e.warm_up()

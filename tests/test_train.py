@@ -15,9 +15,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from motion.dataset import prepare  # noqa: E402
-from training.model import AINConfig, GeneratorConfig  # noqa: E402
-from training.train import (  # noqa: E402
+from dmin.motion.dataset import prepare  # noqa: E402
+from dmin.training.model import AINConfig, GeneratorConfig  # noqa: E402
+from dmin.training.train import (  # noqa: E402
     AINTrainConfig,
     TrainConfig,
     learning_rate,
@@ -107,11 +107,10 @@ def test_torchrun_two_processes(cache, tmp_path):
 
 def test_tiny_train_export_serve(cache, tmp_path):
     """The whole path on the fixtures: train both nets a few steps, export, serve, interpolate."""
+    from dmin.export.onnx import export_ain, export_generator
+    from dmin.service.app import create_app
+    from dmin.service.settings import Settings
     from fastapi.testclient import TestClient
-
-    from export.onnx import export_ain, export_generator
-    from service.app import create_app
-    from service.settings import Settings
 
     train_generator(_cfg(cache, tmp_path / "g", 2), GeneratorConfig(**vars(TINY)))
     cfg = AINTrainConfig(cache=str(cache), out=str(tmp_path / "a"), steps=2, batch=8, val_every=2, val_windows=8, threads=1)
@@ -139,9 +138,9 @@ def test_tiny_train_export_serve(cache, tmp_path):
 
 def test_fast_window_equals_cut_window(cache):
     """The training sampler's FK-free window is the service's canonical window."""
-    from motion.dataset import load_cache
-    from motion.image import Layout
-    from training.data import WindowSampler, cut_window, fast_window
+    from dmin.motion.dataset import load_cache
+    from dmin.motion.image import Layout
+    from dmin.training.data import WindowSampler, cut_window, fast_window
 
     c = load_cache(cache)
     layout = Layout.from_skeleton(c.names, c.parents, c.offsets)

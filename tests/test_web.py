@@ -19,12 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dmin.motion.bvh import read_bvh
+from dmin.service.app import create_app
+from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
 from web.liveserver import live_server  # tests/ is on sys.path (pytest's rootdir insertion)
-
-from motion.bvh import read_bvh
-from service.app import create_app
-from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
 STATIC = ROOT / "service" / "static"
@@ -71,8 +70,8 @@ def test_page_bvh_code_matches_the_motion_core(tmp_path: Path) -> None:
         if os.environ.get("CI"):
             pytest.fail("node not found: CI must run the page's BVH code")
         pytest.skip("node not found")
-    from motion.kinematics import fk
-    from motion.quat import mul_vec
+    from dmin.motion.kinematics import fk
+    from dmin.motion.quat import mul_vec
 
     for name in (BEFORE, "dataset-2_walk-turn-left_exhausted_038.bvh"):
         r = subprocess.run([node, str(WEB / "fk.mjs"), str(BANDAI / name)], capture_output=True, text=True, timeout=60)

@@ -52,9 +52,9 @@ def _common(p: argparse.ArgumentParser, steps: int, batch: int, out: str) -> Non
 
 
 def _run_generator(args: argparse.Namespace) -> int:
-    from training.losses import LossWeights
-    from training.model import GeneratorConfig
-    from training.train import TrainConfig, train_generator
+    from dmin.training.losses import LossWeights
+    from dmin.training.model import GeneratorConfig
+    from dmin.training.train import TrainConfig, train_generator
 
     weights = LossWeights()
     for name in _LOSSES:
@@ -75,8 +75,8 @@ def _run_generator(args: argparse.Namespace) -> int:
 
 
 def _run_ain(args: argparse.Namespace) -> int:
-    from training.model import AINConfig
-    from training.train import AINTrainConfig, train_ain
+    from dmin.training.model import AINConfig
+    from dmin.training.train import AINTrainConfig, train_ain
 
     cfg = AINTrainConfig(
         cache=args.cache, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, val_every=args.val_every,

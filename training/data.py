@@ -10,11 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from motion import quat
-from motion.canonical import canonicalize
-from motion.image import Layout, encode, place
-from motion.kinematics import fk
+from dmin.motion import quat
+from dmin.motion.canonical import canonicalize
+from dmin.motion.image import Layout, encode, place
+from dmin.motion.kinematics import fk
 
 Array = np.ndarray
 

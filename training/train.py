@@ -20,14 +20,13 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
+from dmin.motion.dataset import load_cache
+from dmin.motion.image import Layout
+from dmin.training.data import Batch, WindowSampler, fast_window, fixed_windows, normalisation
+from dmin.training.losses import LossWeights, fk_image, reconstruction_losses
+from dmin.training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig
 from torch import nn
 from tqdm import tqdm
-
-from motion.dataset import load_cache
-from motion.image import Layout
-from training.data import Batch, WindowSampler, fast_window, fixed_windows, normalisation
-from training.losses import LossWeights, fk_image, reconstruction_losses
-from training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig
 
 log = logging.getLogger(__name__)
 

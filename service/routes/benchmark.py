@@ -4,13 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
+from dmin.service.bench import CLIP_PAIR, run_benchmark
+from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
+from dmin.service.errors import APIError, ErrorResponse
+from dmin.service.schemas import BenchmarkResult
 from fastapi import APIRouter, Query
 from fastapi.concurrency import run_in_threadpool
-
-from service.bench import CLIP_PAIR, run_benchmark
-from service.deps import Authorized, PipelineDep, SettingsDep, State
-from service.errors import APIError, ErrorResponse
-from service.schemas import BenchmarkResult
 
 router = APIRouter(tags=["model"], dependencies=[Authorized])
 

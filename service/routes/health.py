@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+from dmin.service.deps import State
+from dmin.service.schemas import Health, Ready
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
-
-from service.deps import State
-from service.schemas import Health, Ready
 
 router = APIRouter(tags=["health"])
 

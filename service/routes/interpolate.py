@@ -5,15 +5,14 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from dmin.service.body import is_json, load_json, media_type, parse_model, read_interpolate_form, validate
+from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
+from dmin.service.errors import APIError, ErrorResponse, request_id_of
+from dmin.service.jsonio import JSONBytes, dumps, interpolate_payload
+from dmin.service.pipeline import InternalError
+from dmin.service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
 from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
-
-from service.body import is_json, load_json, media_type, parse_model, read_interpolate_form, validate
-from service.deps import Authorized, PipelineDep, SettingsDep, State
-from service.errors import APIError, ErrorResponse, request_id_of
-from service.jsonio import JSONBytes, dumps, interpolate_payload
-from service.pipeline import InternalError
-from service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
 
 log = logging.getLogger(__name__)
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+from dmin.service.body import is_json, media_type, parse_model
+from dmin.service.deps import Authorized, PipelineDep, SettingsDep
+from dmin.service.errors import APIError, ErrorResponse
+from dmin.service.schemas import LengthRequest, LengthResponse
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
-
-from service.body import is_json, media_type, parse_model
-from service.deps import Authorized, PipelineDep, SettingsDep
-from service.errors import APIError, ErrorResponse
-from service.schemas import LengthRequest, LengthResponse
 
 router = APIRouter(tags=["interpolate"], dependencies=[Authorized])
 

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+from dmin.service.deps import Authorized, State
 from fastapi import APIRouter
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-
-from service.deps import Authorized, State
 
 router = APIRouter(tags=["model"], dependencies=[Authorized])
 

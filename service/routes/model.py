@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
+from dmin.service.deps import Authorized, PipelineDep, SettingsDep
+from dmin.service.errors import ErrorResponse
+from dmin.service.schemas import ModelInfo
 from fastapi import APIRouter
-
-from service.deps import Authorized, PipelineDep, SettingsDep
-from service.errors import ErrorResponse
-from service.schemas import ModelInfo
 
 router = APIRouter(tags=["model"], dependencies=[Authorized])
 

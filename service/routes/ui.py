@@ -10,10 +10,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from dmin.service.errors import APIError
 from fastapi import APIRouter
 from fastapi.responses import FileResponse, HTMLResponse
-
-from service.errors import APIError
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 
