@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import json
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from dmin.motion.clipjson import motion_to_clip
 from dmin.service.app import create_app
 from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
+from readiness import wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()
@@ -299,10 +299,8 @@ def clients(onnx_pair: tuple[Path, Path]) -> Iterator[dict[str, TestClient]]:
             c = _make(onnx_pair, **kw)
             c.__enter__()
             opened[name] = c
-        deadline = time.monotonic() + 60
-        while opened["default"].get("/ready").status_code != 200:
-            assert time.monotonic() < deadline, "never ready"
-            time.sleep(0.02)
+        for c in opened.values():  # every client: a token case reaching a model route would race it too
+            wait_ready(c)
         yield opened
     finally:
         for c in opened.values():

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import time
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,6 +14,7 @@ from dmin.motion.clipjson import clip_to_motion, motion_to_clip
 from dmin.service.app import create_app
 from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
+from readiness import wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()
@@ -26,19 +27,11 @@ def _client(onnx_pair: tuple[Path, Path], **kw: object) -> TestClient:
     return TestClient(create_app(settings), raise_server_exceptions=False)
 
 
-def _wait_ready(c: TestClient) -> None:
-    deadline = time.monotonic() + 60  # one warm-up inference; a busy CI machine is slow
-    while time.monotonic() < deadline:
-        if c.get("/ready").status_code == 200:
-            return
-        time.sleep(0.02)
-    raise AssertionError("never ready")
-
 
 @pytest.fixture(scope="module")
 def client(onnx_pair: tuple[Path, Path]) -> Iterator[TestClient]:
     with _client(onnx_pair) as c:
-        _wait_ready(c)
+        wait_ready(c)
         yield c
 
 
@@ -63,6 +56,35 @@ def test_health_ready_model(client: TestClient) -> None:
     assert m["generator"]["metadata"]["dmin.license"]
     assert [i["name"] for i in m["generator"]["inputs"]] == ["motion", "mask"]
     assert m["limits"]["max_body_bytes"] == 16 * 1024 * 1024 and m["limits"]["max_gap"] == 90
+
+
+def test_ready_is_503_during_the_warm_up(onnx_pair: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    """A warm-up held on an event: /ready (and every model route) answers 503 until it passes,
+    /health is 200 all along, and /ready turns 200 once the warm-up is let through."""
+    from dmin.service.engine import Engine
+
+    release = threading.Event()
+    entered = threading.Event()
+    real = Engine.warm_up
+
+    def held(self: Engine) -> None:
+        entered.set()
+        assert release.wait(60), "the test never released the warm-up"
+        real(self)
+
+    monkeypatch.setattr(Engine, "warm_up", held)
+    with _client(onnx_pair) as c:
+        try:
+            assert entered.wait(60), "the warm-up thread never started"
+            r = c.get("/ready")
+            assert r.status_code == 503 and r.json() == {"ready": False, "detail": "loading models / warming up"}
+            assert c.get("/health").status_code == 200
+            _error(c.get("/model"), 503, "not_ready")
+            _error(c.post("/interpolate", json=BODY), 503, "not_ready")
+        finally:
+            release.set()
+        wait_ready(c)
+        assert c.get("/model").status_code == 200
 
 
 def test_openapi_documents_the_bodies(client: TestClient) -> None:
@@ -199,7 +221,7 @@ def test_unsupported_media_type(client: TestClient) -> None:
 def test_body_limit(onnx_pair: tuple[Path, Path]) -> None:
     with _client(onnx_pair, max_body_bytes=4096) as c:
         _error(c.post("/interpolate", json=BODY), 413, "body_too_large")  # by Content-Length, even before ready
-        _wait_ready(c)  # a streamed body is counted as the route reads it, after the readiness check
+        wait_ready(c)  # a streamed body is counted as the route reads it, after the readiness check
 
         def chunks() -> Iterator[bytes]:  # no Content-Length: counted as it streams
             for _ in range(10):
@@ -306,7 +328,7 @@ def test_fault_is_500_with_request_id_and_server_survives(
 
 def test_token(onnx_pair: tuple[Path, Path]) -> None:
     with _client(onnx_pair, api_token="s3cret") as c:
-        _wait_ready(c)
+        wait_ready(c)
         assert c.get("/health").status_code == 200 and c.get("/ready").status_code == 200
         for path in ("/model", "/metrics", "/openapi.json", "/docs", "/benchmark?runs=1&frames=5"):
             e = _error(c.get(path), 401, "unauthorized")

@@ -7,7 +7,6 @@ import csv
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +110,7 @@ def test_tiny_train_export_serve(cache, tmp_path):
     from dmin.service.app import create_app
     from dmin.service.settings import Settings
     from fastapi.testclient import TestClient
+    from readiness import wait_ready
 
     train_generator(_cfg(cache, tmp_path / "g", 2), GeneratorConfig(**vars(TINY)))
     cfg = AINTrainConfig(cache=str(cache), out=str(tmp_path / "a"), steps=2, batch=8, val_every=2, val_windows=8, threads=1)
@@ -120,11 +120,8 @@ def test_tiny_train_export_serve(cache, tmp_path):
     gp = export_generator(g, layout, tmp_path / "m" / "dmin-generator.onnx", "tiny", {"fps": 30})
     ap = export_ain(a, layout, tmp_path / "m" / "dmin-ain.onnx", "tiny", {"fps": 30})
     with TestClient(create_app(Settings(generator_path=gp, ain_path=ap))) as client:
+        wait_ready(client)  # the warm-up runs in the background; /model is 503 until it passed
         assert client.get("/model").status_code == 200
-        deadline = time.monotonic() + 60  # the warm-up runs in the background
-        while client.get("/ready").status_code != 200:
-            assert time.monotonic() < deadline, client.get("/ready").text
-            time.sleep(0.02)
         before = (FIX / "dataset-2_walk_normal_010.bvh").read_text()
         after = (FIX / "dataset-2_run_active_048.bvh").read_text()
         r = client.post("/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}})
