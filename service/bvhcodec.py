@@ -26,19 +26,25 @@ from typing import cast
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.bvh import BVHError, BVHLimits, format_rows, load_values, parse_bvh
+from dmin.motion.bvh import NUMBER, BVHError, BVHLimits, count, format_rows, load_values, parse_bvh
 from dmin.motion.clip import POSITION_CHANNELS, Motion
 
 Array = np.ndarray
 
 _MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
-_HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*(\d+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
+# ASCII digits only, as motion.bvh reads the count (``\d`` takes any Unicode digit).
+_HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*([0-9]+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
 
 try:
     from orjson import loads as _loads
 except ModuleNotFoundError:  # pragma: no cover - orjson is a dependency
     _loads = None  # type: ignore[assignment]  # optional-module fallback
+
+
+# Which frames a request needs: None for all, ("last", k) or ("first", k) for k frames, and
+# ("last", k, fps) for as many frames as k frames at ``fps`` span (more for a faster clip).
+Keep = tuple[str, int] | tuple[str, int, float]
 
 
 @dataclass(frozen=True)
@@ -190,7 +196,7 @@ class BVHCodec:
         self._max = max_skeletons
 
     # ------------------------------------------------------------------ reading
-    def read(self, text: str, limits: BVHLimits, keep: tuple[str, int] | None = None) -> ParsedBVH:
+    def read(self, text: str, limits: BVHLimits, keep: Keep | None = None) -> ParsedBVH:
         """Parse BVH text. ``keep``: None for every frame, ("last", k) or ("first", k) for only
         those (the rest of the block is still checked, every number of it)."""
         out = self.read_many([(text, keep)], limits)[0]
@@ -199,7 +205,7 @@ class BVHCodec:
         return out
 
     def read_many(
-        self, jobs: list[tuple[str, tuple[str, int] | None]], limits: BVHLimits
+        self, jobs: list[tuple[str, Keep | None]], limits: BVHLimits
     ) -> list[ParsedBVH | BVHError]:
         """:meth:`read` for many (text, keep) pairs: each result is a ParsedBVH or the BVHError
         that clip raised. Clips of one skeleton that keep as many frames become quaternions
@@ -226,7 +232,7 @@ class BVHCodec:
         return cast(list[ParsedBVH | BVHError], out)
 
     def _read_one(
-        self, text: str, limits: BVHLimits, keep: tuple[str, int] | None
+        self, text: str, limits: BVHLimits, keep: Keep | None
     ) -> ParsedBVH | _Pending:
         if "\r" in text:
             text = text.replace("\r\n", "\n").replace("\r", "\n")
@@ -252,7 +258,7 @@ class BVHCodec:
         return fast if fast is not None else self._slow(text, limits, header, keep)
 
     def _slow(
-        self, text: str, limits: BVHLimits, header: str | None, keep: tuple[str, int] | None = None
+        self, text: str, limits: BVHLimits, header: str | None, keep: Keep | None = None
     ) -> ParsedBVH:
         # parse_bvh, never read_bvh: a one-line str is a *path* to read_bvh, and this text comes
         # from a request (docs/security.md).
@@ -269,28 +275,29 @@ class BVHCodec:
         h = _HEAD.search(text)
         block = text[h.end() :].strip() if h else ""
         total = motion.num_frames
-        start, stop = _span(total, keep)
+        start, stop = _span(total, keep, motion.frame_time)
         if (start, stop) != (0, total):
             motion = motion.slice(start, stop)
         return ParsedBVH(motion, skel, total, start, block=block)
 
     def _read_frames(
-        self, skel: Skeleton, text: str, pos: int, limits: BVHLimits, keep: tuple[str, int] | None
+        self, skel: Skeleton, text: str, pos: int, limits: BVHLimits, keep: Keep | None
     ) -> _Pending | None:
         h = _HEAD.match(text, pos)
         if h is None:
             return None
-        total = int(h.group(1))
-        if not 0 < total <= limits.max_frames:
+        total = count(h.group(1), limits.max_frames)  # no int() of thousands of digits
+        if total is None or not 0 < total <= limits.max_frames:
             return None
-        try:
-            frame_time = float(h.group(2))
-        except ValueError:
+        # The reader's number grammar, not float()'s (which takes "0.033_3333" and "１"): any
+        # other spelling is read_bvh's to refuse, with its message.
+        if not NUMBER.match(h.group(2)):
             return None
+        frame_time = float(h.group(2))
         if not (np.isfinite(frame_time) and frame_time > 0):
             return None
         block = text[h.end() :].strip()
-        start, stop = _span(total, keep)
+        start, stop = _span(total, keep, frame_time)
         # Every frame is read as numbers (a bad line anywhere is an error, even in frames the
         # transition does not use); anything unusual is read_bvh's to judge and report.
         rows = _json_rows(block, total, skel.num_channels, start, stop)
@@ -332,9 +339,12 @@ class BVHCodec:
         )
 
 
-def _span(total: int, keep: tuple[str, int] | None) -> tuple[int, int]:
+def _span(total: int, keep: Keep | None, frame_time: float) -> tuple[int, int]:
     if keep is None:
         return 0, total
-    how, k = keep
+    how, k, *rate = keep
+    if rate and frame_time > 0 and 1.0 / frame_time > rate[0]:
+        # k frames at that rate span (k - 1) / rate seconds: as many of this clip's frames.
+        k = int(np.ceil((k - 1) / (rate[0] * frame_time) - 1e-3)) + 1
     k = min(max(k, 1), total)
     return (total - k, total) if how == "last" else (0, k)

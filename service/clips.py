@@ -169,7 +169,7 @@ def match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) 
         if len(_MATCHES) >= _MAX_MATCHES:
             _MATCHES.clear()
         _MATCHES[key] = order
-    return Match(order=order, scale=_leg_scale(m, order, layout))
+    return Match(order=order, scale=leg_scale(m, order, layout))
 
 
 def _match_order(m: Motion, layout: Layout, joint_map: dict[str, str] | None) -> Array:
@@ -229,7 +229,7 @@ def _leg_length(offsets: Array, legs: tuple[tuple[int, ...], ...]) -> float:
     return float(np.sqrt((bones * bones).sum(-1)).sum()) / len(legs)
 
 
-def _leg_scale(m: Motion, order: Array, layout: Layout) -> float:
+def leg_scale(m: Motion, order: Array, layout: Layout) -> float:
     # Bone vectors as the clip animates them: position channels (Bandai has them on every
     # joint) replace the OFFSETs, so the last frame's local positions are the real lengths.
     clip_len = _leg_length(np.asarray(m.lpos[-1])[order], layout.legs)

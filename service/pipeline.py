@@ -28,8 +28,9 @@ from dmin.motion.bvh import BVHError, write_bvh
 from dmin.motion.canonical import Rigid, apply
 from dmin.motion.clip import Motion
 from dmin.motion.image import decode, place
-from dmin.service.bvhcodec import BVHCodec, ParsedBVH
-from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, match_skeleton, parse_clip
+from dmin.service import rigs
+from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
+from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, leg_scale, match_skeleton, parse_clip
 from dmin.service.engine import Engine
 from dmin.service.errors import APIError
 from dmin.service.schemas import (
@@ -104,6 +105,9 @@ class _Item:
     lpos: Array | None = None
     legs: Array | None = None
     ik_applied: bool = False
+    plan: rigs.RigPlan | None = None  # a clip that needs its rig or frame rate converted
+    rig_ctx: rigs.Context | None = None
+    clip_n: int | None = None  # with a plan: the transition length in the clip's frames
     lines: list[str] | None = None  # the transition's BVH frame lines, when output is bvh
     rounded: tuple | None = None  # (rotations, positions, trajectory, its joint) for the response
     error: Exception | None = None
@@ -173,6 +177,7 @@ class Pipeline:
         self.on_stage = on_stage  # callable(stage, seconds) for the metrics
         self.codec = codec or BVHCodec()
         self.context = engine.layout.context if engine is not None else _DEFAULT_CONTEXT
+        self.model_fps = engine.fps if engine is not None else rigs.DEFAULT_FPS
 
     # ------------------------------------------------------------------ public
     def interpolate(self, req: InterpolateRequest) -> InterpolateResponse:
@@ -284,11 +289,13 @@ class Pipeline:
         return cast(Exception, it.error)
 
     def predict_length(
-        self, before: Any, after: Any, joint_map: dict[str, str] | None = None
+        self, before: Any, after: Any, joint_map: dict[str, str] | None = None, up: str = "auto"
     ) -> LengthResponse:
         if self.engine is None:
             raise APIError(503, "model_unavailable", "no model is loaded")
-        it = _Item(InterpolateRequest(before=before, after=after, joint_map=joint_map), time.perf_counter())
+        it = _Item(
+            InterpolateRequest(before=before, after=after, joint_map=joint_map, up=up), time.perf_counter()
+        )
         self._parse_all([it], None)
         self._prepare([it])
         if it.error is not None:
@@ -299,9 +306,13 @@ class Pipeline:
             raise NonFiniteOutput("the AIN returned non-finite probabilities")
         classes = self.engine.classes
         k = int(np.argmax(probs))
-        return LengthResponse(
-            frames=self._clamp(classes[k]), classes=classes, probabilities=[float(p) for p in probs]
-        )
+        frames = self._clamp(classes[k])
+        if it.plan is not None:  # the AIN counts the model's frames; the client counts its own
+            assert it.before is not None
+            fps = it.before.motion.fps
+            classes = [rigs.clip_frames(n, fps, self.model_fps) for n in classes]
+            frames = min(rigs.clip_frames(frames, fps, self.model_fps), rigs.max_frames(self.max_gap, fps, self.model_fps))
+        return LengthResponse(frames=frames, classes=classes, probabilities=[float(p) for p in probs])
 
     # ------------------------------------------------------------------ plumbing
     def _fail(self, it: _Item, exc: Exception) -> None:
@@ -341,11 +352,12 @@ class Pipeline:
         return int(min(max(n, 1), self.max_gap))
 
     # ------------------------------------------------------------------ parse
-    def _keeps(self, req: InterpolateRequest) -> tuple[tuple[str, int] | None, tuple[str, int] | None]:
+    def _keeps(self, req: InterpolateRequest) -> tuple[Keep | None, Keep | None]:
         # Only the frames the model reads are converted, unless the output repeats the clips.
         if req.output == "bvh" and req.include_context:
             return None, None
-        return ("last", self.context), ("first", self.context)
+        # The context's span in seconds, at any frame rate.
+        return ("last", self.context, self.model_fps), ("first", self.context, self.model_fps)
 
     def _parse_all(self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None) -> None:
         """Parse every item's clips. The BVH texts of all items go through one
@@ -354,7 +366,7 @@ class Pipeline:
         role parse it once."""
         t = time.perf_counter()
         store: dict[tuple, Clip | APIError] = memo if memo is not None else {}
-        jobs: list[tuple[str, tuple[str, int] | None]] = []  # (BVH text, keep) to read
+        jobs: list[tuple[str, Keep | None]] = []  # (BVH text, keep) to read
         todo: dict[tuple, tuple[int, str]] = {}  # clip key -> (index in jobs, role)
         wanted: list[tuple[_Item, list[tuple | None]]] = []  # per item: keys of before, after
         for it in items:
@@ -407,13 +419,18 @@ class Pipeline:
                 clips.append(Clip(m, m.num_frames))
         it.before, it.after = clips
         check_pair(it.before.motion, it.after.motion)
+        fps = it.before.motion.fps
+        if (req.method == "dmin" or req.frames is None) and not rigs.same_rate(fps, self.model_fps):
+            rigs.check_fps(fps)  # the model's resampling covers this range
         if req.frames is not None:
-            if req.frames > self.max_gap:
+            limit = rigs.max_frames(self.max_gap, fps, self.model_fps)
+            if req.frames > limit:
                 raise APIError(
                     422,
                     "gap_too_long",
-                    f"frames={req.frames} is more than the maximum gap of {self.max_gap}",
-                    {"frames": req.frames, "max": self.max_gap},
+                    f"frames={req.frames} at {fps:.4g} fps is more than the maximum gap of "
+                    f"{limit} frames ({self.max_gap / self.model_fps:.4g} s)",
+                    {"frames": req.frames, "max": limit, "max_seconds": self.max_gap / self.model_fps},
                 )
             it.n, it.source = req.frames, "request"
 
@@ -429,16 +446,28 @@ class Pipeline:
             )
         assert it.before is not None  # set by _parse
         b = it.before.motion
+        lay = self.engine.layout
         try:
-            match = match_skeleton(b, self.engine.layout, it.req.joint_map)
-            if abs(b.fps - self.engine.fps) > 1e-3 * abs(self.engine.fps):  # np.isclose's rtol test
-                raise APIError(
-                    422,
-                    "unsupported_frame_rate",
-                    f"the clips are {b.fps:.4g} fps but the model was trained at {self.engine.fps:.4g} fps; "
-                    "resample them first (or use method 'slerp')",
-                    {"fps": b.fps, "model_fps": self.engine.fps},
-                )
+            up = None if it.req.up == "auto" else it.req.up
+            try:
+                match: Match | None = match_skeleton(b, lay, it.req.joint_map)
+            except APIError:
+                match = None  # not the model's own skeleton: the rig mapping decides
+            p = rigs.plan(b, lay, it.req.joint_map, up, None if match is None else match.order)
+            native_rate = rigs.same_rate(b.fps, self.model_fps)
+            if not native_rate:
+                rigs.check_fps(b.fps)
+            if p.kind != "native" or not native_rate:
+                it.plan = p
+                scale = match.scale if match is not None and p.kind == "native" else 1.0
+                it.rig_ctx = rigs.Context(np.zeros(0), np.zeros(0), None, scale, (b.lrot, b.lpos), (b.lrot, b.lpos))
+                match = Match(order=np.arange(lay.num_joints), scale=1.0)
+                if it.n is not None:  # requested in the clip's frames
+                    it.clip_n = it.n
+                    it.n = self._clamp(rigs.model_frames(it.n, b.fps, self.model_fps))
+            elif match is None:  # the model's skeleton under other names
+                assert p.order is not None  # a native plan has its order
+                match = Match(order=p.order, scale=leg_scale(b, p.order, lay))
         except APIError as err:
             if it.req.method == "dmin":
                 raise
@@ -459,11 +488,22 @@ class Pipeline:
         assert self.engine is not None  # _match fails every item without an engine
         lay = self.engine.layout
         c = lay.context
+        for it in todo:
+            if it.plan is not None:
+                self._guard(it, self._rig_context)
+        todo = [it for it in todo if it.error is None]
+        if not todo:
+            return
         rs, ps = [], []
         for it in todo:
             assert it.match is not None and it.before is not None and it.after is not None
             o, s = it.match.order, it.match.scale
             b, a = it.before.motion, it.after.motion
+            if it.plan is not None:
+                assert it.rig_ctx is not None  # set by _rig_context
+                rs.append(it.rig_ctx.lrot)
+                ps.append(it.rig_ctx.lpos)
+                continue
             b_r, b_p = _pad_context(b.lrot[-c:, o], b.lpos[-c:, o] * s, c, at_start=True)
             a_r, a_p = _pad_context(a.lrot[:c, o], a.lpos[:c, o] * s, c, at_start=False)
             rs.append(np.concatenate([b_r, a_r]))
@@ -477,6 +517,15 @@ class Pipeline:
             assert it.match is not None
             it.ctx_legs = legs[k] / it.match.scale  # clip size, for the IK
 
+    def _rig_context(self, it: _Item) -> None:
+        """The model-skeleton, model-rate context of an item with a plan."""
+        assert it.plan is not None and it.rig_ctx is not None and it.before is not None and it.after is not None
+        b = it.before.motion
+        has_pos = np.array([b.has_positions(j) for j in range(b.num_joints)])
+        it.rig_ctx = rigs.context(
+            it.plan, b, it.after.motion, self.context, self.model_fps, it.rig_ctx.scale, has_pos
+        )
+
     # ------------------------------------------------------------------ models
     def _run_ain(self, items: list[_Item]) -> None:
         assert self.engine is not None  # items reach here only after _prepare
@@ -486,6 +535,14 @@ class Pipeline:
                 self._fail(it, NonFiniteOutput("the AIN returned non-finite probabilities"))
                 continue
             it.n, it.source = self._clamp(self.engine.classes[int(k)]), "ain"
+            if it.plan is not None:
+                assert it.before is not None
+                fps = it.before.motion.fps
+                it.clip_n = min(
+                    rigs.clip_frames(it.n, fps, self.model_fps), rigs.max_frames(self.max_gap, fps, self.model_fps)
+                )
+                if it.req.method == "slerp":  # interpolated in the clip's own frames
+                    it.n = it.clip_n
 
     @staticmethod
     def _generates(it: _Item) -> bool:
@@ -601,14 +658,24 @@ class Pipeline:
                 it.ik_applied = True
 
     # ------------------------------------------------------------------ output
-    @staticmethod
-    def _to_clip_order(items: list[_Item]) -> None:
-        """Generated transitions leave the model's joint order (decode, IK) for the clip's; a
-        slerp transition is made in the clip's order to begin with."""
+    def _to_clip_order(self, items: list[_Item]) -> None:
+        """Generated transitions leave the model's joint order (decode, IK) for the clip's (and,
+        with a plan, the model's skeleton and frame rate for the clip's); a slerp transition is
+        made in the clip's order to begin with."""
         for it in items:
             assert it.match is not None and it.lrot is not None and it.lpos is not None  # dmin items
+            if it.plan is not None:
+                assert it.rig_ctx is not None and it.clip_n is not None  # set by _match/_run_ain
+                self._guard(it, lambda it: self._rig_back(it))
+                continue
             inv = it.match.inverse
             it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
+
+    @staticmethod
+    def _rig_back(it: _Item) -> None:
+        assert it.plan is not None and it.rig_ctx is not None and it.clip_n is not None
+        assert it.lrot is not None and it.lpos is not None
+        it.lrot, it.lpos = rigs.back(it.plan, it.rig_ctx, it.lrot, it.lpos, it.clip_n)
 
     def _frame_lines(self, items: list[_Item]) -> None:
         """BVH frame lines of the transitions, one Euler conversion and one formatting pass per
@@ -630,6 +697,8 @@ class Pipeline:
 
     def _root(self, it: _Item) -> int:
         assert it.before is not None
+        if it.plan is not None:
+            return int(it.plan.rig.roles["hips"])
         if it.match is not None:
             assert self.engine is not None  # a match is made only against an engine
             return int(it.match.order[self.engine.layout.root])
@@ -665,7 +734,7 @@ class Pipeline:
         # model_construct: the arrays are ours and already the right shape; validating ~10^4
         # floats again (and converting them to lists) costs milliseconds.
         return InterpolateResponse.model_construct(
-            frames=it.n,
+            frames=it.clip_n if it.plan is not None and it.clip_n is not None else it.n,
             frames_source=cast(Literal["request", "ain"], it.source),
             method=it.req.method,
             fps=round(b.fps, 6),

@@ -75,6 +75,9 @@ _CLIP_FORM_SCHEMA: dict[str, Any] = {
 JSONClip = Annotated[dict[str, Any], WithJsonSchema(_CLIP_FORM_SCHEMA)]
 
 
+UpAxis = Literal["auto", "y", "-y", "z", "-z", "x", "-x"]
+
+
 class InterpolateRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
@@ -110,8 +113,10 @@ class InterpolateRequest(BaseModel):
         False, description="with output bvh: the BVH holds before + transition + after"
     )
     joint_map: dict[str, str] | None = Field(
-        None, description="rename the clip's joints {clip name: model name}"
+        None,
+        description="{clip joint: model joint}: overrides the rig recognition for those joints (may be partial)",
     )
+    up: UpAxis = Field("auto", description="the clip's up axis; auto: found from the clip (head above feet)")
 
 
 class Transition(BaseModel):
@@ -182,6 +187,7 @@ class LengthRequest(BaseModel):
     before: BVHClip | JSONClip
     after: BVHClip | JSONClip
     joint_map: dict[str, str] | None = None
+    up: UpAxis = "auto"
 
 
 class LengthResponse(BaseModel):

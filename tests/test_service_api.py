@@ -238,17 +238,14 @@ def test_body_limit(onnx_pair: tuple[Path, Path]) -> None:
 def test_skeleton_mismatch_names_the_joints(client: TestClient) -> None:
     before = WALK.replace("JOINT Head\n", "JOINT Kopf\n")
     after = WAVE.replace("JOINT Head\n", "JOINT Kopf\n")
-    e = _error(
-        client.post("/interpolate", json={**BODY, "before": {"bvh": before}, "after": {"bvh": after}}),
-        422,
-        "skeleton_mismatch",
-    )
-    assert e["details"] == {"missing": ["Head"], "extra": ["Kopf"]}
+    # The rig recognition takes the neck's child for the head; joint_map says so explicitly.
+    found = client.post("/interpolate", json={**BODY, "before": {"bvh": before}, "after": {"bvh": after}})
     r = client.post(
         "/interpolate",
         json={**BODY, "before": {"bvh": before}, "after": {"bvh": after}, "joint_map": {"Kopf": "Head"}},
     )
     assert r.status_code == 200 and "Kopf" in r.json()["joints"]
+    assert found.status_code == 200 and found.json()["transition"] == r.json()["transition"]
     e = _error(client.post("/interpolate", json={**BODY, "after": {"bvh": after}}), 422, "skeleton_mismatch")
     assert e["details"]["only_in_before"] == ["Head"]
 

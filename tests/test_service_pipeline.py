@@ -394,14 +394,14 @@ def _renamed(text: str, mapping: dict[str, str]) -> str:
 def test_joint_map_renames(pipeline: Pipeline) -> None:
     mapping = {"Hips": "pelvis", "Foot_L": "l_foot"}
     before, after = _renamed(WALK, mapping), _renamed(WAVE, mapping)
-    with pytest.raises(APIError) as e:
-        pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after)))
-    assert e.value.status == 422 and e.value.code == "skeleton_mismatch"
-    assert set(e.value.details["missing"]) == {"Hips", "Foot_L"}
-    assert set(e.value.details["extra"]) == {"pelvis", "l_foot"}
+    # The rig recognition finds the renamed joints by role; joint_map says the same explicitly.
+    found = pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after)))
     inverse = {v: k for k, v in mapping.items()}
     resp = pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after), joint_map=inverse))
     assert resp.joints[1] == "pelvis" and resp.trajectory_joint == "pelvis"
+    plain = pipeline.interpolate(_req())
+    for r in (found, resp):
+        np.testing.assert_array_equal(np.asarray(r.transition.rotations), np.asarray(plain.transition.rotations))
     with pytest.raises(APIError, match="does not have"):
         pipeline.interpolate(_req(joint_map={"nope": "Hips"}))
 
@@ -450,7 +450,7 @@ Frame Time: 0.04
     after = tiny.replace("0 0 0 0 0 0 0 0 0\n10 0 0 0 0 0 90 0 0", "30 0 0 0 0 0 0 0 0\n40 0 0 0 0 0 0 0 0")
     with pytest.raises(APIError) as e:
         pipeline.interpolate(InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), frames=3))
-    assert e.value.code == "skeleton_mismatch"
+    assert e.value.code == "not_humanoid"
     with pytest.raises(APIError) as e:
         pipeline.interpolate(
             InterpolateRequest(before=BVHClip(bvh=tiny), after=BVHClip(bvh=after), method="slerp")
@@ -497,12 +497,15 @@ def test_hierarchy_mismatch(engine: Engine) -> None:
     assert e.value.code == "hierarchy_mismatch" and e.value.details["joints"] == ["Head"]
 
 
-def test_frame_rate_refused(pipeline: Pipeline) -> None:
+def test_frame_rate_out_of_range_refused(pipeline: Pipeline) -> None:
+    for ft, fps in (("0.2", 5.0), ("0.003", 333.3)):
+        before = WALK.replace("Frame Time:\t0.0333333", f"Frame Time:\t{ft}")
+        after = WAVE.replace("Frame Time:\t0.0333333", f"Frame Time:\t{ft}")
+        with pytest.raises(APIError) as e:
+            pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after)))
+        assert e.value.code == "unsupported_frame_rate" and e.value.details["fps"] == pytest.approx(fps, rel=1e-3)
     before = WALK.replace("Frame Time:\t0.0333333", "Frame Time:\t0.0166667")
     after = WAVE.replace("Frame Time:\t0.0333333", "Frame Time:\t0.0166667")
-    with pytest.raises(APIError) as e:
-        pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after)))
-    assert e.value.code == "unsupported_frame_rate"
     ok = pipeline.interpolate(_req(before=BVHClip(bvh=before), after=BVHClip(bvh=after), method="slerp"))
     assert ok.fps == pytest.approx(60, rel=1e-4)
 

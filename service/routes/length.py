@@ -29,4 +29,4 @@ async def predict_length(request: Request, pipeline: PipelineDep, settings: Sett
     if not is_json(media_type(request)):
         raise APIError(415, "unsupported_media_type", "send application/json")
     req = parse_model(await request.body(), LengthRequest, settings.max_json_depth)
-    return await run_in_threadpool(pipeline.predict_length, req.before, req.after, req.joint_map)
+    return await run_in_threadpool(pipeline.predict_length, req.before, req.after, req.joint_map, req.up)

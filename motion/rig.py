@@ -1,0 +1,657 @@
+"""Any humanoid rig onto the model's skeleton, and generated frames back onto the rig.
+
+Three steps, each a function of arrays:
+
+1. :func:`recognise` maps the clip's joints onto body roles (hips, spine, chest, neck, head,
+   and per side shoulder, upper arm, lower arm, hand, upper leg, lower leg, foot, toes). Limb
+   joints are found by name (the side and the stem of the name, across the common naming
+   conventions), the spine by hierarchy: the hips are the lowest common ancestor of the two
+   upper legs and the head, the chest that of the two arms and the head. The model's own
+   skeleton goes through the same function, so a role links a clip joint to a model joint.
+2. :meth:`Retarget.fit` looks at one key frame of the clip: it finds the up axis (head above
+   feet), the scale (leg length), the floor (the lowest ankle), and for each model joint the
+   world rotation whose bones point where the clip's bones point, twisted like the model's
+   neutral pose. From that pose it keeps a constant rotation offset per joint, clip frame ->
+   model frame. Nothing depends on the rig's zero pose or its joint axes.
+3. :meth:`Retarget.to_model` and :meth:`Retarget.to_clip` apply the offsets to any frames.
+   ``to_clip`` writes the model's world rotations back onto the clip's joints; joints the
+   model does not know (a pelvis between hips and legs, twist bones, fingers, props) keep
+   their local rotations, interpolated between the two key frames. The key frames go through
+   both ways unchanged.
+
+Quaternions are (w, x, y, z), as in :mod:`dmin.motion.quat`; arrays have frames first.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from dmin.motion import quat
+from dmin.motion.clip import Motion
+from dmin.motion.image import Layout
+from dmin.motion.kinematics import fk, fk_rot
+
+Array = np.ndarray
+
+LIMBS = {
+    "arm": ("shoulder", "upper_arm", "lower_arm", "hand"),
+    "leg": ("upper_leg", "lower_leg", "foot", "toes"),
+}
+CENTRE = ("hips", "spine", "chest", "neck", "head")
+SIDES = ("l", "r")
+ROLES = (*CENTRE, *(f"{r}_{s}" for s in SIDES for limb in LIMBS.values() for r in limb))
+REQUIRED = tuple(f"{r}_{s}" for s in SIDES for r in ("upper_leg", "lower_leg", "foot"))
+
+# Name stems (lower case, side and digits removed) -> role; weak stems count only when no
+# strong one plays that role on that side (SMPL's "L_Hip" is the upper leg; CMU's "LHipJoint"
+# is not, and its stem is "hipjoint").
+_STRONG = {
+    "thigh": "upper_leg", "upleg": "upper_leg", "upperleg": "upper_leg", "femur": "upper_leg",
+    "leg": "lower_leg", "lowerleg": "lower_leg", "loleg": "lower_leg", "calf": "lower_leg",
+    "shin": "lower_leg", "knee": "lower_leg", "tibia": "lower_leg",
+    "foot": "foot", "ankle": "foot",
+    "toe": "toes", "toes": "toes", "toebase": "toes", "ball": "toes",
+    "clavicle": "shoulder", "collar": "shoulder", "shoulder": "shoulder",
+    "arm": "upper_arm", "upperarm": "upper_arm", "uparm": "upper_arm", "shldr": "upper_arm",
+    "humerus": "upper_arm",
+    "forearm": "lower_arm", "lowerarm": "lower_arm", "loarm": "lower_arm", "elbow": "lower_arm",
+    "hand": "hand", "wrist": "hand",
+}  # fmt: skip
+_WEAK = {"hip": "upper_leg"}
+_PREFIX = re.compile(r"^(mixamorig\d*|cc_base_|bip0*1[ _]?|def[-_]|org[-_]|b_|j_|jnt_|bn_)", re.IGNORECASE)
+_TOKEN = re.compile(r"[A-Z]+(?=[A-Z][a-z])|[A-Z]?[a-z]+|[A-Z]+|\d+")
+_SIDE_WORDS = {"l": "l", "left": "l", "r": "r", "right": "r"}
+
+# The Bandai skeleton's mean local rotations over its data set: the pose that joints a clip
+# lacks (toes, hands) take, and the twist reference for the others. Joints of other model
+# skeletons fall back to identity.
+NEUTRAL = {
+    "Spine": (0.709, 0.7035, -0.0311, 0.0387), "Chest": (0.9994, -0.0078, 0.0108, 0.0309),
+    "Neck": (0.999, -0.0132, 0.0025, 0.0417), "Head": (0.9999, -0.0099, 0.001, 0.0011),
+    "Shoulder_L": (0.5771, -0.4065, -0.4093, -0.5781), "UpperArm_L": (0.8595, -0.0689, -0.2387, -0.4467),
+    "LowerArm_L": (0.904, 0.1452, -0.3955, 0.0726), "Hand_L": (0.9879, 0.0383, 0.0161, 0.1493),
+    "Shoulder_R": (0.5813, 0.4343, -0.4099, 0.5527), "UpperArm_R": (0.8654, -0.0524, -0.2497, -0.4313),
+    "LowerArm_R": (0.9224, 0.0203, -0.3852, 0.0199), "Hand_R": (0.9818, 0.0548, -0.027, 0.18),
+    "UpperLeg_L": (0.0479, -0.0591, 0.0721, -0.9945), "LowerLeg_L": (0.9624, 0.0007, 0.2718, -0.0002),
+    "Foot_L": (0.8387, 0.0323, -0.543, -0.0253), "Toes_L": (0.9899, -0.0003, -0.1419, -0.0002),
+    "UpperLeg_R": (-0.1197, -0.9916, 0.0133, 0.0465), "LowerLeg_R": (0.9664, 0.0002, 0.2572, 0.0),
+    "Foot_R": (0.8413, 0.0495, -0.5383, -0.0096), "Toes_R": (0.989, -0.0005, -0.1476, -0.0003),
+    "Hips": (0.7165, -0.0503, 0.0029, 0.6958),
+}  # fmt: skip
+# The lowest ankle of a Bandai clip sits this fraction of the leg length above the floor.
+ANKLE_HEIGHT = 0.1466
+# Bones shorter than this fraction of the leg length give no direction (a spine joint placed
+# on the pelvis, as Blender metarigs do).
+_SHORT = 0.05
+UP_AXES = {
+    "y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0), "z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0),
+    "x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0),
+}  # fmt: skip
+
+
+class RigError(ValueError):
+    """A clip that cannot be mapped onto the model: ``code`` and ``details`` name the joint or
+    the number."""
+
+    def __init__(self, code: str, message: str, details: dict | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.details = details or {}
+
+
+# --------------------------------------------------------------------------- names
+def parse_name(name: str) -> tuple[str | None, str]:
+    """(side 'l' / 'r' / None, stem) of a joint name: namespace and tool prefixes dropped, the
+    side word removed, the rest lower case without separators or digits.
+
+    ``mixamorig:LeftUpLeg`` -> ('l', 'upleg'); ``CC_Base_R_Calf`` -> ('r', 'calf');
+    ``thigh.L`` -> ('l', 'thigh'); ``lShin`` -> ('l', 'shin'); ``spine_01`` -> (None, 'spine')."""
+    base = re.split(r"[:|]", name)[-1].strip()
+    base = _PREFIX.sub("", base)
+    tokens = _TOKEN.findall(base)
+    side = None
+    keep = []
+    for k, tok in enumerate(tokens):
+        s = _SIDE_WORDS.get(tok.lower())
+        # A side word is a whole token at either end ("LeftArm", "thigh_l", "lThigh").
+        if s is not None and side is None and k in (0, len(tokens) - 1) and len(tokens) > 1:
+            side = s
+            continue
+        if not tok.isdigit():
+            keep.append(tok.lower())
+    return side, "".join(keep)
+
+
+def _depths(parents: Array) -> Array:
+    d = np.zeros(len(parents), dtype=np.int64)
+    for j in range(1, len(parents)):
+        d[j] = d[parents[j]] + 1 if parents[j] >= 0 else 0
+    return d
+
+
+def _ancestors(parents: Array, j: int) -> list[int]:
+    """j and its ancestors, j first."""
+    out = []
+    while j >= 0:
+        out.append(j)
+        j = int(parents[j])
+    return out
+
+
+def _lca(parents: Array, joints: list[int]) -> int:
+    common = set(_ancestors(parents, joints[0]))
+    for j in joints[1:]:
+        common &= set(_ancestors(parents, j))
+    return max(common, key=lambda k: len(_ancestors(parents, k)))
+
+
+def _path(parents: Array, top: int, bottom: int) -> list[int]:
+    """Joints strictly between ``top`` and its descendant ``bottom``, top first."""
+    chain = _ancestors(parents, bottom)
+    if top not in chain:
+        return []
+    return chain[1 : chain.index(top)][::-1]
+
+
+def _limb_roles(names: list[str], parents: Array) -> dict[str, int]:
+    depth = _depths(parents)
+    parsed = [parse_name(n) for n in names]
+    roles: dict[str, int] = {}
+    for side in SIDES:
+        for limb in LIMBS.values():
+            strong = [(j, _STRONG[st]) for j, (s, st) in enumerate(parsed) if s == side and _STRONG.get(st) in limb]
+            weak = [
+                (j, _WEAK[st])
+                for j, (s, st) in enumerate(parsed)
+                if s == side and _WEAK.get(st) in limb and all(r != _WEAK[st] for _, r in strong)
+            ]
+            cands = sorted(strong + weak, key=lambda jr: (depth[jr[0]], jr[0]))
+            # Down the limb, roles come in order: a second joint named like a role already
+            # taken by its ancestor plays the next role (SMPL: L_Collar, L_Shoulder -> shoulder,
+            # upper arm; L_Ankle, L_Foot -> foot, toes).
+            nxt = 0
+            last = -1
+            for j, role in cands:
+                k = limb.index(role)
+                if last >= 0 and last not in _ancestors(parents, j):
+                    continue  # another branch (a twist bone's child, a prop)
+                if k < nxt:
+                    k = nxt if k == nxt - 1 else len(limb)
+                if k >= len(limb):
+                    continue
+                roles[f"{limb[k]}_{side}"] = j
+                nxt, last = k + 1, j
+    return roles
+
+
+def recognise(names: list[str], parents: Array) -> dict[str, int]:
+    """Role -> joint index for the roles this skeleton has (see the module docstring).
+
+    Raises RigError ``not_humanoid`` when a leg (upper leg, lower leg, foot on each side) is
+    not found."""
+    parents = np.asarray(parents)
+    roles = _limb_roles(names, parents)
+    missing = [r for r in REQUIRED if r not in roles]
+    if missing:
+        raise RigError(
+            "not_humanoid",
+            f"no humanoid legs found: no joint for {', '.join(missing)} (name the legs with joint_map)",
+            {"missing_roles": missing},
+        )
+    parsed = [parse_name(n) for n in names]
+    depth = _depths(parents)
+    centre = [j for j in np.argsort(depth, kind="stable") if parsed[j][0] is None]
+    head = next((int(j) for j in centre if parsed[j][1] == "head"), None)
+    if head is None:
+        head = next((int(j) for j in centre if parsed[j][1] == "face"), None)
+    if head is None:  # a head of another name: the neck's first child
+        neck = next((int(j) for j in centre if parsed[j][1].startswith("neck")), None)
+        kids = [] if neck is None else [k for k in range(len(names)) if parents[k] == neck and parsed[k][0] is None]
+        head = kids[0] if kids else None
+    arms = [roles.get(f"shoulder_{s}", roles.get(f"upper_arm_{s}")) for s in SIDES]
+    top = head if head is not None else (_lca(parents, arms) if None not in arms else None)  # type: ignore[arg-type]
+    hips = _lca(parents, [roles["upper_leg_l"], roles["upper_leg_r"], *([top] if top is not None else [])])
+    roles["hips"] = hips
+    if head is not None and head != hips:
+        roles["head"] = head
+    chest = None
+    if None not in arms:
+        chest = _lca(parents, [*arms, *([head] if head is not None else [])])  # type: ignore[list-item]
+        if chest != hips and hips in _ancestors(parents, chest):
+            roles["chest"] = chest
+        else:
+            chest = None
+    upper = chest if chest is not None else head
+    if upper is not None:
+        path = _path(parents, hips, upper)
+        if path:
+            roles["spine"] = path[0]
+    if head is not None and chest is not None:
+        path = _path(parents, chest, head)
+        neck = next((j for j in path if parsed[j][1].startswith("neck")), path[0] if path else None)
+        if neck is not None:
+            roles["neck"] = neck
+    return roles
+
+
+# --------------------------------------------------------------------------- the model side
+@dataclass(frozen=True)
+class ModelRig:
+    """The model skeleton's roles and neutral pose (built once per layout).
+
+    names (Jm,), parents (Jm,), offsets (Jm, 3); role_of (Jm,) role or ''; neutral (Jm, 4)
+    local rotations; n_grot (Jm, 4), n_gpos (Jm, 3) the neutral pose's world transforms; root:
+    the trajectory joint (the hips); leg_length: hip -> knee -> ankle."""
+
+    names: tuple[str, ...]
+    parents: Array
+    offsets: Array
+    role_of: tuple[str, ...]
+    neutral: Array
+    n_grot: Array
+    n_gpos: Array
+    root: int
+    leg_length: float
+
+    def joint(self, role: str) -> int:
+        return self.role_of.index(role) if role in self.role_of else -1
+
+
+def model_rig(names: tuple[str, ...], parents: tuple[int, ...], offsets: tuple[tuple[float, ...], ...], root: int) -> ModelRig:
+    """The :class:`ModelRig` of a model skeleton (memoised: the engine's layout never changes)."""
+    return _model_rig(tuple(names), tuple(int(p) for p in parents), tuple(tuple(map(float, o)) for o in offsets), int(root))
+
+
+@lru_cache(maxsize=8)
+def _model_rig(names: tuple[str, ...], parents: tuple[int, ...], offsets: tuple, root: int) -> ModelRig:
+    par = np.asarray(parents)
+    off = np.asarray(offsets, dtype=np.float64)
+    roles = recognise(list(names), par)
+    role_of = [""] * len(names)
+    for r, j in roles.items():
+        role_of[j] = r
+    neutral = np.array([NEUTRAL.get(n, (1.0, 0.0, 0.0, 0.0)) for n in names], dtype=np.float64)
+    neutral = quat.normalize(neutral)
+    g, p = fk(neutral, off, par)
+    leg = _leg_length({r: p[j] for r, j in roles.items()})
+    return ModelRig(tuple(names), par, off, tuple(role_of), neutral, g, p, root, leg)
+
+
+def _leg_length(pos: dict[str, Array]) -> float:
+    """Mean over the two legs of |knee - hip| + |ankle - knee|; pos: role -> (..., 3)."""
+    total = 0.0
+    for s in SIDES:
+        a, b, c = pos[f"upper_leg_{s}"], pos[f"lower_leg_{s}"], pos[f"foot_{s}"]
+        total += float(np.linalg.norm(b - a) + np.linalg.norm(c - b))
+    return total / 2.0
+
+
+# --------------------------------------------------------------------------- mapping
+@dataclass(frozen=True)
+class RigMap:
+    """Which clip joint plays each model joint.
+
+    clip_of (Jm,) clip joint index, -1 where the clip lacks the model joint; roles: role ->
+    clip joint; carried: clip joints no model joint maps to (interpolated between the keys)."""
+
+    clip_of: Array
+    roles: dict[str, int]
+    carried: tuple[int, ...]
+
+    @property
+    def present(self) -> Array:
+        return self.clip_of >= 0
+
+
+def map_rig(names: list[str], parents: Array, model: ModelRig, joint_map: dict[str, str] | None = None) -> RigMap:
+    """Clip joints -> model joints by role; ``joint_map`` {clip joint: model joint} overrides
+    (and may be partial). Raises RigError naming the joint."""
+    parents = np.asarray(parents)
+    index = {n: j for j, n in enumerate(names)}
+    forced: dict[str, int] = {}
+    if joint_map:
+        unknown = [k for k in joint_map if k not in index]
+        if unknown:
+            raise RigError("invalid_joint_map", f"joint_map names joints the clip does not have: {unknown[:10]}", {"unknown": unknown[:20]})
+        bad = [v for v in joint_map.values() if v not in model.names]
+        if bad:
+            raise RigError("invalid_joint_map", f"joint_map names joints the model does not have: {bad[:10]}", {"unknown_model_joints": bad[:20]})
+        seen: dict[str, str] = {}
+        for k, v in joint_map.items():
+            if v in seen:
+                raise RigError("invalid_joint_map", f"joint_map maps {seen[v]!r} and {k!r} onto one model joint {v!r}", {"model_joint": v, "clip_joints": [seen[v], k]})
+            seen[v] = k
+            role = model.role_of[model.names.index(v)]
+            if role:
+                forced[role] = index[k]
+    try:
+        roles = recognise(names, parents)
+    except RigError:
+        if not forced:
+            raise
+        roles = {}
+    roles.update(forced)
+    forced_joints = set(forced.values())
+    for r in [r for r, j in roles.items() if j in forced_joints and r not in forced]:
+        del roles[r]
+    missing = [r for r in REQUIRED if r not in roles]
+    if missing:
+        raise RigError("not_humanoid", f"no humanoid legs found: no joint for {', '.join(missing)}", {"missing_roles": missing})
+    by_joint: dict[int, str] = {}
+    for r, j in roles.items():
+        if j in by_joint:
+            raise RigError(
+                "invalid_joint_map",
+                f"joint {names[j]!r} is mapped onto two model joints ({by_joint[j]}, {r})",
+                {"joint": names[j], "roles": [by_joint[j], r]},
+            )
+        by_joint[j] = r
+    clip_of = np.full(len(model.names), -1, dtype=np.int64)
+    for m, role in enumerate(model.role_of):
+        if role and role in roles:
+            clip_of[m] = roles[role]
+    # Mapped joints keep the model's ancestry: a model joint's nearest mapped ancestor plays a
+    # clip ancestor of the joint's clip joint.
+    for m in range(len(model.names)):
+        if clip_of[m] < 0:
+            continue
+        a = int(model.parents[m])
+        while a >= 0 and clip_of[a] < 0:
+            a = int(model.parents[a])
+        if a >= 0 and int(clip_of[a]) not in _ancestors(parents, int(clip_of[m]))[1:]:
+            raise RigError(
+                "hierarchy_mismatch",
+                f"{names[clip_of[m]]!r} (as {model.names[m]}) is not below {names[clip_of[a]]!r} (as {model.names[a]})",
+                {"joint": names[clip_of[m]], "expected_ancestor": names[clip_of[a]]},
+            )
+    carried = tuple(j for j in range(len(names)) if j not in by_joint)
+    return RigMap(clip_of, dict(roles), carried)
+
+
+def _needed(parents: Array, joints: list[int]) -> list[int]:
+    keep: set[int] = set()
+    for j in joints:
+        keep.update(_ancestors(parents, j))
+    return sorted(keep)
+
+
+def _sub(parents: Array, keep: list[int]) -> Array:
+    col = {j: k for k, j in enumerate(keep)}
+    return np.array([col[int(parents[j])] if parents[j] >= 0 else -1 for j in keep], dtype=np.int64)
+
+
+def _two_vector(a1: Array, b1: Array, a2: Array, b2: Array) -> Array:
+    """The rotation taking a1 onto b1 exactly and a2 as close to b2 as it can (3-vectors)."""
+    r1 = quat.between(a1, b1)
+    n = b1 / max(np.linalg.norm(b1), 1e-12)
+    x = quat.mul_vec(r1, a2)
+    x = x - n * np.dot(x, n)
+    y = b2 - n * np.dot(b2, n)
+    if np.linalg.norm(x) < 1e-9 or np.linalg.norm(y) < 1e-9:
+        return r1
+    angle = np.arctan2(np.dot(np.cross(x, y), n), np.dot(x, y))
+    return quat.mul(quat.from_angle_axis(np.asarray(angle), n), r1)
+
+
+@dataclass
+class Retarget:
+    """The fitted transfer between one clip skeleton and the model (see the module docstring).
+
+    up: (4,) rotation clip world -> Y-up world; scale: clip units -> model units; floor: the
+    vertical shift (model units) that puts the clip's lowest ankle where the model's is;
+    offset: (Jm, 4) per model joint, model world rotation = up * clip world rotation * offset."""
+
+    rig: RigMap
+    model: ModelRig
+    parents: Array
+    up: Array
+    scale: float
+    floor: float
+    offset: Array
+    carrier: int
+    up_axis: str = "y"
+    _keep: list[int] = field(default_factory=list)
+    _sub_parents: Array = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    # ------------------------------------------------------------------ fit
+    @classmethod
+    def fit(
+        cls,
+        rig: RigMap,
+        model: ModelRig,
+        parents: Array,
+        key_lrot: Array,
+        key_lpos: Array,
+        floor_lrot: Array,
+        floor_lpos: Array,
+        end_sites: dict[int, Array] | None = None,
+        has_positions: Array | None = None,
+        up: str | None = None,
+    ) -> Retarget:
+        """From one key frame (Jc, 4), (Jc, 3) of the clip, and frames (F, Jc, ...) whose
+        lowest ankle is the floor. ``has_positions`` (Jc,) bool: joints whose position channels
+        can carry the body (default: the root only). ``up``: 'y', 'z', ... or None (found)."""
+        parents = np.asarray(parents)
+        roles = rig.roles
+        keep = _needed(parents, [j for j in rig.clip_of if j >= 0])
+        sub = _sub(parents, keep)
+        col = {j: k for k, j in enumerate(keep)}
+        g, p = fk(key_lrot[keep], key_lpos[keep], sub)
+        gpos = {r: p[col[j]] for r, j in roles.items() if j in col}
+
+        feet = (gpos["foot_l"] + gpos["foot_r"]) / 2.0
+        if up is None:
+            top = next((gpos[r] for r in ("head", "neck", "chest", "spine") if r in gpos), gpos["hips"])
+            v = top - feet
+            axis = int(np.argmax(np.abs(v)))
+            if np.linalg.norm(v) < 1e-9:
+                raise RigError("degenerate_skeleton", "the head and the feet are at one point; cannot find the up axis")
+            up = ("-" if v[axis] < 0 else "") + "xyz"[axis]
+        if up not in UP_AXES:
+            raise RigError("invalid_up_axis", f"up must be one of {sorted(UP_AXES)}, not {up!r}", {"up": up})
+        u = quat.between(np.asarray(UP_AXES[up]), np.array([0.0, 1.0, 0.0]))
+
+        leg = _leg_length(gpos)
+        if not np.isfinite(leg) or leg < 1e-9:
+            raise RigError("degenerate_skeleton", "the legs have zero length; cannot scale the clip to the model")
+        scale = model.leg_length / leg
+
+        # World directions of the key pose, in the Y-up world.
+        wpos = {r: quat.mul_vec(u, x) for r, x in gpos.items()}
+        end = {}
+        for r, j in roles.items():
+            if end_sites and j in end_sites and j in col:
+                end[r] = quat.mul_vec(u, p[col[j]] + quat.mul_vec(g[col[j]], np.asarray(end_sites[j])))
+        gm = _fit_pose(model, wpos, end, leg * _SHORT)
+        offset = quat.eye((len(model.names),))
+        for m, c in enumerate(rig.clip_of):
+            if c >= 0:
+                offset[m] = quat.normalize(quat.inv_mul(quat.mul(u, g[col[int(c)]]), gm[m]))
+
+        hips = roles["hips"]
+        pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
+        carrier = next((a for a in _ancestors(parents, hips) if pos_ok[a]), 0)
+        out = cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub)
+        out.floor = out._floor(floor_lrot, floor_lpos)
+        return out
+
+    def _floor(self, lrot: Array, lpos: Array) -> float:
+        _, p = fk(lrot[..., self._keep, :], lpos[..., self._keep, :], self._sub_parents)
+        col = {j: k for k, j in enumerate(self._keep)}
+        feet = p[..., [col[self.rig.roles["foot_l"]], col[self.rig.roles["foot_r"]]], :]
+        low = float(np.min(quat.mul_vec(self.up, feet)[..., 1])) * self.scale
+        return ANKLE_HEIGHT * self.model.leg_length - low
+
+    # ------------------------------------------------------------------ transfer
+    def to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
+        """Clip frames lrot (..., F, Jc, 4), lpos (..., F, Jc, 3) -> the model skeleton's
+        lrot (..., F, Jm, 4), lpos (..., F, Jm, 3) in model units, Y up."""
+        model, clip_of = self.model, self.rig.clip_of
+        col = {j: k for k, j in enumerate(self._keep)}
+        g, p = fk(lrot[..., self._keep, :], lpos[..., self._keep, :], self._sub_parents)
+        jm = len(model.names)
+        shape = lrot.shape[:-2]
+        grot = np.empty((*shape, jm, 4))
+        for m in range(jm):
+            c = int(clip_of[m])
+            par = int(model.parents[m])
+            if c >= 0:
+                grot[..., m, :] = quat.mul(quat.mul(self.up, g[..., col[c], :]), self.offset[m])
+            elif par >= 0:
+                grot[..., m, :] = quat.mul(grot[..., par, :], model.neutral[m])
+            else:
+                grot[..., m, :] = quat.eye()
+        out_rot = grot.copy()
+        for m in range(1, jm):
+            out_rot[..., m, :] = quat.inv_mul(grot[..., model.parents[m], :], grot[..., m, :])
+        out_rot = quat.normalize(out_rot)
+        out_pos = np.broadcast_to(model.offsets, (*shape, jm, 3)).copy()
+        root = model.root
+        hips = quat.mul_vec(self.up, p[..., col[self.rig.roles["hips"]], :]) * self.scale
+        hips[..., 1] += self.floor
+        # The model's joints above its root stay at their offsets with identity rotations.
+        above = _ancestors(model.parents, root)[1:]
+        out_pos[..., root, :] = hips - sum((model.offsets[a] for a in above), np.zeros(3))
+        for a in above:
+            out_rot[..., a, :] = quat.eye()
+        return out_rot, out_pos
+
+    def to_clip(self, lrot: Array, lpos: Array, key0: tuple[Array, Array], key1: tuple[Array, Array], u: Array) -> tuple[Array, Array]:
+        """Model frames lrot (F, Jm, 4), lpos (F, Jm, 3) -> the clip's lrot (F, Jc, 4), lpos
+        (F, Jc, 3). Joints no model joint maps to take their local transforms from the key frames
+        key0 and key1 ((Jc, 4), (Jc, 3)) interpolated at ``u`` (F,) in [0, 1]."""
+        model, clip_of, parents = self.model, self.rig.clip_of, self.parents
+        mg, mp = fk(lrot, lpos, model.parents)
+        t = np.asarray(u, dtype=np.float64)[:, None, None]
+        out_rot = quat.slerp(key0[0][None], key1[0][None], t)
+        out_pos = key0[1][None] * (1.0 - t) + key1[1][None] * t
+        target = {int(c): m for m, c in enumerate(clip_of) if c >= 0}
+        inv_up = quat.inv(self.up)
+        g: dict[int, Array] = {}
+        for j in self._keep:
+            par = int(parents[j])
+            if j in target:
+                want = quat.mul(quat.mul(inv_up, mg[:, target[j]]), quat.inv(self.offset[target[j]]))
+                out_rot[:, j] = want if par < 0 else quat.inv_mul(g[par], want)
+                g[j] = want
+            else:
+                g[j] = out_rot[:, j] if par < 0 else quat.mul(g[par], out_rot[:, j])
+        out_rot = quat.normalize(out_rot)
+        # The hips' world position, through the joint whose position channels carry it.
+        hips = self.rig.roles["hips"]
+        want = mp[:, model.root].copy()
+        want[:, 1] -= self.floor
+        want = quat.mul_vec(inv_up, want / self.scale)
+        keep = self._keep
+        _, p = fk(out_rot[:, keep], out_pos[:, keep], self._sub_parents)
+        col = {j: k for k, j in enumerate(keep)}
+        delta = want - p[:, col[hips]]
+        par = int(parents[self.carrier])
+        if par >= 0:
+            grot_par = fk_rot(out_rot[:, keep], self._sub_parents)[:, col[par]]
+            delta = quat.inv_mul_vec(grot_par, delta)
+        out_pos[:, self.carrier] += delta
+        return out_rot, out_pos
+
+
+def same_rest_pose(lpos: Array, model: ModelRig, cos: float = 0.995) -> bool:
+    """Whether a clip already in the model's joint order (lpos (Jm, 3), one frame) has the
+    model's zero-pose convention: every bone along the model's bone, in the parent's frame."""
+    a = np.asarray(lpos, dtype=np.float64)
+    b = model.offsets
+    na, nb = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
+    long = nb > _SHORT * model.leg_length * 0.1
+    long[_ancestors(model.parents, model.root)] = False  # the trajectory, not a bone
+    c = (a[long] * b[long]).sum(-1) / np.maximum(na[long] * nb[long], 1e-12)
+    return bool(np.all(c > cos))
+
+
+def retarget_clip(m: Motion, layout: Layout, fps: float = 30.0, joint_map: dict[str, str] | None = None) -> tuple[Array, Array, Array]:
+    """A whole clip of any humanoid rig on the model's skeleton at ``fps``: lrot (F', Jm, 4),
+    lpos (F', Jm, 3) in model units, and present (Jm,) bool, the model joints the clip has.
+    Its first frame is the key frame of the fit; its lowest ankle is the floor."""
+    from dmin.motion.resample import resample
+
+    model = model_rig(layout.names, layout.parents, layout.offsets, layout.root)
+    rig = map_rig(list(m.names), m.parents, model, joint_map)
+    lrot, lpos = m.lrot, m.lpos
+    if abs(m.fps - fps) > 1e-3 * fps:
+        at = np.arange(0.0, m.num_frames - 1 + 1e-9, m.fps / fps)
+        lrot, lpos = resample(lrot, lpos, at)
+    pos_ok = np.array([m.has_positions(j) for j in range(m.num_joints)])
+    rt = Retarget.fit(rig, model, m.parents, lrot[0], lpos[0], lrot, lpos, m.end_sites, pos_ok)
+    r, p = rt.to_model(lrot, lpos)
+    return quat.unroll(r, axis=0), p, rig.present
+
+
+def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], short: float) -> Array:
+    """The model's world rotations (Jm, 4) whose bones point along the clip's (wpos: role ->
+    world position in the Y-up world; end: role -> the End Site of that joint), twisted like
+    the neutral pose where the bones leave the twist open."""
+    jm = len(model.names)
+    role_of = model.role_of
+    gm = np.empty((jm, 4))
+
+    def vec(m: int, d: int) -> Array:  # model bone m -> d in m's frame, neutral pose
+        return quat.inv_mul_vec(model.n_grot[m], model.n_gpos[d] - model.n_gpos[m])
+
+    def clip_dir(r0: str, r1: str) -> Array | None:
+        if r0 not in wpos:
+            return None
+        b = wpos.get(r1, end.get(r0) if r1 not in wpos else None)
+        if b is None:
+            return None
+        v = b - wpos[r0]
+        return v if np.linalg.norm(v) > short else None
+
+    def first(m: int, chain: tuple[str, ...]) -> tuple[int, Array] | None:
+        for r in chain:
+            d = model.joint(r)
+            if d >= 0:
+                v = clip_dir(role_of[m], r)
+                if v is not None:
+                    return d, v
+        return None
+
+    nxt = {
+        "spine": ("chest", "neck", "head"), "chest": ("neck", "head"), "neck": ("head",),
+        **{f"{a}_{s}": (f"{b}_{s}",) for s in SIDES for limb in LIMBS.values() for a, b in zip(limb, limb[1:], strict=False)},
+    }  # fmt: skip
+    for m in range(jm):
+        par = int(model.parents[m])
+        default = quat.mul(gm[par], model.neutral[m]) if par >= 0 else model.neutral[m].copy()
+        role = role_of[m]
+        g = default
+        if role in ("hips", "chest") and role in wpos:
+            pair = ("upper_leg", "upper_leg") if role == "hips" else ("shoulder", "upper_arm")
+            ends = []
+            for s in SIDES:
+                r = f"{pair[0]}_{s}" if f"{pair[0]}_{s}" in wpos and model.joint(f"{pair[0]}_{s}") >= 0 else f"{pair[1]}_{s}"
+                ends.append(r)
+            up_chain = ("spine", "chest", "neck", "head") if role == "hips" else ("neck", "head")
+            up = first(m, up_chain)
+            if all(r in wpos and model.joint(r) >= 0 for r in ends):
+                a1 = vec(m, model.joint(ends[0])) - vec(m, model.joint(ends[1]))
+                b1 = wpos[ends[0]] - wpos[ends[1]]
+                if up is not None:
+                    g = _two_vector(a1, b1, vec(m, up[0]), up[1])
+                else:
+                    y = np.array([0.0, 1.0, 0.0])
+                    g = _two_vector(a1, b1, quat.inv_mul_vec(model.n_grot[m], y), y)
+            elif up is not None:
+                g = quat.mul(quat.between(quat.mul_vec(default, vec(m, up[0])), up[1]), default)
+        elif role in nxt:
+            hit = first(m, nxt[role])
+            if hit is None and nxt[role] and role in end:
+                d = model.joint(nxt[role][0])
+                if d >= 0:
+                    v = end[role] - wpos[role]
+                    hit = (d, v) if np.linalg.norm(v) > short * 0.2 else None
+            if hit is not None:
+                g = quat.mul(quat.between(quat.mul_vec(default, vec(m, hit[0])), hit[1]), default)
+        gm[m] = quat.normalize(g)
+    return gm
