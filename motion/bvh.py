@@ -69,7 +69,12 @@ _CHANNELS = {c.lower(): c for c in (*POSITION_CHANNELS, *ROTATION_CHANNELS)}
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
 _KEYWORDS = {"{", "}", "JOINT", "End", "OFFSET", "CHANNELS", "ROOT", "MOTION"}
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\Z")
+# ASCII digits only: ``\d`` and ``str.isdigit`` also take Arabic-Indic, fullwidth and superscript
+# digits, which ``float``/``int`` read (or refuse with a ValueError that is not a BVHError), and
+# ``float`` takes underscores; np.loadtxt, which reads the frame rows, refuses all of those.
+NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\Z")
+_NUMBER = NUMBER
+_COUNT = re.compile(r"[0-9]+\Z")
 _NONFINITE = re.compile(r"[+-]?(?:nan|inf|infinity)\Z", re.IGNORECASE)
 _MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
 _FRAMES = re.compile(r"\s*Frames\s*:\s*(\S*)\s*\Z")
@@ -130,13 +135,13 @@ def parse_bvh(text: str | bytes, limits: BVHLimits | None = None) -> Motion:
     mf = _FRAMES.match(frames_text)
     if mf is None:
         raise BVHError(f"expected 'Frames: N', found {_clip(frames_text)!r}", frames_line)
-    if not mf.group(1).isdigit():
+    num_frames = count(mf.group(1), limits.max_frames)
+    if num_frames is None:
         raise BVHError(f"frame count {_clip(mf.group(1))!r} is not a non-negative integer", frames_line)
-    num_frames = int(mf.group(1))
     if num_frames == 0:
         raise BVHError("the file has zero frames", frames_line)
     if num_frames > limits.max_frames:
-        raise BVHError(f"{num_frames} frames, more than the limit of {limits.max_frames}", frames_line)
+        raise BVHError(f"{_clip(mf.group(1), 20)} frames, more than the limit of {limits.max_frames}", frames_line)
 
     ft_line, ft_text, pos = _next_line(text, pos, frames_line)
     if ft_text is None:
@@ -146,7 +151,7 @@ def parse_bvh(text: str | bytes, limits: BVHLimits | None = None) -> Motion:
         raise BVHError(f"expected 'Frame Time: seconds', found {_clip(ft_text)!r}", ft_line)
     frame_time = _number(mt.group(1), ft_line, "frame time")
     if frame_time <= 0.0:
-        raise BVHError(f"frame time must be positive, got {mt.group(1)}", ft_line)
+        raise BVHError(f"frame time must be positive, got {_clip(mt.group(1))}", ft_line)
 
     num_channels = sum(len(c) for c in skel.channels)
     if num_channels == 0:
@@ -175,6 +180,18 @@ def _decode(text: str | bytes, limits: BVHLimits) -> str:
     if nul >= 0:
         raise BVHError("not a text file: it contains NUL bytes", text.count("\n", 0, nul) + 1)
     return text
+
+
+def count(tok: str, limit: int) -> int | None:
+    """A header count (``Frames:``, ``CHANNELS``) in ASCII digits, or None when ``tok`` is not
+    one. A count with more digits than ``limit`` has is returned as ``10 * limit + 1`` (over any
+    limit check) without converting it: ``int`` refuses strings of more than 4300 digits."""
+    if not _COUNT.match(tok):
+        return None
+    digits = tok.lstrip("0") or "0"
+    if len(digits) > len(str(limit)):
+        return 10 * limit + 1
+    return int(digits)
 
 
 def _clip(s: str, n: int = 40) -> str:
@@ -266,6 +283,7 @@ def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton
 
     skel = _Skeleton([], [], [], [], {})
     seen: dict[str, int] = {}
+    shown: list[str] = []  # the names as errors quote them (a name may be megabytes long)
     # Stack of open joints: (joint index, line of its '{', has OFFSET, has CHANNELS).
     stack: list[list[int]] = []
 
@@ -275,14 +293,15 @@ def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton
             raise BVHError("joint without a name", kw_line)
         name = " ".join(name_toks)
         if name in _KEYWORDS:
-            raise BVHError(f"joint named {name!r}, a BVH keyword (missing name?)", kw_line)
+            raise BVHError(f"joint named {_clip(name)!r}, a BVH keyword (missing name?)", kw_line)
         if name in seen:
-            raise BVHError(f"duplicate joint name {name!r} (first on line {seen[name]})", kw_line)
+            raise BVHError(f"duplicate joint name {_clip(name)!r} (first on line {seen[name]})", kw_line)
         if len(skel.names) >= limits.max_joints:
             raise BVHError(f"more than {limits.max_joints} joints (the limit)", kw_line)
         brace_line = toks.expect("{")
         seen[name] = kw_line
         skel.names.append(name)
+        shown.append(_clip(name))
         skel.parents.append(parent)
         skel.offsets.append((0.0, 0.0, 0.0))
         skel.channels.append(())
@@ -292,43 +311,43 @@ def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton
     while stack:
         top = stack[-1]
         j = top[0]
-        tok, line = toks.next(f"'}}' to close joint {skel.names[j]!r} (opened on line {top[1]})")
+        tok, line = toks.next(f"'}}' to close joint {shown[j]!r} (opened on line {top[1]})")
         if tok == "OFFSET":
             if top[2]:
-                raise BVHError(f"second OFFSET in joint {skel.names[j]!r}", line)
+                raise BVHError(f"second OFFSET in joint {shown[j]!r}", line)
             skel.offsets[j] = _offset(toks, line)
             top[2] = 1
         elif tok == "CHANNELS":
             if top[3]:
-                raise BVHError(f"second CHANNELS in joint {skel.names[j]!r}", line)
-            skel.channels[j] = _channel_list(toks, line, skel.names[j])
+                raise BVHError(f"second CHANNELS in joint {shown[j]!r}", line)
+            skel.channels[j] = _channel_list(toks, line, shown[j])
             top[3] = 1
         elif tok == "JOINT":
             if not top[2]:
-                raise BVHError(f"joint {skel.names[j]!r} has no OFFSET before its children", line)
+                raise BVHError(f"joint {shown[j]!r} has no OFFSET before its children", line)
             open_joint(line, j)
         elif tok == "End":
             toks.rest_of_line(line)  # "Site"
             toks.expect("{")
             site: tuple[float, float, float] | None = None
             while True:
-                t, ln = toks.next(f"'}}' to close the End Site of {skel.names[j]!r}")
+                t, ln = toks.next(f"'}}' to close the End Site of {shown[j]!r}")
                 if t == "}":
                     break
                 if t != "OFFSET" or site is not None:
                     raise BVHError(f"unexpected {_clip(t)!r} in an End Site (only one OFFSET is allowed)", ln)
                 site = _offset(toks, ln)
             if site is None:
-                raise BVHError(f"End Site of {skel.names[j]!r} has no OFFSET", ln)
+                raise BVHError(f"End Site of {shown[j]!r} has no OFFSET", ln)
             if j in skel.end_sites:
-                raise BVHError(f"joint {skel.names[j]!r} has more than one End Site", line)
+                raise BVHError(f"joint {shown[j]!r} has more than one End Site", line)
             skel.end_sites[j] = np.array(site, dtype=np.float64)
         elif tok == "}":
             if not top[2]:
-                raise BVHError(f"joint {skel.names[j]!r} has no OFFSET", line)
+                raise BVHError(f"joint {shown[j]!r} has no OFFSET", line)
             stack.pop()
         else:
-            raise BVHError(f"unexpected {_clip(tok)!r} in joint {skel.names[j]!r}", line)
+            raise BVHError(f"unexpected {_clip(tok)!r} in joint {shown[j]!r}", line)
 
     extra = toks.peek()
     if extra is not None:
@@ -352,11 +371,11 @@ def _offset(toks: _Tokens, line: int) -> tuple[float, float, float]:
 
 def _channel_list(toks: _Tokens, line: int, joint: str) -> tuple[str, ...]:
     tok, ln = toks.next("the channel count")
-    if not tok.isdigit():
+    n = count(tok, 6)
+    if n is None:
         raise BVHError(f"CHANNELS count {_clip(tok)!r} is not an integer", ln)
-    n = int(tok)
     if n > 6:
-        raise BVHError(f"joint {joint!r} declares {n} channels; at most 6 are supported", ln)
+        raise BVHError(f"joint {joint!r} declares {_clip(tok, 12)} channels; at most 6 are supported", ln)
     names: list[str] = []
     for k in range(n):
         t, ln = toks.next(f"{n} channel names")

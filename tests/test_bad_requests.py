@@ -125,7 +125,7 @@ CASES: list[tuple[str, str, str, str, dict[str, Any], int, str]] = [
     ("bvh-channels-superscript", "default", "POST", "/interpolate",
      {"json": bvh(lambda t: t.replace("CHANNELS 6", "CHANNELS \u2076", 1))}, 422, "invalid_bvh"),
     ("bvh-channels-fullwidth", "default", "POST", "/interpolate",
-     {"json": bvh(lambda t: t.replace("CHANNELS 3", "CHANNELS \uff13", 1))}, 422, "invalid_bvh"),
+     {"json": bvh(lambda t: t.replace("CHANNELS 6", "CHANNELS \uff16", 1))}, 422, "invalid_bvh"),
     ("bvh-offset-fullwidth", "default", "POST", "/interpolate",
      {"json": bvh(lambda t: t.replace("OFFSET 15.7357", "OFFSET \uff115.7357", 1))}, 422, "invalid_bvh"),
     ("bvh-frame-time-arabic-indic", "default", "POST", "/interpolate",
@@ -379,3 +379,25 @@ def test_bvh_text_is_never_a_path(clients: dict[str, TestClient], path: str) -> 
         assert "HIERARCHY" in r.json()["error"]["message"]  # "expected 'HIERARCHY' at the start"
         if first != "HIERARCHY":
             assert first not in r.text
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("Frame Time:\t0.0333333", "Frame Time:\t0.033_3333"),  # float() reads it
+        ("Frame Time:\t0.0333333", "Frame Time:\t\uff10.0333333"),
+        ("Frames:\t41", "Frames:\t\u0664\u0661"),  # int() reads it as 41
+        ("Frames:\t41", "Frames:\t" + "9" * 5000),  # int() refuses it with a ValueError
+    ],
+)
+def test_header_numbers_once_the_header_is_cached(clients: dict[str, TestClient], old: str, new: str) -> None:
+    """The service reads the numbers after MOTION itself for a header it has seen: they follow
+    the same grammar, refused with invalid_bvh naming the line."""
+    c = clients["default"]
+    assert c.post("/interpolate", json=BODY).status_code == 200  # the header is cached now
+    line = WALK[: WALK.index(old)].count("\n") + 1
+    r = c.post("/interpolate", json=bvh(lambda t: t.replace(old, new)))
+    assert r.status_code == 422, r.text[:300]
+    err = r.json()["error"]
+    assert err["code"] == "invalid_bvh" and err["details"]["line"] == line, err
+    assert f"line {line}" in err["message"] and len(r.content) < 1024

@@ -385,6 +385,86 @@ def test_bad_bvh_line_numbers():
         assert _err(text).line == expected, (needle, _err(text))
 
 
+# ----------------------------------------------------------------------------- header numbers
+
+# Every numeric field of TINY's header: (its text, the same with {} for the number, the number).
+HEADER_FIELDS = {
+    "frames": ("Frames:\t2", "Frames:\t{}", "2"),
+    "frame time": ("Frame Time:\t0.0333333", "Frame Time:\t{}", "0.0333333"),
+    "channels": ("CHANNELS 3 Zrotation Xrotation Yrotation\n\t\tJOINT tip", "CHANNELS {} Zrotation Xrotation Yrotation\n\t\tJOINT tip", "3"),
+    "root offset": ("OFFSET 0 0 0", "OFFSET 0 {} 0", "0"),
+    "joint offset": ("OFFSET 0 10 0", "OFFSET 0 {} 0", "10"),
+    "end site offset": ("OFFSET 0 5 0", "OFFSET 0 {} 0", "5"),
+}
+
+
+def with_field(field: str, number: str) -> tuple[str, int]:
+    """TINY with one header field's number replaced; (the text, the field's line)."""
+    old, template, _ = HEADER_FIELDS[field]
+    return TINY.replace(old, template.format(number), 1), _line_of(TINY, old)
+
+
+# Digits Python's int/float read but a BVH reader must not: Arabic-Indic, extended
+# Arabic-Indic, fullwidth, Devanagari, NKo, mathematical bold (Nd); superscripts, circled,
+# fractions (No); Roman numerals (Nl); and float()'s underscore.
+ODD_DIGITS = "١٢۳４०߃𝟑²³¹①½ⅫⅣ_"
+unicode_digits = st.one_of(
+    st.sampled_from(ODD_DIGITS),
+    st.characters(categories=("Nd", "No", "Nl"), exclude_characters="0123456789"),
+)
+
+
+@settings(max_examples=150, deadline=None, database=None)
+@given(st.sampled_from(sorted(HEADER_FIELDS)), st.data())
+def test_header_numbers_in_unicode_digits_are_refused(field: str, data: st.DataObject) -> None:
+    """A digit of any header number replaced by (or a character inserted as) a non-ASCII
+    digit: a BVHError on that field's line, never a ValueError of int() or a value read."""
+    _, _, number = HEADER_FIELDS[field]
+    odd = data.draw(unicode_digits)
+    at = data.draw(st.integers(0, len(number)))
+    replace = data.draw(st.booleans()) and at < len(number)
+    spelled = number[:at] + odd + number[at + replace :]
+    text, line = with_field(field, spelled)
+    for source in (text, text.encode("utf-8")):
+        e = _err(source)
+        assert e.line == line, (field, spelled, e)
+        assert f"line {line}: " in str(e)
+
+
+@pytest.mark.parametrize("field", sorted(HEADER_FIELDS))
+def test_header_numbers_in_ascii_read(field: str) -> None:
+    """The control of the test above: each field as spelled reads, with leading zeros too."""
+    _, _, number = HEADER_FIELDS[field]
+    ref = read_bvh(TINY)
+    m = read_bvh(with_field(field, "000" + number)[0])
+    np.testing.assert_allclose(world(m), world(ref))
+    assert m.frame_time == ref.frame_time
+
+
+def test_header_counts_with_thousands_of_digits() -> None:
+    """Beyond Python's int-string limit (4300 digits): refused as over the limit, by line."""
+    for field, words in (("frames", "more than the limit of 100000"), ("channels", "at most 6")):
+        text, line = with_field(field, "9" * 5000)
+        e = _err(text)
+        assert words in e.message and e.line == line, e
+        assert len(str(e)) < 200  # the count is not echoed in full
+    # Leading zeros do not count towards the limit: it is still the number 2.
+    assert read_bvh(with_field("frames", "0" * 5000 + "2")[0]).num_frames == 2
+    text, line = with_field("joint offset", "1" + "0" * 5000)
+    assert "too large" in _err(text).message and _err(text).line == line
+
+
+def test_long_joint_names_are_clipped_in_errors() -> None:
+    long = "x" * 100_000
+    for text in (
+        TINY.replace("JOINT tip", f"JOINT {long}").replace("CHANNELS 3 Zrotation Xrotation Yrotation\n\t\t\tEnd", "CHANNELS 7 Zrotation Xrotation Yrotation\n\t\t\tEnd"),
+        TINY.replace("JOINT mid", f"JOINT {long}").replace("JOINT tip", f"JOINT {long}"),
+        TINY.replace("JOINT tip", f"JOINT {long}").replace("\t\t\tOFFSET 0 5 0\n", ""),
+    ):
+        e = _err(text)
+        assert len(str(e)) < 200, str(e)[:300]
+
+
 def test_limits():
     assert "joints" in _err(TINY, BVHLimits(max_joints=2)).message
     assert read_bvh(TINY, BVHLimits(max_joints=3)).num_joints == 3

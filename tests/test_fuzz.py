@@ -304,3 +304,76 @@ def test_codec_frames_read_like_read_bvh(text: str, keep: Any) -> None:
     np.testing.assert_array_equal(p.motion.lpos.view(np.int64), ref.lpos[lo:hi].view(np.int64))
     dots = np.abs(np.sum(p.motion.lrot * ref.lrot[lo:hi], axis=-1))
     np.testing.assert_allclose(dots, 1.0, atol=1e-12)  # the same rotations (sign unrolled per read)
+
+
+# ---------------------------------------------------------------- header numbers, cached header
+
+# Digits int()/float() read but the BVH grammar does not (tests/test_bvh.py fuzzes every header
+# field of a fresh header with the same alphabet): here the fields a cached header leaves to the
+# service's codec to read, ``Frames:`` and ``Frame Time:``.
+ODD_DIGITS = st.one_of(
+    st.sampled_from("١٢۳４०߃𝟑²³¹①½ⅫⅣ_"),
+    st.characters(categories=("Nd", "No", "Nl"), exclude_characters="0123456789"),
+)
+_COUNT_AT = REAL[0].index("Frames: 12") + len("Frames: ")
+_TIME_AT = REAL[0].index("Frame Time:\t0.0333333") + len("Frame Time:\t")
+
+
+def _respelled(field: str, spelled: str) -> str:
+    t = REAL[0]
+    at, n = (_COUNT_AT, len("12")) if field == "frames" else (_TIME_AT, len("0.0333333"))
+    return t[:at] + spelled + t[at + n :]
+
+
+def _codec_agrees(text: str) -> None:
+    """The codec, with the header cached, refuses ``text`` exactly as read_bvh does (or reads
+    the same frames)."""
+    from dmin.service.bvhcodec import BVHCodec
+
+    codec = BVHCodec()
+    codec.read(REAL[0], LIMITS)  # cache the header: the fast path
+    try:
+        ref = read_bvh(text)
+    except BVHError as exc:
+        with pytest.raises(BVHError) as got:
+            codec.read(text, LIMITS)
+        assert str(got.value) == str(exc)
+        return
+    p = codec.read(text, LIMITS)
+    np.testing.assert_array_equal(p.motion.lpos, ref.lpos)
+    assert p.motion.frame_time == ref.frame_time
+
+
+@settings(_FAST, max_examples=60)
+@given(st.sampled_from(["frames", "frame time"]), ODD_DIGITS, st.data())
+def test_codec_header_numbers_in_unicode_digits(field: str, odd: str, data: st.DataObject) -> None:
+    number = "12" if field == "frames" else "0.0333333"
+    at = data.draw(st.integers(0, len(number)))
+    replace = data.draw(st.booleans()) and at < len(number)
+    text = _respelled(field, number[:at] + odd + number[at + replace :])
+    with pytest.raises(BVHError):
+        read_bvh(text)
+    _codec_agrees(text)
+
+
+@pytest.mark.parametrize(
+    "field, spelled, ok",
+    [
+        ("frame time", "0.033_3333", False),  # float() reads it; was accepted once cached
+        ("frame time", "0.0333333", True),
+        ("frame time", "0.0333333" + "0" * 5000, True),
+        ("frame time", "0." + "0" * 5000 + "1", False),  # zero as a float: not positive
+        ("frames", "9" * 5000, False),  # past int()'s 4300-digit limit: was a ValueError (a 500)
+        ("frames", "0" * 5000 + "12", True),
+        ("frames", "１２", False),  # fullwidth: int() reads 12
+    ],
+)
+def test_codec_header_numbers(field: str, spelled: str, ok: bool) -> None:
+    text = _respelled(field, spelled)
+    if ok:
+        read_bvh(text)
+    else:
+        with pytest.raises(BVHError) as info:
+            read_bvh(text)
+        assert len(str(info.value)) < 200  # the number is not echoed in full
+    _codec_agrees(text)
