@@ -188,13 +188,31 @@ def _limb_roles(names: list[str], parents: Array) -> dict[str, int]:
     return roles
 
 
-def recognise(names: list[str], parents: Array) -> dict[str, int]:
-    """Role -> joint index for the roles this skeleton has (see the module docstring).
+def _top_of_chain(parents: Array, chest: int, arms: list[int], parsed: list[tuple[str | None, str]]) -> int | None:
+    """The last joint of the unsided chain that leaves ``chest`` away from the arms."""
+    avoid = set()
+    for a in arms:
+        avoid.update(_ancestors(parents, a))
+    j = chest
+    while True:
+        kids = [k for k in range(len(parents)) if parents[k] == j and k not in avoid and parsed[k][0] is None]
+        if not kids:
+            return j if j != chest else None
+        j = kids[0]
+
+
+def recognise(names: list[str], parents: Array, forced: dict[str, int] | None = None) -> dict[str, int]:
+    """Role -> joint index for the roles this skeleton has (see the module docstring);
+    ``forced`` roles (a joint map) replace what the names say.
 
     Raises RigError ``not_humanoid`` when a leg (upper leg, lower leg, foot on each side) is
     not found."""
     parents = np.asarray(parents)
     roles = _limb_roles(names, parents)
+    if forced:
+        taken = set(forced.values())
+        roles = {r: j for r, j in roles.items() if j not in taken and r not in forced}
+        roles.update({r: j for r, j in forced.items() if r not in CENTRE})
     missing = [r for r in REQUIRED if r not in roles]
     if missing:
         raise RigError(
@@ -213,6 +231,8 @@ def recognise(names: list[str], parents: Array) -> dict[str, int]:
         kids = [] if neck is None else [k for k in range(len(names)) if parents[k] == neck and parsed[k][0] is None]
         head = kids[0] if kids else None
     arms = [roles.get(f"shoulder_{s}", roles.get(f"upper_arm_{s}")) for s in SIDES]
+    if head is None and None not in arms:  # no names at all: the end of the chain above the arms
+        head = _top_of_chain(parents, _lca(parents, arms), arms, parsed)  # type: ignore[arg-type]
     top = head if head is not None else (_lca(parents, arms) if None not in arms else None)  # type: ignore[arg-type]
     hips = _lca(parents, [roles["upper_leg_l"], roles["upper_leg_r"], *([top] if top is not None else [])])
     roles["hips"] = hips
@@ -235,6 +255,10 @@ def recognise(names: list[str], parents: Array) -> dict[str, int]:
         neck = next((j for j in path if parsed[j][1].startswith("neck")), path[0] if path else None)
         if neck is not None:
             roles["neck"] = neck
+    if forced:
+        taken = {j for r, j in forced.items() if r in CENTRE}
+        roles = {r: j for r, j in roles.items() if j not in taken or r in forced}
+        roles.update(forced)
     return roles
 
 
@@ -328,19 +352,7 @@ def map_rig(names: list[str], parents: Array, model: ModelRig, joint_map: dict[s
             role = model.role_of[model.names.index(v)]
             if role:
                 forced[role] = index[k]
-    try:
-        roles = recognise(names, parents)
-    except RigError:
-        if not forced:
-            raise
-        roles = {}
-    roles.update(forced)
-    forced_joints = set(forced.values())
-    for r in [r for r, j in roles.items() if j in forced_joints and r not in forced]:
-        del roles[r]
-    missing = [r for r in REQUIRED if r not in roles]
-    if missing:
-        raise RigError("not_humanoid", f"no humanoid legs found: no joint for {', '.join(missing)}", {"missing_roles": missing})
+    roles = recognise(names, parents, forced)
     by_joint: dict[int, str] = {}
     for r, j in roles.items():
         if j in by_joint:
@@ -402,7 +414,8 @@ class Retarget:
     """The fitted transfer between one clip skeleton and the model (see the module docstring).
 
     up: (4,) rotation clip world -> Y-up world; scale: clip units -> model units; floor: the
-    vertical shift (model units) that puts the clip's lowest ankle where the model's is;
+    vertical shift (model units) that puts the lowest ankle of the model's view where the
+    model's data has it (:meth:`ground`);
     offset: (Jm, 4) per model joint, model world rotation = up * clip world rotation * offset."""
 
     rig: RigMap
@@ -426,14 +439,12 @@ class Retarget:
         parents: Array,
         key_lrot: Array,
         key_lpos: Array,
-        floor_lrot: Array,
-        floor_lpos: Array,
         end_sites: dict[int, Array] | None = None,
         has_positions: Array | None = None,
         up: str | None = None,
     ) -> Retarget:
-        """From one key frame (Jc, 4), (Jc, 3) of the clip, and frames (F, Jc, ...) whose
-        lowest ankle is the floor. ``has_positions`` (Jc,) bool: joints whose position channels
+        """From one key frame (Jc, 4), (Jc, 3) of the clip (then :meth:`ground` fixes the floor).
+        ``has_positions`` (Jc,) bool: joints whose position channels
         can carry the body (default: the root only). ``up``: 'y', 'z', ... or None (found)."""
         parents = np.asarray(parents)
         roles = rig.roles
@@ -475,16 +486,23 @@ class Retarget:
         hips = roles["hips"]
         pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
         carrier = next((a for a in _ancestors(parents, hips) if pos_ok[a]), 0)
-        out = cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub)
-        out.floor = out._floor(floor_lrot, floor_lpos)
-        return out
+        return cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub)
 
-    def _floor(self, lrot: Array, lpos: Array) -> float:
-        _, p = fk(lrot[..., self._keep, :], lpos[..., self._keep, :], self._sub_parents)
-        col = {j: k for k, j in enumerate(self._keep)}
-        feet = p[..., [col[self.rig.roles["foot_l"]], col[self.rig.roles["foot_r"]]], :]
-        low = float(np.min(quat.mul_vec(self.up, feet)[..., 1])) * self.scale
-        return ANKLE_HEIGHT * self.model.leg_length - low
+    def ground(self, lrot: Array, lpos: Array) -> Array:
+        """Fix the floor from model frames (..., F, Jm, 4), (..., F, Jm, 3) made with
+        :meth:`to_model` before it was fixed: their lowest ankle moves to the model's ankle
+        height. Returns lpos moved accordingly; later frames of either direction use it."""
+        model = self.model
+        feet = [model.joint("foot_l"), model.joint("foot_r")]
+        _, p = fk(lrot[..., _needed(model.parents, feet), :], lpos[..., _needed(model.parents, feet), :],
+                  _sub(model.parents, _needed(model.parents, feet)))  # fmt: skip
+        col = {j: k for k, j in enumerate(_needed(model.parents, feet))}
+        low = float(np.min(p[..., [col[f] for f in feet], 1]))
+        shift = ANKLE_HEIGHT * model.leg_length - low
+        self.floor += shift
+        out = lpos.copy()
+        out[..., model.root, 1] += shift
+        return out
 
     # ------------------------------------------------------------------ transfer
     def to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
@@ -583,9 +601,9 @@ def retarget_clip(m: Motion, layout: Layout, fps: float = 30.0, joint_map: dict[
         at = np.arange(0.0, m.num_frames - 1 + 1e-9, m.fps / fps)
         lrot, lpos = resample(lrot, lpos, at)
     pos_ok = np.array([m.has_positions(j) for j in range(m.num_joints)])
-    rt = Retarget.fit(rig, model, m.parents, lrot[0], lpos[0], lrot, lpos, m.end_sites, pos_ok)
+    rt = Retarget.fit(rig, model, m.parents, lrot[0], lpos[0], m.end_sites, pos_ok)
     r, p = rt.to_model(lrot, lpos)
-    return quat.unroll(r, axis=0), p, rig.present
+    return quat.unroll(r, axis=0), rt.ground(r, p), rig.present
 
 
 def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], short: float) -> Array:
@@ -627,11 +645,15 @@ def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], sh
         role = role_of[m]
         g = default
         if role in ("hips", "chest") and role in wpos:
-            pair = ("upper_leg", "upper_leg") if role == "hips" else ("shoulder", "upper_arm")
-            ends = []
-            for s in SIDES:
-                r = f"{pair[0]}_{s}" if f"{pair[0]}_{s}" in wpos and model.joint(f"{pair[0]}_{s}") >= 0 else f"{pair[1]}_{s}"
-                ends.append(r)
+            # The left-right line: the first pair of limb joints that stand apart (a metarig
+            # puts both shoulder joints on the neck).
+            limb = LIMBS["leg"] if role == "hips" else LIMBS["arm"]
+            ends = [f"{limb[0]}_l", f"{limb[0]}_r"]
+            for r in limb:
+                e = [f"{r}_{s}" for s in SIDES]
+                if all(x in wpos and model.joint(x) >= 0 for x in e) and np.linalg.norm(wpos[e[0]] - wpos[e[1]]) > short:
+                    ends = e
+                    break
             up_chain = ("spine", "chest", "neck", "head") if role == "hips" else ("neck", "head")
             up = first(m, up_chain)
             if all(r in wpos and model.joint(r) >= 0 for r in ends):
@@ -653,5 +675,29 @@ def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], sh
                     hit = (d, v) if np.linalg.norm(v) > short * 0.2 else None
             if hit is not None:
                 g = quat.mul(quat.between(quat.mul_vec(default, vec(m, hit[0])), hit[1]), default)
+                g = _bend_twist(g, m, hit, role, vec, wpos, model)
         gm[m] = quat.normalize(g)
     return gm
+
+
+def _bend_twist(g: Array, m: int, hit: tuple[int, Array], role: str, vec, wpos: dict[str, Array], model: ModelRig) -> Array:  # type: ignore[no-untyped-def]
+    """An upper limb twisted about its bone so that the limb bends in the clip's plane (the
+    knee and the elbow are hinges): where both the clip's limb and the neutral one are bent."""
+    limb = LIMBS["leg"] if role.startswith("upper_leg") else LIMBS["arm"] if role.startswith("upper_arm") else None
+    if limb is None:
+        return g
+    side = role[-1]
+    end = f"{limb[2]}_{side}"
+    d = model.joint(end)
+    if d < 0 or end not in wpos or role not in wpos:
+        return g
+    axis = hit[1] / np.linalg.norm(hit[1])
+    a2 = quat.mul_vec(g, vec(m, d))
+    b2 = wpos[end] - wpos[role]
+    x = a2 - axis * np.dot(a2, axis)
+    y = b2 - axis * np.dot(b2, axis)
+    # Straight limbs leave the plane open: keep the neutral twist.
+    if np.linalg.norm(x) < 0.2 * np.linalg.norm(a2) or np.linalg.norm(y) < 0.2 * np.linalg.norm(b2):
+        return g
+    angle = np.arctan2(np.dot(np.cross(x, y), axis), np.dot(x, y))
+    return quat.mul(quat.from_angle_axis(np.asarray(angle), axis), g)

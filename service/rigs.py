@@ -149,10 +149,11 @@ def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float, scale: f
         return Context(lrot, lpos, None, scale, key0, key1)
     rl, pl = np.concatenate([br, ar]), np.concatenate([bp, ap])
     try:
-        rt = Retarget.fit(p.rig, p.model, b.parents, key0[0], key0[1], rl, pl, b.end_sites, has_positions, p.up)
+        rt = Retarget.fit(p.rig, p.model, b.parents, key0[0], key0[1], b.end_sites, has_positions, p.up)
     except RigError as err:
         raise _rig_error(err) from None
     lrot, lpos = rt.to_model(rl, pl)
+    lpos = rt.ground(lrot, lpos)
     return Context(quat.normalize(lrot), lpos, rt, 1.0, key0, key1)
 
 

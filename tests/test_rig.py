@@ -1,0 +1,395 @@
+"""motion.rig and motion.resample: rig recognition across naming conventions, the rest-pose-free
+transfer (invariant to joint frames, extra joints, up axis and units), round trips, resampling."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dmin.motion import quat, rig
+from dmin.motion.bvh import read_bvh
+from dmin.motion.clip import Motion
+from dmin.motion.image import Layout
+from dmin.motion.kinematics import fk
+from dmin.motion.resample import frame_count, resample
+from scipy.spatial.transform import Rotation, Slerp
+
+ROOT = Path(__file__).resolve().parent.parent
+WALK = ROOT / "service" / "examples" / "walk.bvh"
+WAVE = ROOT / "service" / "examples" / "wave.bvh"
+REACTIDLE = ROOT / "tests" / "fixtures" / "reactidle" / "001_acted_cut.bvh"
+SALSA = ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh"
+MARTIAL = ROOT / "tests" / "fixtures" / "cmu" / "martial_03_cut.bvh"
+
+BANDAI = ["joint_Root", "Hips", "Spine", "Chest", "Neck", "Head",
+          "Shoulder_L", "UpperArm_L", "LowerArm_L", "Hand_L", "Shoulder_R", "UpperArm_R", "LowerArm_R", "Hand_R",
+          "UpperLeg_L", "LowerLeg_L", "Foot_L", "Toes_L", "UpperLeg_R", "LowerLeg_R", "Foot_R", "Toes_R"]  # fmt: skip
+
+
+def _convention(centre: list[str], arm: tuple[str, ...], leg: tuple[str, ...], sides: tuple[str, str]) -> list[str]:
+    """Bandai's order: the centre, the arms (left, right), the legs (left, right)."""
+    return [*centre, *(n.replace("#", s) for s in sides for n in arm), *(n.replace("#", s) for s in sides for n in leg)]
+
+
+# Bandai's 22 joints under each convention's names, in Bandai's order.
+CONVENTIONS = {
+    "mixamo": _convention(["mixamorig:Armature", "mixamorig:Hips", "mixamorig:Spine", "mixamorig:Spine2", "mixamorig:Neck", "mixamorig:Head"],
+                          ("mixamorig:#Shoulder", "mixamorig:#Arm", "mixamorig:#ForeArm", "mixamorig:#Hand"),
+                          ("mixamorig:#UpLeg", "mixamorig:#Leg", "mixamorig:#Foot", "mixamorig:#ToeBase"), ("Left", "Right")),
+    "cc": _convention(["CC_Base_BoneRoot", "CC_Base_Hip", "CC_Base_Waist", "CC_Base_Spine02", "CC_Base_NeckTwist01", "CC_Base_Head"],
+                      ("CC_Base_#_Clavicle", "CC_Base_#_Upperarm", "CC_Base_#_Forearm", "CC_Base_#_Hand"),
+                      ("CC_Base_#_Thigh", "CC_Base_#_Calf", "CC_Base_#_Foot", "CC_Base_#_ToeBase"), ("L", "R")),
+    "unreal": _convention(["root", "pelvis", "spine_01", "spine_03", "neck_01", "head"],
+                          ("clavicle_#", "upperarm_#", "lowerarm_#", "hand_#"), ("thigh_#", "calf_#", "foot_#", "ball_#"), ("l", "r")),
+    "unity": _convention(["Root", "Hips", "Spine", "Chest", "Neck", "Head"],
+                         ("#Shoulder", "#UpperArm", "#LowerArm", "#Hand"), ("#UpperLeg", "#LowerLeg", "#Foot", "#Toes"), ("Left", "Right")),
+    "humanik": _convention(["Reference", "Hips", "Spine", "Spine1", "Neck", "Head"],
+                           ("#Shoulder", "#Arm", "#ForeArm", "#Hand"), ("#UpLeg", "#Leg", "#Foot", "#ToeBase"), ("Left", "Right")),
+    "rokoko": _convention(["Reference", "Hips", "Spine1", "Spine4", "Neck", "Head"],
+                          ("#Shoulder", "#Arm", "#ForeArm", "#Hand"), ("#Thigh", "#Shin", "#Foot", "#Toe"), ("Left", "Right")),
+    "cgspeed": _convention(["root", "hip", "abdomen", "chest", "neck", "head"],
+                           ("#Collar", "#Shldr", "#ForeArm", "#Hand"), ("#Thigh", "#Shin", "#Foot", "#Toe"), ("l", "r")),
+    "cmu-asf": _convention(["Root", "Hips", "LowerBack", "Spine1", "Neck", "Head"],
+                           ("#Shoulder", "#Arm", "#ForeArm", "#Hand"), ("#UpLeg", "#Leg", "#Foot", "#ToeBase"), ("Left", "Right")),
+    "rigify": _convention(["root", "DEF-spine", "DEF-spine.001", "DEF-spine.003", "DEF-spine.004", "DEF-spine.006"],
+                          ("DEF-shoulder.#", "DEF-upper_arm.#", "DEF-forearm.#", "DEF-hand.#"),
+                          ("DEF-thigh.#", "DEF-shin.#", "DEF-foot.#", "DEF-toe.#"), ("L", "R")),
+    "smpl": _convention(["root", "Pelvis", "Spine1", "Spine3", "Neck", "Head"],
+                        ("#_Collar", "#_Shoulder", "#_Elbow", "#_Wrist"), ("#_Hip", "#_Knee", "#_Ankle", "#_Foot"), ("L", "R")),
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def walk() -> Motion:
+    return read_bvh(WALK)
+
+
+@pytest.fixture(scope="module")
+def layout(walk: Motion) -> Layout:
+    return Layout.from_skeleton(walk.names, walk.parents, walk.offsets)
+
+
+@pytest.fixture(scope="module")
+def model(layout: Layout) -> rig.ModelRig:
+    return rig.model_rig(layout.names, layout.parents, layout.offsets, layout.root)
+
+
+# ---------------------------------------------------------------- helpers that build foreign rigs
+
+
+def renamed(m: Motion, names: list[str]) -> Motion:
+    return replace(m, names=list(names))
+
+
+def insert_joint(m: Motion, parent: str, name: str, children: list[str], offset: Array | None = None) -> Motion:
+    """A joint between ``parent`` and ``children`` that changes no world transform: at the
+    parent's origin plus ``offset``, identity rotation, the children's offsets shortened."""
+    p = m.names.index(parent)
+    off = np.zeros(3) if offset is None else np.asarray(offset, dtype=float)
+    order = list(range(p + 1)) + [-1] + list(range(p + 1, m.num_joints))
+    old_to_new = {o: k for k, o in enumerate(order) if o >= 0}
+    new = order.index(-1)
+    kids = {m.names.index(c) for c in children}
+    parents, names = [], []
+    lrot = np.empty((m.num_frames, m.num_joints + 1, 4))
+    lpos = np.empty((m.num_frames, m.num_joints + 1, 3))
+    offsets = np.empty((m.num_joints + 1, 3))
+    channels = []
+    for k, o in enumerate(order):
+        if o < 0:
+            parents.append(old_to_new[p])
+            names.append(name)
+            lrot[:, k] = quat.eye()
+            lpos[:, k] = off
+            offsets[k] = off
+            channels.append(("Xrotation", "Yrotation", "Zrotation"))
+            continue
+        op = int(m.parents[o])
+        parents.append(new if o in kids else (old_to_new[op] if op >= 0 else -1))
+        names.append(m.names[o])
+        lrot[:, k] = m.lrot[:, o]
+        lpos[:, k] = m.lpos[:, o] - (off if o in kids else 0.0)
+        offsets[k] = m.offsets[o] - (off if o in kids else 0.0)
+        channels.append(m.channels[o])
+    ends = {old_to_new[j]: v for j, v in m.end_sites.items()}
+    return Motion(names, np.array(parents), offsets, lrot, lpos, m.frame_time, channels, ends)
+
+
+def add_leaf(m: Motion, parent: str, name: str, offset: tuple[float, float, float], rng: np.random.Generator) -> Motion:
+    """An extra joint that moves on its own (a finger, a twist bone, a prop), as the last joint."""
+    p = m.names.index(parent)
+    f = m.num_frames
+    rot = quat.from_angle_axis(np.linspace(0.0, 1.0, f), np.broadcast_to(rng.normal(size=3), (f, 3)))
+    return Motion(
+        [*m.names, name],
+        np.append(m.parents, p),
+        np.vstack([m.offsets, offset]),
+        np.concatenate([m.lrot, rot[:, None]], axis=1),
+        np.concatenate([m.lpos, np.broadcast_to(offset, (f, 1, 3))], axis=1),
+        m.frame_time,
+        [*m.channels, ("Zrotation", "Xrotation", "Yrotation")],
+        dict(m.end_sites),
+    )
+
+
+def reorient(m: Motion, rng: np.random.Generator) -> Motion:
+    """The same motion with every joint's frame turned by its own constant rotation C (another
+    zero-pose convention): lrot' = inv(C_parent) lrot C, offsets' = inv(C_parent) offsets."""
+    c = quat.normalize(rng.normal(size=(m.num_joints, 4)))
+    lrot, lpos, offsets = m.lrot.copy(), m.lpos.copy(), m.offsets.copy()
+    for j in range(m.num_joints):
+        p = int(m.parents[j])
+        cp = c[p] if p >= 0 else quat.eye()
+        lrot[:, j] = quat.mul(quat.inv_mul(cp, m.lrot[:, j]), c[j])
+        lpos[:, j] = quat.inv_mul_vec(cp, m.lpos[:, j])
+        offsets[j] = quat.inv_mul_vec(cp, m.offsets[j])
+    ends = {j: quat.inv_mul_vec(c[j], v) for j, v in m.end_sites.items()}
+    return replace(m, lrot=lrot, lpos=lpos, offsets=offsets, end_sites=ends)
+
+
+def z_up(m: Motion, scale: float) -> Motion:
+    """The same motion in a Z-up world, in other units."""
+    u = quat.between(np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]))
+    lrot, lpos = m.lrot.copy(), m.lpos * scale
+    lrot[:, 0] = quat.mul(u, m.lrot[:, 0])
+    lpos[:, 0] = quat.mul_vec(u, lpos[:, 0])
+    ends = {j: v * scale for j, v in m.end_sites.items()}
+    return replace(m, lrot=lrot, lpos=lpos, offsets=m.offsets * scale, end_sites=ends)
+
+
+Array = np.ndarray
+
+
+def _fit(m: Motion, model: rig.ModelRig, key: int = -1, up: str | None = None) -> rig.Retarget:
+    rm = rig.map_rig(m.names, m.parents, model)
+    pos_ok = np.array([m.has_positions(j) for j in range(m.num_joints)])
+    rt = rig.Retarget.fit(rm, model, m.parents, m.lrot[key], m.lpos[key], m.end_sites, pos_ok, up)
+    rt.ground(*rt.to_model(m.lrot, m.lpos))
+    return rt
+
+
+def _angle(a: Array, b: Array) -> Array:
+    return np.degrees(2.0 * np.arccos(np.clip(np.abs(quat.dot(quat.normalize(a), quat.normalize(b))), 0.0, 1.0)))
+
+
+# ---------------------------------------------------------------- names
+
+
+@pytest.mark.parametrize(
+    "name, side, stem",
+    [
+        ("mixamorig:LeftUpLeg", "l", "upleg"), ("mixamorig1:RightToeBase", "r", "toebase"), ("CC_Base_R_Calf", "r", "calf"),
+        ("thigh.L", "l", "thigh"), ("DEF-shin.R", "r", "shin"), ("lShin", "l", "shin"), ("rButtock", "r", "buttock"),
+        ("LHipJoint", "l", "hipjoint"), ("spine_01", None, "spine"), ("L_Ankle", "l", "ankle"), ("calf_l", "l", "calf"),
+        ("UpperLeg_L", "l", "upperleg"), ("LeftHandIndex1", "l", "handindex"), ("Hips", None, "hips"),
+        ("CC_Base_L_ThighTwist01", "l", "thightwist"), ("Armature|Hips", None, "hips"), ("Left", None, "left"),
+    ],
+)  # fmt: skip
+def test_parse_name(name: str, side: str | None, stem: str) -> None:
+    assert rig.parse_name(name) == (side, stem)
+
+
+@pytest.mark.parametrize("convention", sorted(CONVENTIONS))
+def test_every_convention_maps_every_bandai_joint(convention: str, walk: Motion, model: rig.ModelRig) -> None:
+    names = CONVENTIONS[convention]
+    assert len(names) == len(BANDAI)
+    rm = rig.map_rig(names, walk.parents, model)
+    # joint k of the renamed clip plays model joint k; the model's static root has no role
+    assert rm.clip_of[0] == -1 and list(rm.clip_of[1:]) == list(range(1, len(BANDAI)))
+    assert rm.carried == (0,)
+
+
+def test_model_roles_cover_the_bandai_skeleton(model: rig.ModelRig) -> None:
+    assert model.role_of[0] == "" and all(model.role_of[1:])
+    assert model.role_of[model.names.index("Toes_R")] == "toes_r"
+    assert model.leg_length == pytest.approx(80.07, abs=0.05)
+
+
+def test_real_foreign_rigs_are_recognised() -> None:
+    idle = read_bvh(REACTIDLE)
+    r = {k: idle.names[v] for k, v in rig.recognise(idle.names, idle.parents).items()}
+    assert r == {
+        "hips": "pelvis", "spine": "spine", "chest": "spine.001", "neck": "neck", "head": "face",
+        "shoulder_l": "shoulder.L", "upper_arm_l": "upper_arm.L", "lower_arm_l": "forearm.L",
+        "shoulder_r": "shoulder.R", "upper_arm_r": "upper_arm.R", "lower_arm_r": "forearm.R",
+        "upper_leg_l": "thigh.L", "lower_leg_l": "shin.L", "foot_l": "foot.L",
+        "upper_leg_r": "thigh.R", "lower_leg_r": "shin.R", "foot_r": "foot.R",
+    }  # fmt: skip
+    cmu = read_bvh(SALSA)
+    r = {k: cmu.names[v] for k, v in rig.recognise(cmu.names, cmu.parents).items()}
+    assert r["hips"] == "hip" and r["spine"] == "abdomen" and r["chest"] == "chest" and r["head"] == "head"
+    assert (r["upper_leg_l"], r["lower_leg_l"], r["foot_l"]) == ("lThigh", "lShin", "lFoot")
+    assert (r["shoulder_r"], r["upper_arm_r"], r["lower_arm_r"], r["hand_r"]) == ("rCollar", "rShldr", "rForeArm", "rHand")
+    assert "toes_l" not in r  # the CMU rig has none: its feet are leaves
+
+
+def test_smpl_chain_shift_and_weak_hip() -> None:
+    """SMPL calls the upper arm 'Shoulder' and the toes 'Foot': the chain order decides."""
+    names = ["Pelvis", "L_Hip", "L_Knee", "L_Ankle", "L_Foot", "R_Hip", "R_Knee", "R_Ankle", "R_Foot",
+             "Spine1", "Neck", "Head", "L_Collar", "L_Shoulder", "L_Elbow", "L_Wrist", "L_Hand",
+             "R_Collar", "R_Shoulder", "R_Elbow", "R_Wrist", "R_Hand"]  # fmt: skip
+    parents = [-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 9, 12, 13, 14, 15, 9, 17, 18, 19, 20]
+    r = {k: names[v] for k, v in rig.recognise(names, np.array(parents)).items()}
+    assert (r["shoulder_l"], r["upper_arm_l"], r["lower_arm_l"], r["hand_l"]) == ("L_Collar", "L_Shoulder", "L_Elbow", "L_Wrist")
+    assert (r["upper_leg_r"], r["foot_r"], r["toes_r"]) == ("R_Hip", "R_Ankle", "R_Foot")
+    assert r["chest"] == "Spine1" and r["hips"] == "Pelvis" and "spine" not in r
+
+
+def test_not_a_humanoid() -> None:
+    names = ["root", "a", "b", "c"]
+    with pytest.raises(rig.RigError) as e:
+        rig.recognise(names, np.array([-1, 0, 1, 2]))
+    assert e.value.code == "not_humanoid" and "upper_leg_l" in e.value.details["missing_roles"]
+
+
+def test_joint_map_overrides_and_its_errors(walk: Motion, model: rig.ModelRig) -> None:
+    names = list(walk.names)
+    names[names.index("UpperLeg_L")] = "bone_7"  # unrecognisable
+    with pytest.raises(rig.RigError) as e:
+        rig.map_rig(names, walk.parents, model)
+    assert e.value.code == "not_humanoid"
+    rm = rig.map_rig(names, walk.parents, model, {"bone_7": "UpperLeg_L"})  # partial map
+    assert rm.clip_of[model.names.index("UpperLeg_L")] == names.index("bone_7")
+    with pytest.raises(rig.RigError) as e:
+        rig.map_rig(names, walk.parents, model, {"nope": "UpperLeg_L"})
+    assert e.value.code == "invalid_joint_map" and e.value.details["unknown"] == ["nope"]
+    with pytest.raises(rig.RigError) as e:
+        rig.map_rig(names, walk.parents, model, {"bone_7": "Tail"})
+    assert e.value.code == "invalid_joint_map" and e.value.details["unknown_model_joints"] == ["Tail"]
+    with pytest.raises(rig.RigError) as e:  # two legs onto one joint
+        rig.map_rig(names, walk.parents, model, {"bone_7": "UpperLeg_L", "UpperLeg_R": "UpperLeg_L"})
+    assert e.value.code == "invalid_joint_map" and e.value.details["model_joint"] == "UpperLeg_L"
+    with pytest.raises(rig.RigError) as e:  # a left foot placed under the right knee
+        rig.map_rig(list(walk.names), walk.parents, model, {"Foot_R": "Foot_L", "Foot_L": "Foot_R"})
+    assert e.value.code == "hierarchy_mismatch"
+
+
+# ---------------------------------------------------------------- the transfer
+
+
+def test_bandai_through_the_retarget_keeps_every_world_position(walk: Motion, layout: Layout, model: rig.ModelRig) -> None:
+    rt = _fit(walk, model)
+    assert rt.up_axis == "y" and rt.scale == pytest.approx(1.0, abs=1e-6)
+    r, p = rt.to_model(walk.lrot, walk.lpos)
+    _, g0 = fk(walk.lrot, walk.lpos, walk.parents)
+    _, g1 = fk(r, p, layout.parents)
+    # the floor shift is the only change: Bandai's lowest ankle sits where the model expects it
+    assert abs(rt.floor) < 0.05
+    # (joints other than the trajectory sit at the model's OFFSETs: Bandai's channels differ by ~1e-5)
+    np.testing.assert_allclose(g1[:, 1:] - [0.0, rt.floor, 0.0], g0[:, 1:], atol=1e-4)
+
+
+def test_round_trip_reproduces_the_key_frames(model: rig.ModelRig) -> None:
+    """clip -> model skeleton -> clip with no generation: the key frames come back to 1e-4
+    (rotations) and 1e-3 cm, extra joints included."""
+    rng = np.random.default_rng(0)
+    for m in (read_bvh(REACTIDLE), read_bvh(SALSA), add_leaf(reorient(read_bvh(WALK), rng), "Hand_L", "Finger", (3.0, 0.0, 0.0), rng)):
+        rt = _fit(m, model, key=0)
+        k0, k1 = (m.lrot[0], m.lpos[0]), (m.lrot[-1], m.lpos[-1])
+        r, p = rt.to_model(m.lrot[[0, -1]], m.lpos[[0, -1]])
+        cr, cp = rt.to_clip(r, p, k0, k1, np.array([0.0, 1.0]))
+        assert _angle(cr, m.lrot[[0, -1]]).max() < np.degrees(1e-4)
+        np.testing.assert_allclose(cp, m.lpos[[0, -1]], atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["reoriented", "extra-joints", "z-up-metres", "mixamo-extra-reoriented-inches"])
+def test_the_model_sees_the_same_motion_on_any_variant(variant: str, walk: Motion, model: rig.ModelRig) -> None:
+    """Joint frames, inserted joints, moving extra joints, the up axis and the units of a rig
+    change nothing the model sees (beyond float noise)."""
+    rng = np.random.default_rng(1)
+    plain = reorient(walk, np.random.default_rng(99))  # the retarget path, not the native one
+    m = plain
+    if variant == "reoriented":
+        m = reorient(walk, rng)
+    if variant in ("extra-joints", "mixamo-extra-reoriented-inches"):
+        m = insert_joint(m, "Hips", "Pelvis", ["UpperLeg_L", "UpperLeg_R"], offset=(0.0, -3.0, 0.0))
+        m = insert_joint(m, "Spine", "Spine1", ["Chest"])
+        m = add_leaf(m, "UpperLeg_L", "ThighTwist_L", (10.0, 0.0, 0.0), rng)
+        m = add_leaf(m, "Hand_R", "Index1_R", (5.0, 1.0, 0.0), rng)
+    if variant == "z-up-metres":
+        m = z_up(m, 0.01)
+    if variant == "mixamo-extra-reoriented-inches":
+        m = reorient(z_up(m, 1.0 / 2.54), rng)
+        mix = dict(zip(BANDAI, CONVENTIONS["mixamo"], strict=True))
+        m = renamed(m, [mix.get(n, "mixamorig:" + n) for n in m.names])
+    want = _fit(plain, model)
+    got = _fit(m, model)
+    assert got.up_axis == ("z" if "z-up" in variant or "inches" in variant else "y")
+    r0, p0 = want.to_model(plain.lrot, plain.lpos)
+    r1, p1 = got.to_model(m.lrot, m.lpos)
+    assert _angle(r1, r0).max() < 1e-4
+    np.testing.assert_allclose(p1, p0, atol=1e-4)
+
+
+def test_to_clip_writes_the_model_pose_onto_the_rig(model: rig.ModelRig, layout: Layout) -> None:
+    """Generated model frames come back with the model joints' world rotations and the hips'
+    world position, and extra joints keep their interpolated local rotations."""
+    rng = np.random.default_rng(2)
+    m = add_leaf(insert_joint(reorient(read_bvh(WAVE), rng), "Hips", "Pelvis", ["UpperLeg_L", "UpperLeg_R"]), "Head", "Hat", (0.0, 10.0, 0.0), rng)
+    rt = _fit(m, model)
+    mid = m.num_frames // 2
+    r, p = rt.to_model(m.lrot[mid : mid + 5], m.lpos[mid : mid + 5])
+    k0, k1 = (m.lrot[0], m.lpos[0]), (m.lrot[-1], m.lpos[-1])
+    u = np.linspace(0.2, 0.6, 5)
+    cr, cp = rt.to_clip(r, p, k0, k1, u)
+    _, g_want = fk(m.lrot[mid : mid + 5], m.lpos[mid : mid + 5], m.parents)
+    _, g_got = fk(cr, cp, m.parents)
+    mapped = [int(c) for c in rt.rig.clip_of if c >= 0]
+    np.testing.assert_allclose(g_got[:, mapped], g_want[:, mapped], atol=1e-6)
+    hat = m.names.index("Hat")
+    want_hat = quat.slerp(k0[0][hat], k1[0][hat], u[:, None])
+    assert _angle(cr[:, hat], want_hat).max() < 1e-6
+
+
+def test_up_axis_option_and_its_check(walk: Motion, model: rig.ModelRig) -> None:
+    m = z_up(walk, 1.0)
+    assert _fit(m, model, up="z").up_axis == "z"
+    with pytest.raises(rig.RigError) as e:
+        _fit(m, model, up="w")
+    assert e.value.code == "invalid_up_axis"
+
+
+def test_units_give_the_same_scale_free_fit(walk: Motion, model: rig.ModelRig) -> None:
+    cm = _fit(walk, model)
+    for s in (0.01, 0.1, 1 / 2.54, 10.0):
+        other = _fit(z_up(walk, s), model)
+        assert other.scale * s == pytest.approx(cm.scale, rel=1e-9)
+        assert other.floor == pytest.approx(cm.floor, abs=1e-6)
+
+
+def test_retarget_clip_for_training_data(layout: Layout) -> None:
+    idle = read_bvh(REACTIDLE)
+    lrot, lpos, present = rig.retarget_clip(idle, layout)
+    assert lrot.shape == (int(np.floor((idle.num_frames - 1) * 30.0 / idle.fps + 1e-9)) + 1, 22, 4)
+    assert not present[layout.names.index("Toes_L")] and not present[layout.names.index("Hand_R")]
+    assert present[layout.names.index("Foot_L")]
+    _, g = fk(lrot, lpos, layout.parents)
+    # in model units, Y up, feet on the model's floor: the ankle's lowest point as Bandai's
+    assert g[:, [16, 20], 1].min() == pytest.approx(rig.ANKLE_HEIGHT * 80.0665, abs=0.05)
+    assert 70.0 < g[:, 1, 1].mean() < 100.0
+
+
+# ---------------------------------------------------------------- resampling
+
+
+def test_resample_matches_scipy_slerp_and_keeps_integer_frames() -> None:
+    rng = np.random.default_rng(3)
+    lrot = quat.normalize(rng.normal(size=(6, 3, 4)))
+    lpos = rng.normal(size=(6, 3, 3))
+    at = np.array([0.0, 0.25, 1.5, 2.0, 4.75, 5.0, 7.0, -1.0])
+    r, p = resample(lrot, lpos, at)
+    assert np.array_equal(r[[0, 3, 5]], lrot[[0, 2, 5]]) and np.array_equal(p[[0, 3, 5]], lpos[[0, 2, 5]])
+    np.testing.assert_array_equal(r[6], lrot[5])  # clamped
+    np.testing.assert_array_equal(r[7], lrot[0])
+    for j in range(3):
+        xyzw = np.roll(lrot[:, j], -1, axis=-1)
+        ref = Slerp(np.arange(6), Rotation.from_quat(xyzw))(np.clip(at, 0, 5)).as_quat()
+        assert _angle(r[:, j], np.roll(ref, 1, axis=-1)).max() < 1e-5
+    np.testing.assert_allclose(p[1], 0.75 * lpos[0] + 0.25 * lpos[1])
+
+
+@pytest.mark.parametrize("n, src, dst, want", [(30, 30.0, 30.0, 30), (59, 60.0, 30.0, 29), (119, 120.0, 30.0, 29), (9, 30.0, 120.0, 39), (1, 120.0, 30.0, 1)])
+def test_frame_count_keeps_the_duration(n: int, src: float, dst: float, want: int) -> None:
+    assert frame_count(n, src, dst) == want
