@@ -147,3 +147,127 @@ def test_fast_window_equals_cut_window(cache):
         lr, lp = c.lrot[s : s + need].astype(float), c.lpos[s : s + need].astype(float)
         for a, b in zip(cut_window(lr, lp, 0, n, layout), fast_window(c.lrot, c.lpos, sampler.gpos, s, n, layout), strict=True):
             np.testing.assert_allclose(a, b, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def multi_cache(cache, tmp_path_factory) -> Path:
+    """The fixture cache as if from two sources: source "b" (the long walk) has no toes; the
+    turning walk is a held-out content."""
+    from dmin.motion.dataset import HELDOUT, TRAIN
+
+    out = tmp_path_factory.mktemp("multi") / "multi.npz"
+    with np.load(cache) as z:
+        d = {k: z[k] for k in z.files}
+    names = d["clip_name"].tolist()
+    d["source"] = np.array(["b" if "walk_normal" in n else "a" for n in names])
+    d["present"] = np.ones((4, 22), dtype=bool)
+    toes = [d["names"].tolist().index(j) for j in ("Toes_L", "Toes_R")]
+    d["present"][names.index("dataset-2_walk_normal_010")][toes] = False
+    d["split"] = np.full(4, TRAIN, dtype=np.int8)
+    turn = names.index("dataset-2_walk-turn-left_exhausted_038")
+    d["split"][turn] = HELDOUT
+    d["heldout"] = np.array(["content:walk-turn-left" if i == turn else "" for i in range(4)])
+    np.savez(out, **d)
+    return out
+
+
+def test_losses_skip_absent_joints(cache):
+    """A loss does not change when an absent joint's values change (in the output or the
+    ground truth), and does when a present joint's do."""
+    from dmin.motion.dataset import load_cache
+    from dmin.motion.image import Layout
+    from dmin.training.data import WindowSampler
+    from dmin.training.losses import LossWeights, reconstruction_losses
+
+    c = load_cache(cache)
+    layout = Layout.from_skeleton(c.names, c.parents, c.offsets)
+    present = np.ones((4, 22), dtype=bool)
+    absent = [c.names.index(j) for j in ("Toes_L", "Hand_R")]
+    present[:, absent] = False
+    b = WindowSampler(c.lrot, c.lpos, c.clip_start, c.clip_len, layout, seed=0, present=present).sample(6, gaps=np.array([5, 9, 15, 20, 30, 12]))
+    J, D = 22, layout.width
+    gen = torch.Generator().manual_seed(0)
+    mean, std = torch.zeros(D), torch.ones(D)
+    target = torch.from_numpy(b.target)
+    gap = torch.from_numpy(b.mask[..., 0])
+    out = target + 0.1 * torch.randn(target.shape, generator=gen)
+    ref = torch.from_numpy(b.ref_lpos.astype(np.float32))
+    pres, cols = torch.from_numpy(b.present), torch.from_numpy(b.cols)
+    pos_std = torch.full((J, 3), 10.0)
+
+    def losses(o: torch.Tensor, t: torch.Tensor) -> dict[str, float]:
+        o = torch.where(gap[..., None] > 0.5, o, t)  # composited, as the generator returns it
+        terms = reconstruction_losses(o, (o - mean) / std, t, (t - mean) / std, gap, ref, layout.parents, layout.root, pos_std, LossWeights(), pres, cols)
+        return {k: float(v) for k, v in terms.items()}
+
+    base = losses(out, target)
+    cols_absent = [4 * j + k for j in absent for k in range(4)]
+    toe_col = 4 * J + 3 + 3 * layout.leg_joints.index(absent[0])
+    cols_absent += [toe_col, toe_col + 1, toe_col + 2]
+    o2, t2 = out.clone(), target.clone()
+    o2[..., cols_absent] = torch.randn(o2[..., cols_absent].shape, generator=gen)
+    t2[..., cols_absent] = torch.randn(t2[..., cols_absent].shape, generator=gen)
+    changed = losses(o2, t2)
+    for k, v in base.items():
+        assert changed[k] == pytest.approx(v, rel=1e-5, abs=1e-7), k
+    o3 = out.clone()
+    o3[..., 4 * c.names.index("LowerArm_L")] += 0.5
+    assert losses(o3, target)["mask"] > base["mask"]
+    # Without masks every joint counts.
+    full = reconstruction_losses(out, out, target, target, gap, ref, layout.parents, layout.root, pos_std, LossWeights())
+    masked_all = reconstruction_losses(
+        out, out, target, target, gap, ref, layout.parents, layout.root, pos_std, LossWeights(),
+        torch.ones_like(pres), torch.ones_like(cols),
+    )  # fmt: skip
+    for k in full:
+        torch.testing.assert_close(full[k], masked_all[k], rtol=1e-5, atol=1e-6)
+
+
+def test_train_several_sources_weights_augment_heldout(multi_cache, tmp_path):
+    from dmin.training.data import Augment
+
+    cfg = _cfg(multi_cache, tmp_path / "multi", 2)
+    cfg.source_weights = {"a": 0.3, "b": 0.7}
+    cfg.augment = Augment(mirror=True, speed_min=0.8, speed_max=1.2, yaw_deg=3.0)
+    cfg.heldout_windows = 8
+    train_generator(cfg, GeneratorConfig(**vars(TINY)))
+    _, _, ck = load_generator(tmp_path / "multi" / "last.pt")
+    assert ck["train_config"]["source_weights"] == {"a": 0.3, "b": 0.7}
+    assert ck["train_config"]["augment"]["mirror"] is True
+    assert ck["data"]["heldout"] == ["content:walk-turn-left"]
+    assert set(ck["data"]["sources"]) == {"a", "b"}
+    rows = list(csv.DictReader((tmp_path / "multi" / "log.csv").open()))
+    assert np.isfinite(float(rows[-1]["heldout[content:walk-turn-left]_pos"]))
+    assert np.isfinite(float(rows[-1]["heldout[content:walk-turn-left]_interp_pos"]))
+
+    bad = _cfg(multi_cache, tmp_path / "bad", 1)
+    bad.source_weights = {"a": 1.0}
+    with pytest.raises(ValueError, match="leave out"):
+        train_generator(bad, GeneratorConfig(**vars(TINY)))
+    bad.source_weights = {"a": 1.0, "b": 1.0, "zz": 1.0}
+    with pytest.raises(ValueError, match="does not have"):
+        train_generator(bad, GeneratorConfig(**vars(TINY)))
+
+    acfg = AINTrainConfig(cache=str(multi_cache), out=str(tmp_path / "ain"), steps=2, batch=8, val_every=2, val_windows=8, threads=1,
+                          source_weights={"a": 0.5, "b": 0.5}, augment=Augment(mirror=True))  # fmt: skip
+    train_ain(acfg, AINConfig(channels=8, classes=(5, 25)))
+    assert load_ain(tmp_path / "ain" / "last.pt")[2]["data"]["heldout"] == ["content:walk-turn-left"]
+
+
+def test_cli_training_options(multi_cache, tmp_path):
+    import argparse
+
+    from dmin.training.cli import register
+
+    parser = argparse.ArgumentParser(prog="dmin")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args([
+        "train", "generator", "--cache", str(multi_cache), "--out", str(tmp_path / "g"), "--steps", "1", "--batch", "2",
+        "--val-every", "1", "--channels", "8", "--max-channels", "8", "--threads", "1",
+        "--source-weights", "a=0.4,b=0.6", "--mirror", "--speed", "0.9,1.1", "--yaw-jitter", "2",
+    ])  # fmt: skip
+    assert args.func(args) == 0
+    _, _, ck = load_generator(tmp_path / "g" / "last.pt")
+    tc = ck["train_config"]
+    assert tc["source_weights"] == {"a": 0.4, "b": 0.6}
+    assert tc["augment"] == {"mirror": True, "speed_min": 0.9, "speed_max": 1.1, "yaw_deg": 2.0}

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dmin.training.data import Augment
 
 _LOSSES = ("mask", "overlap", "smooth", "bpe", "ssim", "grot", "adv", "pos")
 
@@ -49,6 +53,30 @@ def _common(p: argparse.ArgumentParser, steps: int, batch: int, out: str) -> Non
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--no-resume", action="store_true", help="start over even if the run folder has a checkpoint")
+    p.add_argument(
+        "--source-weights", default="", metavar="NAME=W,...",
+        help="probability of drawing a window from each source of the cache (default: in proportion to their windows)",
+    )  # fmt: skip
+    p.add_argument("--mirror", action="store_true", help="augment: mirror half the windows left/right")
+    p.add_argument("--speed", default="1,1", metavar="MIN,MAX", help="augment: play windows at a speed in [MIN, MAX] (e.g. 0.8,1.2)")
+    p.add_argument("--yaw-jitter", type=float, default=0.0, metavar="DEG", help="augment: heading jitter after canonicalisation")
+
+
+def _weights(text: str) -> dict[str, float]:
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--source-weights: expected NAME=W, got {item!r}")
+        out[name.strip()] = float(value)
+    return out
+
+
+def _augment(args: argparse.Namespace) -> Augment:
+    from dmin.training.data import Augment
+
+    lo, _, hi = args.speed.partition(",")
+    return Augment(mirror=args.mirror, speed_min=float(lo), speed_max=float(hi or lo), yaw_deg=args.yaw_jitter)
 
 
 def _run_generator(args: argparse.Namespace) -> int:
@@ -65,6 +93,7 @@ def _run_generator(args: argparse.Namespace) -> int:
         cache=args.cache, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, lr_step=args.lr_step,
         d_lr=args.d_lr, gan=not args.no_gan, max_minutes=args.max_minutes, val_every=args.val_every, seed=args.seed, threads=args.threads,
         device=args.device, resume=not args.no_resume, weights=weights,
+        source_weights=_weights(args.source_weights), augment=_augment(args),
     )  # fmt: skip
     widths = {k: getattr(args, k) for k in ("channels", "levels", "growth", "max_channels") if getattr(args, k) is not None}
     mc = GeneratorConfig(
@@ -81,6 +110,7 @@ def _run_ain(args: argparse.Namespace) -> int:
     cfg = AINTrainConfig(
         cache=args.cache, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, val_every=args.val_every,
         seed=args.seed, threads=args.threads, device=args.device, resume=not args.no_resume,
+        source_weights=_weights(args.source_weights), augment=_augment(args),
     )  # fmt: skip
     train_ain(cfg, AINConfig(classes=tuple(int(c) for c in args.classes.split(","))))
     return 0

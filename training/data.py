@@ -2,7 +2,11 @@
 
 A window is ``context`` frames, a gap of n frames and ``context`` frames, canonicalised at the
 last frame before the gap (:func:`motion.image.make_window`). The sampler draws clips in
-proportion to the number of windows they hold, so long takes are not under-sampled.
+proportion to the number of windows they hold, so long takes are not under-sampled; with source
+weights, it first draws a source with its given probability, then a clip of that source in
+proportion to its windows. Each window carries its clip's ``present`` mask (which joints are
+real, :mod:`motion.dataset`), so that the losses can skip the joints a rig mapping invented.
+Augmentations (:mod:`training.augment`, each off by default) act on a window's raw frames.
 """
 
 from __future__ import annotations
@@ -14,20 +18,59 @@ from dmin.motion import quat
 from dmin.motion.canonical import canonicalize
 from dmin.motion.image import Layout, encode, place
 from dmin.motion.kinematics import fk
+from dmin.training.augment import Mirror, span, speed_window
 
 Array = np.ndarray
 
 
 @dataclass
+class Augment:
+    """Training-time augmentation switches (all off by default).
+
+    mirror: left/right mirroring of half the windows (joint pairs swapped);
+    speed_min, speed_max: each window plays its clip at a speed drawn uniformly from this range
+    (resampled with SLERP), 1.0-1.0 = off;
+    yaw_deg: a heading jitter, uniform in +-yaw_deg, applied after canonicalisation. A yaw of
+    the whole clip before it would change nothing: canonicalisation turns every window to
+    face +X at its last context frame (tested), so the jitter is the one root rotation that
+    the network can see; the service never sends such a window, so it is a regulariser only.
+    """
+
+    mirror: bool = False
+    speed_min: float = 1.0
+    speed_max: float = 1.0
+    yaw_deg: float = 0.0
+
+    @property
+    def speed(self) -> bool:
+        return self.speed_min != 1.0 or self.speed_max != 1.0
+
+
+@dataclass
 class Batch:
     """motion (B, T, D) canvas with the gap unknown, target (B, T, D) the ground truth canvas,
-    mask (B, T, 2), ref_lpos (B, J, 3), gaps (B,) int."""
+    mask (B, T, 2), ref_lpos (B, J, 3), gaps (B,) int, present (B, J) 1.0 for the joints the
+    clip really has, cols (B, D) the same per image column (:func:`column_mask`)."""
 
     motion: Array
     target: Array
     mask: Array
     ref_lpos: Array
     gaps: Array
+    present: Array
+    cols: Array
+
+
+def column_mask(present: Array, layout: Layout) -> Array:
+    """Which image columns are real: present (..., J) -> (..., D) float32. A joint's four
+    quaternion columns follow the joint; the root position is always real; a leg joint's
+    position columns follow the leg joint (a clip without toes has no toe positions)."""
+    p = np.asarray(present, dtype=np.float32)
+    lead = p.shape[:-1]
+    q = np.repeat(p, 4, axis=-1)
+    root = np.ones((*lead, 3), dtype=np.float32)
+    legs = np.repeat(p[..., layout.leg_joints], 3, axis=-1)
+    return np.concatenate([q, root, legs], axis=-1)
 
 
 def gap_lengths(rng: np.random.Generator, size: int, max_gap: int, short: int = 45, p_short: float = 0.8) -> Array:
@@ -50,12 +93,15 @@ def cut_window(lrot: Array, lpos: Array, start: int, n: int, layout: Layout) -> 
     return canvas, target, mask, lp[c - 1]
 
 
-def fast_window(lrot: Array, lpos: Array, gpos: Array, start: int, n: int, layout: Layout) -> tuple[Array, Array, Array, Array]:
+def fast_window(
+    lrot: Array, lpos: Array, gpos: Array, start: int, n: int, layout: Layout, yaw: float = 0.0
+) -> tuple[Array, Array, Array, Array]:
     """:func:`cut_window` without per-window FK, for the training loop.
 
     Canonicalising only moves joint 0 rigidly, so the image of a window is the clip's
     precomputed world positions (gpos (N, J, 3)) and local rotations under one rotation about
-    the up axis. Must equal cut_window (tested).
+    the up axis. Must equal cut_window (tested). ``yaw`` (radians) turns the canonical window
+    about the up axis (the heading-jitter augmentation).
     """
     c = layout.context
     stop = start + 2 * c + n
@@ -63,7 +109,7 @@ def fast_window(lrot: Array, lpos: Array, gpos: Array, start: int, n: int, layou
     g_ref = gpos[r].astype(np.float64)
     left = g_ref[layout.hips[0]] - g_ref[layout.hips[1]]
     fwd = np.array([-left[2], 0.0, left[0]])  # cross(left, up) on the ground plane
-    rot = quat.from_angle_axis(np.arctan2(fwd[2], fwd[0]), np.array([0.0, 1.0, 0.0]))
+    rot = quat.from_angle_axis(np.arctan2(fwd[2], fwd[0]) + yaw, np.array([0.0, 1.0, 0.0]))
     ground = g_ref[layout.root].copy()
     ground[1] = 0.0
     q = lrot[start:stop].astype(np.float64)
@@ -88,43 +134,115 @@ def fast_window(lrot: Array, lpos: Array, gpos: Array, start: int, n: int, layou
 class WindowSampler:
     """Random windows from a set of clips.
 
-    lrot (N, J, 4), lpos (N, J, 3): all frames; starts, lengths (C,): the clips to draw from.
-    World positions of all frames are computed once so that a window costs no FK.
+    lrot (N, J, 4), lpos (N, J, 3): all frames; starts, lengths (C,): the clips to draw from;
+    present (C, J) bool: their real joints (default all); source (C,) int and source_weights
+    (S,): the probability of drawing from each source (default: clips in proportion to their
+    windows, whatever their source). World positions of all frames are computed once so that
+    a window costs no FK (a speed-augmented window costs one).
     """
 
-    def __init__(self, lrot: Array, lpos: Array, starts: Array, lengths: Array, layout: Layout, seed: int = 0) -> None:
+    def __init__(
+        self,
+        lrot: Array,
+        lpos: Array,
+        starts: Array,
+        lengths: Array,
+        layout: Layout,
+        seed: int = 0,
+        present: Array | None = None,
+        source: Array | None = None,
+        source_weights: Array | None = None,
+        augment: Augment | None = None,
+    ) -> None:
         self.lrot, self.lpos = lrot, lpos
         self.starts, self.lengths = np.asarray(starts), np.asarray(lengths)
         self.layout = layout
         self.rng = np.random.default_rng(seed)
+        C, J = len(self.starts), layout.num_joints
+        self.present = np.ones((C, J), dtype=bool) if present is None else np.asarray(present, dtype=bool).reshape(C, J)
+        self.source = np.zeros(C, dtype=np.int64) if source is None else np.asarray(source, dtype=np.int64)
+        self.source_weights = None if source_weights is None else np.asarray(source_weights, dtype=np.float64)
+        self.augment = augment or Augment()
         self.gpos = np.empty(lpos.shape, dtype=np.float32)
         for a in range(0, len(lrot), 65536):
             self.gpos[a : a + 65536] = fk(lrot[a : a + 65536].astype(np.float64), lpos[a : a + 65536].astype(np.float64), layout.parents)[1]
+        self.mirror: Mirror | None = None
+        if self.augment.mirror:
+            frames = np.concatenate([lrot[s : s + n] for s, n in zip(self.starts, self.lengths, strict=True)])
+            sample = frames[:: max(1, len(frames) // 4096)]
+            self.mirror = Mirror.fit(layout.names, layout.parents, np.asarray(layout.offsets), sample, layout.root)
+
+    def _pick(self, length: int) -> tuple[int, int]:
+        """(clip index, absolute start frame) of ``length`` frames of a random clip."""
+        room = np.maximum(self.lengths - length + 1, 0)
+        if room.sum() == 0:
+            raise ValueError(f"no clip is long enough for {length} frames")
+        if self.source_weights is None:
+            p = room / room.sum()
+        else:
+            per = np.bincount(self.source, weights=room, minlength=len(self.source_weights))
+            w = np.where(per > 0, self.source_weights, 0.0)
+            if w.sum() <= 0:
+                raise ValueError(f"no weighted source has a clip of {length} frames")
+            p = room / np.maximum(per[self.source], 1.0) * (w / w.sum())[self.source]
+            p = p / p.sum()
+        i = self.rng.choice(len(room), p=p)
+        return int(i), int(self.starts[i] + self.rng.integers(0, room[i]))
 
     def draw(self, n: int) -> tuple[int, int]:
-        """A clip start frame (absolute) for a window of gap n."""
+        """A clip start frame (absolute) for a window of gap n (no augmentation)."""
         need = 2 * self.layout.context + n
-        room = np.maximum(self.lengths - need + 1, 0)
-        if room.sum() == 0:
-            raise ValueError(f"no clip is long enough for a gap of {n}")
-        i = self.rng.choice(len(room), p=room / room.sum())
-        return int(self.starts[i] + self.rng.integers(0, room[i])), need
+        try:
+            return self._pick(need)[1], need
+        except ValueError:
+            raise ValueError(f"no clip is long enough for a gap of {n}") from None
 
     @property
     def max_gap(self) -> int:
         """The longest gap these clips can hold (the layout's maximum on real data)."""
-        return int(min(self.layout.max_gap, self.lengths.max() - 2 * self.layout.context))
+        top = self.lengths.max()
+        if self.augment.speed:
+            # The fastest speed needs the most clip frames per window frame.
+            top = int((top - 1) / max(self.augment.speed_max, 1.0)) + 1
+        return int(min(self.layout.max_gap, top - 2 * self.layout.context))
+
+    def frames(self, n: int) -> tuple[Array, Array, Array, int, Array]:
+        """Raw frames of one (augmented) window of gap n: (lrot, lpos, gpos, start, present (J,)),
+        the window being frames [start, start + 2C + n) of the arrays."""
+        aug = self.augment
+        need = 2 * self.layout.context + n
+        speed = float(self.rng.uniform(aug.speed_min, aug.speed_max)) if aug.speed else 1.0
+        if speed != 1.0 and span(need, speed) > self.lengths.max():
+            speed = 1.0
+        i, s = self._pick(span(need, speed) if speed != 1.0 else need)
+        present = self.present[i]
+        lrot, lpos, gpos, start = self.lrot, self.lpos, self.gpos, s
+        if speed != 1.0:
+            m = span(need, speed)
+            lrot, lpos, gpos = speed_window(lrot[s : s + m], lpos[s : s + m], self.layout.parents, need, speed)
+            start = 0
+        if self.mirror is not None and self.rng.random() < 0.5:
+            r, p, g = self.mirror.apply(lrot[start : start + need], lpos[start : start + need], gpos[start : start + need])
+            assert g is not None
+            lrot, lpos, gpos, start = r, p, g, 0
+            present = present[self.mirror.swap]
+        return lrot, lpos, gpos, start, present
+
+    def window(self, n: int) -> tuple[Array, Array, Array, Array, Array]:
+        """One training window of gap n: (canvas, target, mask, ref_lpos, present (J,))."""
+        lrot, lpos, gpos, start, present = self.frames(n)
+        aug = self.augment
+        yaw = float(np.deg2rad(self.rng.uniform(-aug.yaw_deg, aug.yaw_deg))) if aug.yaw_deg > 0 else 0.0
+        return (*fast_window(lrot, lpos, gpos, start, n, self.layout, yaw), present)
 
     def sample(self, batch: int, gaps: Array | None = None) -> Batch:
         if gaps is None:
             top = self.max_gap
             gaps = gap_lengths(self.rng, batch, top, short=min(45, top))
-        items = []
-        for n in gaps:
-            s, need = self.draw(int(n))
-            items.append(fast_window(self.lrot, self.lpos, self.gpos, s, int(n), self.layout))
-        motion, target, mask, ref = (np.stack(x) for x in zip(*items, strict=True))
-        return Batch(motion, target, mask, ref, np.asarray(gaps))
+        items = [self.window(int(n)) for n in gaps]
+        motion, target, mask, ref, present = (np.stack(x) for x in zip(*items, strict=True))
+        present = present.astype(np.float32)
+        return Batch(motion, target, mask, ref, np.asarray(gaps), present, column_mask(present, self.layout))
 
 
 def fixed_windows(sampler: WindowSampler, count: int, gaps: tuple[int, ...] = (5, 15, 30, 45)) -> Batch:
@@ -134,11 +252,18 @@ def fixed_windows(sampler: WindowSampler, count: int, gaps: tuple[int, ...] = (5
 
 
 def normalisation(sampler: WindowSampler, windows: int = 2048, eps_quat: float = 0.05, eps_pos: float = 2.0) -> tuple[Array, Array]:
-    """Per-column mean and std (D,) of target canvases, floored so that nearly constant columns
-    (the hierarchy root's rotation, for one) are not blown up."""
+    """Per-column mean and std (D,) of target canvases over the windows whose clips have the
+    column's joint, floored so that nearly constant columns (the hierarchy root's rotation,
+    for one) are not blown up."""
     b = sampler.sample(windows)
-    x = b.target.reshape(-1, b.target.shape[-1]).astype(np.float64)
-    mean, std = x.mean(0), x.std(0)
+    x = b.target.astype(np.float64)
+    # Only the real joints' columns count: a rig mapping's stand-in joints (toes held at rest)
+    # would shrink the std of those columns and blow up their normalised values.
+    w = np.broadcast_to(b.cols[:, None, :], x.shape).reshape(-1, x.shape[-1]).astype(np.float64)
+    x = x.reshape(-1, x.shape[-1])
+    n = np.maximum(w.sum(0), 1.0)
+    mean = (w * x).sum(0) / n
+    std = np.sqrt((w * (x - mean) ** 2).sum(0) / n)
     q = 4 * sampler.layout.num_joints
     std[:q] = np.maximum(std[:q], eps_quat)
     std[q:] = np.maximum(std[q:], eps_pos)

@@ -1,7 +1,10 @@
 """DMIN losses (paper section 3.2) plus torch forward kinematics.
 
 Image-space losses work on the normalised image (every column z-scored), so that rotations and
-positions weigh alike. Rows: ``gap`` (B, T) marks the frames to complete.
+positions weigh alike. Rows: ``gap`` (B, T) marks the frames to complete. Columns and joints:
+``cols`` (B, D) and ``present`` (B, J) mark what a clip really has (:mod:`training.data`); a
+term is the mean over the real ones only, so a joint that a rig mapping had to invent (toes of
+a rig without toes) neither pulls the network toward its stand-in values nor dilutes the mean.
 """
 
 from __future__ import annotations
@@ -98,15 +101,21 @@ def _rows_near(gap: Tensor, k: int, inside: bool) -> Tensor:
     return dil - gap
 
 
-def _l1_rows(a: Tensor, b: Tensor, rows: Tensor) -> Tensor:
-    """Mean |a - b| over the selected rows (B, T) and all columns."""
-    w = rows[..., None]
-    return ((a - b).abs() * w).sum() / (w.sum() * a.shape[-1]).clamp_min(1.0)
+def _l1_rows(a: Tensor, b: Tensor, rows: Tensor, cols: Tensor | None = None) -> Tensor:
+    """Mean |a - b| over the selected rows (B, T) and columns (B, D) (default all)."""
+    if cols is None:
+        w = rows[..., None]
+        return ((a - b).abs() * w).sum() / (w.sum() * a.shape[-1]).clamp_min(1.0)
+    w = rows[..., None] * cols[:, None, :]
+    return ((a - b).abs() * w).sum() / w.sum().clamp_min(1.0)
 
 
-def ssim_loss(a: Tensor, b: Tensor, rows: Tensor, window: int = 7, c1: float = 0.01, c2: float = 0.03) -> Tensor:
-    """1 - SSIM along time (box window per column) averaged over the selected rows.
-    a, b (B, T, D) normalised images; c1, c2 play SSIM's (K L)^2 for z-scored data."""
+def ssim_loss(
+    a: Tensor, b: Tensor, rows: Tensor, window: int = 7, c1: float = 0.01, c2: float = 0.03, cols: Tensor | None = None
+) -> Tensor:
+    """1 - SSIM along time (box window per column) averaged over the selected rows and columns
+    (B, D) (default all). a, b (B, T, D) normalised images; c1, c2 play SSIM's (K L)^2 for
+    z-scored data."""
     x, y = a.transpose(1, 2), b.transpose(1, 2)  # (B, D, T)
     pool = lambda t: F.avg_pool1d(t, window, stride=1, padding=window // 2, count_include_pad=False)  # noqa: E731
     mx, my = pool(x), pool(y)
@@ -114,8 +123,11 @@ def ssim_loss(a: Tensor, b: Tensor, rows: Tensor, window: int = 7, c1: float = 0
     vy = pool(y * y) - my * my
     cxy = pool(x * y) - mx * my
     s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
-    w = rows[:, None, :]
-    return 1.0 - (s * w).sum() / (w.sum() * s.shape[1]).clamp_min(1.0)
+    if cols is None:
+        w = rows[:, None, :]
+        return 1.0 - (s * w).sum() / (w.sum() * s.shape[1]).clamp_min(1.0)
+    wc = rows[:, None, :] * cols[:, :, None]
+    return 1.0 - (s * wc).sum() / wc.sum().clamp_min(1.0)
 
 
 def reconstruction_losses(
@@ -129,30 +141,42 @@ def reconstruction_losses(
     root: int,
     pos_std: Tensor,
     w: LossWeights,
+    present: Tensor | None = None,
+    cols: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """Every non-adversarial loss term (unweighted) in a dict; ``total`` is the weighted sum.
 
     out (B, T, D) composited raw output, raw_z (B, T, D) the network's normalised output before
-    compositing, target/target_z the ground truth raw/normalised, pos_std (J, 3).
+    compositing, target/target_z the ground truth raw/normalised, pos_std (J, 3); present
+    (B, J) and cols (B, D) the real joints and columns (both or neither; default all).
     """
     J = len(parents)
     terms: dict[str, Tensor] = {}
     out_z = torch.where(gap[..., None] > 0.5, raw_z, target_z)
-    terms["mask"] = _l1_rows(out_z, target_z, gap)
-    terms["overlap"] = _l1_rows(raw_z, target_z, _rows_near(gap, w.overlap_frames, inside=False))
-    terms["bpe"] = _l1_rows(out_z, target_z, _rows_near(gap, w.bpe_frames, inside=True))
+    terms["mask"] = _l1_rows(out_z, target_z, gap, cols)
+    terms["overlap"] = _l1_rows(raw_z, target_z, _rows_near(gap, w.overlap_frames, inside=False), cols)
+    terms["bpe"] = _l1_rows(out_z, target_z, _rows_near(gap, w.bpe_frames, inside=True), cols)
     q = out[..., : 4 * J]
     # Frame-to-frame change of the quaternions over the gap and its two seams.
     seam = F.max_pool1d(gap[:, None], 3, stride=1, padding=1)[:, 0]
-    dq = (q[:, 1:] - q[:, :-1]).abs().mean(-1)
+    if cols is None:
+        dq = (q[:, 1:] - q[:, :-1]).abs().mean(-1)
+    else:
+        qc = cols[:, None, : 4 * J]
+        dq = ((q[:, 1:] - q[:, :-1]).abs() * qc).sum(-1) / qc.sum(-1).clamp_min(1.0)
     rows = seam[:, 1:] * seam[:, :-1]
     terms["smooth"] = (dq * rows).sum() / rows.sum().clamp_min(1.0)
-    terms["ssim"] = ssim_loss(out_z, target_z, gap)
+    terms["ssim"] = ssim_loss(out_z, target_z, gap, cols=cols)
     grot_p, gpos_p = fk_image(out, ref_lpos, parents, root)
     with torch.no_grad():
         grot_t, gpos_t = fk_image(target, ref_lpos, parents, root)
     g4 = gap[..., None, None]
-    terms["grot"] = ((grot_p - grot_t).abs() * gap[..., None, None, None]).sum() / (g4.sum() * J * 9).clamp_min(1.0)
-    terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * g4).sum() / (g4.sum() * J * 3).clamp_min(1.0)
+    if present is None:
+        terms["grot"] = ((grot_p - grot_t).abs() * gap[..., None, None, None]).sum() / (g4.sum() * J * 9).clamp_min(1.0)
+        terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * g4).sum() / (g4.sum() * J * 3).clamp_min(1.0)
+    else:
+        gj = gap[:, :, None] * present[:, None, :]  # (B, T, J): gap rows x real joints
+        terms["grot"] = ((grot_p - grot_t).abs() * gj[..., None, None]).sum() / (gj.sum() * 9).clamp_min(1.0)
+        terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * gj[..., None]).sum() / (gj.sum() * 3).clamp_min(1.0)
     terms["total"] = sum((getattr(w, k) * terms[k] for k in ("mask", "overlap", "bpe", "smooth", "ssim", "grot", "pos")), torch.zeros(()))
     return terms

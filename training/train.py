@@ -20,9 +20,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
-from dmin.motion.dataset import load_cache
+from dmin.motion.dataset import HELDOUT, TRAIN, VALIDATION, Cache, load_cache
 from dmin.motion.image import Layout
-from dmin.training.data import Batch, WindowSampler, fast_window, fixed_windows, normalisation
+from dmin.training.data import Augment, Batch, WindowSampler, fixed_windows, normalisation
 from dmin.training.losses import LossWeights, fk_image, reconstruction_losses
 from dmin.training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig
 from torch import nn
@@ -52,6 +52,11 @@ class TrainConfig:
     resume: bool = True
     max_minutes: float = 0.0  # safety net: stop (with a checkpoint) after this wall time; 0 = off
     weights: LossWeights = field(default_factory=LossWeights)
+    # Probability of drawing a training window from each source of the cache (normalised;
+    # every training source must be named). Empty: clips in proportion to their windows.
+    source_weights: dict[str, float] = field(default_factory=dict)
+    augment: Augment = field(default_factory=Augment)
+    heldout_windows: int = 128  # fixed validation windows per held-out group of the cache
 
 
 @dataclass
@@ -68,6 +73,8 @@ class AINTrainConfig:
     threads: int = 0
     device: str = "auto"
     resume: bool = True
+    source_weights: dict[str, float] = field(default_factory=dict)
+    augment: Augment = field(default_factory=Augment)
 
 
 def learning_rate(step: int, base: float, warmup: int, every: int, gamma: float) -> float:
@@ -115,31 +122,98 @@ def teardown() -> None:
         dist.destroy_process_group()
 
 
-def _samplers(cache_path: str, layout_kw: dict | None = None, seed: int = 0) -> tuple[Layout, WindowSampler, WindowSampler]:
+def source_weight_array(cache: Cache, clips: np.ndarray, weights: dict[str, float]) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per-clip source indices (len(clips),) into cache.sources, and the sampling probability of
+    each source (None without weights). Raises ValueError for a weight naming no source, or a
+    source with training clips that the weights leave out (it would be dropped silently)."""
+    names = cache.sources
+    src = np.array([names.index(cache.source[int(i)]) for i in clips], dtype=np.int64)
+    if not weights:
+        return src, None
+    unknown = set(weights) - set(names)
+    if unknown:
+        raise ValueError(f"source_weights name sources the cache does not have: {sorted(unknown)} (it has {names})")
+    used = {names[k] for k in np.unique(src)}
+    missing = used - set(weights)
+    if missing:
+        raise ValueError(f"source_weights leave out sources with training clips: {sorted(missing)}")
+    if any(v < 0 for v in weights.values()) or sum(weights.get(n, 0.0) for n in used) <= 0:
+        raise ValueError(f"source_weights must be >= 0 with a positive sum: {weights}")
+    return src, np.array([float(weights.get(n, 0.0)) for n in names])
+
+
+def _sampler(cache: Cache, sel: np.ndarray, layout: Layout, seed: int, weights: dict[str, float] | None = None, augment: Augment | None = None) -> WindowSampler:
+    clips = np.flatnonzero(sel)
+    src, w = source_weight_array(cache, clips, weights or {})
+    return WindowSampler(
+        cache.lrot, cache.lpos, cache.clip_start[clips], cache.clip_len[clips], layout, seed=seed,
+        present=cache.present[clips], source=src, source_weights=w, augment=augment,
+    )  # fmt: skip
+
+
+def _samplers(
+    cache_path: str,
+    layout_kw: dict | None = None,
+    seed: int = 0,
+    weights: dict[str, float] | None = None,
+    augment: Augment | None = None,
+) -> tuple[Layout, WindowSampler, WindowSampler, dict[str, WindowSampler], Cache]:
+    """Layout, the training sampler (weighted, augmented), the validation sampler, one sampler
+    per held-out group (never augmented), and the cache."""
     cache = load_cache(cache_path)
     layout = Layout.from_skeleton(list(cache.names), cache.parents, cache.offsets, **(layout_kw or {}))
-    train = cache.split == 0
-    val = cache.split == 1
+    train = cache.split == TRAIN
+    val = cache.split == VALIDATION
     if not val.any():
         # Tiny folders (tests, a user's few clips) may have no validation take.
         log.warning("no validation clips in %s; validating on the training clips", cache_path)
         val = train
-    tr = WindowSampler(cache.lrot, cache.lpos, cache.clip_start[train], cache.clip_len[train], layout, seed=seed)
-    va = WindowSampler(cache.lrot, cache.lpos, cache.clip_start[val], cache.clip_len[val], layout, seed=12345)
-    return layout, tr, va
+    tr = _sampler(cache, train, layout, seed, weights, augment)
+    va = _sampler(cache, val, layout, 12345)
+    held = {}
+    for k, g in enumerate(cache.heldout_groups):
+        sel = cache.heldout_mask(g) & (cache.split == HELDOUT)
+        if sel.any():
+            held[g] = _sampler(cache, sel, layout, 23456 + k)
+    return layout, tr, va, held, cache
+
+
+def data_summary(cache: Cache) -> dict:
+    """What went into a run, for the checkpoint (and the model card): clips and frames per
+    source and split, and the held-out groups."""
+    out: dict = {"sources": {}, "heldout": cache.heldout_groups}
+    for name in cache.sources:
+        sel = cache.source_mask(name)
+        out["sources"][name] = {
+            "clips": int(sel.sum()),
+            "frames": int(cache.clip_len[sel].sum()),
+            "train_frames": int(cache.clip_len[sel & (cache.split == TRAIN)].sum()),
+        }
+    return out
 
 
 def _to(b: Batch, dev: torch.device) -> tuple[torch.Tensor, ...]:
-    return tuple(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(dev) for x in (b.motion, b.target, b.mask, b.ref_lpos))
+    """(motion, target, mask, ref_lpos, present, cols) as float32 tensors on ``dev``."""
+    return tuple(
+        torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).to(dev)
+        for x in (b.motion, b.target, b.mask, b.ref_lpos, b.present, b.cols)
+    )
 
 
 def position_std(sampler: WindowSampler, windows: int = 512) -> np.ndarray:
-    """Std (J, 3) of world joint positions of canonical windows, floored at 1 cm."""
+    """Std (J, 3) of world joint positions of canonical windows (of the clips that have the
+    joint), floored at 1 cm."""
     b = sampler.sample(windows)
     with torch.no_grad():
         t = torch.from_numpy(b.target)
         _, gpos = fk_image(t, torch.from_numpy(b.ref_lpos.astype(np.float32)), sampler.layout.parents, sampler.layout.root)
-    return np.maximum(gpos.reshape(-1, gpos.shape[2], 3).std(0).numpy(), 1.0).astype(np.float32)
+    g = gpos.numpy().astype(np.float64)  # (B, T, J, 3)
+    # Over the windows that really have each joint (as the image normalisation).
+    w = np.broadcast_to(b.present[:, None, :, None], g.shape).astype(np.float64)
+    n = np.maximum(w.sum((0, 1)), 1.0)
+    mean = (w * g).sum((0, 1)) / n
+    std = np.sqrt((w * (g - mean) ** 2).sum((0, 1)) / n)
+    return np.maximum(std, 1.0).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------- generator
@@ -158,13 +232,13 @@ def load_generator(path: str | Path, map_location: str = "cpu") -> tuple[Generat
 def validate(g: Generator, val: tuple[torch.Tensor, ...], layout: Layout, pos_std: torch.Tensor, w: LossWeights) -> dict[str, float]:
     """Validation losses of the model, and of the interpolation it starts from."""
     g.eval()
-    motion, target, mask, ref = val
+    motion, target, mask, ref, present, cols = val
     out, raw_z = g.forward_raw(motion, mask)
     tz = (target - g.mean) / g.std
-    terms = reconstruction_losses(out, raw_z, target, tz, mask[..., 0], ref, layout.parents, layout.root, pos_std, w)
+    terms = reconstruction_losses(out, raw_z, target, tz, mask[..., 0], ref, layout.parents, layout.root, pos_std, w, present, cols)
     interp = g.interpolate(motion, mask[..., 0])
     iz = (interp - g.mean) / g.std
-    base = reconstruction_losses(interp, iz, target, tz, mask[..., 0], ref, layout.parents, layout.root, pos_std, w)
+    base = reconstruction_losses(interp, iz, target, tz, mask[..., 0], ref, layout.parents, layout.root, pos_std, w, present, cols)
     g.train()
     res = {f"val_{k}": float(v) for k, v in terms.items()}
     res.update({f"interp_{k}": float(base[k]) for k in ("mask", "pos", "grot")})
@@ -175,7 +249,10 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
     d = setup(cfg.device, cfg.threads)
     torch.manual_seed(cfg.seed + d.rank)
     out = Path(cfg.out)
-    layout, tr, va = _samplers(cfg.cache, {"canvas": model_cfg.canvas}, seed=cfg.seed + 1000 * d.rank)
+    layout, tr, va, held, cache = _samplers(
+        cfg.cache, {"canvas": model_cfg.canvas}, seed=cfg.seed + 1000 * d.rank, weights=cfg.source_weights, augment=cfg.augment
+    )
+    data = data_summary(cache)
     model_cfg.width, model_cfg.num_joints = layout.width, layout.num_joints
     g = Generator(model_cfg).to(d.device)
     disc = Discriminator(layout.width).to(d.device)
@@ -205,6 +282,8 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
     gm: nn.Module = nn.parallel.DistributedDataParallel(g) if d.world > 1 else g
     dm: nn.Module = nn.parallel.DistributedDataParallel(disc) if d.world > 1 else disc
     val = _to(fixed_windows(va, cfg.val_windows), d.device)
+    # Generalisation measured while training: every held-out group's own fixed windows.
+    held_val = {g: _to(fixed_windows(s, cfg.heldout_windows), d.device) for g, s in held.items()} if d.main else {}
     w = cfg.weights
     per_rank = max(1, cfg.batch // d.world)
 
@@ -222,6 +301,7 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
                 "step": step,
                 "best_val": best,
                 "wall_s": wall + time.perf_counter() - t0,
+                "data": data,
             },
             path,
         )
@@ -237,13 +317,15 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
         lr = learning_rate(step, cfg.lr, cfg.warmup, cfg.lr_step, cfg.lr_gamma)
         for pg in opt_g.param_groups:
             pg["lr"] = lr
-        motion, target, mask, ref = _to(tr.sample(per_rank), d.device)
+        motion, target, mask, ref, present, cols = _to(tr.sample(per_rank), d.device)
         gap = mask[..., 0]
         out_img, raw_z = gm(motion, mask, raw=True)
         tz = (target - g.mean) / g.std
-        terms = reconstruction_losses(out_img, raw_z, target, tz, gap, ref, layout.parents, layout.root, pos_std, w)
+        terms = reconstruction_losses(out_img, raw_z, target, tz, gap, ref, layout.parents, layout.root, pos_std, w, present, cols)
         loss = terms["total"]
-        fake_z = (out_img - g.mean) / g.std
+        # The discriminator sees the ground truth in the columns a clip does not really have:
+        # their stand-in values would tell real from fake, and no gradient should reach them.
+        fake_z = torch.where(cols[:, None, :] > 0.5, (out_img - g.mean) / g.std, tz)
         if cfg.gan:
             # D is frozen for the generator's pass so that only G collects gradients here.
             disc.requires_grad_(False)
@@ -274,6 +356,10 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
             row = {"step": step, "lr": lr, "wall_s": round(wall + time.perf_counter() - t0, 1)}
             row.update({k: round(float(v.detach()), 5) for k, v in terms.items()})
             row.update({k: round(v, 5) for k, v in validate(g, val, layout, pos_std, w).items()})
+            for grp, hv in held_val.items():
+                res = validate(g, hv, layout, pos_std, w)
+                row.update({f"heldout[{grp}]_{k[4:]}": round(res[k], 5) for k in ("val_pos", "val_mask")})
+                row[f"heldout[{grp}]_interp_pos"] = round(res["interp_pos"], 5)
             if writer is None and log_file is not None:
                 writer = csv.DictWriter(log_file, fieldnames=list(row))
                 if log_file.tell() == 0:
@@ -305,9 +391,7 @@ def ain_batch(sampler: WindowSampler, classes: tuple[int, ...], size: int) -> tu
     labels = sampler.rng.integers(0, len(classes), size=size)
     ctx = []
     for k in labels:
-        n = classes[int(k)]
-        s, need = sampler.draw(n)
-        canvas, _, mask, _ = fast_window(sampler.lrot, sampler.lpos, sampler.gpos, s, n, sampler.layout)
+        canvas, _, mask, _, _ = sampler.window(classes[int(k)])
         ctx.append(canvas[mask[:, 1] > 0.5])
     return np.stack(ctx).astype(np.float32), labels
 
@@ -326,7 +410,8 @@ def train_ain(cfg: AINTrainConfig, model_cfg: AINConfig) -> Path:
     d = setup(cfg.device, cfg.threads)
     torch.manual_seed(cfg.seed + d.rank)
     out = Path(cfg.out)
-    layout, tr, va = _samplers(cfg.cache, seed=cfg.seed + 1000 * d.rank)
+    layout, tr, va, _, cache = _samplers(cfg.cache, seed=cfg.seed + 1000 * d.rank, weights=cfg.source_weights, augment=cfg.augment)
+    data = data_summary(cache)
     model_cfg.width = layout.width
     model_cfg.context = 2 * layout.context
     model = AIN(model_cfg).to(d.device)
@@ -388,6 +473,7 @@ def train_ain(cfg: AINTrainConfig, model_cfg: AINConfig) -> Path:
                 "step": step,
                 "best_val": min(best, vloss),
                 "val_accuracy": acc,
+                "data": data,
             }
             if vloss < best:
                 best = vloss
