@@ -18,7 +18,7 @@ from dmin.service.bench import CLIP_PAIR
 from dmin.service.deps import require_token
 from dmin.service.errors import APIError, install_handlers
 from dmin.service.middleware import BodyLimitMiddleware, ObservabilityMiddleware
-from dmin.service.routes import benchmark, health, interpolate, length, metrics, model, ui
+from dmin.service.routes import benchmark, health, interpolate, length, metrics, model, rig, ui
 from dmin.service.schemas import BatchRequest, InterpolateRequest, LengthRequest
 from dmin.service.settings import EXAMPLES_DIR, Settings, get_settings
 from dmin.service.state import ServiceState
@@ -79,6 +79,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         health.router,
         interpolate.router,
         length.router,
+        rig.router,
         model.router,
         metrics.router,
         benchmark.router,

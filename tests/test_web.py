@@ -121,6 +121,51 @@ def test_page_routes(client: TestClient) -> None:
     assert "/" not in paths and not any(p.startswith("/static") for p in paths)
 
 
+def test_page_script_ids_are_in_the_page() -> None:
+    """Every element app.js looks up by id is in index.html (a missing one throws at run time)."""
+    html = (STATIC / "index.html").read_text()
+    ids = set(re.findall(r'\bid="([^"]+)"', html))
+    used = set(re.findall(r"""\$\(["']([\w-]+)["']\)""", (STATIC / "app.js").read_text()))
+    assert {"rig", "rig-title", "rig-joints", "rig-carried", "rig-missing"} <= used
+    assert used <= ids, sorted(used - ids)
+
+
+def test_page_rig_panel_shows_the_rig_answer(client: TestClient) -> None:
+    """The Rig panel's content (service/static/rig.js, run by node) from real POST /rig answers:
+    the mapping row by row, carried and missing joints, up axis, scale, frame rate; a rate DMIN
+    refuses is said. (The browser run, tests/web/preview.mjs, does not look at the panel yet.)"""
+    node = shutil.which("node")
+    if node is None:
+        if os.environ.get("CI"):
+            pytest.fail("node not found: CI must run the page's rig panel code")
+        pytest.skip("node not found")
+    walk = (ROOT / "service" / "examples" / "walk.bvh").read_text()
+    cmu = (ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh").read_text()
+    slow = re.sub(r"^Frame Time:.*$", "Frame Time: 0.2", walk, count=1, flags=re.M)
+    auth = {"Authorization": "Bearer tok"}
+    answers = []
+    for text in (walk, cmu, slow):
+        r = client.post("/rig", json={"clip": {"bvh": text}}, headers=auth)
+        assert r.status_code == 200, r.text
+        answers.append(r.json())
+    code = (f"import {{ rigSummary, rigFailure }} from {json.dumps((STATIC / 'rig.js').as_uri())};"
+            "const a = JSON.parse((await import('node:fs')).readFileSync(0, 'utf8'));"
+            "console.log(JSON.stringify([...a.map((x, k) => rigSummary(x, `clip${k}.bvh`)), rigFailure('no legs', 'x.bvh')]));")
+    r = subprocess.run([node, "--input-type=module", "-e", code], input=json.dumps(answers), capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    bandai, foreign, refused, failed = json.loads(r.stdout)
+    assert bandai["title"] == "clip0.bvh: 22 joints mapped, native (the model's own skeleton)" and bandai["ok"]
+    assert bandai["rows"] == [list(kv) for kv in answers[0]["joints"].items()] and bandai["warning"] == ""
+    assert dict(bandai["facts"]) == {"up axis": "y", "scale": "\u00d71", "frame rate": "30 fps", "frames": "41"}
+    assert bandai["missing"] == "Every model joint found." and bandai["carried"] == "No joints carried."
+    assert foreign["title"].startswith("clip1.bvh: 19 joints mapped, retargeted") and ["lThigh", "UpperLeg_L"] in foreign["rows"]
+    assert "lIndex1" in foreign["carried"] and foreign["missing"].endswith("Toes_L, Toes_R")
+    assert dict(foreign["facts"])["frame rate"] == "60 fps (resampled to 30)"
+    assert not refused["ok"] and "unsupported_frame_rate" in refused["warning"]
+    assert not failed["ok"] and failed["warning"] == "no legs" and failed["rows"] == []
+
+
 # ----------------------------------------------------------------------------- in Chromium
 
 

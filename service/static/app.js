@@ -1,8 +1,10 @@
 // The preview page: pick two clips, ask POST /interpolate for before + transition + after as
-// one BVH (and the Interp baseline for the same gap when asked), play it as a 3D skeleton.
+// one BVH (and the Interp baseline for the same gap when asked), play it as a 3D skeleton. A
+// chosen clip also goes to POST /rig: the Rig panel shows how the service maps its joints.
 
 import * as THREE from "three";
 import { countFrames, parseBVH, trajectoryJoint, worldPositions } from "./bvh.js";
+import { rigFailure, rigSummary } from "./rig.js";
 import { COLORS, Viewer } from "./viewer.js";
 
 const $ = (id) => document.getElementById(id);
@@ -11,6 +13,7 @@ const state = {
   after: null,
   dmin: null, // {resp, clip}
   interp: null,
+  rig: null, // {name, info} or {name, error}: the last POST /rig answer shown
   frame: 0,
   playing: false,
   last: 0,
@@ -57,6 +60,54 @@ async function readFile(input, slot) {
   if (!file) return;
   state[slot] = { name: file.name, text: await file.text() };
   refreshButtons();
+  // The before clip's skeleton is the answer's; the after clip's is shown until there is one.
+  if (slot === "before" || !state.before) inspectRig(state[slot]);
+}
+
+let rigSeq = 0;
+
+async function inspectRig(clip) {
+  const seq = ++rigSeq;
+  let view;
+  let got;
+  try {
+    const info = await call("rig", { method: "POST", body: JSON.stringify({ clip: { bvh: clip.text } }) });
+    view = rigSummary(info, clip.name);
+    got = { name: clip.name, info };
+  } catch (e) {
+    view = rigFailure(e.message, clip.name);
+    got = { name: clip.name, error: e.message };
+  }
+  if (seq !== rigSeq) return; // a clip chosen since then has its own answer coming
+  state.rig = got;
+  showRig(view);
+}
+
+function cell(tag, text) {
+  const el = document.createElement(tag);
+  el.textContent = text;
+  return el;
+}
+
+function showRig(view) {
+  const panel = $("rig");
+  panel.hidden = false;
+  $("rig-title").textContent = view.title;
+  const w = $("rig-warning");
+  w.textContent = view.warning;
+  w.hidden = !view.warning;
+  // Open by itself only when something is wrong: a good mapping stays one line.
+  if (view.warning) panel.open = true;
+  $("rig-facts").replaceChildren(...view.facts.flatMap(([k, v]) => [cell("dt", k), cell("dd", v)]));
+  $("rig-joints").hidden = view.rows.length === 0;
+  $("rig-joints").tBodies[0].replaceChildren(...view.rows.map(([c, m]) => {
+    const tr = document.createElement("tr");
+    tr.append(cell("td", c), cell("td", m));
+    return tr;
+  }));
+  $("rig-carried").textContent = view.carried;
+  $("rig-missing").textContent = view.missing;
+  panel.dataset.state = view.ok ? "ok" : "error";
 }
 
 async function useExamples() {
@@ -66,6 +117,7 @@ async function useExamples() {
     state.before = { name: "walk.bvh", text: walk };
     state.after = { name: "wave.bvh", text: wave };
     refreshButtons();
+    inspectRig(state.before);
     status("Bundled clips loaded (Bandai-Namco-Research-Motiondataset-2, CC BY-NC 4.0).");
   } catch (e) {
     status(e.message, "error");
@@ -221,6 +273,7 @@ function main() {
   $("token").addEventListener("change", () => {
     sessionStorage.setItem("dmin-token", $("token").value.trim());
     loadModelInfo();
+    if (state.rig?.error && state.before) inspectRig(state.before); // refused for the token, maybe
   });
   $("before-file").addEventListener("change", (e) => readFile(e.target, "before"));
   $("after-file").addEventListener("change", (e) => readFile(e.target, "after"));
@@ -258,7 +311,7 @@ function main() {
   loadModelInfo();
   requestAnimationFrame(tick);
   // For scripts and tests: what is on screen.
-  window.dminPreview = { state, show, play };
+  window.dminPreview = { state, show, play, inspectRig };
 }
 
 main();
