@@ -17,7 +17,7 @@ Register = Callable[[argparse._SubParsersAction], None]
 def _registrars() -> list[Register]:
     regs: list[Register] = []
     # Each module's ``register`` only adds parsers; it must not import torch at import time.
-    for mod_name in ("dmin.motion.dataset", "dmin.training.cli", "dmin.export.cli", "dmin.evaluation.cli", "dmin.service.cli", "dmin.evaluation.render"):
+    for mod_name in ("dmin.motion.dataset", "dmin.training.cli", "dmin.export.cli", "dmin.evaluation.cli", "dmin.service.cli", "dmin.evaluation.render", "dmin.evaluation.rigs"):
         try:
             mod = __import__(mod_name, fromlist=["register"])
         except ModuleNotFoundError as exc:  # a subsystem not installed in this environment

@@ -454,14 +454,8 @@ class Retarget:
         g, p = fk(key_lrot[keep], key_lpos[keep], sub)
         gpos = {r: p[col[j]] for r, j in roles.items() if j in col}
 
-        feet = (gpos["foot_l"] + gpos["foot_r"]) / 2.0
         if up is None:
-            top = next((gpos[r] for r in ("head", "neck", "chest", "spine") if r in gpos), gpos["hips"])
-            v = top - feet
-            axis = int(np.argmax(np.abs(v)))
-            if np.linalg.norm(v) < 1e-9:
-                raise RigError("degenerate_skeleton", "the head and the feet are at one point; cannot find the up axis")
-            up = ("-" if v[axis] < 0 else "") + "xyz"[axis]
+            up = _up_axis(gpos)
         if up not in UP_AXES:
             raise RigError("invalid_up_axis", f"up must be one of {sorted(UP_AXES)}, not {up!r}", {"up": up})
         u = quat.between(np.asarray(UP_AXES[up]), np.array([0.0, 1.0, 0.0]))
@@ -574,6 +568,26 @@ class Retarget:
             delta = quat.inv_mul_vec(grot_par, delta)
         out_pos[:, self.carrier] += delta
         return out_rot, out_pos
+
+
+def _up_axis(gpos: dict[str, Array]) -> str:
+    """The world axis from the feet to the head (or the highest spine joint found)."""
+    feet = (gpos["foot_l"] + gpos["foot_r"]) / 2.0
+    top = next((gpos[r] for r in ("head", "neck", "chest", "spine") if r in gpos), gpos["hips"])
+    v = top - feet
+    if np.linalg.norm(v) < 1e-9:
+        raise RigError("degenerate_skeleton", "the head and the feet are at one point; cannot find the up axis")
+    axis = int(np.argmax(np.abs(v)))
+    return ("-" if v[axis] < 0 else "") + "xyz"[axis]
+
+
+def up_axis(rig: RigMap, parents: Array, lrot: Array, lpos: Array) -> str:
+    """The up axis of one frame lrot (Jc, 4), lpos (Jc, 3) of a clip, found as Retarget.fit does."""
+    roles = {r: rig.roles[r] for r in ("foot_l", "foot_r", "head", "neck", "chest", "spine", "hips") if r in rig.roles}
+    keep = _needed(np.asarray(parents), list(roles.values()))
+    _, p = fk(lrot[keep], lpos[keep], _sub(np.asarray(parents), keep))
+    col = {j: k for k, j in enumerate(keep)}
+    return _up_axis({r: p[col[j]] for r, j in roles.items()})
 
 
 def same_rest_pose(lpos: Array, model: ModelRig, cos: float = 0.995) -> bool:

@@ -19,7 +19,7 @@ from dmin.motion import quat
 from dmin.motion.clip import Motion
 from dmin.motion.image import Layout
 from dmin.motion.resample import frame_count, resample
-from dmin.motion.rig import ModelRig, Retarget, RigError, RigMap, map_rig, model_rig, same_rest_pose
+from dmin.motion.rig import ModelRig, Retarget, RigError, RigMap, map_rig, model_rig, same_rest_pose, up_axis
 from dmin.service.errors import APIError
 
 Array = np.ndarray
@@ -62,8 +62,18 @@ def plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | 
     key = (tuple(m.names), m.parents.tobytes(), tuple(sorted(joint_map.items())) if joint_map else (), id(layout), up,
            None if native is None else native.tobytes(), np.round(m.lpos[-1], 3).tobytes())  # fmt: skip
     got = _PLANS.get(key)
-    if got is not None:
-        return got
+    if got is None:
+        got = _plan(m, layout, joint_map, up, native)
+        if len(_PLANS) >= _MAX_PLANS:
+            _PLANS.clear()
+        _PLANS[key] = got
+    if got.kind == "native" and up is None and up_axis(got.rig, m.parents, m.lrot[-1], m.lpos[-1]) != "y":
+        # the model's joints, lying in another world: the retarget turns them upright
+        return RigPlan("retarget", got.rig, got.model, None, up)
+    return got
+
+
+def _plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | None, native: Array | None) -> RigPlan:
     model = model_of(layout)
     try:
         rig = map_rig(list(m.names), m.parents, model, joint_map)
@@ -74,11 +84,7 @@ def plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | 
         native = _same_skeleton(rig, m.parents, model)
     if native is not None and up in (None, "y") and same_rest_pose(m.lpos[-1][native], model):
         kind = "native"
-    out = RigPlan(kind, rig, model, native if kind == "native" else None, up)
-    if len(_PLANS) >= _MAX_PLANS:
-        _PLANS.clear()
-    _PLANS[key] = out
-    return out
+    return RigPlan(kind, rig, model, native if kind == "native" else None, up)
 
 
 def _same_skeleton(rig: RigMap, parents: Array, model: ModelRig) -> Array | None:

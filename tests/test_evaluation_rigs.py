@@ -1,0 +1,49 @@
+"""evaluation.rigs: windows on foreign rigs and the scores of the service's own pipeline."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dmin.evaluation import rigs as er
+from dmin.motion.bvh import read_bvh
+from dmin.service.engine import Engine
+from dmin.service.pipeline import Pipeline
+
+FIX = Path(__file__).resolve().parent / "fixtures"
+
+
+@pytest.fixture(scope="module")
+def engine(onnx_pair: tuple[Path, Path]) -> Engine:
+    return Engine(*onnx_pair)
+
+
+def test_windows_cut_context_gap_context() -> None:
+    m = read_bvh(FIX / "cmu" / "salsa_01_cut.bvh")  # 150 frames at 60 fps
+    ws = er.windows(m, "salsa", 0.5)
+    assert len(ws) == 1  # 60 + 30 + 60 = 150 frames, one window
+    w = ws[0]
+    assert (w.before.num_frames, w.truth.num_frames, w.after.num_frames) == (60, 30, 60)
+    np.testing.assert_array_equal(w.truth.lrot[0], m.lrot[60])
+    np.testing.assert_array_equal(w.after.lrot[0], m.lrot[90])
+
+
+def test_scores_on_fixture_rigs(engine: Engine, tmp_path: Path) -> None:
+    """Both methods run through the rig path on a 60 fps and a 24 fps rig; the ground truth
+    itself scores zero L2P, so the metric measures the transition and nothing else."""
+    for f in ("cmu/salsa_01_cut.bvh", "reactidle/001_acted_cut.bvh"):
+        shutil.copy(FIX / f, tmp_path / Path(f).name)
+    pipeline = Pipeline(engine)
+    res = er.evaluate_folder(pipeline, sorted(tmp_path.glob("*.bvh")), (0.5,))
+    row = res["0.5"]
+    assert row["dmin"]["windows"] == row["slerp"]["windows"] >= 2
+    for method in ("dmin", "slerp"):
+        assert 0.0 < row[method]["l2p"] < 1.0 and row[method]["skate"] >= 0.0
+    m = read_bvh(tmp_path / "salsa_01_cut.bvh")
+    w = er.windows(m, "salsa", 0.5)[0]
+    body = list(range(m.num_joints))
+    e, _, _ = er._scores(w, w.truth.lrot, w.truth.lpos, body, [16], np.array([1.0, 0, 0, 0]), 1.0, 80.0)
+    assert e == pytest.approx(0.0, abs=1e-12)
+    assert "| 0.5 |" in er.markdown(res)

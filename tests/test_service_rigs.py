@@ -1,0 +1,191 @@
+"""service.rigs through the pipeline: foreign rigs, frame rates, units and up axes answered in
+the client's own skeleton, channel layout and rate."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dmin.motion import quat
+from dmin.motion.bvh import parse_bvh, read_bvh, write_bvh
+from dmin.motion.clip import Motion
+from dmin.motion.kinematics import fk
+from dmin.motion.resample import resample
+from dmin.service import rigs
+from dmin.service.engine import Engine
+from dmin.service.errors import APIError
+from dmin.service.pipeline import Pipeline
+from dmin.service.schemas import BVHClip, InterpolateRequest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_rig import BANDAI, CONVENTIONS, add_leaf, insert_joint, reorient, z_up  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+WALK = ROOT / "service" / "examples" / "walk.bvh"
+WAVE = ROOT / "service" / "examples" / "wave.bvh"
+REACTIDLE = ROOT / "tests" / "fixtures" / "reactidle" / "001_acted_cut.bvh"
+MARTIAL = ROOT / "tests" / "fixtures" / "cmu" / "martial_03_cut.bvh"
+SALSA = ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh"
+
+
+@pytest.fixture(scope="module")
+def engine(onnx_pair: tuple[Path, Path]) -> Engine:
+    e = Engine(*onnx_pair)
+    e.warm_up()
+    return e
+
+
+@pytest.fixture
+def pipeline(engine: Engine) -> Pipeline:
+    return Pipeline(engine)
+
+
+def _bvh(m: Motion) -> BVHClip:
+    return BVHClip(bvh=write_bvh(m))
+
+
+def _split(path: Path, cut: int, gap: int) -> tuple[Motion, Motion]:
+    m = read_bvh(path)
+    return m.slice(0, cut), m.slice(cut + gap, m.num_frames)
+
+
+def _world(resp: object, m: Motion) -> np.ndarray:
+    t = resp.transition  # type: ignore[attr-defined]
+    lrot = np.asarray(t.rotations, dtype=np.float64)
+    lpos = np.broadcast_to(m.offsets, (len(lrot), m.num_joints, 3)).copy()
+    lpos[:, 0] = np.asarray(t.root_positions)
+    for name, p in t.joint_positions.items():
+        lpos[:, m.names.index(name)] = np.asarray(p)
+    return fk(lrot, lpos, m.parents)[1]
+
+
+def test_idle_rig_in_metres_at_24_fps(pipeline: Pipeline) -> None:
+    """A 19-joint metarig without hands or toes: the answer has its 19 joints, its channel
+    layout and rate, in metres, and the seams reproduce the client's frames verbatim."""
+    b, a = _split(REACTIDLE, 40, 24)
+    text = REACTIDLE.read_text()
+    req = InterpolateRequest(before=_bvh(b), after=_bvh(a), frames=24, output="bvh", include_context=True)
+    r = pipeline.interpolate(req)
+    assert (r.frames, r.frames_source, len(r.joints)) == (24, "request", 19)
+    assert r.fps == pytest.approx(24.0, rel=1e-4) and r.trajectory_joint == "pelvis"
+    rot = np.asarray(r.transition.rotations)
+    assert rot.shape == (24, 19, 4)
+    np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
+    out = parse_bvh(r.bvh)
+    assert out.names == b.names and out.channels == b.channels and out.num_frames == b.num_frames + 24 + a.num_frames
+    assert abs(out.frame_time - b.frame_time) < 1e-9
+    # every joint of the input's header, in its order and channel layout
+    head = text[: text.index("MOTION")]
+    assert r.bvh.startswith(write_bvh(b)[: len(head) - 1][:200])
+    g = _world(r, b)
+    # metres: the pelvis stays within a metre of where the clip stood
+    _, gb = fk(b.lrot[-1:], b.lpos[-1:], b.parents)
+    assert np.abs(g[:, 0] - gb[0, 0]).max() < 1.0
+
+
+def test_rates_and_the_gap_limit_in_seconds(pipeline: Pipeline) -> None:
+    b, a = _split(MARTIAL, 80, 120)  # 120 fps: 1 s gap
+    r = pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(a), frames=120))
+    assert r.frames == 120 and np.asarray(r.transition.rotations).shape == (120, 43, 4)
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(a), frames=361))
+    assert e.value.code == "gap_too_long" and e.value.details["max"] == 360 and e.value.details["max_seconds"] == 3.0
+    r = pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(a), frames=360, method="slerp"))
+    assert r.frames == 360
+    # the AIN's choice comes back in the clip's frames
+    r = pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(a)))
+    assert r.frames_source == "ain" and r.frames in [rigs.clip_frames(n, 120.0, 30.0) for n in pipeline.engine.classes]  # type: ignore[union-attr]
+    length = pipeline.predict_length(_bvh(b), _bvh(a))
+    assert length.classes == [rigs.clip_frames(n, 120.0, 30.0) for n in pipeline.engine.classes]  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_faster_clips_give_the_30_fps_transition_at_shared_instants(pipeline: Pipeline, factor: int) -> None:
+    """Bandai resampled to 60 and 120 fps: the model sees the same context, and the frames of
+    the answer that fall on 30 fps instants are the 30 fps answer's."""
+    b, a = read_bvh(WALK), read_bvh(WAVE)
+    n = 20
+
+    def fast(m: Motion) -> Motion:
+        at = np.arange(0, (m.num_frames - 1) * factor + 1) / factor
+        r, p = resample(m.lrot, m.lpos, at)
+        return replace(m, lrot=r, lpos=p, frame_time=m.frame_time / factor)
+
+    slow = pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(a), frames=n))
+    quick = pipeline.interpolate(InterpolateRequest(before=_bvh(fast(b)), after=_bvh(fast(a)), frames=(n + 1) * factor - 1))
+    assert quick.frames == (n + 1) * factor - 1
+    got = np.asarray(quick.transition.rotations)[factor - 1 :: factor]
+    want = np.asarray(slow.transition.rotations)
+    assert got.shape == want.shape
+    ang = np.degrees(2 * np.arccos(np.clip(np.abs((got * want).sum(-1)), 0, 1)))
+    # the test model has random weights: float noise of the resampled context moves it a little
+    assert ang.max() < 0.5
+    np.testing.assert_allclose(
+        np.asarray(quick.transition.trajectory)[factor - 1 :: factor], np.asarray(slow.transition.trajectory), atol=1e-3
+    )
+
+
+def test_foreign_variants_of_one_motion_agree(pipeline: Pipeline) -> None:
+    """The same motion as a Mixamo rig with a pelvis and a finger inserted, other joint frames,
+    Z up, in metres: the transition's world positions are those of the plain (re-oriented)
+    rig's transition, converted."""
+    b0, a0 = read_bvh(WALK), read_bvh(WAVE)
+    mix = dict(zip(BANDAI, CONVENTIONS["mixamo"], strict=True))
+
+    def variant(m: Motion) -> Motion:
+        v = insert_joint(m, "Hips", "Pelvis", ["UpperLeg_L", "UpperLeg_R"], offset=(0.0, -2.0, 0.0))
+        v = add_leaf(v, "Hand_L", "Index1_L", (4.0, 0.0, 0.0), np.random.default_rng(0))
+        v = reorient(z_up(v, 0.01), np.random.default_rng(1))  # one seed: one skeleton for both clips
+        return replace(v, names=[mix.get(n, "mixamorig:" + n) for n in v.names])
+
+    plain_b, plain_a = reorient(b0, np.random.default_rng(5)), reorient(a0, np.random.default_rng(5))
+    want = pipeline.interpolate(InterpolateRequest(before=_bvh(plain_b), after=_bvh(plain_a), frames=30))
+    vb, va = parse_bvh(write_bvh(variant(b0))), parse_bvh(write_bvh(variant(a0)))  # joints in file order
+    got = pipeline.interpolate(InterpolateRequest(before=_bvh(vb), after=_bvh(va), frames=30))
+    assert got.joints == vb.names and "mixamorig:Index1_L" in got.joints and "mixamorig:Pelvis" in got.joints
+    gw = _world(want, plain_b)
+    gg = _world(got, vb)
+    u = quat.between(np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    gg = quat.mul_vec(u, gg) * 100.0  # back to Y up, centimetres
+    for name in ("Hips", "Head", "Foot_L", "Toes_R", "Hand_R"):
+        np.testing.assert_allclose(gg[:, vb.names.index(mix[name])], gw[:, plain_b.names.index(name)], atol=0.05)
+
+
+def test_not_humanoid_and_bad_maps_are_422(pipeline: Pipeline) -> None:
+    b, a = read_bvh(WALK), read_bvh(WAVE)
+    rename = {"UpperLeg_L": "Tentacle_1", "UpperLeg_R": "Tentacle_2"}
+
+    def odd(m: Motion) -> BVHClip:
+        return _bvh(replace(m, names=[rename.get(n, n) for n in m.names]))
+
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(InterpolateRequest(before=odd(b), after=odd(a), frames=10))
+    assert e.value.code == "not_humanoid" and e.value.details["missing_roles"] == ["upper_leg_l", "upper_leg_r"]
+    ok = pipeline.interpolate(
+        InterpolateRequest(before=odd(b), after=odd(a), frames=10, joint_map={"Tentacle_1": "UpperLeg_L", "Tentacle_2": "UpperLeg_R"})
+    )
+    assert ok.frames == 10
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(
+            InterpolateRequest(before=odd(b), after=odd(a), frames=10, joint_map={"Tentacle_1": "UpperLeg_L", "Tentacle_2": "UpperLeg_L"})
+        )
+    assert e.value.code == "invalid_joint_map"
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(a), frames=10, joint_map={"Wing": "Head"}))
+    assert e.value.code == "invalid_joint_map" and e.value.details["unknown"] == ["Wing"]
+
+
+def test_up_axis_option(pipeline: Pipeline) -> None:
+    b, a = read_bvh(WALK), read_bvh(WAVE)
+    zb, za = z_up(b, 1.0), z_up(a, 1.0)
+    auto = pipeline.interpolate(InterpolateRequest(before=_bvh(zb), after=_bvh(za), frames=10))
+    forced = pipeline.interpolate(InterpolateRequest(before=_bvh(zb), after=_bvh(za), frames=10, up="z"))
+    np.testing.assert_array_equal(np.asarray(auto.transition.rotations), np.asarray(forced.transition.rotations))
+    # the model's own joints in a Z-up world are turned upright, not read lying down
+    ya = pipeline.interpolate(InterpolateRequest(before=_bvh(reorient(b, np.random.default_rng(2))), after=_bvh(reorient(a, np.random.default_rng(2))), frames=10))
+    g = _world(auto, zb)
+    assert np.ptp(g[:, zb.names.index("Head"), 2]) < 20.0 and g[:, zb.names.index("Head"), 2].min() > 100.0
+    assert ya.frames == 10
