@@ -12,12 +12,15 @@ first and its containers counted instead, which is cheaper for a batch of BVH te
 from __future__ import annotations
 
 import json
+import re
 from typing import Any, TypeVar
 
 import numpy as np
 from dmin.service.errors import APIError, from_validation_error
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
+from starlette.datastructures import FormData
+from starlette.formparsers import MultiPartException, MultiPartParser
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -70,8 +73,18 @@ def check_depth(body: bytes, limit: int) -> None:
         )
 
 
+_BOM = b"\xef\xbb\xbf"
+
+
+def _without_bom(body: bytes) -> bytes:
+    """A UTF-8 byte order mark at the start is dropped, as the BVH reader drops it: editors on
+    Windows write one, and no JSON parser here accepts it."""
+    return body[3:] if body.startswith(_BOM) else body
+
+
 def parse_model(body: bytes, model: type[M], depth_limit: int) -> M:
     """Bytes -> a validated model; 400 for bad JSON or depth, 422 for a wrong shape."""
+    body = _without_bom(body)
     if not body.strip():
         raise APIError(400, "empty_body", "the request body is empty; send a JSON object")
     check_depth(body, depth_limit)
@@ -108,6 +121,7 @@ def _depth_of(obj: Any, budget: int) -> int | None:
 
 def load_json(body: bytes, depth_limit: int) -> Any:
     """Bytes -> Python objects, 400 when malformed or nested deeper than ``depth_limit``."""
+    body = _without_bom(body)
     if not body.strip():
         raise APIError(400, "empty_body", "the request body is empty; send a JSON object")
     if len(body) < _WALK_FROM:
@@ -136,16 +150,76 @@ def media_type(request: Request) -> str:
 
 
 def is_json(mt: str) -> bool:
-    return mt == "application/json" or mt.endswith("+json") or mt == ""
+    """Only ``application/json``: a POST without a Content-Type (or with ``text/plain``) is one a
+    cross-site page can make a browser send without a CORS preflight, so it is never parsed."""
+    return mt == "application/json"
+
+
+def unsupported_media_type(mt: str, allowed: str) -> APIError:
+    got = f"not {mt[:64]!r}" if mt else "and the request has no Content-Type"
+    return APIError(415, "unsupported_media_type", f"send {allowed}, {got}", {"allowed": allowed.split(" or ")})
 
 
 _FORM_FIELDS = ("frames", "method", "ik", "output", "include_context", "joint_map")
+_ASCII_COUNT = re.compile(r"[0-9]{1,12}\Z")
+MAX_FORM_FILES = 4
+MAX_FORM_FIELDS = 32
+
+
+class _MultiPartParser(MultiPartParser):
+    """Starlette's parser, noting whether the closing boundary came: python-multipart's
+    ``finalize`` does not check it, so a body cut short would parse with its last part dropped."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.ended = False
+
+    def on_end(self) -> None:
+        self.ended = True
+
+
+def _multipart_error(message: str) -> APIError:
+    """Starlette's multipart errors (its messages, its limits) as documented codes."""
+    if message.startswith(("Too many files", "Too many fields")):
+        return APIError(
+            413,
+            "too_many_parts",
+            f"multipart body: {message}",
+            {"max_files": MAX_FORM_FILES, "max_fields": MAX_FORM_FIELDS},
+        )
+    if "exceeded maximum size" in message:
+        return APIError(413, "body_too_large", f"multipart body: {message}")
+    return APIError(400, "malformed_multipart", f"multipart body: {message}")
+
+
+async def read_form(request: Request, max_part: int) -> FormData:
+    """The request's multipart/form-data, complete to its closing boundary (else 400)."""
+    parser = _MultiPartParser(
+        request.headers,
+        request.stream(),
+        max_files=MAX_FORM_FILES,
+        max_fields=MAX_FORM_FIELDS,
+        max_part_size=max_part,
+    )
+    try:
+        form = await parser.parse()
+    except MultiPartException as exc:
+        raise _multipart_error(exc.message) from None
+    if not parser.ended:
+        await form.close()
+        raise APIError(
+            400,
+            "malformed_multipart",
+            "multipart body: it ends before its closing boundary (truncated?)",
+        )
+    return form
 
 
 async def read_interpolate_form(request: Request, model: type[M], depth_limit: int, max_part: int) -> M:
     """multipart/form-data: files (or text fields) ``before`` and ``after`` holding BVH text, and
     the options as fields; ``joint_map`` is a JSON object in a field."""
-    async with request.form(max_files=4, max_fields=32, max_part_size=max_part) as form:
+    form = await read_form(request, max_part)
+    try:
         obj: dict[str, Any] = {}
         for key in ("before", "after"):
             part = form.get(key)
@@ -180,11 +254,18 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
             if v is None or not isinstance(v, str):
                 continue
             v = v.strip()
-            if key == "frames" and v.lower() in ("", "null", "none", "auto"):
+            if key == "frames":
+                if v.lower() in ("", "null", "none", "auto"):
+                    continue
+                # A form sends text; the JSON body's ``frames`` is a strict integer, so the
+                # count is read here, in ASCII digits (anything else stays text: a 422).
+                obj[key] = int(v) if _ASCII_COUNT.match(v) else v
                 continue
             if key == "joint_map":
                 if v:
                     obj[key] = load_json(v.encode(), depth_limit)
                 continue
             obj[key] = v
+    finally:
+        await form.close()
     return validate(obj, model)

@@ -101,7 +101,10 @@ class InterpolateRequest(BaseModel):
     after: BVHClip | JSONClip = Field(
         description="the clip after the gap; the transition ends before its first frame"
     )
-    frames: int | None = Field(None, ge=1, description="transition length in frames; null: the AIN chooses")
+    # Strict: lax mode reads true as 1 and "30" as 30 (the clip form refuses strings too).
+    frames: Annotated[int, Field(strict=True, ge=1)] | None = Field(
+        None, description="transition length in frames; null: the AIN chooses"
+    )
     method: Literal["dmin", "slerp"] = Field(
         "dmin", description="dmin: the generator; slerp: the Interp baseline (any skeleton)"
     )

@@ -39,6 +39,19 @@ _MOTION_AT = WALK.index("MOTION")
 _FIRST_ROW = WALK.index("\n", WALK.index("Frame Time:")) + 1
 
 
+def multipart(fields: list[tuple[str, str]], end: bytes = b"--XyZ--\r\n") -> dict[str, Any]:
+    """Request kwargs for a multipart body built by hand (boundary XyZ), ending with ``end``."""
+    parts = b"".join(
+        b"--XyZ\r\nContent-Disposition: form-data; name=\"%s\"\r\n\r\n%s\r\n" % (k.encode(), v.encode())
+        for k, v in fields
+    )
+    return {"content": parts + end, "headers": {"content-type": "multipart/form-data; boundary=XyZ"}}
+
+
+FORM = [("before", WALK), ("after", WAVE)]
+BOM = b"\xef\xbb\xbf"
+
+
 def bvh(fn: Callable[[str], str]) -> dict[str, Any]:
     """The body with ``before`` replaced by a mutated walk.bvh."""
     return {**BODY, "before": {"bvh": fn(WALK)}}
@@ -223,6 +236,15 @@ CASES: list[tuple[str, str, str, str, dict[str, Any], int, str]] = [
     ("gap-above-max", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 91}}, 422, "gap_too_long"),
     ("gap-huge", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 10**30}}, 422, "gap_too_long"),
     ("gap-float", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 2.5}}, 422, "validation_error"),
+    ("gap-true", "default", "POST", "/interpolate", {"json": {**BODY, "frames": True}}, 422, "validation_error"),  # was 1
+    ("gap-string", "default", "POST", "/interpolate", {"json": {**BODY, "frames": "30"}}, 422, "validation_error"),
+    ("gap-float-integral", "default", "POST", "/interpolate", {"json": {**BODY, "frames": 30.0}}, 422, "validation_error"),
+    ("gap-true-batch", "default", "POST", "/interpolate/batch", {"json": {"items": [{**BODY, "frames": True}]}},
+     200, ""),  # the item's error is in its slot: test_strict_frames_in_a_batch
+    ("gap-form-fullwidth", "default", "POST", "/interpolate", multipart([*FORM, ("frames", "\uff13\uff10")]),
+     422, "validation_error"),
+    ("gap-form-true", "default", "POST", "/interpolate", multipart([*FORM, ("frames", "true")]), 422, "validation_error"),
+    ("gap-form-ok", "default", "POST", "/interpolate", multipart([*FORM, ("frames", " 0030 ")]), 200, ""),
     ("gap-slerp-above-max", "default", "POST", "/interpolate",
      {"json": {**BODY, "method": "slerp", "frames": 10_000}}, 422, "gap_too_long"),
     # ---- bodies
@@ -247,6 +269,56 @@ CASES: list[tuple[str, str, str, str, dict[str, Any], int, str]] = [
     ("body-not-utf8", "default", "POST", "/interpolate",
      {"content": b'{"before": "\xff\xfe"}', "headers": {"content-type": "application/json"}},
      400, "malformed_json"),
+    ("body-json-bom", "default", "POST", "/interpolate",  # was 400: BVH accepts a BOM, so does JSON
+     {"content": BOM + json.dumps(BODY).encode(), "headers": {"content-type": "application/json"}}, 200, ""),
+    ("body-json-bom-batch", "default", "POST", "/interpolate/batch",
+     {"content": BOM + json.dumps({"items": [BODY]}).encode(), "headers": {"content-type": "application/json"}},
+     200, ""),
+    ("body-json-bom-length", "default", "POST", "/predict-length",
+     {"content": BOM + json.dumps({"before": BODY["before"], "after": BODY["after"]}).encode(),
+      "headers": {"content-type": "application/json"}}, 200, ""),
+    ("body-json-bom-only", "default", "POST", "/interpolate",
+     {"content": BOM, "headers": {"content-type": "application/json"}}, 400, "empty_body"),
+    # no Content-Type (or an empty one) was parsed as JSON: a cross-site page sends that without
+    # a CORS preflight
+    ("content-type-missing", "default", "POST", "/interpolate", {"content": json.dumps(BODY)}, 415,
+     "unsupported_media_type"),
+    ("content-type-empty", "default", "POST", "/interpolate",
+     {"content": json.dumps(BODY), "headers": {"content-type": ""}}, 415, "unsupported_media_type"),
+    ("content-type-missing-batch", "default", "POST", "/interpolate/batch",
+     {"content": json.dumps({"items": [BODY]})}, 415, "unsupported_media_type"),
+    ("content-type-missing-length", "default", "POST", "/predict-length",
+     {"content": json.dumps({"before": BODY["before"], "after": BODY["after"]})}, 415, "unsupported_media_type"),
+    ("content-type-json-suffix", "default", "POST", "/interpolate",
+     {"content": json.dumps(BODY), "headers": {"content-type": "application/merge-patch+json"}},
+     415, "unsupported_media_type"),
+    ("content-type-form-urlencoded", "default", "POST", "/interpolate",
+     {"content": json.dumps(BODY), "headers": {"content-type": "application/x-www-form-urlencoded"}},
+     415, "unsupported_media_type"),
+    ("content-type-huge", "default", "POST", "/interpolate",
+     {"content": json.dumps(BODY), "headers": {"content-type": "text/" + "x" * 8000}}, 415, "unsupported_media_type"),
+    ("content-type-json-with-charset", "default", "POST", "/interpolate",
+     {"content": json.dumps(BODY), "headers": {"content-type": "Application/JSON; charset=utf-8"}}, 200, ""),
+    # multipart: limits and truncation with documented codes (were http_400, or a dropped field)
+    ("multipart-too-many-files", "default", "POST", "/interpolate",
+     {"files": [("before", ("a.bvh", WALK)), ("after", ("b.bvh", WAVE))] + [("x", (f"{i}.bvh", "1")) for i in range(4)]},
+     413, "too_many_parts"),
+    ("multipart-too-many-fields", "default", "POST", "/interpolate",
+     multipart([*FORM, *[(f"f{i}", "1") for i in range(40)]]), 413, "too_many_parts"),
+    ("multipart-no-boundary", "default", "POST", "/interpolate",
+     {"content": b"--XyZ\r\n", "headers": {"content-type": "multipart/form-data"}}, 400, "malformed_multipart"),
+    ("multipart-garbage", "default", "POST", "/interpolate",
+     {"content": b"--XyZ\r\n\x00\x01: \r\n", "headers": {"content-type": "multipart/form-data; boundary=XyZ"}},
+     400, "malformed_multipart"),
+    ("multipart-no-closing-boundary", "default", "POST", "/interpolate",  # was a 200 without the frames field
+     multipart([*FORM, ("frames", "20")], end=b""), 400, "malformed_multipart"),
+    ("multipart-cut-in-closing-boundary", "default", "POST", "/interpolate",
+     multipart([*FORM, ("frames", "20")], end=b"--XyZ"), 400, "malformed_multipart"),
+    ("multipart-cut-in-last-part", "default", "POST", "/interpolate",
+     {**multipart([*FORM, ("frames", "20")], end=b""), "content": multipart([*FORM, ("frames", "20")])["content"][:-12]},
+     400, "malformed_multipart"),
+    ("multipart-epilogue-ok", "default", "POST", "/interpolate",
+     multipart([*FORM, ("frames", "20")], end=b"--XyZ--\r\nepilogue text"), 200, ""),
     ("content-type-text", "default", "POST", "/interpolate",
      {"content": json.dumps(BODY), "headers": {"content-type": "text/plain"}}, 415, "unsupported_media_type"),
     ("content-type-xml", "default", "POST", "/interpolate",
@@ -353,6 +425,7 @@ def test_bad_request(
     body = r.json()
     assert set(body) == {"error"}, body
     err = body["error"]
+    assert set(err) == {"code", "message", "details", "request_id"}, err
     assert err["code"] == code, err
     assert err["message"] and err["request_id"] == r.headers["x-request-id"]
     # Nothing of the request's bulk is echoed back.
@@ -401,3 +474,11 @@ def test_header_numbers_once_the_header_is_cached(clients: dict[str, TestClient]
     err = r.json()["error"]
     assert err["code"] == "invalid_bvh" and err["details"]["line"] == line, err
     assert f"line {line}" in err["message"] and len(r.content) < 1024
+
+
+def test_strict_frames_in_a_batch(clients: dict[str, TestClient]) -> None:
+    r = clients["default"].post("/interpolate/batch", json={"items": [{**BODY, "frames": v} for v in (True, "30", 20)]})
+    assert r.status_code == 200, r.text[:300]
+    res = r.json()["results"]
+    assert [x.get("error", {}).get("code") for x in res] == ["validation_error", "validation_error", None], res
+    assert res[0]["error"]["details"][0]["loc"] == ["body", "items", "0", "frames"]

@@ -5,7 +5,15 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from dmin.service.body import is_json, load_json, media_type, parse_model, read_interpolate_form, validate
+from dmin.service.body import (
+    is_json,
+    load_json,
+    media_type,
+    parse_model,
+    read_interpolate_form,
+    unsupported_media_type,
+    validate,
+)
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
 from dmin.service.errors import APIError, ErrorResponse, request_id_of
 from dmin.service.jsonio import JSONBytes, dumps, interpolate_payload
@@ -71,9 +79,7 @@ async def interpolate(
     elif is_json(mt):
         req = parse_model(await request.body(), InterpolateRequest, settings.max_json_depth)
     else:
-        raise APIError(
-            415, "unsupported_media_type", f"send application/json or multipart/form-data, not {mt!r}"
-        )
+        raise unsupported_media_type(mt, "application/json or multipart/form-data")
     # Concurrent requests are micro-batched; the CPU work runs in a worker thread, off the event
     # loop, so /health and other requests keep being served meanwhile.
     out = (
@@ -105,8 +111,9 @@ async def interpolate_batch(
     """`{"items": [<interpolate body>, ...]}` -> `{"results": [...]}` in the same order. An item
     that fails (bad clip, unknown skeleton...) gets `{"error": {...}}` in its slot; the others
     still run."""
-    if not is_json(media_type(request)):
-        raise APIError(415, "unsupported_media_type", "send application/json")
+    mt = media_type(request)
+    if not is_json(mt):
+        raise unsupported_media_type(mt, "application/json")
     obj = load_json(await request.body(), settings.max_json_depth)
     if not isinstance(obj, dict) or set(obj) != {"items"} or not isinstance(obj["items"], list):
         raise APIError(

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dmin.service.body import is_json, media_type, parse_model
+from dmin.service.body import is_json, media_type, parse_model, unsupported_media_type
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
-from dmin.service.errors import APIError, ErrorResponse
+from dmin.service.errors import ErrorResponse
 from dmin.service.schemas import LengthRequest, LengthResponse
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
@@ -26,7 +26,8 @@ router = APIRouter(tags=["interpolate"], dependencies=[Authorized])
 )
 async def predict_length(request: Request, pipeline: PipelineDep, settings: SettingsDep) -> LengthResponse:
     """`{"before", "after"}` -> the most probable length and the probability of each class."""
-    if not is_json(media_type(request)):
-        raise APIError(415, "unsupported_media_type", "send application/json")
+    mt = media_type(request)
+    if not is_json(mt):
+        raise unsupported_media_type(mt, "application/json")
     req = parse_model(await request.body(), LengthRequest, settings.max_json_depth)
     return await run_in_threadpool(pipeline.predict_length, req.before, req.after, req.joint_map, req.up)
