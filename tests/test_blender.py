@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -104,6 +105,93 @@ def test_client_errors_and_token() -> None:
         client.request("GET", base, "/model", timeout=2)
     with pytest.raises(client.ServiceError, match="must look like"):
         client.endpoint("file:///etc/passwd", "/model")
+
+
+class _FakeService(BaseHTTPRequestHandler):
+    """Answers each path with what ``server.answers`` holds for it and records the requests."""
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's spelling
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        self.server.seen.append((self.path, self.headers.get("Authorization"), body))  # type: ignore[attr-defined]
+        status, obj = self.server.answers[self.path]  # type: ignore[attr-defined]
+        data = json.dumps(obj).encode()
+        self.send_response(status)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        self.wfile.write(data)
+
+
+class _FakeServer(ThreadingHTTPServer):
+    def __init__(self, answers: dict[str, tuple[int, object]]) -> None:
+        super().__init__(("127.0.0.1", 0), _FakeService)
+        self.answers = answers  # path -> (status, JSON answer)
+        self.seen: list[tuple[str, str | None, object]] = []  # (path, Authorization, body)
+
+
+def _error_body(code: str, message: str) -> dict:
+    return {"error": {"code": code, "message": message, "details": None, "request_id": "r2"}}
+
+
+def test_rig_mapping_from_the_service(onnx_pair: tuple[Path, Path]) -> None:
+    """The add-on's POST /rig call and what it makes of the answer (a real one, from the app),
+    and when it falls back to its own guess: only when the service cannot say."""
+    from dmin.service.app import create_app
+    from dmin.service.settings import Settings
+    from fastapi.testclient import TestClient
+
+    client, names = _load("client"), _load("names")
+    walk = (ROOT / "service" / "examples" / "walk.bvh").read_text()
+    renamed = re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)", lambda m: m.group(1) + "rig:" + m.group(2).lower(), walk, flags=re.M)
+    bones = list(read_bvh(ROOT / "service" / "examples" / "walk.bvh").names)
+    settings = Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], warmup=False)
+    with TestClient(create_app(settings)) as app:
+        answer = app.post("/rig", json={"clip": {"bvh": renamed}}).json()
+    assert names.joint_map_from_rig(answer) == {"rig:" + b.lower(): b for b in bones}
+    lines = names.rig_lines(answer)
+    assert lines[0] == "22 bones mapped (the model's own skeleton), up y, scale 1" and lines[1] == "30 fps"
+    lines = names.rig_lines({**answer, "kind": "retarget", "fps": 60.0, "carried": [f"f{k}" for k in range(9)],
+                             "missing": ["Toes_L"], "supported": False, "reason": "too slow"})
+    assert lines[1:] == ["60 fps (resampled to 30)", "carried: f0, f1, f2, f3, f4, f5 (+3 more)", "no bone for: Toes_L",
+                         "DMIN will refuse it: too slow"]
+
+    srv = _FakeServer({"/rig": (200, answer)})
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    base = f"http://127.0.0.1:{srv.server_address[1]}"
+    clip = {"skeleton": {"joints": []}, "fps": 30.0}
+    try:
+        assert client.rig_mapping(base, clip, {"rig:hips": "Hips"}, "z", token="t0") == answer
+        assert srv.seen[-1] == ("/rig", "Bearer t0", {"clip": clip, "joint_map": {"rig:hips": "Hips"}, "up": "z"})
+        client.rig_mapping(base, clip)
+        assert srv.seen[-1] == ("/rig", None, {"clip": clip})  # defaults are left to the service
+        # An older service without the route: the add-on's own guess stands in.
+        srv.answers["/rig"] = (404, _error_body("not_found", "no route"))
+        with pytest.raises(client.ServiceError) as e:
+            client.rig_mapping(base, clip)
+        assert e.value.status == 404 and client.unreachable(e.value)
+        # A refusal is the answer, not a reason to guess.
+        srv.answers["/rig"] = (422, _error_body("not_humanoid", "no humanoid legs found"))
+        with pytest.raises(client.ServiceError) as e:
+            client.rig_mapping(base, clip)
+        assert e.value.code == "not_humanoid" and not client.unreachable(e.value)
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    with pytest.raises(client.ServiceError) as e:
+        client.rig_mapping(base, clip, timeout=2)
+    assert e.value.status is None and client.unreachable(e.value)
+
+    # The local guess targets the bundled model's joints when the service cannot name its own.
+    assert list(names.BANDAI_JOINTS) == bones
+    scenario_names = {b: ("rig:" + b.lower()[:-2] + "." + b[-1]) if b.endswith(("_L", "_R")) else "rig:" + b.lower()
+                      for b in bones}
+    mapping, unmatched = names.guess_joint_map(list(scenario_names.values()), list(names.BANDAI_JOINTS))
+    assert mapping == {v: k for k, v in scenario_names.items()} and unmatched == []
+    assert names.guess_lines(mapping, ["Toes_L"], "service unreachable") == [
+        "guessed by name here (service unreachable): 22 bones renamed", "no bone for: Toes_L"]
 
 
 # ----------------------------------------------------------------------------- in Blender
@@ -241,6 +329,12 @@ def test_blender_action_joint_map_metres_auto_bvh(blender_python: str, service: 
     assert res["answer"]["frames_source"] == "ain"
     assert res["guessed_joint_map"] == {v: k for k, v in res["renames"].items()}
     assert res["request"]["joint_map"] == res["guessed_joint_map"]
+    # The map came from the service's recognition (POST /rig), shown in the panel; with no
+    # service to ask, the add-on's own name guess finds the same one.
+    assert res["rig_summary"].startswith("22 bones mapped (the model's own skeleton), up y, scale 100")  # metres -> cm
+    assert res["rig_summary"].split("\n")[1] == "30 fps"
+    assert res["offline_guess"]["map"] == res["guessed_joint_map"]
+    assert res["offline_guess"]["summary"] == "guessed by name here (service unreachable): 22 bones renamed"
     _check(res, BEFORE2, AFTER2)
     lay = res["layout"]
     assert lay["nla"] == [] and lay["action"].startswith("DMIN ")

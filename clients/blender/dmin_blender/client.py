@@ -107,3 +107,22 @@ def interpolate(base_url: str, body: dict[str, Any], token: str | None = None, t
 
 def model_info(base_url: str, token: str | None = None, timeout: float = 30.0) -> dict[str, Any]:
     return request("GET", base_url, "/model", None, token, timeout)
+
+
+def rig_mapping(base_url: str, clip: dict[str, Any], joint_map: dict[str, str] | None = None, up: str = "auto",
+                token: str | None = None, timeout: float = 30.0) -> dict[str, Any]:
+    """POST /rig: how the service maps the rig of ``clip`` (the JSON clip form) onto its model:
+    ``joints`` {bone: model joint}, ``carried``, ``missing``, ``up``, ``scale``, ``fps``, ..."""
+    body: dict[str, Any] = {"clip": clip}
+    if joint_map:
+        body["joint_map"] = joint_map
+    if up != "auto":
+        body["up"] = up
+    return request("POST", base_url, "/rig", body, token, timeout)
+
+
+def unreachable(exc: ServiceError) -> bool:
+    """Whether the service could not say how it maps a rig: it did not answer at all, or it is
+    one from before POST /rig (404, 405). Only then does the add-on guess by name itself; any
+    other refusal (a rig that is not a humanoid, a bad token) is the answer."""
+    return exc.status is None or exc.status in (404, 405)

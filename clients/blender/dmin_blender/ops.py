@@ -1,4 +1,5 @@
-"""Operators: make the transition (``dmin.interpolate``) and guess a joint map (``dmin.guess_joint_map``)."""
+"""Operators: make the transition (``dmin.interpolate``) and get a joint map (``dmin.guess_joint_map``: the
+service's rig mapping, POST /rig, or a guess by name when the service cannot be asked)."""
 
 from __future__ import annotations
 
@@ -222,8 +223,8 @@ class DMIN_OT_interpolate(bpy.types.Operator):
                 f.write(resp.get("bvh") or "")
         ms = 1000.0 * (time.perf_counter() - t0)
         extra = " + IK" if resp.get("ik_applied") else ""
-        src = "chosen by the AIN" if resp.get("frames_source") == "ain" else "requested"
-        summary = (f"{n} frames ({src}), {resp.get('method')}{extra}, frames {f1 + 1}-{f1 + n}, in {where}; "
+        how = "chosen by the AIN" if resp.get("frames_source") == "ain" else "requested"
+        summary = (f"{n} frames ({how}), {resp.get('method')}{extra}, frames {f1 + 1}-{f1 + n}, in {where}; "
                    f"{ms:.0f} ms")
         if bvh_path:
             summary += f"; BVH written to {bvh_path}"
@@ -232,8 +233,9 @@ class DMIN_OT_interpolate(bpy.types.Operator):
 
 
 class DMIN_OT_guess_joint_map(bpy.types.Operator):
-    """Ask the service for its model's joints and match this armature's bones to them by name
-    (case, namespace and side spelling ignored); the map goes into a text you can edit"""
+    """Ask the service how it maps this armature's bones onto its model's joints (POST /rig, on the
+    Before action or the rest pose); the map goes into a text you can edit. Without a service to
+    ask, the bones are matched by name here (case, namespace and side spelling ignored)"""
 
     bl_idname = "dmin.guess_joint_map"
     bl_label = "Guess Joint Map"
@@ -246,26 +248,60 @@ class DMIN_OT_guess_joint_map(bpy.types.Operator):
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         ob = context.active_object
+        url, token = url_of(context), token_of(context)
+        timeout = float(context.scene.dmin_service.timeout)
+        bones = [b.name for b in ob.data.bones]
         try:
-            url = url_of(context)
+            clip = _rig_clip(context, ob)
             _check_online(url)
-            info = client.model_info(url, token_of(context), float(context.scene.dmin_service.timeout))
-        except client.ServiceError as exc:
+            info = client.rig_mapping(url, clip, token=token, timeout=timeout)
+            mapping, missing, lines = names.joint_map_from_rig(info), list(info.get("missing") or []), names.rig_lines(info)
+        except RigError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        model = list(info.get("layout", {}).get("names", []))
-        mapping, unmatched = names.guess_joint_map([b.name for b in ob.data.bones], model)
+        except client.ServiceError as exc:
+            if not client.unreachable(exc):
+                ob.dmin.rig_summary = f"failed: {exc}"
+                self.report({"ERROR"}, str(exc))
+                return {"CANCELLED"}
+            # Unreachable: asking GET /model would only wait out the timeout a second time.
+            model = _model_joints(url, token, timeout) if exc.status is not None else list(names.BANDAI_JOINTS)
+            mapping, missing = names.guess_joint_map(bones, model)
+            lines = names.guess_lines(mapping, missing, "service unreachable" if exc.status is None else "no POST /rig")
+            log.info("DMIN: guessing the joint map by name: %s", exc)
         name = f"DMIN joint map {ob.name}"
         text = bpy.data.texts.get(name) or bpy.data.texts.new(name)
         text.clear()
         text.write(json.dumps(mapping, indent=2) + "\n")
         ob.dmin.joint_map = text
-        if unmatched:
-            self.report({"WARNING"}, f"{len(mapping)} bones mapped; no bone for {len(unmatched)} model joints: "
-                                     f"{', '.join(unmatched[:8])} (edit the text '{name}')")
+        ob.dmin.rig_summary = "\n".join(lines)
+        if missing:
+            self.report({"WARNING"}, f"{len(mapping)} bones mapped; no bone for {len(missing)} model joints: "
+                                     f"{', '.join(missing[:8])} (edit the text '{name}')")
         else:
-            self.report({"INFO"}, f"{len(mapping)} bones renamed for the model; all {len(model)} model joints found")
+            self.report({"INFO"}, f"{len(mapping)} bones renamed for the model; every model joint found")
         return {"FINISHED"}
+
+
+def _rig_clip(context: bpy.types.Context, ob: bpy.types.Object) -> dict[str, Any]:
+    """What the service is shown of the armature: the end of the Before action (a transition's
+    mapping is fitted on its last frame), else the rest pose."""
+    target = rig.build_rig(ob)
+    fps = _fps(context, ob.dmin)
+    action = ob.dmin.before_action
+    if action is None:
+        return rig.rest_clip(target, fps)
+    src = _source(action, ob, target)
+    return rig.to_clip(src.rig, src.sampled, fps, max(0, len(src.sampled.frames) - CONTEXT_FRAMES))
+
+
+def _model_joints(url: str, token: str, timeout: float) -> list[str]:
+    """The model's joint names from GET /model, or the bundled model's when that fails too."""
+    try:
+        got = client.model_info(url, token, timeout).get("layout", {}).get("names")
+    except client.ServiceError:
+        got = None
+    return list(got) if got else list(names.BANDAI_JOINTS)
 
 
 class DMIN_OT_import_bvh_pair(bpy.types.Operator):

@@ -287,6 +287,16 @@ def to_clip(rig: Rig, s: Sampled, fps: float, first: int = 0, last: int | None =
     }
 
 
+def rest_clip(rig: Rig, fps: float) -> dict[str, Any]:
+    """The armature's rest pose as a one-frame clip: what the service is shown of a rig when no
+    action is chosen yet (its recognition and fit need only one pose)."""
+    n = len(rig.names)
+    ident = [Quaternion() for _ in range(n)]
+    s = Sampled("rest pose", [0], [[Vector() for _ in range(n)]], [ident], [False] * n, [ident],
+                [[o.copy() for o in rig.offsets]])
+    return to_clip(rig, s, fps)
+
+
 def answer_to_clip_space(resp: dict[str, Any], skeleton_rig: Rig, target: Rig) -> tuple[list[list[Quaternion]], list[list[Vector]]]:
     """The answer's transition as clip-space locals (rotations, positions) in ``target``'s bone
     order. Joints the answer gives no position for sit at their OFFSET in ``skeleton_rig``, the

@@ -39,6 +39,8 @@ class DMIN_ArmatureSettings(bpy.types.PropertyGroup):
     fps: FloatProperty(name="Clip FPS", default=0.0, min=0.0, soft_max=240.0,
                        description="Frame rate of the actions; 0: the scene's")
     last_result: StringProperty(name="Last Result", default="", options={"SKIP_SAVE"})
+    rig_summary: StringProperty(name="Rig", default="", options={"SKIP_SAVE"},
+                                description="How the service maps this armature's bones (Guess Joint Map)")
 
 
 class DMIN_ServiceSettings(bpy.types.PropertyGroup):
@@ -109,6 +111,10 @@ class DMIN_PT_panel(bpy.types.Panel):
         row = col.row(align=True)
         row.prop(props, "joint_map")
         row.operator("dmin.guess_joint_map", text="", icon="BONE_DATA")
+        if props.rig_summary:
+            box = col.box()
+            for line in props.rig_summary.split("\n"):
+                box.label(text=line)
         col.prop(props, "bvh_path")
         col.prop(props, "fps")
 

@@ -16,6 +16,7 @@ import argparse
 import importlib
 import json
 import logging
+import socket
 import subprocess
 import sys
 import time
@@ -27,6 +28,13 @@ HERE = Path(__file__).resolve().parent
 ADDON = HERE.parent / "dmin_blender"
 
 log = logging.getLogger("scenario")
+
+
+def closed_port() -> int:
+    """A loopback port nothing listens on (bound, then released)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def rename(name: str) -> str:
@@ -166,8 +174,15 @@ def main() -> int:
     props.bvh_path = args.bvh
 
     guessed = None
+    offline = None
     if args.rename:
+        # No service on a closed port first: the add-on guesses by name itself.
+        bpy.context.scene.dmin_service.url = f"http://127.0.0.1:{closed_port()}"
         res = bpy.ops.dmin.guess_joint_map()
+        assert res == {"FINISHED"}, res
+        offline = {"map": json.loads(props.joint_map.as_string()), "summary": props.rig_summary}
+        bpy.context.scene.dmin_service.url = args.url
+        res = bpy.ops.dmin.guess_joint_map()  # the service's own mapping (POST /rig)
         assert res == {"FINISHED"}, res
         guessed = json.loads(props.joint_map.as_string())
 
@@ -223,7 +238,8 @@ def main() -> int:
     out = {
         "request": call["body"], "answer": call["answer"], "layout": layout, "world": world,
         "bone_names": [b.name for b in arm_b.data.bones], "original_names": names0, "renames": renames,
-        "guessed_joint_map": guessed, "last_result": props.last_result, "scale": args.scale,
+        "guessed_joint_map": guessed, "rig_summary": props.rig_summary, "offline_guess": offline,
+        "last_result": props.last_result, "scale": args.scale,
         "failed_first": failed_first, "panel": drawn, "addon_module": pkg_name,
         "fps": scene.render.fps / scene.render.fps_base, "seconds": time.perf_counter() - t0,
         "blender": bpy.app.version_string,
