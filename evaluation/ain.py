@@ -52,13 +52,15 @@ def extract_ain_windows(
     stride: int = STRIDE,
     context: int = CONTEXT,
     max_per_class: int | None = None,
+    select: Array | None = None,
 ) -> AinSet:
-    """Windows of context + g + context frames for each class g, reduced to their contexts."""
+    """Windows of context + g + context frames for each class g, reduced to their contexts
+    (of the clips of split ``which``, or of those ``select`` (C,) bool picks)."""
     rs, ps, labels = [], [], []
     for k, g in enumerate(classes):
         length = 2 * context + g
         clips, starts = window_index(
-            np.asarray(cache.clip_len), np.asarray(cache.split), which, length, stride
+            np.asarray(cache.clip_len), np.asarray(cache.split), which, length, stride, select
         )
         keep = spread(len(clips), max_per_class)
         if len(keep) == 0:

@@ -39,7 +39,7 @@ WINDOW = 65
 STRIDE = 40
 CONTEXT = 10
 GAPS = (5, 15, 30, 45)
-TRAIN, VALIDATION, TEST = 0, 1, 2
+TRAIN, VALIDATION, TEST, HELDOUT = 0, 1, 2, 3
 GROUND_TRUTH = "ground truth"
 METRICS = ("L2Q", "L2P", "NPSS", "foot_skate", "seam_jump")
 GT_METRICS = ("foot_skate", "seam_jump")
@@ -129,11 +129,18 @@ def window_starts(clip_len: int, length: int = WINDOW, stride: int = STRIDE) -> 
 
 
 def window_index(
-    clip_len: Array, split: Array, which: int, length: int = WINDOW, stride: int = STRIDE
+    clip_len: Array,
+    split: Array,
+    which: int,
+    length: int = WINDOW,
+    stride: int = STRIDE,
+    select: Array | None = None,
 ) -> tuple[Array, Array]:
-    """(clip (N,), start (N,)) of every window of the clips in split ``which``."""
+    """(clip (N,), start (N,)) of every window of the clips in split ``which`` (or, with
+    ``select`` (C,) bool, of the selected clips whatever their split)."""
     clips, starts = [], []
-    for c in np.flatnonzero(np.asarray(split) == which):
+    chosen = np.asarray(split) == which if select is None else np.asarray(select, dtype=bool)
+    for c in np.flatnonzero(chosen):
         for s in window_starts(int(clip_len[c]), length, stride):
             clips.append(c)
             starts.append(s)
@@ -174,11 +181,49 @@ def extract_windows(
     length: int = WINDOW,
     stride: int = STRIDE,
     max_windows: int | None = None,
+    select: Array | None = None,
 ) -> Windows:
-    """All (or ``max_windows`` evenly spread) canonicalised windows of split ``which``."""
-    clips, starts = window_index(np.asarray(cache.clip_len), np.asarray(cache.split), which, length, stride)
+    """All (or ``max_windows`` evenly spread) canonicalised windows of split ``which`` (or of
+    the clips ``select`` (C,) bool picks)."""
+    clips, starts = window_index(np.asarray(cache.clip_len), np.asarray(cache.split), which, length, stride, select)
     keep = spread(len(clips), max_windows)
     return gather_windows(cache, clips[keep], starts[keep], length, roles)
+
+
+@dataclass
+class Group:
+    """A set of clips evaluated on its own: name, select (C,) bool, joints (the model joints
+    that every clip of the group really has; the metrics use only those)."""
+
+    name: str
+    select: Array
+    joints: list[int]
+
+
+def eval_groups(cache: Any) -> tuple[Group, list[Group]]:
+    """The main test set and the generalisation groups of a cache.
+
+    Main: the test clips of the cache's first source (all test clips of a one-source cache,
+    as before). Groups: the test clips of every other source (``test:NAME``), then every
+    held-out group (``held-out:content:C``, ``held-out:source:S``)."""
+    split = np.asarray(cache.split)
+    C, J = len(split), len(cache.names)
+    source = list(getattr(cache, "source", None) or ["default"] * C)
+    heldout = list(getattr(cache, "heldout", None) or [""] * C)
+    present = np.asarray(getattr(cache, "present", np.ones((C, J), dtype=bool)), dtype=bool).reshape(C, J)
+    sources = list(dict.fromkeys(source))
+
+    def group(name: str, sel: Array) -> Group:
+        have = present[sel].all(axis=0) if sel.any() else np.ones(J, dtype=bool)
+        return Group(name, sel, [int(j) for j in np.flatnonzero(have)])
+
+    src = np.asarray(source, dtype=object)
+    main = group("test", (split == TEST) & (src == sources[0]))
+    groups = [group(f"test:{s}", (split == TEST) & (src == s)) for s in sources[1:]]
+    hel = np.asarray(heldout, dtype=object)
+    for g in dict.fromkeys(h for h in heldout if h):
+        groups.append(group(f"held-out:{g}", (split == HELDOUT) & (hel == g)))
+    return main, groups
 
 
 # --------------------------------------------------------------------------------------------
@@ -329,14 +374,22 @@ def evaluate_gap(
     stats: TrainStats,
     batch_size: int = 256,
     progress: bool = True,
+    joints: list[int] | None = None,
 ) -> GapResult:
-    """Score every method on one gap length over all windows."""
+    """Score every method on one gap length over all windows; ``joints`` (default all): the
+    joints the metrics look at (a group of clips without toes is not scored on the stand-in
+    toes a rig mapping gave them)."""
     s, e = CONTEXT, CONTEXT + gap
     length = e + CONTEXT
     if windows.lrot.shape[1] < length:
         raise ValueError(f"windows of {windows.lrot.shape[1]} frames are too short for a gap of {gap}")
     gap_sl = slice(s, e)
-    feet = list(roles.feet)
+    J = windows.lrot.shape[2]
+    jl = list(range(J)) if joints is None else list(joints)
+    keep = [k for k, f in enumerate(roles.feet) if f in jl]
+    feet = [roles.feet[k] for k in keep]
+    contact = np.asarray(stats.contact)[keep]
+    mean, std = stats.pos_mean[jl], stats.pos_std[jl]
     accs: dict[str, _Acc] = {GROUND_TRUTH: _Acc(), **{m: _Acc() for m in methods}}
     for sl in tqdm(list(_batches(len(windows), batch_size)), desc=f"gap {gap}", disable=not progress):
         gt_r = windows.lrot[sl, :length]
@@ -344,9 +397,10 @@ def evaluate_gap(
         gt_grot, gt_gpos = fk(gt_r, gt_p, parents)
         b = len(gt_r)
         acc = accs[GROUND_TRUTH]
-        sk, cnt = metrics.foot_skate(gt_gpos[:, s - 1 : e + 1], feet, stats.contact)
-        acc.add("foot_skate", sk.sum(), cnt.sum())
-        acc.add("seam_jump", metrics.seam_jump(gt_gpos, s, e).sum(), b)
+        if feet:
+            sk, cnt = metrics.foot_skate(gt_gpos[:, s - 1 : e + 1], feet, contact)
+            acc.add("foot_skate", sk.sum(), cnt.sum())
+        acc.add("seam_jump", metrics.seam_jump(gt_gpos[:, :, jl], s, e).sum(), b)
         in_r, in_p = hide_gap(gt_r, gt_p, gap_sl)
         for name, method in methods.items():
             fill_r, fill_p = method(in_r, in_p, gap_sl)
@@ -358,7 +412,7 @@ def evaluate_gap(
             pr_p = np.concatenate([gt_p[:, :s], fill_p, gt_p[:, e:]], axis=1)
             pr_grot, pr_gpos = fk(pr_r, pr_p, parents)
             # Sign handling on whole windows: the shared contexts anchor both tracks.
-            q_pr, q_gt = metrics.prepare_quats(pr_grot, gt_grot)
+            q_pr, q_gt = metrics.prepare_quats(pr_grot[:, :, jl], gt_grot[:, :, jl])
             q_pr, q_gt = q_pr[:, gap_sl], q_gt[:, gap_sl]
             acc = accs[name]
             w_l2q = metrics.l2q(q_pr, q_gt)
@@ -366,14 +420,15 @@ def evaluate_gap(
             acc.add("L2Q", w_l2q.sum(), b)
             acc.add(
                 "L2P",
-                metrics.l2p(pr_gpos[:, gap_sl], gt_gpos[:, gap_sl], stats.pos_mean, stats.pos_std).sum(),
+                metrics.l2p(pr_gpos[:, gap_sl][:, :, jl], gt_gpos[:, gap_sl][:, :, jl], mean, std).sum(),
                 b,
             )
             emd, wt = metrics.npss_terms(q_gt.reshape(b, gap, -1), q_pr.reshape(b, gap, -1))
             acc.add("NPSS", np.sum(emd * wt), np.sum(wt))
-            sk, cnt = metrics.foot_skate(pr_gpos[:, s - 1 : e + 1], feet, stats.contact)
-            acc.add("foot_skate", sk.sum(), cnt.sum())
-            acc.add("seam_jump", metrics.seam_jump(pr_gpos, s, e).sum(), b)
+            if feet:
+                sk, cnt = metrics.foot_skate(pr_gpos[:, s - 1 : e + 1], feet, contact)
+                acc.add("foot_skate", sk.sum(), cnt.sum())
+            acc.add("seam_jump", metrics.seam_jump(pr_gpos[:, :, jl], s, e).sum(), b)
     return GapResult(
         gap=gap,
         n_windows=len(windows),
@@ -391,9 +446,10 @@ def evaluate(
     stats: TrainStats,
     batch_size: int = 256,
     progress: bool = True,
+    joints: list[int] | None = None,
 ) -> dict[int, GapResult]:
     """:func:`evaluate_gap` for every gap length."""
-    return {g: evaluate_gap(windows, g, methods, parents, roles, stats, batch_size, progress) for g in gaps}
+    return {g: evaluate_gap(windows, g, methods, parents, roles, stats, batch_size, progress, joints) for g in gaps}
 
 
 # --------------------------------------------------------------------------------------------
@@ -437,4 +493,37 @@ def markdown(table: Mapping[str, Mapping[str, Mapping[str, float]]], gaps: list[
                 )
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines.append("")
+    return "\n".join(lines)
+
+
+RATIO_METRICS = ("L2Q", "L2P", "NPSS", "foot_skate")
+
+
+def ratio_table(
+    table: Mapping[str, Mapping[str, Mapping[str, float]]], method: str, base: str = "Interp"
+) -> dict[str, dict[str, float]]:
+    """{metric: {str(gap): method / base}} for the metrics of :data:`RATIO_METRICS`: below 1
+    where ``method`` beats ``base`` (the "never worse than SLERP" target is <= 1 everywhere)."""
+    out: dict[str, dict[str, float]] = {}
+    for metric in RATIO_METRICS:
+        row = {}
+        for g, cell in table.get(method, {}).items():
+            a, b = cell.get(metric), table.get(base, {}).get(g, {}).get(metric)
+            row[g] = float(a / b) if a is not None and b and np.isfinite(a) and np.isfinite(b) else float("nan")
+        out[metric] = row
+    return out
+
+
+def ratio_markdown(ratios: Mapping[str, Mapping[str, float]], gaps: list[int], method: str, base: str = "Interp") -> str:
+    """The ratio table, one row per metric; a ratio above 1 (worse than ``base``) is bold."""
+    lines = [f"**{method} / {base}** (below 1: better than {base})", ""]
+    lines.append("| metric | " + " | ".join(f"gap {g}" for g in gaps) + " |")
+    lines.append("| --- |" + " ---: |" * len(gaps))
+    for metric, row in ratios.items():
+        cells = []
+        for g in gaps:
+            v = row.get(str(g), float("nan"))
+            cells.append("-" if not np.isfinite(v) else f"**{v:.3f}**" if v > 1.0 else f"{v:.3f}")
+        lines.append(f"| {metric} | " + " | ".join(cells) + " |")
+    lines.append("")
     return "\n".join(lines)

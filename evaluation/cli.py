@@ -116,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
                 methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout)
         stats_path = args.stats or (os.path.join(args.out, "train_stats.npz") if args.out else None)
         stats = bm.load_or_compute_stats(cache, roles, stats_path, bm.cache_fingerprint(args.cache), progress)
-        windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows)
+        main, groups = bm.eval_groups(cache)
+        windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
         n_clips = len(np.unique(windows.clip))
         sys.stdout.write(
             f"test windows: {len(windows)} (from {n_clips} clips; {bm.WINDOW} frames every {bm.STRIDE})\n"
@@ -124,8 +125,9 @@ def run(args: argparse.Namespace) -> int:
         if len(windows) == 0:
             sys.stderr.write("dmin evaluate: no test window\n")
             return 1
-        results = bm.evaluate(windows, gaps, methods, parents, roles, stats, args.batch_size, progress)
+        results = bm.evaluate(windows, gaps, methods, parents, roles, stats, args.batch_size, progress, main.joints)
         table = bm.results_table(results, list(methods))
+        best = "DMIN+IK" if "DMIN+IK" in methods else "DMIN" if "DMIN" in methods else None
         report.update(
             n_windows=len(windows),
             n_clips=n_clips,
@@ -138,6 +140,9 @@ def run(args: argparse.Namespace) -> int:
         )
         md_parts.append(f"{len(windows)} test windows from {n_clips} clips.\n")
         md_parts.append(bm.markdown(table, gaps))
+        if best:
+            report["ratio"] = {"method": best, "base": "Interp", "ratios": bm.ratio_table(table, best)}
+            md_parts.append(bm.ratio_markdown(report["ratio"]["ratios"], gaps, best))
         if "DMIN+IK" in methods:
             ik_err = models.ik_error_table(methods["DMIN+IK"].ik_errors)  # type: ignore[attr-defined]
             report["ik_target_error_cm"] = ik_err
@@ -146,6 +151,27 @@ def run(args: argparse.Namespace) -> int:
             md_parts.append("\n".join(f"| {g} | {v['before_cm']:.3f} | {v['after_cm']:.3f} |" for g, v in ik_err.items()) + "\n")
         if args.plots:
             _plots(args.plots, table, gaps, windows, methods, results, parents, roles, names)
+        report["groups"] = {}
+        for grp in groups:
+            gw = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=grp.select)
+            entry: dict[str, Any] = {"n_clips": int(grp.select.sum()), "n_windows": len(gw), "joints": [names[j] for j in grp.joints]}
+            md_parts.append(f"### {grp.name}\n")
+            if len(gw) == 0:
+                md_parts.append(f"no window of {bm.WINDOW} frames in its {entry['n_clips']} clips\n")
+                report["groups"][grp.name] = entry
+                continue
+            gres = bm.evaluate(gw, gaps, methods, parents, roles, stats, args.batch_size, progress, grp.joints)
+            entry["results"] = bm.results_table(gres, list(methods))
+            missing = [names[j] for j in range(len(names)) if j not in grp.joints]
+            md_parts.append(
+                f"{len(gw)} windows from {len(np.unique(gw.clip))} clips"
+                + (f"; scored without {', '.join(missing)} (not in every clip)" if missing else "") + ".\n"
+            )
+            md_parts.append(bm.markdown(entry["results"], gaps))
+            if best:
+                entry["ratio"] = {"method": best, "base": "Interp", "ratios": bm.ratio_table(entry["results"], best)}
+                md_parts.append(bm.ratio_markdown(entry["ratio"]["ratios"], gaps, best))
+            report["groups"][grp.name] = entry
 
     if args.ain or args.ain_baseline:
         from dmin.evaluation import models
@@ -159,12 +185,22 @@ def run(args: argparse.Namespace) -> int:
             models.check_skeleton(ain_layout, names, parents)
             predictors["AIN"] = ain_eval.onnx_predictor(ain_sess, ain_layout)
         predictors["distance/speed heuristic"] = ain_eval.heuristic_predictor(parents, classes)
-        data = ain_eval.extract_ain_windows(cache, classes, roles, max_per_class=args.max_windows)
+        main, groups = bm.eval_groups(cache)
+        data = ain_eval.extract_ain_windows(cache, classes, roles, max_per_class=args.max_windows, select=main.select)
         sys.stdout.write(f"AIN windows: {len(data.label)}\n")
         ain_res = ain_eval.evaluate_ain(data, predictors, classes)
-        report["ain"] = {"classes": classes, "results": ain_res}
+        report["ain"] = {"classes": classes, "results": ain_res, "groups": {}}
         md_parts.append("**AIN (gap-length classes " + ", ".join(map(str, classes)) + ")**\n")
         md_parts.append(ain_eval.ain_markdown(ain_res, classes))
+        for grp in groups:
+            try:
+                gdata = ain_eval.extract_ain_windows(cache, classes, roles, max_per_class=args.max_windows, select=grp.select)
+            except ValueError:  # no clip of the group is long enough for any class
+                continue
+            gres = ain_eval.evaluate_ain(gdata, predictors, classes)
+            report["ain"]["groups"][grp.name] = gres
+            md_parts.append(f"**AIN, {grp.name}**\n")
+            md_parts.append(ain_eval.ain_markdown(gres, classes))
 
     md = "\n".join(md_parts)
     sys.stdout.write(md + "\n")

@@ -581,3 +581,82 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN
     conf = np.array(a["results"]["AIN"]["confusion"])
     assert conf[:, :2].sum() == 0 and conf[:, 2].sum() == a["results"]["AIN"]["n"]
     assert "distance/speed heuristic" in a["results"]
+
+
+def _multi_source_cache() -> SimpleNamespace:
+    """Eight clips: bandai train 0-2, bandai test 3-4, one test clip of a source without toes,
+    two clips of a held-out content."""
+    c = _bandai_like_cache(8)
+    c.split = np.array([0, 0, 0, 2, 2, 2, 3, 3], dtype=np.int8)
+    c.source = ["bandai"] * 5 + ["idle"] + ["bandai"] * 2
+    c.heldout = [""] * 6 + ["content:wave-left-hand"] * 2
+    c.present = np.ones((8, 22), dtype=bool)
+    c.present[5, [17, 21]] = False
+    return c
+
+
+def test_eval_groups() -> None:
+    main, groups = benchmark.eval_groups(_bandai_like_cache())
+    assert main.select.tolist() == [False] * 3 + [True] * 3 and groups == [] and main.joints == list(range(22))
+    main, groups = benchmark.eval_groups(_multi_source_cache())
+    assert np.flatnonzero(main.select).tolist() == [3, 4]
+    assert [g.name for g in groups] == ["test:idle", "held-out:content:wave-left-hand"]
+    assert np.flatnonzero(groups[0].select).tolist() == [5] and 17 not in groups[0].joints and len(groups[0].joints) == 20
+    assert np.flatnonzero(groups[1].select).tolist() == [6, 7] and len(groups[1].joints) == 22
+
+
+def test_evaluate_on_a_subset_of_joints() -> None:
+    c = _bandai_like_cache()
+    roles = benchmark.find_roles(c.names)
+    w = benchmark.extract_windows(c, benchmark.TEST, roles)
+    st = benchmark.compute_train_stats(c, roles, progress=False)
+    methods = {"Interp": baselines.BASELINES["Interp"]}
+    full = benchmark.evaluate_gap(w, 15, methods, c.parents, roles, st, progress=False)
+    same = benchmark.evaluate_gap(w, 15, methods, c.parents, roles, st, progress=False, joints=list(range(22)))
+    assert full.metrics == same.metrics
+    no_toes = [j for j in range(22) if j not in (17, 21)]
+    sub = benchmark.evaluate_gap(w, 15, methods, c.parents, roles, st, progress=False, joints=no_toes)
+    assert sub.metrics["Interp"]["L2P"] != full.metrics["Interp"]["L2P"]
+    assert np.isfinite(sub.metrics["Interp"]["L2Q"])
+
+
+def test_ratio_table() -> None:
+    table = {"Interp": {"5": {"L2Q": 2.0, "L2P": 4.0, "NPSS": 1.0, "foot_skate": 1.0}},
+             "DMIN+IK": {"5": {"L2Q": 1.0, "L2P": 1.0, "NPSS": 0.5, "foot_skate": 1.5}}}  # fmt: skip
+    r = benchmark.ratio_table(table, "DMIN+IK")
+    assert r == {"L2Q": {"5": 0.5}, "L2P": {"5": 0.25}, "NPSS": {"5": 0.5}, "foot_skate": {"5": 1.5}}
+    md = benchmark.ratio_markdown(r, [5], "DMIN+IK")
+    assert "| foot_skate | **1.500** |" in md and "| L2P | 0.250 |" in md
+
+
+def test_cli_reports_every_group(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    pytest.importorskip("onnxruntime")
+    image = pytest.importorskip("dmin.motion.image")
+    from dmin.evaluation import cli
+
+    cache = _multi_source_cache()
+    layout = image.Layout.from_skeleton(cache.names, cache.parents, cache.offsets)
+    gen = tmp_path / "gen.onnx"
+    _identity_onnx(gen, layout, ["motion", "mask"], "motion_out", {"dmin.layout": layout.to_json()})
+    cache_file = tmp_path / "cache.npz"
+    cache_file.write_bytes(b"stand-in")
+    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    out = tmp_path / "out"
+    assert cli.run(_args(cache=str(cache_file), out=str(out), model=str(gen), ain_baseline=True)) == 0
+    rep = json.loads((out / "benchmark.json").read_text())
+    assert rep["n_clips"] == 2
+    assert set(rep["groups"]) == {"test:idle", "held-out:content:wave-left-hand"}
+    idle = rep["groups"]["test:idle"]
+    assert idle["n_clips"] == 1 and idle["n_windows"] > 0 and "Toes_L" not in idle["joints"]
+    for grp in [rep, *rep["groups"].values()]:
+        res = grp["results"] if "results" in grp else None
+        assert res is not None
+        ratios = grp["ratio"]["ratios"]
+        assert grp["ratio"]["method"] == "DMIN"
+        # The identity generator is the zero-velocity hold: its ratio to Interp is theirs.
+        for g in ("5", "15"):
+            want = res["zero-velocity"][g]["L2P"] / res["Interp"][g]["L2P"]
+            assert ratios["L2P"][g] == pytest.approx(want)
+    assert set(rep["ain"]["groups"]) == {"test:idle", "held-out:content:wave-left-hand"}
+    md = (out / "benchmark.md").read_text()
+    assert "### test:idle" in md and "scored without Toes_L, Toes_R" in md and "**DMIN / Interp**" in md
