@@ -9,6 +9,7 @@ and HTTP errors are rendered in the same shape by the handlers installed in
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -64,10 +65,56 @@ def request_id_of(scope_or_request: Any) -> str | None:
     return state.get("request_id")
 
 
+# Error bodies are bounded wherever an error names client input (joint names, joint_map keys,
+# JSON paths): a name, key or list item as an error quotes it, a message or other string, and
+# the items of a list. Applied to every error body here, whoever raised the error.
+MAX_NAME = 64
+MAX_TEXT = 1024
+MAX_ITEMS = 20
+_ELLIPSIS = "\u2026"
+_LONG_WORD = re.compile(rf"\S{{{MAX_NAME + 1},}}")
+
+
+def _clip(s: str, n: int) -> str:
+    return s if len(s) <= n else s[:n] + _ELLIPSIS
+
+
+def bounded_text(s: str) -> str:
+    """A message or string value: each run of more than MAX_NAME non-blank characters (a name
+    quoted in it) clipped to MAX_NAME, and the whole to MAX_TEXT."""
+    if len(s) > MAX_NAME:
+        s = _LONG_WORD.sub(lambda m: m.group()[:MAX_NAME] + _ELLIPSIS, s[: 4 * MAX_TEXT])
+    return _clip(s, MAX_TEXT)
+
+
+def bounded(obj: Any, name: bool = False) -> Any:
+    """``details`` with names and keys clipped to MAX_NAME characters, other strings bounded
+    by :func:`bounded_text`, and lists cut to MAX_ITEMS items plus a last one saying how many
+    more there were."""
+    if isinstance(obj, str):
+        return _clip(obj, MAX_NAME) if name else bounded_text(obj)
+    if isinstance(obj, dict):
+        return {(_clip(k, MAX_NAME) if isinstance(k, str) else k): bounded(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple | set | frozenset):
+        items = list(obj)
+        out = [bounded(v, name=True) for v in items[:MAX_ITEMS]]
+        if len(items) > MAX_ITEMS:
+            out.append(f"{_ELLIPSIS} and {len(items) - MAX_ITEMS} more ({len(items)} in all)")
+        return out
+    return obj
+
+
 def error_content(
     code: str, message: str, details: Any = None, request_id: str | None = None
 ) -> dict[str, Any]:
-    return {"error": {"code": code, "message": message, "details": details, "request_id": request_id}}
+    return {
+        "error": {
+            "code": code,
+            "message": bounded_text(message),
+            "details": bounded(details),
+            "request_id": request_id,
+        }
+    }
 
 
 def error_response(

@@ -482,3 +482,61 @@ def test_strict_frames_in_a_batch(clients: dict[str, TestClient]) -> None:
     res = r.json()["results"]
     assert [x.get("error", {}).get("code") for x in res] == ["validation_error", "validation_error", None], res
     assert res[0]["error"]["details"][0]["loc"] == ["body", "items", "0", "frames"]
+
+
+def _renamed(clip: dict[str, Any], tag: str) -> dict[str, Any]:
+    """A JSON clip whose joints but the root get ``tag`` appended to their names."""
+    clip = copy.deepcopy(clip)
+    ren = {j["name"]: j["name"] + tag if j["parent"] is not None else j["name"] for j in clip["skeleton"]["joints"]}
+    for j in clip["skeleton"]["joints"]:
+        j["name"] = ren[j["name"]]
+        j["parent"] = ren.get(j["parent"]) if j["parent"] is not None else None
+    for key in ("joint_positions", "end_sites"):
+        clip[key] = {ren[k]: v for k, v in clip.get(key, {}).items()}
+    return clip
+
+
+_MB = "x" * 1_000_000
+# fmt: off
+BULKY: dict[str, dict[str, Any]] = {
+    # ten 1 MB joint_map keys: a 20 MB error body before
+    "joint-map-1mb-keys": {**BODY, "joint_map": {f"k{i}{_MB}": "Head" for i in range(10)}},
+    # thirty 100 kB keys with values of the wrong type: thirty validation details
+    "joint-map-bad-values": {**BODY, "joint_map": {f"k{i}{_MB[:100_000]}": 1 for i in range(30)}},
+    # a 1 MB joint name in before only
+    "name-1mb": {**BODY, "before": {"bvh": WALK.replace("JOINT Head\n", f"JOINT {_MB}\n")}},
+    # every joint name 100 kB long and different in before and after: skeleton_mismatch of 21 names
+    "names-100kb": {**BODY, "method": "slerp", "before": _renamed(WALK_CLIP, "a" * 100_000),
+                    "after": _renamed(WAVE_CLIP, "b" * 100_000)},
+}
+# fmt: on
+
+
+@pytest.mark.parametrize("route", ["/interpolate", "/interpolate/batch"])
+@pytest.mark.parametrize("case", sorted(BULKY))
+def test_error_bodies_are_bounded(clients: dict[str, TestClient], case: str, route: str) -> None:
+    """Errors that name client input quote at most 64 characters of a name or key and at most
+    20 items of a list (then how many more), whichever code raised them (service/errors.py)."""
+    from dmin.service.errors import MAX_ITEMS, MAX_NAME
+
+    body = BULKY[case] if route == "/interpolate" else {"items": [BULKY[case]]}
+    r = clients["default"].post(route, json=body)
+    assert len(r.content) < 8192, (r.status_code, r.text[:300])
+    err = r.json()["error"] if route == "/interpolate" else r.json()["results"][0]["error"]
+    assert r.status_code == (422 if route == "/interpolate" else 200), r.text[:300]
+
+    def walk(obj: Any) -> None:
+        if isinstance(obj, dict):
+            for k, v in obj.items():
+                assert len(k) <= MAX_NAME + 1, k[:100]
+                walk(v)
+        elif isinstance(obj, list):
+            assert len(obj) <= MAX_ITEMS + 1
+            if len(obj) == MAX_ITEMS + 1:
+                assert "more" in obj[-1], obj[-1]
+            for v in obj:
+                assert not isinstance(v, str) or len(v) <= MAX_NAME + 1 or "more" in v, v[:100]
+                walk(v)
+
+    walk(err["details"])
+    assert all(len(w) <= MAX_NAME + 1 for w in err["message"].split()), err["message"][:300]

@@ -87,6 +87,35 @@ def test_ready_is_503_during_the_warm_up(onnx_pair: tuple[Path, Path], monkeypat
         assert c.get("/model").status_code == 200
 
 
+def _strings(obj: object) -> list[str]:
+    if isinstance(obj, dict):
+        return [*obj, *(t for v in obj.values() for t in _strings(v))]
+    if isinstance(obj, list):
+        return [t for v in obj for t in _strings(v)]
+    return [obj] if isinstance(obj, str) else []
+
+
+@pytest.mark.parametrize("models", ["fixture", "shipped"])
+def test_model_shows_no_absolute_paths(onnx_pair: tuple[Path, Path], models: str) -> None:
+    """File names and versions, never a path of the serving host or of the training machine
+    (the shipped models' training config names its cache and output folders)."""
+    gen, ain = onnx_pair
+    if models == "shipped":
+        gen, ain = ROOT / "service" / "models" / gen.name, ROOT / "service" / "models" / ain.name
+        if not gen.is_file():
+            pytest.skip("no shipped models")
+    with _client((gen, ain), warmup=False) as c:
+        m = c.get("/model").json()
+    texts = _strings(m)
+    leaks = [t for t in texts if t.startswith(("/", "~")) or str(ROOT) in t or str(gen.parent) in t]
+    assert not leaks, leaks
+    assert m["generator"]["path"] == gen.name and m["ain"]["path"] == ain.name
+    assert m["generator"]["metadata"]["dmin.model_version"]
+    if models == "shipped":
+        train = m["generator"]["metadata"]["dmin.config"]["train"]
+        assert train["cache"] == "bandai.npz" and "/" not in train["out"] and train["out"], train
+
+
 def test_openapi_documents_the_bodies(client: TestClient) -> None:
     spec = client.get("/openapi.json").json()
     body = spec["paths"]["/interpolate"]["post"]["requestBody"]["content"]

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import re
+from pathlib import PureWindowsPath
+from typing import Any
 
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import ErrorResponse
@@ -10,6 +13,24 @@ from dmin.service.schemas import ModelInfo
 from fastapi import APIRouter
 
 router = APIRouter(tags=["model"], dependencies=[Authorized])
+
+
+# An absolute path of this machine (or of the one that trained the model: the training config
+# in the ONNX metadata holds its cache and output folders): POSIX, home, drive or UNC.
+_ABSOLUTE = re.compile(r"(?:/|~|[A-Za-z]:[\\/]|\\\\)")
+
+
+def without_paths(obj: Any) -> Any:
+    """``obj`` with every absolute path replaced by its last component (a file or folder name,
+    which is what tells one export from another), so that /model shows no host's layout."""
+    if isinstance(obj, dict):
+        return {k: without_paths(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [without_paths(v) for v in obj]
+    if isinstance(obj, str) and _ABSOLUTE.match(obj):
+        # PureWindowsPath splits on both separators; a trailing one leaves the name intact.
+        return PureWindowsPath(obj.rstrip("/\\")).name or obj[:1]
+    return obj
 
 
 @router.get(
@@ -22,8 +43,8 @@ async def model(pipeline: PipelineDep, settings: SettingsDep) -> ModelInfo:
     eng = pipeline.engine
     assert eng is not None
     return ModelInfo(
-        generator=eng.metadata["generator"],
-        ain=eng.metadata["ain"],
+        generator=without_paths(eng.metadata["generator"]),
+        ain=without_paths(eng.metadata["ain"]),
         layout=dataclasses.asdict(eng.layout),
         classes=eng.classes,
         fps=eng.fps,
