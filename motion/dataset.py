@@ -272,16 +272,17 @@ def _init_worker(names: list[str], parents: list[int], frame_time: float, layout
     _REF.update(names=names, parents=parents, frame_time=frame_time, layout_json=layout_json)
 
 
-def _load(path: str) -> tuple[str, Array | None, Array | None, Array | None, str]:
+def _load(task: tuple[str, bool]) -> tuple[str, Array | None, Array | None, Array | None, str]:
     """Worker: (stem, lrot, lpos, present (None: all joints, the clip went in unchanged),
-    error message). Arrays float32."""
+    error message) of (path, retarget even the model's own skeleton). Arrays float32."""
+    path, force = task
     stem = Path(path).stem
     try:
         m = read_bvh_file(path)
     except (BVHError, OSError) as exc:
         return stem, None, None, None, str(exc)
     same_rig = m.names == _REF["names"] and [int(p) for p in m.parents] == _REF["parents"]
-    if same_rig and abs(m.frame_time - _REF["frame_time"]) <= 1e-6:
+    if same_rig and abs(m.frame_time - _REF["frame_time"]) <= 1e-6 and not force:
         # float32 before pickling back halves the traffic between processes.
         return stem, m.lrot.astype(np.float32), m.lpos.astype(np.float32), None, ""
     try:
@@ -318,10 +319,14 @@ def prepare(
     progress: bool = True,
     hold_out_contents: Sequence[str] = (),
     hold_out_sources: Sequence[str] = (),
+    retarget_sources: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Parse every ``*.bvh`` of each source (sorted by name) into the cache ``out``.
 
     ``src``: one folder, or several (each a :class:`Source`, ``NAME=DIR`` or ``DIR``).
+    ``retarget_sources``: sources whose clips go through the rig mapping even when they are the
+    model's own skeleton: the network then also learns the poses that the service's mapping
+    makes of a foreign rig (its twist about each bone is the neutral pose's).
     Returns counts: clips, frames, skipped, train, validation, test, held_out, and per_source
     ({name: {clips, frames, retargeted, train, validation, test, held_out}}).
     """
@@ -331,9 +336,9 @@ def prepare(
     sources = [s if isinstance(s, Source) else Source.parse(s) for s in specs]
     if len({s.name for s in sources}) != len(sources):
         raise ValueError(f"two sources share a name: {[s.name for s in sources]}")
-    unknown = set(hold_out_sources) - {s.name for s in sources}
+    unknown = (set(hold_out_sources) | set(retarget_sources)) - {s.name for s in sources}
     if unknown:
-        raise ValueError(f"--hold-out-source names no source: {sorted(unknown)}")
+        raise ValueError(f"--hold-out-source / --retarget names no source: {sorted(unknown)}")
     tasks: list[tuple[int, str]] = []
     for k, s in enumerate(sources):
         files = sorted(str(p) for p in s.path.glob("*.bvh"))
@@ -346,7 +351,7 @@ def prepare(
     layout = Layout.from_skeleton(ref.names, ref.parents, ref.offsets)
     init = (list(ref.names), [int(p) for p in ref.parents], float(ref.frame_time), layout.to_json())
     _init_worker(*init)
-    paths = [f for _, f in tasks]
+    paths = [(f, sources[k].name in set(retarget_sources)) for k, f in tasks]
 
     def results() -> Iterator[tuple[str, Array | None, Array | None, Array | None, str]]:
         if workers <= 1:
@@ -449,6 +454,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     counts = prepare(
         args.src, args.out, workers=args.workers, progress=not args.no_progress,
         hold_out_contents=_names(args.hold_out_content), hold_out_sources=_names(args.hold_out_source),
+        retarget_sources=_names(args.retarget),
     )  # fmt: skip
     log.info(
         "wrote %s: %d clips, %d frames (train %d, validation %d, test %d, held out %d), %d skipped, %.1f s",
@@ -485,6 +491,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--hold-out-source", action="append", metavar="NAME",
         help="source(s) to hold out whole (their clips go to the held-out split); repeat or comma-separate",
+    )  # fmt: skip
+    p.add_argument(
+        "--retarget", action="append", metavar="NAME",
+        help="source(s) sent through the rig mapping even on the model's own skeleton (a second, "
+        "retargeted copy of the model's data: NAME=DIR with the same folder); repeat or comma-separate",
     )  # fmt: skip
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parser processes (default 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -31,8 +31,8 @@ from functools import lru_cache
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.clip import Motion
+from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
-from dmin.motion.kinematics import fk, fk_rot
 
 Array = np.ndarray
 
@@ -280,6 +280,7 @@ class ModelRig:
     n_gpos: Array
     root: int
     leg_length: float
+    bones: Array  # (Jm, Jm, 3): joint m -> joint d in m's frame, neutral pose
 
     def joint(self, role: str) -> int:
         return self.role_of.index(role) if role in self.role_of else -1
@@ -302,7 +303,8 @@ def _model_rig(names: tuple[str, ...], parents: tuple[int, ...], offsets: tuple,
     neutral = quat.normalize(neutral)
     g, p = fk(neutral, off, par)
     leg = _leg_length({r: p[j] for r, j in roles.items()})
-    return ModelRig(tuple(names), par, off, tuple(role_of), neutral, g, p, root, leg)
+    bones = quat.inv_mul_vec(g[:, None, :], p[None, :, :] - p[:, None, :])
+    return ModelRig(tuple(names), par, off, tuple(role_of), neutral, g, p, root, leg, bones)
 
 
 def _leg_length(pos: dict[str, Array]) -> float:
@@ -507,19 +509,21 @@ class Retarget:
         g, p = fk(lrot[..., self._keep, :], lpos[..., self._keep, :], self._sub_parents)
         jm = len(model.names)
         shape = lrot.shape[:-2]
+        mapped = np.flatnonzero(clip_of >= 0)
         grot = np.empty((*shape, jm, 4))
-        for m in range(jm):
-            c = int(clip_of[m])
-            par = int(model.parents[m])
-            if c >= 0:
-                grot[..., m, :] = quat.mul(quat.mul(self.up, g[..., col[c], :]), self.offset[m])
-            elif par >= 0:
-                grot[..., m, :] = quat.mul(grot[..., par, :], model.neutral[m])
-            else:
-                grot[..., m, :] = quat.eye()
+        cols = [col[int(c)] for c in clip_of[mapped]]
+        grot[..., mapped, :] = quat.mul(quat.mul(self.up, g[..., cols, :]), self.offset[mapped])
+        # Joints the clip lacks hang from their parents in the neutral pose.
+        for idx, par in levels(model.parents):
+            free = clip_of[idx] < 0
+            if free.any():
+                grot[..., idx[free], :] = quat.mul(grot[..., par[free], :], model.neutral[idx[free]])
+        for r in roots(model.parents):
+            if clip_of[r] < 0:
+                grot[..., r, :] = quat.eye()
         out_rot = grot.copy()
-        for m in range(1, jm):
-            out_rot[..., m, :] = quat.inv_mul(grot[..., model.parents[m], :], grot[..., m, :])
+        kids = np.flatnonzero(model.parents >= 0)
+        out_rot[..., kids, :] = quat.inv_mul(grot[..., model.parents[kids], :], grot[..., kids, :])
         out_rot = quat.normalize(out_rot)
         out_pos = np.broadcast_to(model.offsets, (*shape, jm, 3)).copy()
         root = model.root
@@ -541,31 +545,39 @@ class Retarget:
         t = np.asarray(u, dtype=np.float64)[:, None, None]
         out_rot = quat.slerp(key0[0][None], key1[0][None], t)
         out_pos = key0[1][None] * (1.0 - t) + key1[1][None] * t
-        target = {int(c): m for m, c in enumerate(clip_of) if c >= 0}
-        inv_up = quat.inv(self.up)
-        g: dict[int, Array] = {}
-        for j in self._keep:
-            par = int(parents[j])
-            if j in target:
-                want = quat.mul(quat.mul(inv_up, mg[:, target[j]]), quat.inv(self.offset[target[j]]))
-                out_rot[:, j] = want if par < 0 else quat.inv_mul(g[par], want)
-                g[j] = want
-            else:
-                g[j] = out_rot[:, j] if par < 0 else quat.mul(g[par], out_rot[:, j])
-        out_rot = quat.normalize(out_rot)
+        keep, sub = self._keep, self._sub_parents
+        # For each kept clip joint, the model joint it plays (-1: none, it keeps its local).
+        plays = np.full(len(keep), -1, dtype=np.int64)
+        col = {j: k for k, j in enumerate(keep)}
+        for m, c in enumerate(clip_of):
+            if c >= 0:
+                plays[col[int(c)]] = m
+        on = np.flatnonzero(plays >= 0)
+        want = np.empty((len(lrot), len(keep), 4))
+        want[:, on] = quat.mul(quat.mul(quat.inv(self.up), mg[:, plays[on]]), quat.inv(self.offset[plays[on]]))
+        local = out_rot[:, keep]
+        g = np.empty_like(want)
+        for r in roots(sub):
+            g[:, r] = want[:, r] if plays[r] >= 0 else local[:, r]
+            local[:, r] = g[:, r]
+        for idx, par in levels(sub):
+            hit = plays[idx] >= 0
+            i, pi = idx[hit], par[hit]
+            g[:, i] = want[:, i]
+            local[:, i] = quat.inv_mul(g[:, pi], want[:, i])
+            i, pi = idx[~hit], par[~hit]
+            g[:, i] = quat.mul(g[:, pi], local[:, i])
+        out_rot[:, keep] = quat.normalize(local)
         # The hips' world position, through the joint whose position channels carry it.
         hips = self.rig.roles["hips"]
-        want = mp[:, model.root].copy()
-        want[:, 1] -= self.floor
-        want = quat.mul_vec(inv_up, want / self.scale)
-        keep = self._keep
-        _, p = fk(out_rot[:, keep], out_pos[:, keep], self._sub_parents)
-        col = {j: k for k, j in enumerate(keep)}
-        delta = want - p[:, col[hips]]
+        target = mp[:, model.root].copy()
+        target[:, 1] -= self.floor
+        target = quat.mul_vec(quat.inv(self.up), target / self.scale)
+        _, p = fk(out_rot[:, keep], out_pos[:, keep], sub)
+        delta = target - p[:, col[hips]]
         par = int(parents[self.carrier])
         if par >= 0:
-            grot_par = fk_rot(out_rot[:, keep], self._sub_parents)[:, col[par]]
-            delta = quat.inv_mul_vec(grot_par, delta)
+            delta = quat.inv_mul_vec(g[:, col[par]], delta)
         out_pos[:, self.carrier] += delta
         return out_rot, out_pos
 
@@ -629,7 +641,7 @@ def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], sh
     gm = np.empty((jm, 4))
 
     def vec(m: int, d: int) -> Array:  # model bone m -> d in m's frame, neutral pose
-        return quat.inv_mul_vec(model.n_grot[m], model.n_gpos[d] - model.n_gpos[m])
+        return model.bones[m, d]
 
     def clip_dir(r0: str, r1: str) -> Array | None:
         if r0 not in wpos:

@@ -1,0 +1,62 @@
+"""Forward kinematics one depth level at a time: a speed trick for :func:`dmin.motion.kinematics.fk`.
+
+``kinematics.fk`` loops over joints; here the joints of one depth in the hierarchy (both upper
+legs and the spine, then both knees and the chest, ...) go through one numpy call, so a 100-joint
+rig costs as many calls as its hierarchy is deep. Same arguments, same results (tested against
+``kinematics.fk`` to float precision).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from dmin.motion import quat
+
+Array = np.ndarray
+
+
+@lru_cache(maxsize=128)
+def _levels(parents: tuple[int, ...]) -> tuple[tuple[Array, Array], ...]:
+    depth = [0] * len(parents)
+    for j, p in enumerate(parents):
+        depth[j] = depth[p] + 1 if p >= 0 else 0
+    out = []
+    for d in range(1, max(depth, default=0) + 1):
+        idx = np.array([j for j in range(len(parents)) if depth[j] == d], dtype=np.int64)
+        out.append((idx, np.array([parents[j] for j in idx], dtype=np.int64)))
+    return tuple(out)
+
+
+def levels(parents: Array | list[int]) -> tuple[tuple[Array, Array], ...]:
+    """(joints, their parents) per depth level below the roots, top first (memoised)."""
+    return _levels(tuple(int(p) for p in parents))
+
+
+def roots(parents: Array | list[int]) -> Array:
+    return np.flatnonzero(np.asarray(parents) < 0)
+
+
+def fk(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Array]:
+    """Local -> global: lrot (..., J, 4), lpos (..., J, 3) -> grot (..., J, 4), gpos (..., J, 3)."""
+    grot = np.empty(lrot.shape, dtype=np.result_type(lrot, np.float64))
+    gpos = np.empty(lpos.shape, dtype=np.result_type(lpos, np.float64))
+    r = roots(parents)
+    grot[..., r, :] = lrot[..., r, :]
+    gpos[..., r, :] = lpos[..., r, :]
+    for idx, par in levels(parents):
+        gp = grot[..., par, :]
+        gpos[..., idx, :] = quat.mul_vec(gp, lpos[..., idx, :]) + gpos[..., par, :]
+        grot[..., idx, :] = quat.mul(gp, lrot[..., idx, :])
+    return grot, gpos
+
+
+def fk_rot(lrot: Array, parents: Array | list[int]) -> Array:
+    """Global rotations only: lrot (..., J, 4) -> grot (..., J, 4)."""
+    grot = np.empty(lrot.shape, dtype=np.result_type(lrot, np.float64))
+    r = roots(parents)
+    grot[..., r, :] = lrot[..., r, :]
+    for idx, par in levels(parents):
+        grot[..., idx, :] = quat.mul(grot[..., par, :], lrot[..., idx, :])
+    return grot

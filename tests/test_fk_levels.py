@@ -1,0 +1,37 @@
+"""motion.fk_levels: the depth-level FK equals the joint-loop FK of motion.kinematics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from dmin.motion import fk_levels, kinematics, quat
+from dmin.motion.bvh import read_bvh
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_equals_the_plain_fk_on_real_and_random_skeletons() -> None:
+    for path in ("service/examples/walk.bvh", "tests/fixtures/cmu/salsa_01_cut.bvh", "tests/fixtures/reactidle/001_acted_cut.bvh"):
+        m = read_bvh(ROOT / path)
+        g0, p0 = kinematics.fk(m.lrot, m.lpos, m.parents)
+        g1, p1 = fk_levels.fk(m.lrot, m.lpos, m.parents)
+        np.testing.assert_allclose(g1, g0, atol=1e-12)
+        np.testing.assert_allclose(p1, p0, atol=1e-9)
+        np.testing.assert_allclose(fk_levels.fk_rot(m.lrot, m.parents), kinematics.fk_rot(m.lrot, m.parents), atol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        j = int(rng.integers(1, 40))
+        parents = np.array([-1] + [int(rng.integers(0, k)) for k in range(1, j)])
+        lrot = quat.normalize(rng.normal(size=(2, 3, j, 4)))  # batch axes first
+        lpos = rng.normal(size=(2, 3, j, 3))
+        g0, p0 = kinematics.fk(lrot, lpos, parents)
+        g1, p1 = fk_levels.fk(lrot, lpos, parents)
+        np.testing.assert_allclose(g1, g0, atol=1e-12)
+        np.testing.assert_allclose(p1, p0, atol=1e-12)
+
+
+def test_levels_group_joints_by_depth() -> None:
+    lv = fk_levels.levels([-1, 0, 0, 1, 3, 2])
+    assert [list(i) for i, _ in lv] == [[1, 2], [3, 5], [4]]
+    assert [list(p) for _, p in lv] == [[0, 0], [1, 2], [3]]
