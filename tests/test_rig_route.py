@@ -196,6 +196,7 @@ def test_rig_bad_bodies(client: TestClient) -> None:
     _error(client.post("/rig", json={"clip": {"bvh": WALK}, "frames": 3}), 422, "validation_error")
     _error(client.post("/rig", content=b"", headers={"Content-Type": "application/json"}), 400, "empty_body")
     _error(client.post("/rig", content=b"clip", headers={"Content-Type": "text/plain"}), 415, "unsupported_media_type")
+    _error(client.post("/rig", content=b'{"clip": {"bvh": ""}}'), 415, "unsupported_media_type")  # no Content-Type
 
 
 def test_rig_needs_a_model() -> None:

@@ -12,7 +12,7 @@ from typing import Any, Literal
 import numpy as np
 from dmin.motion.clip import Motion
 from dmin.service import rigs
-from dmin.service.body import is_json, media_type, parse_model
+from dmin.service.body import is_json, media_type, parse_model, unsupported_media_type
 from dmin.service.clips import leg_scale, match_skeleton, parse_clip
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import APIError, ErrorResponse
@@ -80,8 +80,9 @@ def _request_schema() -> dict[str, Any]:
 async def rig(request: Request, pipeline: PipelineDep, settings: SettingsDep) -> RigResponse:
     """`{"clip", "joint_map"?, "up"?}` -> which clip joint plays which model joint, the joints
     carried through, the model joints the clip lacks, the up axis, the scale and the frame rate."""
-    if not is_json(media_type(request)):
-        raise APIError(415, "unsupported_media_type", "send application/json")
+    mt = media_type(request)
+    if not is_json(mt):
+        raise unsupported_media_type(mt, "application/json")
     req = parse_model(await request.body(), RigRequest, settings.max_json_depth)
     return await run_in_threadpool(inspect_rig, pipeline, req)
 
