@@ -256,7 +256,7 @@ def recognise(names: list[str], parents: Array, forced: dict[str, int] | None = 
         if neck is not None:
             roles["neck"] = neck
     if forced:
-        taken = {j for r, j in forced.items() if r in CENTRE}
+        taken = set(forced.values())
         roles = {r: j for r, j in roles.items() if j not in taken or r in forced}
         roles.update(forced)
     return roles
@@ -468,16 +468,20 @@ class Retarget:
         scale = model.leg_length / leg
 
         # World directions of the key pose, in the Y-up world.
-        wpos = {r: quat.mul_vec(u, x) for r, x in gpos.items()}
+        names = list(gpos)
+        turned = quat.mul_vec(u, np.stack([gpos[r] for r in names]))
+        wpos = dict(zip(names, turned, strict=True))
+        ends = [(r, j) for r, j in roles.items() if end_sites and j in end_sites and j in col]
         end = {}
-        for r, j in roles.items():
-            if end_sites and j in end_sites and j in col:
-                end[r] = quat.mul_vec(u, p[col[j]] + quat.mul_vec(g[col[j]], np.asarray(end_sites[j])))
+        if ends:
+            k = [col[j] for _, j in ends]
+            tips = p[k] + quat.mul_vec(g[k], np.stack([np.asarray(end_sites[j], dtype=float) for _, j in ends]))  # type: ignore[index]
+            end = dict(zip([r for r, _ in ends], quat.mul_vec(u, tips), strict=True))
         gm = _fit_pose(model, wpos, end, leg * _SHORT)
         offset = quat.eye((len(model.names),))
-        for m, c in enumerate(rig.clip_of):
-            if c >= 0:
-                offset[m] = quat.normalize(quat.inv_mul(quat.mul(u, g[col[int(c)]]), gm[m]))
+        on = np.flatnonzero(rig.clip_of >= 0)
+        cols = [col[int(c)] for c in rig.clip_of[on]]
+        offset[on] = quat.normalize(quat.inv_mul(quat.mul(u, g[cols]), gm[on]))
 
         hips = roles["hips"]
         pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
@@ -490,10 +494,9 @@ class Retarget:
         height. Returns lpos moved accordingly; later frames of either direction use it."""
         model = self.model
         feet = [model.joint("foot_l"), model.joint("foot_r")]
-        _, p = fk(lrot[..., _needed(model.parents, feet), :], lpos[..., _needed(model.parents, feet), :],
-                  _sub(model.parents, _needed(model.parents, feet)))  # fmt: skip
-        col = {j: k for k, j in enumerate(_needed(model.parents, feet))}
-        low = float(np.min(p[..., [col[f] for f in feet], 1]))
+        need = _needed(model.parents, feet)
+        _, p = fk(lrot[..., need, :], lpos[..., need, :], _sub(model.parents, need))
+        low = float(np.min(p[..., [need.index(f) for f in feet], 1]))
         shift = ANKLE_HEIGHT * model.leg_length - low
         self.floor += shift
         out = lpos.copy()
@@ -661,69 +664,90 @@ def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], sh
                     return d, v
         return None
 
-    nxt = {
-        "spine": ("chest", "neck", "head"), "chest": ("neck", "head"), "neck": ("head",),
-        **{f"{a}_{s}": (f"{b}_{s}",) for s in SIDES for limb in LIMBS.values() for a, b in zip(limb, limb[1:], strict=False)},
-    }  # fmt: skip
-    for m in range(jm):
-        par = int(model.parents[m])
-        default = quat.mul(gm[par], model.neutral[m]) if par >= 0 else model.neutral[m].copy()
-        role = role_of[m]
-        g = default
-        if role in ("hips", "chest") and role in wpos:
-            # The left-right line: the first pair of limb joints that stand apart (a metarig
-            # puts both shoulder joints on the neck).
-            limb = LIMBS["leg"] if role == "hips" else LIMBS["arm"]
-            ends = [f"{limb[0]}_l", f"{limb[0]}_r"]
-            for r in limb:
-                e = [f"{r}_{s}" for s in SIDES]
-                if all(x in wpos and model.joint(x) >= 0 for x in e) and np.linalg.norm(wpos[e[0]] - wpos[e[1]]) > short:
-                    ends = e
-                    break
-            up_chain = ("spine", "chest", "neck", "head") if role == "hips" else ("neck", "head")
-            up = first(m, up_chain)
-            if all(r in wpos and model.joint(r) >= 0 for r in ends):
-                a1 = vec(m, model.joint(ends[0])) - vec(m, model.joint(ends[1]))
-                b1 = wpos[ends[0]] - wpos[ends[1]]
-                if up is not None:
-                    g = _two_vector(a1, b1, vec(m, up[0]), up[1])
-                else:
-                    y = np.array([0.0, 1.0, 0.0])
-                    g = _two_vector(a1, b1, quat.inv_mul_vec(model.n_grot[m], y), y)
-            elif up is not None:
-                g = quat.mul(quat.between(quat.mul_vec(default, vec(m, up[0])), up[1]), default)
-        elif role in nxt:
-            hit = first(m, nxt[role])
-            if hit is None and nxt[role] and role in end:
-                d = model.joint(nxt[role][0])
-                if d >= 0:
+    nxt = _NEXT
+    for r in roots(model.parents):
+        gm[r] = model.neutral[r]
+    # One depth level at a time: a level's joints depend only on their parents.
+    for idx, par in levels(model.parents):
+        default = quat.mul(gm[par], model.neutral[idx])
+        g = default.copy()
+        rows: list[int] = []
+        a: list[Array] = []
+        b: list[Array] = []
+        bend: list[tuple[int, Array, Array]] = []  # (row, model vector to the limb's end, clip's)
+        for k, m in enumerate(idx):
+            role = role_of[m]
+            if role in ("hips", "chest") and role in wpos:
+                g[k] = _centre(model, m, role, default[k], wpos, first, short)
+            elif role in nxt:
+                hit = first(m, nxt[role])
+                if hit is None and role in end:
+                    d = model.joint(nxt[role][0])
                     v = end[role] - wpos[role]
-                    hit = (d, v) if np.linalg.norm(v) > short * 0.2 else None
-            if hit is not None:
-                g = quat.mul(quat.between(quat.mul_vec(default, vec(m, hit[0])), hit[1]), default)
-                g = _bend_twist(g, m, hit, role, vec, wpos, model)
-        gm[m] = quat.normalize(g)
+                    hit = (d, v) if d >= 0 and np.linalg.norm(v) > short * 0.2 else None
+                if hit is None:
+                    continue
+                rows.append(k)
+                a.append(vec(m, hit[0]))
+                b.append(hit[1])
+                tip = _BEND.get(role)
+                if tip is not None and model.joint(tip) >= 0 and tip in wpos:
+                    bend.append((len(rows) - 1, vec(m, model.joint(tip)), wpos[tip] - wpos[role]))
+        if rows:
+            d0 = default[rows]
+            bone = np.stack(b)
+            sw = quat.mul(quat.between(quat.mul_vec(d0, np.stack(a)), bone), d0)
+            if bend:
+                sel = [r for r, _, _ in bend]
+                sw[sel] = _bend_twist(sw[sel], bone[sel], np.stack([v for _, v, _ in bend]), np.stack([w for _, _, w in bend]))
+            g[rows] = sw
+        gm[idx] = quat.normalize(g)
     return gm
 
 
-def _bend_twist(g: Array, m: int, hit: tuple[int, Array], role: str, vec, wpos: dict[str, Array], model: ModelRig) -> Array:  # type: ignore[no-untyped-def]
-    """An upper limb twisted about its bone so that the limb bends in the clip's plane (the
-    knee and the elbow are hinges): where both the clip's limb and the neutral one are bent."""
-    limb = LIMBS["leg"] if role.startswith("upper_leg") else LIMBS["arm"] if role.startswith("upper_arm") else None
-    if limb is None:
-        return g
-    side = role[-1]
-    end = f"{limb[2]}_{side}"
-    d = model.joint(end)
-    if d < 0 or end not in wpos or role not in wpos:
-        return g
-    axis = hit[1] / np.linalg.norm(hit[1])
-    a2 = quat.mul_vec(g, vec(m, d))
-    b2 = wpos[end] - wpos[role]
-    x = a2 - axis * np.dot(a2, axis)
-    y = b2 - axis * np.dot(b2, axis)
+def _centre(model: ModelRig, m: int, role: str, default: Array, wpos: dict[str, Array], first, short: float) -> Array:  # type: ignore[no-untyped-def]
+    """The hips' or the chest's world rotation: the left-right line of the legs (arms) and the
+    direction up the spine."""
+    # The first pair of limb joints that stand apart (a metarig puts both shoulders on the neck).
+    limb = LIMBS["leg"] if role == "hips" else LIMBS["arm"]
+    ends = [f"{limb[0]}_l", f"{limb[0]}_r"]
+    for r in limb:
+        e = [f"{r}_{s}" for s in SIDES]
+        if all(x in wpos and model.joint(x) >= 0 for x in e) and np.linalg.norm(wpos[e[0]] - wpos[e[1]]) > short:
+            ends = e
+            break
+    up = first(m, ("spine", "chest", "neck", "head") if role == "hips" else ("neck", "head"))
+    if all(r in wpos and model.joint(r) >= 0 for r in ends):
+        a1 = model.bones[m, model.joint(ends[0])] - model.bones[m, model.joint(ends[1])]
+        b1 = wpos[ends[0]] - wpos[ends[1]]
+        if up is not None:
+            return _two_vector(a1, b1, model.bones[m, up[0]], up[1])
+        y = np.array([0.0, 1.0, 0.0])
+        return _two_vector(a1, b1, quat.inv_mul_vec(model.n_grot[m], y), y)
+    if up is not None:
+        return quat.mul(quat.between(quat.mul_vec(default, model.bones[m, up[0]]), up[1]), default)
+    return default
+
+
+_NEXT = {
+    "spine": ("chest", "neck", "head"), "chest": ("neck", "head"), "neck": ("head",),
+    **{f"{a}_{s}": (f"{b}_{s}",) for s in SIDES for limb in LIMBS.values() for a, b in zip(limb, limb[1:], strict=False)},
+}  # fmt: skip
+# Upper limbs and the end of their hinge: the knee and the elbow bend in the clip's plane.
+_BEND = {f"{limb[1]}_{s}": f"{limb[2]}_{s}" for s in SIDES for limb in LIMBS.values()}
+
+
+def _bend_twist(g: Array, axis: Array, a: Array, b: Array) -> Array:
+    """Upper limbs g (K, 4), their bones ``axis`` (K, 3) in the world, twisted about the bone so
+    that the limb's end, ``a`` (K, 3) in the joint's frame, leaves the bone on the side of the
+    clip's ``b`` (K, 3): where both the clip's limb and the neutral one are bent."""
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    a2 = quat.mul_vec(g, a)
+    x = a2 - axis * np.sum(a2 * axis, axis=-1, keepdims=True)
+    y = b - axis * np.sum(b * axis, axis=-1, keepdims=True)
     # Straight limbs leave the plane open: keep the neutral twist.
-    if np.linalg.norm(x) < 0.2 * np.linalg.norm(a2) or np.linalg.norm(y) < 0.2 * np.linalg.norm(b2):
-        return g
-    angle = np.arctan2(np.dot(np.cross(x, y), axis), np.dot(x, y))
-    return quat.mul(quat.from_angle_axis(np.asarray(angle), axis), g)
+    bent = (np.linalg.norm(x, axis=-1) >= 0.2 * np.linalg.norm(a2, axis=-1)) & (
+        np.linalg.norm(y, axis=-1) >= 0.2 * np.linalg.norm(b, axis=-1)
+    )
+    angle = np.arctan2(np.sum(np.cross(x, y) * axis, axis=-1), np.sum(x * y, axis=-1))
+    return quat.mul(quat.from_angle_axis(np.where(bent, angle, 0.0), axis), g)

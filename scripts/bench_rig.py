@@ -86,6 +86,7 @@ def main() -> int:
         "p50_ms": {s: round(1000 * float(np.median(v)), 3) for s, v in stages.items()},
         "total_p50_ms": round(1000 * float(np.median(total)), 3),
         "total_p95_ms": round(1000 * float(np.percentile(total, 95)), 3),
+        "total_min_ms": round(1000 * float(np.min(total)), 3),
     }  # fmt: skip
     print(json.dumps(out))
     if args.json:
