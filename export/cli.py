@@ -38,9 +38,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.generator:
         g, layout, ck = load_generator(args.generator)
         extra = {"fps": args.fps, "train": ck.get("train_config"), "step": ck.get("step"), "wall_s": ck.get("wall_s")}
-        export_generator(g, layout, out / "dmin-generator.onnx", args.version, extra)
+        export_generator(g, layout, out / "dmin-generator.onnx", args.version, extra, ck.get("data"))
     if args.ain:
         a, layout, ck = load_ain(args.ain)
         extra = {"fps": args.fps, "train": ck.get("train_config"), "step": ck.get("step"), "val_accuracy": ck.get("val_accuracy")}
-        export_ain(a, layout, out / "dmin-ain.onnx", args.version, extra)
+        export_ain(a, layout, out / "dmin-ain.onnx", args.version, extra, ck.get("data"))
     return 0

@@ -28,6 +28,37 @@ TRAINING_DATA = (
     "Stylization', arXiv:2306.08861, 2023"
 )
 LICENSE = "CC BY-NC 4.0 (model trained on CC BY-NC 4.0 data: non-commercial use, with attribution)"
+# What each known source of `dmin data prepare` is, and its licence (docs/model-card.md).
+SOURCES = {
+    "bandai": ("Bandai-Namco-Research-Motiondataset-2 (Kobayashi et al., arXiv:2306.08861, 2023)", "CC BY-NC 4.0"),
+    "bandai-rt": ("the same Bandai clips through the rig mapping (motion.rig)", "CC BY-NC 4.0"),
+    "reactidle": ("ReActIdle standing idle (Atxa Landa et al., arXiv:2509.05023, 2025)", "MIT"),
+    "cmu": ("CMU Graphics Lab Motion Capture Database, cgspeed BVH: salsa, martial arts, Indian dance "
+            "(mocap.cs.cmu.edu; NSF EIA-0196217)", "CMU terms: free for research; no resale of the data"),
+}  # fmt: skip
+
+
+def training_data(data: dict | None) -> tuple[str, str]:
+    """(dmin.training_data, dmin.license) from a checkpoint's data summary (its sources and
+    their frames); the licence is the most restrictive of the sources'. Without a summary: the
+    Bandai-only text."""
+    if not data or not data.get("sources"):
+        return TRAINING_DATA, LICENSE
+    parts, licences = [], []
+    for name, d in data["sources"].items():
+        desc, lic = SOURCES.get(name, (name, "see the data's own licence"))
+        hours = d.get("train_frames", 0) / 30.0 / 3600.0
+        parts.append(f"{name}: {desc}, {hours:.2f} h of training frames at 30 fps, licence {lic}")
+        licences.append(lic)
+    if data.get("heldout"):
+        parts.append("held out of training: " + ", ".join(data["heldout"]))
+    if any(lic.startswith("CC BY-NC") for lic in licences):
+        lic = LICENSE
+    elif any(lic.startswith("CMU") for lic in licences):
+        lic = "CMU terms (the data's): free for research and in products; the data itself may not be resold"
+    else:
+        lic = licences[0] if licences else "unknown"
+    return "; ".join(parts), lic
 
 
 def _example_generator_inputs(layout: Layout, batch: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
@@ -77,7 +108,9 @@ class _AINProbabilities(torch.nn.Module):
         return torch.softmax(self.ain(context), dim=-1)
 
 
-def export_generator(model: Generator, layout: Layout, path: str | Path, version: str, extra: dict | None = None) -> Path:
+def export_generator(
+    model: Generator, layout: Layout, path: str | Path, version: str, extra: dict | None = None, data: dict | None = None
+) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval().cpu()
@@ -88,8 +121,8 @@ def export_generator(model: Generator, layout: Layout, path: str | Path, version
         "dmin.kind": "generator",
         "dmin.layout": layout.to_json(),
         "dmin.model_version": version,
-        "dmin.training_data": TRAINING_DATA,
-        "dmin.license": LICENSE,
+        "dmin.training_data": training_data(data)[0],
+        "dmin.license": training_data(data)[1],
         "dmin.config": json.dumps({"model": config_dict(model.cfg), **(extra or {})}),
         "dmin.inputs": json.dumps({"motion": "(B, T, D) raw motion image", "mask": "(B, T, 2) gap rows, real context rows"}),
     }
@@ -98,7 +131,9 @@ def export_generator(model: Generator, layout: Layout, path: str | Path, version
     return path
 
 
-def export_ain(model: AIN, layout: Layout, path: str | Path, version: str, extra: dict | None = None) -> Path:
+def export_ain(
+    model: AIN, layout: Layout, path: str | Path, version: str, extra: dict | None = None, data: dict | None = None
+) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval().cpu()
@@ -111,8 +146,8 @@ def export_ain(model: AIN, layout: Layout, path: str | Path, version: str, extra
         "dmin.layout": layout.to_json(),
         "dmin.classes": json.dumps(list(model.cfg.classes)),
         "dmin.model_version": version,
-        "dmin.training_data": TRAINING_DATA,
-        "dmin.license": LICENSE,
+        "dmin.training_data": training_data(data)[0],
+        "dmin.license": training_data(data)[1],
         "dmin.config": json.dumps({"model": config_dict(model.cfg), **(extra or {})}),
     }
     _set_metadata(path, meta)

@@ -20,7 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from dmin.motion.bvh import read_bvh
+from dmin.motion.bvh import read_bvh, write_bvh
 from dmin.motion.image import Layout
 from dmin.motion.resample import frame_count, resample
 from dmin.service import rigs
@@ -53,10 +53,15 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60, help="the gap in the clip's frames")
     ap.add_argument("--runs", type=int, default=300)
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--write", type=Path, default=None, help="also write the before/after clips as BVH into this folder")
     args = ap.parse_args()
 
     b = foreign(ROOT / "service" / "examples" / "walk.bvh", args.fps, args.joints)
     a = foreign(ROOT / "service" / "examples" / "wave.bvh", args.fps, args.joints)
+    if args.write is not None:
+        args.write.mkdir(parents=True, exist_ok=True)
+        (args.write / "before.bvh").write_text(write_bvh(b))  # type: ignore[arg-type]
+        (args.write / "after.bvh").write_text(write_bvh(a))  # type: ignore[arg-type]
     ref = read_bvh(ROOT / "service" / "examples" / "walk.bvh")
     layout = Layout.from_skeleton(ref.names, ref.parents, ref.offsets)
     c = layout.context

@@ -204,6 +204,9 @@ def main() -> int:
     ap.add_argument("--max-seconds", type=float, default=30.0)
     ap.add_argument("--out", type=Path, default=None, help="write the numbers as JSON")
     ap.add_argument("--workers", type=int, default=1, help="server processes (DMIN_WORKERS)")
+    ap.add_argument("--before", type=Path, default=EXAMPLES / "walk.bvh", help="the before clip of the HTTP runs")
+    ap.add_argument("--after", type=Path, default=EXAMPLES / "wave.bvh", help="the after clip of the HTTP runs")
+    ap.add_argument("--frames", type=int, default=30, help="the gap of the HTTP runs, in the clips' frames")
     args = ap.parse_args()
 
     from dmin.service.settings import Settings
@@ -245,8 +248,8 @@ def main() -> int:
                 break
             time.sleep(0.01)
         res["start_to_all_ready_s"] = time.perf_counter() - t0
-        before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
-        item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "ik": True, "output": "bvh"}
+        before, after = args.before.read_text(), args.after.read_text()
+        item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": args.frames, "ik": True, "output": "bvh"}
         one = request_bytes("/interpolate", json.dumps(item).encode(), port)
         batch1 = request_bytes("/interpolate/batch", json.dumps({"items": [item]}).encode(), port)
         batch32 = request_bytes("/interpolate/batch", json.dumps({"items": [item] * 32}).encode(), port)

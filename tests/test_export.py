@@ -83,3 +83,16 @@ def test_symbolic_batch_and_metadata(exported):
     assert "Bandai" in meta["dmin.training_data"]
     ameta = ort.InferenceSession(str(apath), providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
     assert json.loads(ameta["dmin.classes"]) == [5, 25, 45, 65, 85]
+
+
+def test_training_data_and_licence_follow_the_sources() -> None:
+    from dmin.export.onnx import LICENSE, TRAINING_DATA, training_data
+
+    assert training_data(None) == (TRAINING_DATA, LICENSE)
+    both = {"sources": {"bandai": {"train_frames": 108000}, "reactidle": {"train_frames": 54000}}, "heldout": []}
+    text, lic = training_data(both)
+    assert "bandai: Bandai-Namco" in text and "1.00 h" in text and "reactidle: ReActIdle" in text and "MIT" in text
+    assert lic == LICENSE  # the most restrictive: CC BY-NC while Bandai data is in it
+    text, lic = training_data({"sources": {"reactidle": {"train_frames": 1}, "cmu": {"train_frames": 1}}, "heldout": ["source:cmu"]})
+    assert lic.startswith("CMU terms") and "held out of training: source:cmu" in text
+    assert training_data({"sources": {"reactidle": {"train_frames": 1}}})[1] == "MIT"
