@@ -50,6 +50,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--skip-benchmark", action="store_true", help="only the AIN evaluation")
+    p.add_argument(
+        "--rig",
+        metavar="DIR",
+        help="instead: a folder of BVH clips of any rig and frame rate, through the service's pipeline "
+        "(evaluation.rigs; gaps in seconds with --gaps-seconds; --model/--ain the ONNX files)",
+    )
+    p.add_argument("--gaps-seconds", default="0.5,1,1.5", help="with --rig: gaps in seconds")
+    p.add_argument("--split", default="test", choices=("test", "validation", "train", "all"), help="with --rig: which clips")
+    p.add_argument("--max-clips", type=int, default=0, help="with --rig: at most N clips")
     p.set_defaults(func=run)
 
 
@@ -60,6 +69,15 @@ def _load_cache(path: str) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "rig", None):
+        from dmin.evaluation import rigs
+
+        return rigs.run(
+            argparse.Namespace(
+                rig=args.rig, split=args.split, gaps_seconds=args.gaps_seconds, generator=args.model,
+                ain=args.ain, no_ik=not args.ik, max_clips=args.max_clips, out=args.out and os.path.join(args.out, "rig.json"),
+            )
+        )  # fmt: skip
     from dmin.evaluation import ain as ain_eval
     from dmin.evaluation import benchmark as bm
     from dmin.evaluation.baselines import BASELINES

@@ -47,3 +47,20 @@ def test_scores_on_fixture_rigs(engine: Engine, tmp_path: Path) -> None:
     e, _, _ = er._scores(w, w.truth.lrot, w.truth.lpos, body, [16], np.array([1.0, 0, 0, 0]), 1.0, 80.0)
     assert e == pytest.approx(0.0, abs=1e-12)
     assert "| 0.5 |" in er.markdown(res)
+
+
+def test_dmin_evaluate_rig_writes_the_table(onnx_pair: tuple[Path, Path], tmp_path: Path) -> None:
+    import json
+
+    from dmin.cli import main
+
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    shutil.copy(FIX / "cmu" / "salsa_01_cut.bvh", clips / "salsa_01.bvh")
+    gen, ain = onnx_pair
+    out = tmp_path / "out"
+    rc = main(["evaluate", "--rig", str(clips), "--split", "all", "--model", str(gen), "--ain", str(ain),
+               "--ik", "--gaps-seconds", "0.5", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    res = json.loads((out / "rig.json").read_text())
+    assert res["clips"] == ["salsa_01"] and res["results"]["0.5"]["dmin"]["windows"] == 1
