@@ -72,6 +72,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None,
         redoc_url=None,
         openapi_url=None,
+        # No trailing-slash redirects: Starlette's ran before any route dependency (so before
+        # the token check) and built Location from the request's Host header. /model/ is a 404.
+        redirect_slashes=False,
     )
     app.state.dmin = state
     install_handlers(app)

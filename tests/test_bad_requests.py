@@ -368,6 +368,10 @@ CASES: list[tuple[str, str, str, str, dict[str, Any], int, str]] = [
      {"json": BODY, "headers": {"Authorization": f"Basic {TOKEN}"}}, 401, "unauthorized"),
     ("token-missing-batch", "token", "POST", "/interpolate/batch", {"json": {"items": [BODY]}}, 401, "unauthorized"),
     ("token-missing-model", "token", "GET", "/model", {}, 401, "unauthorized"),
+    # trailing slashes: no redirect (it ran before auth and copied Host into Location)
+    ("trailing-slash-model", "token", "GET", "/model/", {"headers": {"Host": "evil.example"}}, 404, "not_found"),
+    ("trailing-slash-interpolate", "token", "POST", "/interpolate/", {"json": BODY}, 404, "not_found"),
+    ("trailing-slash-health", "default", "GET", "/health/", {}, 404, "not_found"),
     ("token-ok-but-bad-body", "token", "POST", "/interpolate",
      {"json": {**BODY, "frames": 0}, "headers": AUTH}, 422, "validation_error"),
 ]
@@ -540,3 +544,13 @@ def test_error_bodies_are_bounded(clients: dict[str, TestClient], case: str, rou
 
     walk(err["details"])
     assert all(len(w) <= MAX_NAME + 1 for w in err["message"].split()), err["message"][:300]
+
+
+@pytest.mark.parametrize("path", ["/model/", "/metrics/", "/docs/", "/openapi.json/", "/interpolate/batch/"])
+def test_no_trailing_slash_redirect(clients: dict[str, TestClient], path: str) -> None:
+    """A 404 in the error shape, with no Location: a redirect answered before the token check
+    and pointed wherever the Host header said (``Host: evil.com`` -> http://evil.com/model)."""
+    for method in ("GET", "POST"):
+        r = clients["token"].request(method, path, headers={"Host": "evil.example"}, follow_redirects=False)
+        assert r.status_code == 404 and "location" not in r.headers, (method, r.status_code, r.headers)
+        assert r.json()["error"]["code"] == "not_found" and "evil" not in r.text
