@@ -54,6 +54,10 @@ _STALL = 0.01
 """An effector stops iterating once no frame improved by more than this fraction of the
 tolerance in a sweep (an unreachable target converges to the stretched pose and stalls)."""
 
+TOLERANCE = 1e-4
+"""The default tolerance as a fraction of the chain's length (the sum of its bones): the same
+solve whatever the units of ``lpos``."""
+
 
 def ccd(
     lrot: Array,
@@ -62,7 +66,7 @@ def ccd(
     chain: Sequence[int] | Sequence[Sequence[int]],
     targets: Mapping[int, Array],
     iterations: int = 10,
-    tolerance: float = 0.01,
+    tolerance: float | Array | None = None,
     weights: Sequence[float] | None = None,
     hinges: Sequence[int] = (),
     max_bend: float = MAX_BEND,
@@ -78,8 +82,10 @@ def ccd(
     targets: {joint: (..., F, 3) world target} on joints of the chain(s); broadcast against
         lrot's leading axes.
     iterations: at most this many CCD sweeps per effector.
-    tolerance: an effector is done when its largest error over all frames, batch entries and
-        chains is below this (lpos units).
+    tolerance: an effector is done when its error in every frame, batch entry and chain is
+        below this (lpos units): a number, or one per batch entry (lrot's axes before F); None:
+        :data:`TOLERANCE` times each batch entry's chain length (its mean over frames and
+        chains), so that the solve does not depend on the units.
     weights: per chain position (len(chain) values in [0, 1]), the fraction of each CCD step the
         joint takes (stiffness); None: 1 everywhere.
     hinges: chain joints (not a chain root or end) to solve as hinges, e.g. the knees.
@@ -156,6 +162,12 @@ def ccd(
     def errors(s: int) -> Array:
         return _mat.norm(P[s] - tgt[s])  # (..., F, C)
 
+    if tolerance is None:
+        bones = chain_offs[..., 1:, :]  # the bones inside the chains: each slot's offset but the root's
+        tolerance = TOLERANCE * np.sqrt(np.sum(bones * bones, axis=-1)).sum(-1).mean(axis=(-2, -1))
+    tol = np.asarray(tolerance, dtype=np.float64)
+    tol = tol.reshape(tol.shape + (1, 1))  # against (..., F, C) errors
+
     update(0, n_slots - 1)
     hinge = {s: _Hinge.setup(L[s], offs[s], offs[s + 1]) for s in sorted(hinge_slots)}
     err_before = {s: errors(s) for s in eff_slots}
@@ -171,7 +183,7 @@ def ccd(
         used[e] = 0
         err = errors(e)
         for _ in range(iterations if joints else 0):
-            if err.max(initial=0.0) < tolerance:
+            if np.all(err < tol):
                 break
             for s in joints:
                 if s in hinge:
@@ -186,7 +198,7 @@ def ccd(
             if exact:
                 break
             new = errors(e)
-            stalled = (err - new).max(initial=0.0) < _STALL * tolerance
+            stalled = bool(np.all(err - new < _STALL * tol))
             err = new
             if stalled:
                 break

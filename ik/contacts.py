@@ -7,6 +7,10 @@ BVH: the floor is at y = 0; a planted ankle (``Foot_*``) sits at 11.7 cm and a p
 swing speeds are 5 to 20 cm/frame. The height thresholds are the rest heights plus about 2.3 cm;
 the speed threshold is 1 cm/frame (30 cm/s): looser thresholds plant feet that are already
 sliding at heel strike and toe-off, stricter ones make contacts flicker.
+
+These are lengths of that skeleton. For any other (metres, inches, a child), scale them by its
+leg length over :data:`LEG_LENGTH`, as :func:`ik.fix.fix_legs` does by default, so that the same
+motion in other units gets the same contacts.
 """
 
 from __future__ import annotations
@@ -23,6 +27,10 @@ TOE_HEIGHT = 6.5
 
 CONTACT_SPEED = 1.0
 """cm/frame (at 30 fps, i.e. 30 cm/s): horizontal speed below which a low joint is in contact."""
+
+LEG_LENGTH = 80.0665
+"""cm: hip -> knee -> foot (thigh plus shin bone) of the Bandai skeleton, the skeleton the
+thresholds above are for."""
 
 
 def horizontal_speed(gpos_joint: Array, up: int = 1) -> Array:

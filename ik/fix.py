@@ -35,7 +35,7 @@ from typing import cast
 import numpy as np
 from dmin.ik import _mat
 from dmin.ik.ccd import _bases, _local_matrices, ccd
-from dmin.ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, TOE_HEIGHT, contacts
+from dmin.ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, LEG_LENGTH, TOE_HEIGHT, contacts
 
 Array = np.ndarray
 
@@ -47,6 +47,10 @@ BANDAI_LEGS = (
 BLEND = 4
 """Frames over which a target eases between a planted position and the prediction (133 ms at
 30 fps): long enough to hide the switch, short enough to keep the predicted lift-off timing."""
+
+TOLERANCE = 0.01
+"""cm on the Bandai skeleton (scaled like the contact thresholds): CCD stops once every foot
+and toe is this close to its target."""
 
 
 @dataclass(frozen=True)
@@ -120,6 +124,16 @@ def joint_positions(lrot: Array, lpos: Array, parents: Array | Sequence[int], jo
     return p + _mat.apply(g, lpos[..., joints, :])
 
 
+def leg_length(lpos: Array, legs: LegChains | Sequence[Sequence[int]]) -> Array:
+    """Mean hip -> knee -> foot length (thigh plus shin bone) of the legs over the frames,
+    (..., F, J, 3) local positions -> (...,): the size the IK's default lengths follow."""
+    legs = LegChains.coerce(legs)
+    lpos = np.asarray(lpos, dtype=np.float64)
+    bones = lpos[..., [j for c in legs.chains for j in c[1:3]], :]  # knees' and feet's offsets
+    per_leg = np.sqrt(np.sum(bones * bones, axis=-1)).reshape(bones.shape[:-2] + (len(legs.chains), 2)).sum(-1)
+    return per_leg.mean(axis=(-2, -1))
+
+
 def fix_legs(
     lrot: Array,
     lpos: Array,
@@ -129,13 +143,13 @@ def fix_legs(
     before_gpos: Array | None = None,
     after_gpos: Array | None = None,
     *,
-    foot_height: float = FOOT_HEIGHT,
-    toe_height: float = TOE_HEIGHT,
-    speed: float = CONTACT_SPEED,
+    foot_height: float | None = None,
+    toe_height: float | None = None,
+    speed: float | None = None,
     up: int = 1,
     blend: int = BLEND,
     iterations: int = 10,
-    tolerance: float = 0.01,
+    tolerance: float | None = None,
     lock_interior: bool = True,
 ) -> tuple[Array, dict]:
     """Re-solve the legs of a generated transition toward the predicted foot and toe positions.
@@ -150,15 +164,19 @@ def fix_legs(
         context frames before the gap (two or more give the seam a real speed), or None: no
         planting at the start. after_gpos: (..., ka, 4 L, 3): the first ka context frames after
         the gap, or None. :func:`joint_positions` computes them from context frames.
-    foot_height, toe_height, speed, up: contact thresholds (:mod:`ik.contacts`).
+    foot_height, toe_height, speed, up: contact thresholds (:mod:`ik.contacts`), in lpos units;
+        None (the default): the Bandai value scaled by the skeleton's leg length over Bandai's
+        (:func:`leg_length`, per batch entry), so that a clip in metres, inches or centimetres
+        gets the same contacts and the same solve.
     blend: frames of easing at the ends of a planted run.
-    iterations, tolerance: for :func:`ik.ccd.ccd` (tolerance in cm).
+    iterations, tolerance: for :func:`ik.ccd.ccd` (tolerance in lpos units; None:
+        :data:`TOLERANCE` scaled like the thresholds).
     lock_interior: also hold still the feet of contact runs inside the transition (not touching
         a seam): their horizontal target is the run's mean position, eased in and out over
         ``blend`` frames, so a predicted step does not slide.
 
     Returns (lrot_new (..., n, J, 4), info) with info:
-        ``mean_error``, ``max_error``: foot and toe distance to target after IK (cm), over all
+        ``mean_error``, ``max_error``: foot and toe distance to target after IK (lpos units), over all
         frames, legs and batch; ``mean_error_before``, ``max_error_before``: the same before;
         ``planted_error``: mean foot/toe error over the fully planted frames (0 if none),
         ``planted_frames``: how many (joint, frame) pairs were fully planted;
@@ -189,8 +207,16 @@ def fix_legs(
     p_pred, p_before, p_after = feet_of(pred), feet_of(before_gpos), feet_of(after_gpos)
     kb, ka = p_before.shape[-2], p_after.shape[-2]
     seq = np.concatenate([p_before, p_pred, p_after], axis=-2)
-    thresholds = np.array([[foot_height], [toe_height]])  # (2, 1): foot row, toes row
-    c = contacts(seq, thresholds, speed, up)  # (..., L, 2, kb + n + ka)
+    # The skeleton's size per batch entry, (...,): Bandai's lengths times it are this clip's.
+    size = np.broadcast_to(leg_length(np.broadcast_to(lpos, lrot.shape[:-1] + (3,)), legs) / LEG_LENGTH, batch)
+
+    def length(given: float | None, bandai: float) -> Array:
+        # (..., 1, 1, 1): broadcasts against the (..., L, 2, frames) contact sequences
+        v = np.asarray(given, dtype=np.float64) if given is not None else bandai * size
+        return np.broadcast_to(v, batch)[..., None, None, None]
+
+    thresholds = np.concatenate([length(foot_height, FOOT_HEIGHT), length(toe_height, TOE_HEIGHT)], axis=-2)
+    c = contacts(seq, thresholds, length(speed, CONTACT_SPEED), up)  # (..., L, 2, kb + n + ka)
     c_pred = c[..., kb : kb + n]
     # Both seams on a leading "side" axis (0: before, 1: after); runs and run ends are counted
     # away from their seam (the after side reversed), so one code path serves both.
@@ -220,7 +246,8 @@ def fix_legs(
     for i, ch in enumerate(legs.chains):
         targets[ch[2]] = tgt[..., i, 0, :]
         targets[ch[3]] = tgt[..., i, 1, :]
-    out, cinfo = ccd(lrot, lpos, parents, chains, targets, iterations, tolerance, hinges=legs.knees)
+    tol = length(tolerance, TOLERANCE)[..., 0, 0, 0]  # (...,): per batch entry
+    out, cinfo = ccd(lrot, lpos, parents, chains, targets, iterations, tol, hinges=legs.knees)
 
     err = np.stack([np.stack([cinfo["error"][ch[2]], cinfo["error"][ch[3]]], -1) for ch in legs.chains], -2)
     planted = np.moveaxis(total, -1, -3)  # (..., n, L, 2)

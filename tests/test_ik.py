@@ -459,3 +459,52 @@ def test_lock_interior_vectorised_matches_the_loop(seed):
         out = _lock_interior(tgt, free, blend, up=1)
         np.testing.assert_allclose(out, _lock_interior_loop(tgt, free, blend, 1), rtol=0, atol=1e-12)
         assert out.shape == tgt.shape
+
+
+# ---------------------------------------------------------------- any unit
+
+UNITS = [0.01, 0.1, 1 / 2.54, 10.0]  # metres, decimetres, inches, millimetres (the scene is in cm)
+
+
+def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(2.0 * np.arccos(np.clip(np.abs(quat.dot(a, b)), 0.0, 1.0)))
+
+
+@pytest.mark.parametrize("s", UNITS)
+def test_fix_legs_is_the_same_in_any_unit(s: float) -> None:
+    """The default contact heights, speed and CCD tolerance follow the skeleton's leg length:
+    the scene in metres or inches is planted and solved as in centimetres."""
+    lrot, lpos, pred, before, after, *_ = _stance_scene()
+    ref, info = fix_legs(lrot, lpos, PARENTS, LEGS, pred, before, after)
+    assert info["planted_frames"] >= 28  # the scene's planted runs are found at the defaults
+    out, info_s = fix_legs(lrot, lpos * s, PARENTS, LEGS, pred * s, before * s, after * s)
+    np.testing.assert_array_equal(info_s["planted"], info["planted"])
+    np.testing.assert_array_equal(info_s["contacts"], info["contacts"])
+    assert _angles_deg(out, ref).max() < 1.0
+    leg = 81.0  # thigh + shin of the scene's skeleton
+    np.testing.assert_allclose(positions(out, lpos * s) / s, positions(ref, lpos), atol=0.005 * leg)
+
+
+def test_fix_legs_batch_of_mixed_units_equals_each_alone() -> None:
+    """The lengths are per batch entry: a centimetre clip and a metre clip in one call."""
+    lrot, lpos, pred, before, after, *_ = _stance_scene()
+    s = np.array([1.0, 0.01])[:, None, None, None]
+    lpos_b = np.broadcast_to(lpos, (2, *lpos.shape)) * s
+    out_b, info_b = fix_legs(
+        np.stack([lrot, lrot]), lpos_b, PARENTS, LEGS, pred * s, before * s, after * s
+    )
+    for b in range(2):
+        out, info = fix_legs(lrot, lpos_b[b], PARENTS, LEGS, pred * s[b], before * s[b], after * s[b])
+        np.testing.assert_array_equal(info_b["planted"][b], info["planted"])
+        assert _angles_deg(out_b[b], out).max() < 1e-4  # arccos near 1: float noise only
+
+
+@pytest.mark.parametrize("s", UNITS)
+def test_ccd_default_tolerance_follows_the_chain_length(s: float) -> None:
+    rng = np.random.default_rng(21)
+    lrot, lpos = natural_pose(rng, 12)
+    targets = leg_targets(other_pose_same_root(rng, lrot, lpos), lpos, [6, 7])
+    ref, info = ccd(lrot, lpos, PARENTS, LEFT, targets, hinges=[5])
+    out, info_s = ccd(lrot, lpos * s, PARENTS, LEFT, {j: t * s for j, t in targets.items()}, hinges=[5])
+    assert info_s["iterations_per_effector"] == info["iterations_per_effector"]
+    assert _angles_deg(out, ref).max() < 1e-4

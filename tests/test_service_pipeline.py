@@ -656,3 +656,64 @@ def test_real_files_take_the_json_reader(path: str) -> None:
     rows = _json_rows(block, m.num_frames, sum(len(c) for c in m.channels), 0, m.num_frames)
     assert rows is not None
     np.testing.assert_array_equal(_bits(rows), _bits(_loadtxt_rows(block)))  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- IK in any unit
+
+
+def _scaled_bvh(path: Path, s: float) -> str:
+    from dataclasses import replace
+
+    m = read_bvh(path.read_text())
+    return write_bvh(replace(m, offsets=m.offsets * s, lpos=m.lpos * s, end_sites={k: v * s for k, v in m.end_sites.items()}))
+
+
+def _world(resp: object, m: object, s: float) -> np.ndarray:
+    """World positions (n, J, 3) of a response's transition on the skeleton of ``m`` scaled by s."""
+    from dmin.motion.kinematics import fk
+
+    t = resp.transition  # type: ignore[attr-defined]
+    rot = np.asarray(t.rotations)
+    lpos = np.repeat(m.offsets[None] * s, len(rot), 0)  # type: ignore[attr-defined]
+    index = {name: j for j, name in enumerate(resp.joints)}  # type: ignore[attr-defined]
+    for name, v in t.joint_positions.items():
+        lpos[:, index[name]] = v
+    lpos[:, 0] = t.root_positions
+    return fk(rot, lpos, m.parents)[1]  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("s", [0.01, 0.1, 1 / 2.54, 10.0])
+@pytest.mark.parametrize(
+    "pair, frames",
+    [
+        (("dataset-2_walk_normal_010.bvh", "dataset-2_run_active_048.bvh"), 30),
+        (("dataset-2_walk-turn-left_exhausted_038.bvh", "dataset-2_wave-left-hand_active_011.bvh"), 60),
+    ],
+    ids=["walk-run-30", "turn-wave-60"],
+)
+def test_ik_results_are_the_same_in_any_unit(pipeline: Pipeline, pair: tuple[str, str], frames: int, s: float) -> None:
+    """The Bandai pair in metres, decimetres, inches and millimetres with IK on: the same
+    rotations (within 1 degree per joint) and, rescaled, the same positions (within 0.5 % of
+    the leg length) as in centimetres. The IK's contact heights, speed and tolerance follow
+    the skeleton (they were centimetres: in metres every foot was "planted")."""
+    bandai = ROOT / "tests" / "fixtures" / "bandai"
+    before, after = bandai / pair[0], bandai / pair[1]
+    if not before.is_file():
+        pytest.skip("no Bandai fixtures")
+    ref_m = read_bvh(before.read_text())
+
+    def run(scale: float) -> object:
+        req = InterpolateRequest(
+            before=BVHClip(bvh=_scaled_bvh(before, scale)), after=BVHClip(bvh=_scaled_bvh(after, scale)), frames=frames
+        )
+        resp = pipeline.interpolate(req)
+        assert resp.ik_applied
+        return resp
+
+    ref, got = run(1.0), run(s)
+    q_ref, q = np.asarray(ref.transition.rotations), np.asarray(got.transition.rotations)  # type: ignore[attr-defined]
+    angle = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(q_ref * q, axis=-1)), 0.0, 1.0)))
+    assert angle.max() < 1.0, angle.max()
+    leg = 80.0665  # cm, hip -> knee -> foot of the Bandai skeleton
+    err = np.abs(_world(got, ref_m, s) / s - _world(ref, ref_m, 1.0)).max()
+    assert err < 0.005 * leg, err
