@@ -11,7 +11,6 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-
 from dmin.motion import quat
 
 Array = np.ndarray

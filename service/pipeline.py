@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, cast
 
 import numpy as np
-from dmin.evaluation.baselines import interp
 from dmin.motion import quat
 from dmin.motion.bvh import BVHError, write_bvh
 from dmin.motion.canonical import Rigid, apply
 from dmin.motion.clip import Motion
 from dmin.motion.image import decode, place
+from dmin.motion.interp import interp
 from dmin.service import rigs
 from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
 from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, leg_scale, match_skeleton, parse_clip

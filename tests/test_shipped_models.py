@@ -11,9 +11,9 @@ import pytest
 
 ort = pytest.importorskip("onnxruntime")
 
-from dmin.evaluation.baselines import interp  # noqa: E402
 from dmin.motion.bvh import read_bvh_file  # noqa: E402
 from dmin.motion.image import Layout, make_window, read_transition  # noqa: E402
+from dmin.motion.interp import interp  # noqa: E402
 from dmin.motion.kinematics import fk  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
