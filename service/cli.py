@@ -137,7 +137,7 @@ def _pipeline(args: argparse.Namespace, need_model: bool):  # noqa: ANN202
             engine = Engine(s.generator_path, s.ain_path, s.ort_intra_op_threads, s.ort_inter_op_threads)
         except ModelLoadError as exc:
             raise SystemExit(f"dmin: {exc}") from None
-    return Pipeline(engine, ClipLimits(s.max_frames, s.max_joints, s.max_body_bytes), s.max_gap)
+    return Pipeline(engine, ClipLimits(s.max_frames, s.max_joints, s.max_body_bytes), s.max_gap, inplace=s.inplace_gate)
 
 
 def _read(path: Path) -> str:

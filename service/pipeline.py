@@ -28,7 +28,7 @@ from dmin.motion.canonical import Rigid, apply
 from dmin.motion.clip import Motion
 from dmin.motion.image import decode, place
 from dmin.motion.interp import interp
-from dmin.service import rigs
+from dmin.service import inplace, rigs
 from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
 from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, leg_scale, match_skeleton, parse_clip
 from dmin.service.engine import Engine
@@ -108,6 +108,7 @@ class _Item:
     plan: rigs.RigPlan | None = None  # a clip that needs its rig or frame rate converted
     rig_ctx: rigs.Context | None = None
     clip_n: int | None = None  # with a plan: the transition length in the clip's frames
+    keys: tuple[Array, Array, Array, Array] | None = None  # the key frames as decode gives frames
     lines: list[str] | None = None  # the transition's BVH frame lines, when output is bvh
     rounded: tuple | None = None  # (rotations, positions, trajectory, its joint) for the response
     error: Exception | None = None
@@ -169,6 +170,7 @@ class Pipeline:
         max_gap: int | None = None,
         on_stage: Any = None,
         codec: BVHCodec | None = None,
+        inplace: bool = True,
     ) -> None:
         self.engine = engine
         self.limits = limits or ClipLimits()
@@ -178,6 +180,7 @@ class Pipeline:
         self.codec = codec or BVHCodec()
         self.context = engine.layout.context if engine is not None else _DEFAULT_CONTEXT
         self.model_fps = engine.fps if engine is not None else rigs.DEFAULT_FPS
+        self.inplace = inplace  # service.inplace: standing pairs keep their legs still
 
     # ------------------------------------------------------------------ public
     def interpolate(self, req: InterpolateRequest) -> InterpolateResponse:
@@ -259,6 +262,7 @@ class Pipeline:
         """Everything after the generator, up to each item's response (or error), into
         ``results`` at the item's index."""
         self._batched(items, self._decode, "decode", lambda it: True)
+        self._batched(items, self._gate, "decode", lambda it: self.inplace and it.req.method == "dmin")
         self._batched(items, self._ik, "ik", lambda it: it.req.method == "dmin" and it.req.ik)
         self._batched(items, self._to_clip_order, "output", lambda it: it.req.method == "dmin")
         self._batched(items, self._frame_lines, "output", lambda it: it.req.output == "bvh")
@@ -503,7 +507,11 @@ class Pipeline:
                 assert it.rig_ctx is not None  # set by _rig_context
                 rs.append(it.rig_ctx.lrot)
                 ps.append(it.rig_ctx.lpos)
+                r, p = it.rig_ctx.lrot, it.rig_ctx.lpos
+                it.keys = (r[c - 1], p[c - 1], r[c], p[c])
                 continue
+            # decode gives the clip's size: the key frames unscaled, in the model's joint order
+            it.keys = (b.lrot[-1, o], b.lpos[-1, o], a.lrot[0, o], a.lpos[0, o])
             b_r, b_p = _pad_context(b.lrot[-c:, o], b.lpos[-c:, o] * s, c, at_start=True)
             a_r, a_p = _pad_context(a.lrot[:c, o], a.lpos[:c, o] * s, c, at_start=False)
             rs.append(np.concatenate([b_r, a_r]))
@@ -626,6 +634,19 @@ class Pipeline:
             lpos, legs = lpos / scale, legs / scale  # back to the clip's size
             for k, it in enumerate(group):
                 it.lrot, it.lpos, it.legs = lrot[k], lpos[k], legs[k]
+
+    def _gate(self, items: list[_Item]) -> None:
+        """service.inplace: transitions between two standing clips keep their legs still."""
+        assert self.engine is not None  # dmin items need an engine
+        lay = self.engine.layout
+        lo, hi = lay.columns["root"]
+        root = np.stack([cast(Array, it.ctx)[:, lo:hi] for it in items]).astype(np.float64)
+        weights = inplace.alpha(root, np.array([cast(int, it.n) for it in items]), self.model_fps)
+        for it, a in zip(items, weights, strict=True):
+            if a < 1.0:
+                assert it.keys is not None and it.lrot is not None and it.lpos is not None and it.legs is not None
+                k = it.keys
+                it.lrot, it.lpos, it.legs = inplace.blend(it.lrot, it.lpos, it.legs, (k[0], k[1]), (k[2], k[3]), float(a), lay)
 
     def _slerp(self, it: _Item) -> None:
         assert it.before is not None and it.after is not None and it.n is not None

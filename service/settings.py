@@ -38,6 +38,9 @@ class Settings(BaseSettings):
         description="threads that run chunks of a POST /interpolate/batch forward pass (8+ items) in parallel (0: one per core; 1: off)",
     )
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
+    inplace_gate: bool = Field(
+        True, description="transitions between two standing clips keep the legs on the interpolation (service.inplace)"
+    )
     batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")
     # Small enough that the two batcher workers alternate (one's Python work overlaps the other's
     # onnxruntime call): at concurrency 16, 8 serves ~131 req/s against ~124 with 32.

@@ -51,6 +51,7 @@ class ServiceState:
             self.limits(),
             s.max_gap,
             on_stage=m.observe_stage,
+            inplace=s.inplace_gate,
         )
         self.batcher = Batcher(
             self.pipeline,

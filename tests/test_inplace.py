@@ -1,0 +1,92 @@
+"""service.inplace: standing pairs keep their legs on the interpolation, moving pairs are untouched."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dmin.motion import quat
+from dmin.motion.bvh import read_bvh, write_bvh
+from dmin.motion.image import Layout
+from dmin.motion.interp import interp
+from dmin.motion.kinematics import fk
+from dmin.service import inplace
+from dmin.service.engine import Engine
+from dmin.service.pipeline import Pipeline
+from dmin.service.schemas import BVHClip, InterpolateRequest
+
+ROOT = Path(__file__).resolve().parent.parent
+WALK = ROOT / "service" / "examples" / "walk.bvh"
+WAVE = ROOT / "service" / "examples" / "wave.bvh"
+IDLE = ROOT / "tests" / "fixtures" / "reactidle" / "001_acted_cut.bvh"
+
+
+def _roots(speed_before: float, speed_after: float, gap_step: float, c: int = 10, fps: float = 30.0) -> np.ndarray:
+    t = np.arange(c) / fps
+    before = np.stack([speed_before * (t - t[-1]), np.full(c, 90.0), np.zeros(c)], -1)
+    after = np.stack([gap_step + speed_after * t, np.full(c, 90.0), np.zeros(c)], -1)
+    return np.concatenate([before, after])[None]
+
+
+def test_alpha_rises_from_still_to_moving() -> None:
+    n = np.array([30])
+    assert inplace.alpha(_roots(0.0, 0.0, 0.0), n, 30.0)[0] == 0.0
+    assert inplace.alpha(_roots(120.0, 120.0, 120.0 * 31 / 30), n, 30.0)[0] == 1.0
+    mid = inplace.alpha(_roots(20.0, 0.0, 0.0), n, 30.0)[0]
+    assert mid == pytest.approx((20.0 - inplace.STILL) / (inplace.MOVING - inplace.STILL))
+    # standing in both contexts but far apart at the keys: the gap has to travel
+    assert inplace.alpha(_roots(0.0, 0.0, 200.0), n, 30.0)[0] == 1.0
+
+
+def test_blend_keeps_the_upper_body_and_interpolates_the_legs() -> None:
+    m = read_bvh(WAVE)
+    lay = Layout.from_skeleton(m.names, m.parents, m.offsets)
+    rng = np.random.default_rng(0)
+    n = 12
+    lrot = quat.normalize(m.lrot[5 : 5 + n] + 0.05 * rng.normal(size=(n, m.num_joints, 4)))
+    lpos = m.lpos[5 : 5 + n].copy()
+    legs = fk(lrot, lpos, m.parents)[1][:, lay.leg_joints]
+    k0, k1 = (m.lrot[4], m.lpos[4]), (m.lrot[5 + n], m.lpos[5 + n])
+    same = inplace.blend(lrot, lpos, legs, k0, k1, 1.0, lay)
+    assert all(a is b for a, b in zip(same, (lrot, lpos, legs), strict=True))
+    r, p, t = inplace.blend(lrot, lpos, legs, k0, k1, 0.0, lay)
+    window_r = np.concatenate([m.lrot[4:5], lrot, m.lrot[5 + n : 6 + n]])[None]
+    window_p = np.concatenate([m.lpos[4:5], lpos, m.lpos[5 + n : 6 + n]])[None]
+    ir, ip = interp(window_r, window_p, slice(1, 1 + n))
+    low = inplace.lower_body(lay)
+    up = [j for j in range(m.num_joints) if j not in low]
+    assert set(lay.leg_joints) <= set(low) and lay.root in low and m.names.index("Head") in up
+    np.testing.assert_allclose(np.abs(quat.dot(r[:, low], ir[0][:, low])), 1.0, atol=1e-9)
+    np.testing.assert_allclose(p[:, low], ip[0][:, low], atol=1e-9)
+    np.testing.assert_array_equal(r[:, up], lrot[:, up])
+    np.testing.assert_allclose(t, fk(r, p, m.parents)[1][:, lay.leg_joints], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def engine(onnx_pair: tuple[Path, Path]) -> Engine:
+    return Engine(*onnx_pair)
+
+
+def test_a_standing_pair_keeps_its_feet_and_a_walk_is_untouched(engine: Engine) -> None:
+    idle = read_bvh(IDLE)
+    b, a = idle.slice(0, 40), idle.slice(70, 96)
+    req = InterpolateRequest(before=BVHClip(bvh=write_bvh(b)), after=BVHClip(bvh=write_bvh(a)), frames=30)
+    gated = Pipeline(engine).interpolate(req)
+    rot = np.asarray(gated.transition.rotations)
+    lpos = np.broadcast_to(b.offsets, (30, b.num_joints, 3)).copy()
+    lpos[:, 0] = np.asarray(gated.transition.root_positions)
+    for name, p in gated.transition.joint_positions.items():
+        lpos[:, b.names.index(name)] = np.asarray(p)
+    g = fk(rot, lpos, b.parents)[1]
+    feet = [b.names.index("foot.L"), b.names.index("foot.R")]
+    g0 = fk(b.lrot[-1:], b.lpos[-1:], b.parents)[1][0]
+    g1 = fk(a.lrot[:1], a.lpos[:1], a.parents)[1][0]
+    # the feet travel no further than they do from key to key (metres: within 2 cm of that line)
+    for f in feet:
+        t = np.arange(1, 31)[:, None] / 31
+        line = g0[f] * (1 - t) + g1[f] * t
+        assert np.abs(g[:, f, [0, 2]] - line[:, [0, 2]]).max() < 0.02
+    walk = InterpolateRequest(before=BVHClip(bvh=WALK.read_text()), after=BVHClip(bvh=WAVE.read_text()), frames=30)
+    on, off = Pipeline(engine).interpolate(walk), Pipeline(engine, inplace=False).interpolate(walk)
+    np.testing.assert_array_equal(np.asarray(on.transition.rotations), np.asarray(off.transition.rotations))
