@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -23,11 +22,10 @@ import numpy as np
 from dmin.motion.bvh import read_bvh, write_bvh
 from dmin.motion.image import Layout
 from dmin.motion.resample import frame_count, resample
+from dmin.motion.variants import BANDAI, CONVENTIONS, add_leaf, insert_joint
 from dmin.service import rigs
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))  # the rig builders of the tests, not a product import
-from test_rig import BANDAI, CONVENTIONS, add_leaf, insert_joint  # noqa: E402
 
 
 def foreign(path: Path, fps: float, joints: int) -> object:

@@ -3,7 +3,6 @@ the client's own skeleton, channel layout and rate."""
 
 from __future__ import annotations
 
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,14 +13,12 @@ from dmin.motion.bvh import parse_bvh, read_bvh, write_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.kinematics import fk
 from dmin.motion.resample import resample
+from dmin.motion.variants import BANDAI, CONVENTIONS, add_leaf, insert_joint, reorient, z_up
 from dmin.service import rigs
 from dmin.service.engine import Engine
 from dmin.service.errors import APIError
 from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import BVHClip, InterpolateRequest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_rig import BANDAI, CONVENTIONS, add_leaf, insert_joint, reorient, z_up  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = ROOT / "service" / "examples" / "walk.bvh"
