@@ -47,8 +47,8 @@ def skew(v: Array) -> Array:
 
 def apply(m: Array, v: Array) -> Array:
     """m (..., 3, 3) @ v (..., 3) -> (..., 3)."""
-    # einsum, not m @ v[..., None]: matmul's per-matrix overhead makes it ~2.5x slower from a
-    # few hundred matrices on (a batch of transitions), and no faster for one.
+    # einsum, not m @ v[..., None]: matmul's per-matrix overhead makes it slower from a few
+    # hundred matrices on (a batch of transitions), and no faster for one (docs/benchmarks.md).
     return np.einsum("...ij,...j->...i", m, v)
 
 

@@ -611,7 +611,7 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
     if slow.size:
         q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
     # Integer digits: numpy divides integer arrays by a scalar with multiply-shift (libdivide),
-    # several times faster than float floor division, and int32 faster again.
+    # cheaper than float floor division, and cheaper still on int32 (docs/benchmarks.md).
     qi = q.astype(np.int64)
     ip = qi // scale
     fp = (qi - ip * scale).astype(np.int32)

@@ -202,8 +202,8 @@ def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
     half = angles * (np.pi / 360.0) if degrees else angles * 0.5
     s = np.sin(half)
     # Where cos >= 0 (half angles within +-90 degrees, every angle of a BVH in the usual ranges)
-    # sqrt((1 - s)(1 + s)) keeps c^2 + s^2 == 1 to rounding at half the cost of np.cos, the bulk
-    # of this function. Chosen per element, so that a value never depends on its neighbours
+    # sqrt((1 - s)(1 + s)) keeps c^2 + s^2 == 1 to rounding and is cheaper than np.cos, the bulk
+    # of this function (docs/benchmarks.md). Chosen per element, so that a value never depends on its neighbours
     # (clips converted together equal clips converted one by one).
     c = np.sqrt((1.0 - s) * (1.0 + s))
     wide = np.abs(half) > np.pi / 2

@@ -97,7 +97,7 @@ def parse_model(body: bytes, model: type[M], depth_limit: int) -> M:
 # Bodies up to this size get the byte-level depth check before parsing; larger ones are parsed
 # first (orjson refuses nesting deeper than 1024 by itself, without deep recursion) and their
 # parsed containers counted, which for a batch of BVH texts is ~100 objects instead of a scan of
-# megabytes (4 ms for a 32-item batch). A large body with many containers (the JSON clip form)
+# megabytes (docs/benchmarks.md, "Service speed"). A large body with many containers (the JSON clip form)
 # still gets the byte-level check.
 _WALK_FROM = 1 << 20
 _WALK_BUDGET = 20_000

@@ -143,7 +143,7 @@ def _to_motions(skel: Skeleton, values: Array, frame_times: list[float]) -> list
 
 # A frame line in JSON's number grammar (a subset of the BVH reader's) with single spaces is a
 # JSON array once the spaces are commas: orjson then checks and converts every number of the
-# block at ~2x np.loadtxt's speed (tested to the bit against it). Anything else (tabs, runs of
+# block faster than np.loadtxt (tested to the bit against it). Anything else (tabs, runs of
 # spaces, "+1", ".5", blank lines...) goes to np.loadtxt as before.
 _NUMERIC = b"0123456789.-+eE \n"
 

@@ -43,7 +43,8 @@ class Settings(BaseSettings):
     )
     batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")
     # Small enough that the two batcher workers alternate (one's Python work overlaps the other's
-    # onnxruntime call): at concurrency 16, 8 serves ~131 req/s against ~124 with 32.
+    # onnxruntime call), which serves more requests at concurrency 16 than larger batches do
+    # (docs/benchmarks.md, "Service speed").
     max_micro_batch: int = Field(8, ge=1, le=256, description="most concurrent requests run as one batch")
 
     # Limits (each violation is a 4xx naming the limit).
@@ -56,12 +57,14 @@ class Settings(BaseSettings):
     max_benchmark_runs: int = Field(200, ge=1, description="bound on GET /benchmark?runs=N")
 
     # glibc gives the threads that allocate their own malloc arenas (up to 8 per core), which
-    # keep freed memory: under load at concurrency 32, ~90 MB in all (docs/benchmarks.md, Load).
+    # keep freed memory, so RSS grows with the number of concurrent request threads; two arenas
+    # keep it flat at the same throughput (docs/benchmarks.md, "Load").
     malloc_arenas: int = Field(
         2, ge=0, le=64, description="glibc malloc arenas (M_ARENA_MAX) of the server process; 0: glibc's default"
     )
     # Python work (parsing, IK, JSON) holds the GIL, so one process tops out near one core's
-    # worth of requests; each worker is a process with its own sessions (~140-190 MB each).
+    # worth of requests; each worker is a process with its own sessions and its own memory
+    # (docs/benchmarks.md, "Service speed").
     workers: int = Field(
         1, ge=1, le=64, description="server processes (uvicorn workers); 2 on a 2-core machine about doubles throughput"
     )

@@ -28,7 +28,8 @@ class GeneratorConfig:
     width: int = 115  # D, image columns
     num_joints: int = 22
     canvas: int = 112
-    # The shipped 1.1.0 widths (32/64/96/96/96): sized for a <= 3 ms forward pass on one CPU core.
+    # The shipped 1.1.0 widths (32/64/96/96/96): sized for the service's batch-1 forward-pass
+    # target on one CPU core (docs/benchmarks.md, "Service speed").
     channels: int = 32  # hourglass width at full resolution
     levels: int = 4  # down-sampling steps (canvas must be divisible by 2**levels)
     growth: float = 2.0  # channel growth per level
