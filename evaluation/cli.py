@@ -233,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plots(out_dir, table, gaps, windows, methods, results, parents, roles, names) -> None:  # noqa: ANN001
+def _plots(out_dir, table, gaps, windows, methods, results, parents, roles, names) -> None:
     """Figures; the example transition is drawn at the longest gap evaluated."""
     from dmin.evaluation import benchmark as bm
     from dmin.evaluation import plots

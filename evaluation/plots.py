@@ -18,7 +18,7 @@ from dmin.motion.kinematics import fk
 Array = np.ndarray
 
 
-def _plt():  # noqa: ANN202 - matplotlib's pyplot module
+def _plt():  # matplotlib's pyplot module
     import matplotlib
 
     matplotlib.use("Agg")

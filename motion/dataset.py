@@ -285,12 +285,9 @@ def _load(task: tuple[str, bool]) -> tuple[str, Array | None, Array | None, Arra
     if same_rig and abs(m.frame_time - _REF["frame_time"]) <= 1e-6 and not force:
         # float32 before pickling back halves the traffic between processes.
         return stem, m.lrot.astype(np.float32), m.lpos.astype(np.float32), None, ""
-    try:
-        from dmin.motion.image import Layout
-        from dmin.motion.rig import RigError, retarget_clip
-    except ImportError:
-        why = "its skeleton (names, parents)" if not same_rig else f"its frame time {m.frame_time:g}"
-        return stem, None, None, None, f"{why} differs from the model's, and motion.rig is not available"
+    from dmin.motion.image import Layout
+    from dmin.motion.rig import RigError, retarget_clip
+
     layout = Layout.from_json(_REF["layout_json"])
     try:
         lrot, lpos, present = retarget_clip(m, layout, fps=1.0 / _REF["frame_time"])

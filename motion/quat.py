@@ -89,7 +89,7 @@ def dot(a: Array, b: Array) -> Array:
     return np.sum(a * b, axis=-1)
 
 
-def abs(q: Array) -> Array:  # noqa: A001 - the quaternion-sign canonical form, as in quat.py
+def abs(q: Array) -> Array:  # the quaternion-sign canonical form, as in quat.py
     """Quaternions with non-negative w (the same rotation)."""
     return np.where(q[..., :1] < 0.0, -q, q)
 

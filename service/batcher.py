@@ -82,7 +82,7 @@ class Batcher:
                 results = await run_in_threadpool(
                     self.pipeline.interpolate_batch, [j.req for j in live], [j.t0 for j in live]
                 )
-            except Exception as exc:  # noqa: BLE001 - interpolate_batch reports per item; this is a bug
+            except Exception as exc:  # interpolate_batch reports per item; this is a bug
                 log.exception("batch failed")
                 results = [exc] * len(live)
             self.batches += 1

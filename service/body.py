@@ -11,23 +11,19 @@ first and its containers counted instead, which is cheaper for a batch of BVH te
 
 from __future__ import annotations
 
-import json
 import re
 from typing import Any, TypeVar
 
 import numpy as np
 from dmin.service.errors import APIError, from_validation_error
 from fastapi import Request
+from orjson import loads as _loads
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import FormData
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 M = TypeVar("M", bound=BaseModel)
 
-try:  # twice as fast as json.loads on a batch body full of BVH strings
-    from orjson import loads as _loads
-except ModuleNotFoundError:  # pragma: no cover
-    _loads = json.loads  # type: ignore[assignment]  # same call, orjson's stub is narrower
 
 _DELTA = np.zeros(256, dtype=np.int8)
 _DELTA[ord("[")] = _DELTA[ord("{")] = 1

@@ -28,6 +28,7 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.bvh import NUMBER, BVHError, BVHLimits, count, format_rows, load_values, parse_bvh
 from dmin.motion.clip import POSITION_CHANNELS, Motion
+from orjson import loads as _loads
 
 Array = np.ndarray
 
@@ -35,11 +36,6 @@ _MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
 # ASCII digits only, as motion.bvh reads the count (``\d`` takes any Unicode digit).
 _HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*([0-9]+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
-
-try:
-    from orjson import loads as _loads
-except ModuleNotFoundError:  # pragma: no cover - orjson is a dependency
-    _loads = None  # type: ignore[assignment]  # optional-module fallback
 
 
 # Which frames a request needs: None for all, ("last", k) or ("first", k) for k frames, and
@@ -151,8 +147,6 @@ _NUMERIC = b"0123456789.-+eE \n"
 def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int) -> Array | None:
     """Rows [start, stop) of the (total, num_channels) block as float64, or None when this
     reader cannot vouch for the whole block (then np.loadtxt reads it)."""
-    if _loads is None:
-        return None
     try:
         b = block.encode("ascii")
     except UnicodeEncodeError:
@@ -310,13 +304,6 @@ class BVHCodec:
         return _Pending(skel, rows, frame_time, total, start, block)
 
     # ------------------------------------------------------------------ writing
-    def skeleton_of(self, m: Motion) -> Skeleton | None:
-        with self._lock:
-            for skel in reversed(self._cache.values()):
-                if skel.matches(m):
-                    return skel
-        return None
-
     def frame_lines(self, skel: Skeleton, lrot: Array, lpos: Array, precision: int = 6) -> list[str]:
         """Frame lines of ``skel``'s channel layout for lrot (F, J, 4), lpos (F, J, 3)."""
         n = len(lrot)

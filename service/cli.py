@@ -69,7 +69,7 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _settings(args: argparse.Namespace):  # noqa: ANN202 - Settings, imported lazily
+def _settings(args: argparse.Namespace):  # Settings, imported lazily
     from dmin.service.settings import Settings
 
     over = {}
@@ -125,7 +125,7 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pipeline(args: argparse.Namespace, need_model: bool):  # noqa: ANN202
+def _pipeline(args: argparse.Namespace, need_model: bool):
     from dmin.service.clips import ClipLimits
     from dmin.service.engine import Engine, ModelLoadError
     from dmin.service.pipeline import Pipeline

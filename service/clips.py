@@ -76,12 +76,8 @@ def _empty(which: str) -> Motion:
 
 
 def _from_json_form(obj: dict[str, Any], which: str, limits: BVHLimits) -> Motion:
-    try:
-        from dmin.motion import clipjson
-    except ModuleNotFoundError:  # the JSON clip form ships with motion.clipjson
-        raise APIError(
-            422, "unsupported_clip_form", f"{which}: the JSON clip form is not available in this build"
-        ) from None
+    from dmin.motion import clipjson
+
     try:
         return clipjson.clip_to_motion(obj, limits)
     except clipjson.ClipError as exc:

@@ -7,16 +7,11 @@ pydantic; without it the standard library is used. The routes still declare thei
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import numpy as np
+import orjson
 from fastapi.responses import Response
-
-try:
-    import orjson
-except ModuleNotFoundError:  # pragma: no cover - orjson is a dependency; keep working without it
-    orjson = None  # type: ignore[assignment]  # optional-module fallback
 
 
 def _default(o: Any) -> Any:
@@ -28,9 +23,7 @@ def _default(o: Any) -> Any:
 
 
 def dumps(obj: Any) -> bytes:
-    if orjson is not None:
-        return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY, default=_default)
-    return json.dumps(obj, default=_default, separators=(",", ":")).encode()
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY, default=_default)
 
 
 class JSONBytes(Response):

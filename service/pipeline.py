@@ -53,8 +53,8 @@ _DECIMALS = 6
 _DEFAULT_CONTEXT = 10
 # Explicit batches of PIPELINE_MIN items or more run as a pipeline of chunks (Pipeline._chunks):
 # a small first chunk, so that the first forward pass starts early, then chunks of about
-# PIPELINE_CHUNK. Measured on 2 cores, 32 distinct items (ms): one batch 139; 16+16 122;
-# 11+11+10 118; 6+13+13 113; 10+10+8+4 127 (every chunk pays the numpy calls' fixed cost).
+# PIPELINE_CHUNK. Every chunk pays the numpy calls' fixed cost, so a few chunks beat both one
+# batch and many small ones (docs/benchmarks.md, "Measurements behind the current code").
 PIPELINE_MIN = 16
 PIPELINE_CHUNK = 13
 # Position channels closer than this to their OFFSET are left out of transition.joint_positions
@@ -273,7 +273,7 @@ class Pipeline:
             if on_result is not None:
                 try:
                     on_result(it.index, out)
-                except Exception:  # noqa: BLE001 - the caller's hook; the result stands
+                except Exception:  # the caller's hook; the result stands
                     log.exception("on_result failed for item %d", it.index)
 
     def _finish(self, it: _Item) -> InterpolateResponse | Exception:
@@ -288,7 +288,7 @@ class Pipeline:
                     for stage, v in it.timing.items():
                         self.on_stage(stage, v / 1000.0)
                 return resp
-            except Exception as exc:  # noqa: BLE001 - reported per item
+            except Exception as exc:  # reported per item
                 self._fail(it, exc)
         return cast(Exception, it.error)
 
@@ -330,7 +330,7 @@ class Pipeline:
         if it.error is None:
             try:
                 fn(it)
-            except Exception as exc:  # noqa: BLE001 - one item's failure must not stop the rest
+            except Exception as exc:  # one item's failure must not stop the rest
                 self._fail(it, exc)
 
     def _batched(self, items: list[_Item], fn: Any, stage: str, want: Any) -> None:
@@ -340,7 +340,7 @@ class Pipeline:
         t = time.perf_counter()
         try:
             fn(todo)
-        except Exception as exc:  # noqa: BLE001 - a failed batched step fails its items only
+        except Exception as exc:  # a failed batched step fails its items only
             for it in todo:
                 if it.error is None:
                     self._fail(it, exc)
@@ -588,7 +588,7 @@ class Pipeline:
         assert self.engine is not None  # _chunks pipelines only with an engine
         try:
             canvas, mask = self._canvases(todo)
-        except Exception as exc:  # noqa: BLE001 - fails these items only
+        except Exception as exc:  # fails these items only
             for it in todo:
                 self._fail(it, exc)
             return None
@@ -602,7 +602,7 @@ class Pipeline:
         try:
             out, seconds = future.result()
             self._take_outputs(todo, out)
-        except Exception as exc:  # noqa: BLE001 - a failed forward pass fails its items only
+        except Exception as exc:  # a failed forward pass fails its items only
             for it in todo:
                 if it.error is None:
                     self._fail(it, exc)
@@ -752,8 +752,8 @@ class Pipeline:
         moving = [
             j + 1 for j in np.flatnonzero(off > _POSITION_TOL) if b.has_positions(cast(int, j + 1))
         ]
-        # model_construct: the arrays are ours and already the right shape; validating ~10^4
-        # floats again (and converting them to lists) costs milliseconds.
+        # model_construct: the arrays are ours and already the right shape; validating thousands
+        # of floats again (and converting them to lists) is a noticeable share of a request.
         return InterpolateResponse.model_construct(
             frames=it.clip_n if it.plan is not None and it.clip_n is not None else it.n,
             frames_source=cast(Literal["request", "ain"], it.source),
