@@ -59,6 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gaps-seconds", default="0.5,1,1.5", help="with --rig: gaps in seconds")
     p.add_argument("--split", default="test", choices=("test", "validation", "train", "all"), help="with --rig: which clips")
     p.add_argument("--max-clips", type=int, default=0, help="with --rig: at most N clips")
+    p.add_argument("--no-gate", action="store_true", help="with --rig: without the still-pair blend (service.inplace)")
     p.set_defaults(func=run)
 
 
@@ -75,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         return rigs.run(
             argparse.Namespace(
                 rig=args.rig, split=args.split, gaps_seconds=args.gaps_seconds, generator=args.model,
-                ain=args.ain, no_ik=not args.ik, max_clips=args.max_clips, out=args.out and os.path.join(args.out, "rig.json"),
+                ain=args.ain, no_ik=not args.ik, max_clips=args.max_clips, no_gate=args.no_gate, out=args.out and os.path.join(args.out, "rig.json"),
             )
         )  # fmt: skip
     from dmin.evaluation import ain as ain_eval

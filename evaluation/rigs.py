@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     s = Settings()
     gen = Path(args.generator or s.generator_path)
     ain = Path(args.ain or s.ain_path)
-    pipeline = Pipeline(Engine(gen, ain))
+    pipeline = Pipeline(Engine(gen, ain), inplace=not getattr(args, "no_gate", False))
     folder = Path(args.rig)
     splits = {"test": dataset.TEST, "validation": dataset.VALIDATION, "train": dataset.TRAIN}
     files = sorted(folder.glob("*.bvh")) if args.split == "all" else test_files(folder, splits[args.split])
@@ -203,6 +203,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--generator", default=None, help="generator ONNX (default: the service's)")
     p.add_argument("--ain", default=None, help="AIN ONNX (default: the service's)")
     p.add_argument("--no-ik", action="store_true")
+    p.add_argument("--no-gate", action="store_true", help="without the still-pair blend (service.inplace)")
     p.add_argument("--max-clips", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON file for the results")
     p.set_defaults(func=run)

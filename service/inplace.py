@@ -1,11 +1,17 @@
-"""Transitions between two clips that stand still keep their feet where they stand.
+"""Transitions between clips that stand still keep still.
 
 A generator trained mostly on locomotion invents steps between two standing poses: the feet
-slide where the character stood still. When the root barely moves, in both contexts and from key
-to key, the legs and the root of the generated frames are blended towards the interpolation
-between the two key frames (which keeps a planted foot planted), while the upper body stays the
-generator's. The blend weight ``alpha`` (1: the generator, 0: the interpolation) rises linearly
-from the still speed to the moving speed, so that walking and running are untouched.
+slide where the character stood still, and between two idle clips it makes motion that neither
+side shows. Two label-free confidences, read from the contexts, blend the generated frames
+towards the interpolation between the two key frames (which keeps a planted foot planted):
+
+* ``alpha`` of the root's travel on the ground (both contexts, and key to key): the legs and the
+  root follow it, the upper body does not (a wave in place keeps its generated arms);
+* ``body_alpha`` of how fast the joints turn in the contexts: the whole body follows it, so a
+  pair of idle clips gets the interpolation and a dance or a wave the generator.
+
+Each weight (1: the generator, 0: the interpolation) rises linearly from a still to a moving
+speed, so that walking, running and gestures are untouched.
 """
 
 from __future__ import annotations
@@ -22,6 +28,10 @@ Array = np.ndarray
 # standing, waving and idle clips stay under the first; walking is far above the second.
 STILL = 10.0
 MOVING = 30.0
+# The joints' mean turning speed in a context, degrees per second: idle clips stay under the
+# first, gestures, locomotion and dance are far above the second.
+TURN_STILL = 5.0
+TURN_MOVING = 15.0
 
 
 def alpha(root: Array, n: Array, fps: float, still: float = STILL, moving: float = MOVING) -> Array:
@@ -37,6 +47,21 @@ def alpha(root: Array, n: Array, fps: float, still: float = STILL, moving: float
     return np.clip((v - still) / (moving - still), 0.0, 1.0)
 
 
+def body_alpha(quats: Array, joints: list[int], fps: float, still: float = TURN_STILL, moving: float = TURN_MOVING) -> Array:
+    """Blend weights (B,) from the local rotations of the contexts, quats (B, 2C, J, 4): the mean
+    over ``joints`` of the angle each turns through within a context, per second, the larger of
+    the two contexts."""
+    c = quats.shape[1] // 2
+    q = quats[:, :, joints]
+    span = (c - 1) / fps
+    turn = []
+    for a, b in ((0, c - 1), (c, 2 * c - 1)):
+        d = np.clip(np.abs(quat.dot(quat.normalize(q[:, a]), quat.normalize(q[:, b]))), 0.0, 1.0)
+        turn.append(np.degrees(2.0 * np.arccos(d)).mean(axis=-1) / span)
+    v = np.maximum(turn[0], turn[1])
+    return np.clip((v - still) / (moving - still), 0.0, 1.0)
+
+
 def lower_body(layout: Layout) -> list[int]:
     """The root, the joints above it and the leg chains."""
     out = set(layout.leg_joints)
@@ -48,20 +73,29 @@ def lower_body(layout: Layout) -> list[int]:
 
 
 def blend(
-    lrot: Array, lpos: Array, legs: Array, key0: tuple[Array, Array], key1: tuple[Array, Array], a: float, layout: Layout
+    lrot: Array,
+    lpos: Array,
+    legs: Array,
+    key0: tuple[Array, Array],
+    key1: tuple[Array, Array],
+    a: float,
+    layout: Layout,
+    a_body: float = 1.0,
 ) -> tuple[Array, Array, Array]:
     """One transition lrot (n, J, 4), lpos (n, J, 3) and its predicted leg positions legs (n, 8, 3)
-    with the lower body blended towards the interpolation of key0 -> key1 ((J, 4), (J, 3)) by
-    ``1 - a``. The IK's targets (legs) follow the blended pose."""
-    if a >= 1.0:
+    blended towards the interpolation of key0 -> key1 ((J, 4), (J, 3)): the lower body by
+    ``1 - min(a, a_body)``, the rest by ``1 - a_body``. The IK's targets (legs) follow."""
+    low_a = min(a, a_body)
+    if low_a >= 1.0 and a_body >= 1.0:
         return lrot, lpos, legs
     n = len(lrot)
     t = interp_weights(n)[:, None, None]
     r_i = quat.align(quat.slerp(key0[0][None], key1[0][None], t), key0[0][None])
     p_i = key0[1][None] * (1.0 - t) + key1[1][None] * t
-    low = lower_body(layout)
-    out_r, out_p = lrot.copy(), lpos.copy()
-    out_r[:, low] = quat.slerp(r_i[:, low], lrot[:, low], a)
-    out_p[:, low] = p_i[:, low] * (1.0 - a) + lpos[:, low] * a
+    w = np.full(lrot.shape[1], a_body)
+    w[lower_body(layout)] = low_a
+    keep = w[None, :, None] >= 1.0  # the generator's own frames, to the bit
+    out_r = np.where(keep, lrot, quat.slerp(r_i, lrot, w[None, :, None]))
+    out_p = np.where(keep, lpos, p_i * (1.0 - w[None, :, None]) + lpos * w[None, :, None])
     target = subset_positions(out_r, out_p, list(layout.parents), list(layout.leg_joints))
-    return out_r, out_p, target * (1.0 - a) + legs * a
+    return out_r, out_p, target * (1.0 - low_a) + legs * low_a

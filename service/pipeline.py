@@ -640,13 +640,19 @@ class Pipeline:
         assert self.engine is not None  # dmin items need an engine
         lay = self.engine.layout
         lo, hi = lay.columns["root"]
-        root = np.stack([cast(Array, it.ctx)[:, lo:hi] for it in items]).astype(np.float64)
-        weights = inplace.alpha(root, np.array([cast(int, it.n) for it in items]), self.model_fps)
-        for it, a in zip(items, weights, strict=True):
-            if a < 1.0:
+        ctx = np.stack([cast(Array, it.ctx) for it in items]).astype(np.float64)
+        b, f = ctx.shape[:2]
+        weights = inplace.alpha(ctx[..., lo:hi], np.array([cast(int, it.n) for it in items]), self.model_fps)
+        quats = ctx[..., slice(*lay.columns["quat"])].reshape(b, f, lay.num_joints, 4)
+        low = set(inplace.lower_body(lay))
+        turning = inplace.body_alpha(quats, [j for j in range(lay.num_joints) if j not in low], self.model_fps)
+        for it, a, a_body in zip(items, weights, turning, strict=True):
+            if min(a, a_body) < 1.0:
                 assert it.keys is not None and it.lrot is not None and it.lpos is not None and it.legs is not None
                 k = it.keys
-                it.lrot, it.lpos, it.legs = inplace.blend(it.lrot, it.lpos, it.legs, (k[0], k[1]), (k[2], k[3]), float(a), lay)
+                it.lrot, it.lpos, it.legs = inplace.blend(
+                    it.lrot, it.lpos, it.legs, (k[0], k[1]), (k[2], k[3]), float(a), lay, float(a_body)
+                )
 
     def _slerp(self, it: _Item) -> None:
         assert it.before is not None and it.after is not None and it.n is not None

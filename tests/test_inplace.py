@@ -68,6 +68,34 @@ def engine(onnx_pair: tuple[Path, Path]) -> Engine:
     return Engine(*onnx_pair)
 
 
+def test_body_alpha_reads_how_fast_the_joints_turn() -> None:
+    c, j = 10, 5
+    still = np.tile(np.array([1.0, 0, 0, 0]), (1, 2 * c, j, 1))
+    assert inplace.body_alpha(still, list(range(j)), 30.0)[0] == 0.0
+    angle = np.radians(60.0) * np.arange(2 * c) / 30.0  # 60 deg/s about X on every joint
+    turning = np.zeros((1, 2 * c, j, 4))
+    turning[..., 0] = np.cos(angle / 2)[None, :, None]
+    turning[..., 1] = np.sin(angle / 2)[None, :, None]
+    assert inplace.body_alpha(turning, list(range(j)), 30.0)[0] == 1.0
+    slow = turning.copy()
+    slow[..., 0], slow[..., 1] = np.cos(angle / 12)[None, :, None], np.sin(angle / 12)[None, :, None]  # 10 deg/s
+    assert inplace.body_alpha(slow, list(range(j)), 30.0)[0] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_a_still_body_gets_the_interpolation_everywhere() -> None:
+    m = read_bvh(WAVE)
+    lay = Layout.from_skeleton(m.names, m.parents, m.offsets)
+    n = 8
+    lrot, lpos = m.lrot[5 : 5 + n].copy(), m.lpos[5 : 5 + n].copy()
+    legs = fk(lrot, lpos, m.parents)[1][:, lay.leg_joints]
+    k0, k1 = (m.lrot[4], m.lpos[4]), (m.lrot[5 + n], m.lpos[5 + n])
+    r, p, _ = inplace.blend(lrot, lpos, legs, k0, k1, 1.0, lay, a_body=0.0)
+    ir, ip = interp(np.concatenate([m.lrot[4:5], lrot, m.lrot[5 + n : 6 + n]])[None],
+                    np.concatenate([m.lpos[4:5], lpos, m.lpos[5 + n : 6 + n]])[None], slice(1, 1 + n))  # fmt: skip
+    np.testing.assert_allclose(np.abs(quat.dot(r, ir[0])), 1.0, atol=1e-9)
+    np.testing.assert_allclose(p, ip[0], atol=1e-9)
+
+
 def test_a_standing_pair_keeps_its_feet_and_a_walk_is_untouched(engine: Engine) -> None:
     idle = read_bvh(IDLE)
     b, a = idle.slice(0, 40), idle.slice(70, 96)
