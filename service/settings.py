@@ -55,6 +55,9 @@ class Settings(BaseSettings):
     max_gap: int | None = Field(None, ge=1, description="gap length; never more than the model's max_gap")
     max_batch_items: int = Field(64, ge=1, description="items in one /interpolate/batch request")
     max_benchmark_runs: int = Field(200, ge=1, description="bound on GET /benchmark?runs=N")
+    max_benchmark_work: int = Field(
+        6000, ge=1, description="bound on GET /benchmark's runs x the sum of its gaps (generated frames)"
+    )
 
     # glibc gives the threads that allocate their own malloc arenas (up to 8 per core), which
     # keep freed memory, so RSS grows with the number of concurrent request threads; two arenas

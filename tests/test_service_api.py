@@ -329,6 +329,10 @@ def test_benchmark(client: TestClient) -> None:
     _error(client.get("/benchmark", params={"runs": 10_000}), 422, "too_many_runs")
     _error(client.get("/benchmark", params={"frames": "0"}), 422, "gap_too_long")
     _error(client.get("/benchmark", params={"frames": "x"}), 422, "validation_error")
+    _error(client.get("/benchmark", params={"frames": "\u0661\u0665"}), 422, "validation_error")  # Arabic-Indic 15
+    # within the runs limit, over the work budget: 200 runs of ten 90-frame gaps
+    e = _error(client.get("/benchmark", params={"runs": 200, "frames": ",".join(["90"] * 10)}), 422, "too_much_work")
+    assert e["details"] == {"work": 180_000, "limit": 6000}
 
 
 # ---------------------------------------------------------------- faults, auth, CORS

@@ -28,7 +28,7 @@ async def benchmark(
         int, Query(ge=1, description="timed runs per gap length (bounded by DMIN_MAX_BENCHMARK_RUNS)")
     ] = 20,
     frames: Annotated[
-        str, Query(pattern=r"^\d{1,3}(,\d{1,3}){0,9}$", description="comma-separated gap lengths")
+        str, Query(pattern=r"^[0-9]{1,3}(,[0-9]{1,3}){0,9}$", description="comma-separated gap lengths")
     ] = "15,30,60",
 ) -> BenchmarkResult:
     """Runs are serialised (one benchmark at a time) and execute in a worker thread, so a
@@ -41,6 +41,15 @@ async def benchmark(
             {"runs": runs, "limit": settings.max_benchmark_runs},
         )
     gaps = [int(f) for f in frames.split(",")]
+    # The work of one call: runs x gap frames, whatever the split between them.
+    work = runs * sum(gaps)
+    if work > settings.max_benchmark_work:
+        raise APIError(
+            422,
+            "too_much_work",
+            f"runs x the sum of the gaps = {work} frames, more than the limit of {settings.max_benchmark_work}",
+            {"work": work, "limit": settings.max_benchmark_work},
+        )
     bad = [g for g in gaps if not 1 <= g <= pipeline.max_gap]
     if bad:
         raise APIError(
