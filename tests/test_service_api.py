@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -95,6 +96,9 @@ def _strings(obj: object) -> list[str]:
     return [obj] if isinstance(obj, str) else []
 
 
+_ABSOLUTE_PATH = re.compile(r"(?:/|~|[A-Za-z]:[\\/]|\\\\)")
+
+
 @pytest.mark.parametrize("models", ["fixture", "shipped"])
 def test_model_shows_no_absolute_paths(onnx_pair: tuple[Path, Path], models: str) -> None:
     """File names and versions, never a path of the serving host or of the training machine
@@ -113,7 +117,9 @@ def test_model_shows_no_absolute_paths(onnx_pair: tuple[Path, Path], models: str
     assert m["generator"]["metadata"]["dmin.model_version"]
     if models == "shipped":
         train = m["generator"]["metadata"]["dmin.config"]["train"]
-        assert train["cache"] == "bandai.npz" and "/" not in train["out"] and train["out"], train
+        # the cache and run folder as the training command named them, never absolute
+        assert train["cache"].endswith(".npz") and train["out"], train
+        assert not any(_ABSOLUTE_PATH.match(train[k]) for k in ("cache", "out")), train
 
 
 def test_openapi_documents_the_bodies(client: TestClient) -> None:
