@@ -19,7 +19,7 @@ from dmin.motion import quat
 from dmin.motion.clip import Motion
 from dmin.motion.image import Layout
 from dmin.motion.resample import frame_count, resample
-from dmin.motion.rig import ModelRig, Retarget, RigError, RigMap, map_rig, model_rig, same_rest_pose, up_axis
+from dmin.motion.rig import ModelRig, Retarget, RigError, RigMap, map_rig, model_rig, same_rest_pose
 from dmin.service.errors import APIError
 
 Array = np.ndarray
@@ -48,7 +48,7 @@ def _rig_error(err: RigError) -> APIError:
     return APIError(422, err.code, err.message, err.details)
 
 
-_PLANS: dict[tuple, RigPlan] = {}
+_PLANS: dict[tuple, tuple[RigMap, ModelRig, Array | None]] = {}  # skeleton -> its mapping
 _MAX_PLANS = 256
 
 
@@ -58,33 +58,56 @@ def model_of(layout: Layout) -> ModelRig:
 
 def plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | None, native: Array | None) -> RigPlan:
     """The plan for clip ``m``; ``native``: the exact name-and-hierarchy match of the model's
-    joints (service.clips.match_skeleton), or None when there is none."""
-    key = (tuple(m.names), m.parents.tobytes(), tuple(sorted(joint_map.items())) if joint_map else (), id(layout), up,
-           None if native is None else native.tobytes(), np.round(m.lpos[-1], 3).tobytes())  # fmt: skip
+    joints (service.clips.match_skeleton), or None when there is none. The role mapping is
+    memoised per skeleton; whether the clip is the model's own (its zero pose, its up axis) is
+    read from its frames on every call."""
+    key = (tuple(m.names), m.parents.tobytes(), tuple(sorted(joint_map.items())) if joint_map else (), id(layout),
+           None if native is None else native.tobytes())  # fmt: skip
     got = _PLANS.get(key)
     if got is None:
-        got = _plan(m, layout, joint_map, up, native)
+        got = _map(m, layout, joint_map, native)
         if len(_PLANS) >= _MAX_PLANS:
             _PLANS.clear()
         _PLANS[key] = got
-    if got.kind == "native" and up is None and up_axis(got.rig, m.parents, m.lrot[-1], m.lpos[-1]) != "y":
-        # the model's joints, lying in another world: the retarget turns them upright
-        return RigPlan("retarget", got.rig, got.model, None, up)
-    return got
+    rig, model, order = got
+    if order is not None and up in (None, "y") and same_rest_pose(m.lpos[-1][order], model):
+        if up == "y" or _upright(m, order, model):
+            return RigPlan("native", rig, model, order, up)
+    # another rig, or the model's joints in another zero pose or lying in another world: the
+    # retarget reads the poses themselves
+    return RigPlan("retarget", rig, model, None, up)
 
 
-def _plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | None, native: Array | None) -> RigPlan:
+def _map(m: Motion, layout: Layout, joint_map: dict[str, str] | None, native: Array | None) -> tuple[RigMap, ModelRig, Array | None]:
     model = model_of(layout)
     try:
         rig = map_rig(list(m.names), m.parents, model, joint_map)
     except RigError as err:
         raise _rig_error(err) from None
-    kind = "retarget"
-    if native is None:
-        native = _same_skeleton(rig, m.parents, model)
-    if native is not None and up in (None, "y") and same_rest_pose(m.lpos[-1][native], model):
-        kind = "native"
-    return RigPlan(kind, rig, model, native if kind == "native" else None, up)
+    return rig, model, native if native is not None else _same_skeleton(rig, m.parents, model)
+
+
+def _upright(m: Motion, order: Array, model: ModelRig) -> bool:
+    """Whether a clip of the model's own skeleton stands in a Y-up world at its last frame: the
+    model's hips-to-head line, turned by the clip's hips, points up (the model's joints and zero
+    pose, so the root's world rotation is all there is to read)."""
+    hips, head = model.root, model.joint("head")
+    if head < 0:
+        return True
+    g = m.lrot[-1, order[hips]]
+    for a in _ancestors_of(model, hips):
+        g = quat.mul(m.lrot[-1, order[a]], g)
+    v = quat.mul_vec(g, model.bones[hips, head])
+    return int(np.argmax(np.abs(v))) == 1 and v[1] > 0
+
+
+def _ancestors_of(model: ModelRig, j: int) -> list[int]:
+    out = []
+    j = int(model.parents[j])
+    while j >= 0:
+        out.append(j)
+        j = int(model.parents[j])
+    return out
 
 
 def _same_skeleton(rig: RigMap, parents: Array, model: ModelRig) -> Array | None:
