@@ -18,6 +18,9 @@ from dmin.service.schemas import BVHClip
 
 Array = np.ndarray
 
+# Coordinates beyond this (in any unit: 10,000 km in centimetres) are no motion capture, and
+# their sums overflow in the interpolation.
+MAX_COORDINATE = 1e9
 # Relative tolerance for "the same frame rate" and "the same skeleton".
 _FPS_RTOL = 1e-3
 _OFFSET_ATOL = 1e-3
@@ -60,6 +63,14 @@ def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: Clip
             "too_many_frames",
             f"{which}: {m.num_frames} frames, more than the limit of {limits.max_frames}",
             {"clip": which, "frames": m.num_frames, "limit": limits.max_frames},
+        )
+    big = float(max(np.abs(m.lpos).max(initial=0.0), np.abs(m.offsets).max(initial=0.0)))
+    if big > MAX_COORDINATE:
+        raise APIError(
+            422,
+            "coordinates_out_of_range",
+            f"{which}: a position or offset of {big:.3g}, more than the limit of {MAX_COORDINATE:.0e}",
+            {"clip": which, "max": big, "limit": MAX_COORDINATE},
         )
     if m.num_joints > limits.max_joints:
         raise APIError(

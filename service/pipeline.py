@@ -60,6 +60,9 @@ PIPELINE_CHUNK = 13
 # Position channels closer than this to their OFFSET are left out of transition.joint_positions
 # (Bandai's non-root joints differ from theirs by ~1e-5 cm).
 _POSITION_TOL = 1e-4
+# The farthest the root may travel from key to key, in the model's units (centimetres on the
+# Bandai skeleton): 50 m, more than a sprint covers in the longest gap (3 s).
+MAX_TRAVEL = 5000.0
 
 
 class NonFiniteOutput(RuntimeError):
@@ -518,12 +521,34 @@ class Pipeline:
             ps.append(np.concatenate([b_p, a_p]))
         # make_window, on the whole batch: canonical frame of the last before-frame.
         img, xf, ref_lpos, legs = context_images(np.stack(rs), np.stack(ps), lay, c - 1)
+        lo, hi = lay.columns["root"]
         for k, it in enumerate(todo):
+            if it.req.method == "dmin":
+                self._guard(it, lambda it, k=k: self._check_travel(it, img[k, :, lo:hi]))
+            if it.error is not None:
+                continue
             it.ctx = img[k]
             it.xf = Rigid(xf.rot[k], xf.pos[k])
             it.ref_lpos = ref_lpos[k]
             assert it.match is not None
             it.ctx_legs = legs[k] / it.match.scale  # clip size, for the IK
+
+    def _check_travel(self, it: _Item, root: Array) -> None:
+        """The root's distance from key to key (model units, root (2C, 3) of the context image)
+        within MAX_TRAVEL: farther is no transition a body makes in the longest gap."""
+        c = self.context
+        d = float(np.linalg.norm(root[c, [0, 2]] - root[c - 1, [0, 2]]))
+        if d > MAX_TRAVEL:
+            assert it.match is not None
+            rc = it.rig_ctx
+            scale = it.match.scale if rc is None else (rc.retarget.scale if rc.retarget is not None else rc.scale)
+            raise APIError(
+                422,
+                "gap_too_far",
+                f"the after clip starts {d / scale:.4g} units from where the before clip ends; the limit "
+                f"is {MAX_TRAVEL / scale:.4g} (50 m for a human-sized rig)",
+                {"distance": d / scale, "limit": MAX_TRAVEL / scale},
+            )
 
     def _rig_context(self, it: _Item) -> None:
         """The model-skeleton, model-rate context of an item with a plan."""

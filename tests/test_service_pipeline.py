@@ -717,3 +717,32 @@ def test_ik_results_are_the_same_in_any_unit(pipeline: Pipeline, pair: tuple[str
     leg = 80.0665  # cm, hip -> knee -> foot of the Bandai skeleton
     err = np.abs(_world(got, ref_m, s) / s - _world(ref, ref_m, 1.0)).max()
     assert err < 0.005 * leg, err
+
+
+def test_far_and_huge_coordinates_are_422(pipeline: Pipeline) -> None:
+    """Coordinates no capture has (1e20, +-1.7e308) and an after clip 1 km away: 422s naming the
+    number and the limit, never a 500 or a 200 with nulls; the interpolation takes 1 km."""
+    a, b = read_bvh(WALK), read_bvh(WAVE)
+
+    def moved(m, dx: float, frame: int | None = None):  # noqa: ANN001, ANN202
+        lpos = m.lpos.copy()
+        j = m.names.index("Hips")
+        if frame is None:
+            lpos[:, j, 0] += dx
+        else:
+            lpos[frame, j, 0] = dx
+        return BVHClip(bvh=write_bvh(m.with_frames(m.lrot, lpos)))
+
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(_req(before=moved(a, 1e20, frame=-1)))
+    assert e.value.code == "coordinates_out_of_range" and e.value.details["limit"] == 1e9
+    for v in (1.7e308, -1.7e308):
+        with pytest.raises(APIError) as e:
+            pipeline.interpolate(_req(after=moved(b, v, frame=0), method="slerp"))
+        assert e.value.code == "coordinates_out_of_range"
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(_req(after=moved(b, 1e5)))  # 1 km in centimetres
+    assert e.value.code == "gap_too_far"
+    assert e.value.details["distance"] == pytest.approx(1e5, rel=0.01) and e.value.details["limit"] == 5000.0
+    ok = pipeline.interpolate(_req(after=moved(b, 1e5), method="slerp"))
+    assert np.isfinite(np.asarray(ok.transition.root_positions)).all()
