@@ -119,6 +119,9 @@ def setup(device: str, threads: int) -> Dist:
 
 def teardown() -> None:
     if dist.is_initialized():
+        # Rank 0 validates and writes the last checkpoint while the others are done: a rank that
+        # tears the group down first leaves the others' sockets to fail (SIGABRT under load).
+        dist.barrier()
         dist.destroy_process_group()
 
 
@@ -352,6 +355,11 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
         if d.main and step % 20 == 0:
             bar.set_postfix(loss=f"{float(terms['total'].detach()):.3f}", pos=f"{float(terms['pos'].detach()):.3f}", lr=f"{lr:.1e}")
         out_of_time = cfg.max_minutes > 0 and (time.perf_counter() - t0) > 60.0 * cfg.max_minutes
+        if cfg.max_minutes > 0 and d.world > 1:
+            # Every rank stops at the same step: rank 0's clock decides.
+            flag = torch.tensor([int(out_of_time)], device=d.device)
+            dist.broadcast(flag, 0)
+            out_of_time = bool(flag.item())
         if d.main and (step % cfg.val_every == 0 or step == cfg.steps or out_of_time):
             row = {"step": step, "lr": lr, "wall_s": round(wall + time.perf_counter() - t0, 1)}
             row.update({k: round(float(v.detach()), 5) for k, v in terms.items()})
