@@ -67,7 +67,21 @@ DEFAULT_LIMITS = BVHLimits()
 # Canonical spelling of each channel name, looked up case-insensitively.
 _CHANNELS = {c.lower(): c for c in (*POSITION_CHANNELS, *ROTATION_CHANNELS)}
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
-_KEYWORDS = {"{", "}", "JOINT", "End", "OFFSET", "CHANNELS", "ROOT", "MOTION"}
+KEYWORDS = {"{", "}", "JOINT", "End", "OFFSET", "CHANNELS", "ROOT", "MOTION"}
+
+
+def writable_name(name: str) -> bool:
+    """Whether a joint name survives a BVH file: read back as written (printable, single spaces,
+    none at the ends, no braces) and not a keyword."""
+    return (
+        bool(name)
+        and name.isprintable()
+        and name == name.strip()
+        and "  " not in name
+        and "{" not in name
+        and "}" not in name
+        and name.split(" ")[0] not in KEYWORDS
+    )
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")
 # ASCII digits only: ``\d`` and ``str.isdigit`` also take Arabic-Indic, fullwidth and superscript
 # digits, which ``float``/``int`` read (or refuse with a ValueError that is not a BVHError), and
@@ -292,7 +306,7 @@ def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton
         if not name_toks:
             raise BVHError("joint without a name", kw_line)
         name = " ".join(name_toks)
-        if name in _KEYWORDS:
+        if name in KEYWORDS:
             raise BVHError(f"joint named {_clip(name)!r}, a BVH keyword (missing name?)", kw_line)
         if name in seen:
             raise BVHError(f"duplicate joint name {_clip(name)!r} (first on line {seen[name]})", kw_line)
@@ -379,7 +393,7 @@ def _channel_list(toks: _Tokens, line: int, joint: str) -> tuple[str, ...]:
     names: list[str] = []
     for k in range(n):
         t, ln = toks.next(f"{n} channel names")
-        if t in _KEYWORDS:
+        if t in KEYWORDS:
             raise BVHError(f"CHANNELS declares {n} channels but lists {k}", line)
         c = _CHANNELS.get(t.lower())
         if c is None:

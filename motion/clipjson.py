@@ -32,7 +32,7 @@ from typing import Any, Literal
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.bvh import DEFAULT_LIMITS, BVHLimits
+from dmin.motion.bvh import DEFAULT_LIMITS, BVHLimits, writable_name
 from dmin.motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
 
 Array = np.ndarray
@@ -268,8 +268,12 @@ def _skeleton(sk: Any, limits: BVHLimits) -> tuple[list[str], list[str | None], 
         name = jd.get("name")
         if not isinstance(name, str) or not name.strip():
             raise ClipError(f"{path}.name", f"expected a non-empty string, got {_show(name)}")
-        if name != name.strip() or "\n" in name or "{" in name or "}" in name:
-            raise ClipError(f"{path}.name", f"{name!r}: names may not have surrounding spaces, line breaks or braces")
+        if not writable_name(name):
+            raise ClipError(
+                f"{path}.name",
+                f"{name!r} cannot be a BVH joint name: printable characters, single spaces, none at "
+                "the ends, no braces, not a BVH keyword (ROOT, JOINT, End, OFFSET, CHANNELS, MOTION)",
+            )
         if name in seen:
             raise ClipError(f"{path}.name", f"duplicate joint name {name!r} (also joints[{seen[name]}])")
         seen[name] = i

@@ -107,16 +107,25 @@ def check_pair(before: Motion, after: Motion) -> None:
     """``before`` and ``after`` must share one skeleton and one frame rate."""
     if before.names != after.names or not np.array_equal(before.parents, after.parents):
         b, a = set(before.names), set(after.names)
-        raise APIError(
-            422,
-            "skeleton_mismatch",
-            "before and after use different skeletons",
-            {
-                "only_in_before": sorted(b - a),
-                "only_in_after": sorted(a - b),
-                "same_names_other_hierarchy": b == a,
-            },
-        )
+        details: dict[str, Any] = {
+            "only_in_before": sorted(b - a),
+            "only_in_after": sorted(a - b),
+            "same_names_other_hierarchy": b == a,
+        }
+        message = "before and after use different skeletons"
+        if b == a:
+            # The same joints, in another order or under other parents: name the first one.
+            k = next(
+                (i for i in range(min(len(before.names), len(after.names)))
+                 if before.names[i] != after.names[i] or before.parents[i] != after.parents[i]),
+                0,
+            )  # fmt: skip
+            details["first_difference"] = {"index": k, "before": before.names[k], "after": after.names[k]}
+            message = (
+                f"before and after have the same joints in another order or hierarchy: joint {k} is "
+                f"{before.names[k]!r} in before and {after.names[k]!r} in after"
+            )
+        raise APIError(422, "skeleton_mismatch", message, details)
     if not np.array_equal(before.offsets, after.offsets):
         fixed = _fixed_offsets(before) & _fixed_offsets(after)
         close = np.isclose(before.offsets, after.offsets, atol=_OFFSET_ATOL, rtol=1e-4).all(axis=1)

@@ -212,3 +212,24 @@ def test_clip_limits():
         clip_to_motion(small_clip(), BVHLimits(max_joints=2))
     with pytest.raises(ClipError, match="limit"):
         clip_to_motion(small_clip(), BVHLimits(max_frames=1))
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["a\tb", "a\u00a0b", "a\u2028b", "a\x00b", "End", "MOTION", "ROOT", "End Site", "a  b", " a", "a{", "\u3000x"],
+)
+def test_names_that_cannot_survive_bvh_are_refused(name: str) -> None:
+    """The JSON form takes only names a BVH file reads back as written: the service's own BVH
+    output would otherwise be refused by the service."""
+    from dmin.motion.bvh import parse_bvh, writable_name
+
+    clip = small_clip()
+    clip["skeleton"]["joints"][1]["name"] = name
+    clip["skeleton"]["joints"][2]["parent"] = name
+    with pytest.raises(ClipError, match="cannot be a BVH joint name"):
+        clip_to_motion(clip)
+    assert not writable_name(name)
+    good = small_clip()
+    good["skeleton"]["joints"][1]["name"] = "Left Arm 2"
+    good["skeleton"]["joints"][2]["parent"] = "Left Arm 2"
+    assert parse_bvh(write_bvh(clip_to_motion(good))).names[1] == "Left Arm 2"

@@ -746,3 +746,26 @@ def test_far_and_huge_coordinates_are_422(pipeline: Pipeline) -> None:
     assert e.value.details["distance"] == pytest.approx(1e5, rel=0.01) and e.value.details["limit"] == 5000.0
     ok = pipeline.interpolate(_req(after=moved(b, 1e5), method="slerp"))
     assert np.isfinite(np.asarray(ok.transition.root_positions)).all()
+
+
+def test_sibling_order_mismatch_names_the_joint(pipeline: Pipeline) -> None:
+    """The same hierarchy with siblings in another order: the 422 names where they differ."""
+    a = read_bvh(WALK)
+    b = read_bvh(WAVE)
+    text = write_bvh(b)
+    # Swap the two legs' subtrees (siblings under Hips) in the after clip's file.
+    i_l, i_r = text.index("JOINT UpperLeg_L"), text.index("JOINT UpperLeg_R")
+    depth = text.rfind("\n", 0, i_l)
+    indent = text[depth + 1 : i_l]
+
+    def block(start: int) -> str:
+        end = text.index("\n" + indent + "}", start) + len(indent) + 2
+        return text[start - len(indent) : end]
+
+    left, right = block(i_l), block(i_r)
+    swapped = text.replace(left, "@@L@@").replace(right, left).replace("@@L@@", right)
+    with pytest.raises(APIError) as e:
+        pipeline.interpolate(_req(before=BVHClip(bvh=write_bvh(a)), after=BVHClip(bvh=swapped), method="slerp"))
+    d = e.value.details
+    assert e.value.code == "skeleton_mismatch" and d["same_names_other_hierarchy"]
+    assert d["first_difference"]["before"] == "UpperLeg_L" and d["first_difference"]["after"] == "UpperLeg_R"
