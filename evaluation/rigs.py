@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from dmin.motion import quat
 from dmin.motion.bvh import read_bvh_file
 from dmin.motion.clip import Motion
 from dmin.motion.kinematics import fk
@@ -75,8 +76,6 @@ def _scores(w: Window, lrot: Array, lpos: Array, body: list[int], feet: list[int
     _, g_true = fk(w.truth.lrot, w.truth.lpos, w.truth.parents)
     err = np.sqrt(((g_pred[:, body] - g_true[:, body]) ** 2).sum(axis=(-1, -2))) / leg
     # Foot skate in the model's units and rate: the clip's world turned Y-up and scaled.
-    from dmin.motion import quat
-
     _, g_b = fk(w.before.lrot[-1:], w.before.lpos[-1:], w.truth.parents)
     _, g_a = fk(w.after.lrot[:1], w.after.lpos[:1], w.truth.parents)
     track = np.concatenate([g_b, g_pred, g_a])[:, feet]
@@ -99,6 +98,8 @@ def evaluate_folder(
     assert pipeline.engine is not None, "the evaluation needs a model"
     model = rigs.model_of(pipeline.engine.layout)
     clips = [(f.stem, read_bvh_file(f)) for f in files]
+    # One rig per clip (its windows share it): the mapping once, the fit per window's key frame.
+    maps = {name: rig.map_rig(m.names, m.parents, model) for name, m in clips}
     out: dict[str, dict[str, dict[str, float]]] = {}
     for gap in gaps_s:
         ws = [w for name, m in clips for w in windows(m, name, gap)]
@@ -118,7 +119,7 @@ def evaluate_folder(
                     if isinstance(resp, Exception):
                         raise resp
                     m = w.truth
-                    rm = rig.map_rig(m.names, m.parents, model)
+                    rm = maps[w.clip]
                     pos_ok = np.array([m.has_positions(j) for j in range(m.num_joints)])
                     key = w.before
                     rt = rig.Retarget.fit(rm, model, m.parents, key.lrot[-1], key.lpos[-1], m.end_sites, pos_ok)

@@ -41,5 +41,30 @@ def ik_rot(grot: Array, parents: Array | list[int]) -> Array:
     return lrot
 
 
+def ancestors(parents: Array | list[int], j: int) -> list[int]:
+    """``j`` and its ancestors, ``j`` first."""
+    out = []
+    while j >= 0:
+        out.append(int(j))
+        j = int(parents[j])
+    return out
+
+
+def with_ancestors(parents: Array | list[int], joints: list[int]) -> list[int]:
+    """``joints`` and all their ancestors, parents first: the joints an FK of ``joints`` needs."""
+    keep: set[int] = set()
+    for j in joints:
+        while j >= 0 and j not in keep:
+            keep.add(int(j))
+            j = int(parents[j])
+    return sorted(keep)
+
+
+def subset_parents(parents: Array | list[int], keep: list[int]) -> Array:
+    """The ``parents`` array of the skeleton made of ``keep`` (a :func:`with_ancestors` list)."""
+    col = {j: k for k, j in enumerate(keep)}
+    return np.array([col[int(parents[j])] if parents[j] >= 0 else -1 for j in keep], dtype=np.int64)
+
+
 def children_of(parents: Array | list[int], j: int) -> list[int]:
     return [i for i, p in enumerate(parents) if p == j]

@@ -33,6 +33,7 @@ from dmin.motion import quat
 from dmin.motion.clip import Motion
 from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
+from dmin.motion.kinematics import ancestors, subset_parents, with_ancestors
 
 Array = np.ndarray
 
@@ -133,25 +134,16 @@ def _depths(parents: Array) -> Array:
     return d
 
 
-def _ancestors(parents: Array, j: int) -> list[int]:
-    """j and its ancestors, j first."""
-    out = []
-    while j >= 0:
-        out.append(j)
-        j = int(parents[j])
-    return out
-
-
 def _lca(parents: Array, joints: list[int]) -> int:
-    common = set(_ancestors(parents, joints[0]))
+    common = set(ancestors(parents, joints[0]))
     for j in joints[1:]:
-        common &= set(_ancestors(parents, j))
-    return max(common, key=lambda k: len(_ancestors(parents, k)))
+        common &= set(ancestors(parents, j))
+    return max(common, key=lambda k: len(ancestors(parents, k)))
 
 
 def _path(parents: Array, top: int, bottom: int) -> list[int]:
     """Joints strictly between ``top`` and its descendant ``bottom``, top first."""
-    chain = _ancestors(parents, bottom)
+    chain = ancestors(parents, bottom)
     if top not in chain:
         return []
     return chain[1 : chain.index(top)][::-1]
@@ -177,7 +169,7 @@ def _limb_roles(names: list[str], parents: Array) -> dict[str, int]:
             last = -1
             for j, role in cands:
                 k = limb.index(role)
-                if last >= 0 and last not in _ancestors(parents, j):
+                if last >= 0 and last not in ancestors(parents, j):
                     continue  # another branch (a twist bone's child, a prop)
                 if k < nxt:
                     k = nxt if k == nxt - 1 else len(limb)
@@ -192,7 +184,7 @@ def _top_of_chain(parents: Array, chest: int, arms: list[int], parsed: list[tupl
     """The last joint of the unsided chain that leaves ``chest`` away from the arms."""
     avoid = set()
     for a in arms:
-        avoid.update(_ancestors(parents, a))
+        avoid.update(ancestors(parents, a))
     j = chest
     while True:
         kids = [k for k in range(len(parents)) if parents[k] == j and k not in avoid and parsed[k][0] is None]
@@ -241,7 +233,7 @@ def recognise(names: list[str], parents: Array, forced: dict[str, int] | None = 
     chest = None
     if None not in arms:
         chest = _lca(parents, [*arms, *([head] if head is not None else [])])  # type: ignore[list-item]
-        if chest != hips and hips in _ancestors(parents, chest):
+        if chest != hips and hips in ancestors(parents, chest):
             roles["chest"] = chest
         else:
             chest = None
@@ -376,7 +368,7 @@ def map_rig(names: list[str], parents: Array, model: ModelRig, joint_map: dict[s
         a = int(model.parents[m])
         while a >= 0 and clip_of[a] < 0:
             a = int(model.parents[a])
-        if a >= 0 and int(clip_of[a]) not in _ancestors(parents, int(clip_of[m]))[1:]:
+        if a >= 0 and int(clip_of[a]) not in ancestors(parents, int(clip_of[m]))[1:]:
             raise RigError(
                 "hierarchy_mismatch",
                 f"{names[clip_of[m]]!r} (as {model.names[m]}) is not below {names[clip_of[a]]!r} (as {model.names[a]})",
@@ -384,18 +376,6 @@ def map_rig(names: list[str], parents: Array, model: ModelRig, joint_map: dict[s
             )
     carried = tuple(j for j in range(len(names)) if j not in by_joint)
     return RigMap(clip_of, dict(roles), carried)
-
-
-def _needed(parents: Array, joints: list[int]) -> list[int]:
-    keep: set[int] = set()
-    for j in joints:
-        keep.update(_ancestors(parents, j))
-    return sorted(keep)
-
-
-def _sub(parents: Array, keep: list[int]) -> Array:
-    col = {j: k for k, j in enumerate(keep)}
-    return np.array([col[int(parents[j])] if parents[j] >= 0 else -1 for j in keep], dtype=np.int64)
 
 
 def _two_vector(a1: Array, b1: Array, a2: Array, b2: Array) -> Array:
@@ -450,8 +430,8 @@ class Retarget:
         can carry the body (default: the root only). ``up``: 'y', 'z', ... or None (found)."""
         parents = np.asarray(parents)
         roles = rig.roles
-        keep = _needed(parents, [j for j in rig.clip_of if j >= 0])
-        sub = _sub(parents, keep)
+        keep = with_ancestors(parents, [j for j in rig.clip_of if j >= 0])
+        sub = subset_parents(parents, keep)
         col = {j: k for k, j in enumerate(keep)}
         g, p = fk(key_lrot[keep], key_lpos[keep], sub)
         gpos = {r: p[col[j]] for r, j in roles.items() if j in col}
@@ -485,7 +465,7 @@ class Retarget:
 
         hips = roles["hips"]
         pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
-        carrier = next((a for a in _ancestors(parents, hips) if pos_ok[a]), 0)
+        carrier = next((a for a in ancestors(parents, hips) if pos_ok[a]), 0)
         return cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub)
 
     def ground(self, lrot: Array, lpos: Array) -> Array:
@@ -494,8 +474,8 @@ class Retarget:
         height. Returns lpos moved accordingly; later frames of either direction use it."""
         model = self.model
         feet = [model.joint("foot_l"), model.joint("foot_r")]
-        need = _needed(model.parents, feet)
-        _, p = fk(lrot[..., need, :], lpos[..., need, :], _sub(model.parents, need))
+        need = with_ancestors(model.parents, feet)
+        _, p = fk(lrot[..., need, :], lpos[..., need, :], subset_parents(model.parents, need))
         low = float(np.min(p[..., [need.index(f) for f in feet], 1]))
         shift = ANKLE_HEIGHT * model.leg_length - low
         self.floor += shift
@@ -533,7 +513,7 @@ class Retarget:
         hips = quat.mul_vec(self.up, p[..., col[self.rig.roles["hips"]], :]) * self.scale
         hips[..., 1] += self.floor
         # The model's joints above its root stay at their offsets with identity rotations.
-        above = _ancestors(model.parents, root)[1:]
+        above = ancestors(model.parents, root)[1:]
         out_pos[..., root, :] = hips - sum((model.offsets[a] for a in above), np.zeros(3))
         for a in above:
             out_rot[..., a, :] = quat.eye()
@@ -599,8 +579,8 @@ def _up_axis(gpos: dict[str, Array]) -> str:
 def up_axis(rig: RigMap, parents: Array, lrot: Array, lpos: Array) -> str:
     """The up axis of one frame lrot (Jc, 4), lpos (Jc, 3) of a clip, found as Retarget.fit does."""
     roles = {r: rig.roles[r] for r in ("foot_l", "foot_r", "head", "neck", "chest", "spine", "hips") if r in rig.roles}
-    keep = _needed(np.asarray(parents), list(roles.values()))
-    _, p = fk(lrot[keep], lpos[keep], _sub(np.asarray(parents), keep))
+    keep = with_ancestors(np.asarray(parents), list(roles.values()))
+    _, p = fk(lrot[keep], lpos[keep], subset_parents(np.asarray(parents), keep))
     col = {j: k for k, j in enumerate(keep)}
     return _up_axis({r: p[col[j]] for r, j in roles.items()})
 
@@ -612,7 +592,7 @@ def same_rest_pose(lpos: Array, model: ModelRig, cos: float = 0.995) -> bool:
     b = model.offsets
     na, nb = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
     long = nb > _SHORT * model.leg_length * 0.1
-    long[_ancestors(model.parents, model.root)] = False  # the trajectory, not a bone
+    long[ancestors(model.parents, model.root)] = False  # the trajectory, not a bone
     c = (a[long] * b[long]).sum(-1) / np.maximum(na[long] * nb[long], 1e-12)
     return bool(np.all(c > cos))
 

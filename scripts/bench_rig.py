@@ -66,7 +66,6 @@ def main() -> int:
     # the frames a request keeps: the context's span at the clip's rate
     k = int(np.ceil((c - 1) * args.fps / 30.0 - 1e-3)) + 1
     b, a = b.slice(b.num_frames - k, b.num_frames), a.slice(0, k)  # type: ignore[attr-defined]
-    has_pos = np.array([b.has_positions(j) for j in range(b.num_joints)])
     n_model = frame_count(args.frames, args.fps, 30.0)
     stages: dict[str, list[float]] = {"plan": [], "context": [], "back": []}
     rng = np.random.default_rng(1)
@@ -74,7 +73,7 @@ def main() -> int:
         t0 = time.perf_counter()
         p = rigs.plan(b, layout, None, None, None)
         t1 = time.perf_counter()
-        ctx = rigs.context(p, b, a, c, 30.0, 1.0, has_pos)
+        ctx = rigs.context(p, b, a, c, 30.0)
         t2 = time.perf_counter()
         lrot = ctx.lrot[rng.integers(0, 2 * c, n_model)]
         lpos = ctx.lpos[rng.integers(0, 2 * c, n_model)]

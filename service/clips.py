@@ -22,7 +22,7 @@ Array = np.ndarray
 # their sums overflow in the interpolation.
 MAX_COORDINATE = 1e9
 # Relative tolerance for "the same frame rate" and "the same skeleton".
-_FPS_RTOL = 1e-3
+FPS_RTOL = 1e-3
 _OFFSET_ATOL = 1e-3
 
 
@@ -137,7 +137,7 @@ def check_pair(before: Motion, after: Motion) -> None:
                 "before and after have the same joints but different bone offsets",
                 {"joints": [before.names[j] for j in bad]},
             )
-    if abs(before.frame_time - after.frame_time) > _FPS_RTOL * abs(after.frame_time):
+    if abs(before.frame_time - after.frame_time) > FPS_RTOL * abs(after.frame_time):
         raise APIError(
             422,
             "frame_rate_mismatch",

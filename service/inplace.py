@@ -20,6 +20,7 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.image import Layout
 from dmin.motion.interp import interp_weights
+from dmin.motion.kinematics import ancestors
 from dmin.service.window import subset_positions
 
 Array = np.ndarray
@@ -64,12 +65,7 @@ def body_alpha(quats: Array, joints: list[int], fps: float, still: float = TURN_
 
 def lower_body(layout: Layout) -> list[int]:
     """The root, the joints above it and the leg chains."""
-    out = set(layout.leg_joints)
-    j = layout.root
-    while j >= 0:
-        out.add(j)
-        j = layout.parents[j]
-    return sorted(out)
+    return sorted(set(layout.leg_joints) | set(ancestors(layout.parents, layout.root)))
 
 
 def blend(

@@ -30,7 +30,7 @@ from dmin.motion.image import decode, place
 from dmin.motion.interp import interp
 from dmin.service import inplace, rigs
 from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
-from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, leg_scale, match_skeleton, parse_clip
+from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, parse_clip
 from dmin.service.engine import Engine
 from dmin.service.errors import APIError
 from dmin.service.schemas import (
@@ -455,26 +455,19 @@ class Pipeline:
         b = it.before.motion
         lay = self.engine.layout
         try:
-            up = None if it.req.up == "auto" else it.req.up
-            try:
-                match: Match | None = match_skeleton(b, lay, it.req.joint_map)
-            except APIError:
-                match = None  # not the model's own skeleton: the rig mapping decides
-            p = rigs.plan(b, lay, it.req.joint_map, up, None if match is None else match.order)
+            p = rigs.plan_clip(b, lay, it.req.joint_map, None if it.req.up == "auto" else it.req.up)
             native_rate = rigs.same_rate(b.fps, self.model_fps)
             if not native_rate:
                 rigs.check_fps(b.fps)
             if p.kind != "native" or not native_rate:
+                # The rig or the rate is converted on the way in and out (service.rigs): the
+                # model-order stages then see the model's skeleton as it is.
                 it.plan = p
-                scale = match.scale if match is not None and p.kind == "native" else 1.0
-                it.rig_ctx = rigs.Context(np.zeros(0), np.zeros(0), None, scale, (b.lrot, b.lpos), (b.lrot, b.lpos))
-                match = Match(order=np.arange(lay.num_joints), scale=1.0)
                 if it.n is not None:  # requested in the clip's frames
                     it.clip_n = it.n
                     it.n = self._clamp(rigs.model_frames(it.n, b.fps, self.model_fps))
-            elif match is None:  # the model's skeleton under other names
-                assert p.order is not None  # a native plan has its order
-                match = Match(order=p.order, scale=leg_scale(b, p.order, lay))
+            # A converted clip reaches the model's order as it is (identity, model units).
+            match = rigs.match_of(p) if it.plan is None else Match(order=np.arange(lay.num_joints), scale=1.0)
         except APIError as err:
             if it.req.method == "dmin":
                 raise
@@ -552,12 +545,8 @@ class Pipeline:
 
     def _rig_context(self, it: _Item) -> None:
         """The model-skeleton, model-rate context of an item with a plan."""
-        assert it.plan is not None and it.rig_ctx is not None and it.before is not None and it.after is not None
-        b = it.before.motion
-        has_pos = np.array([b.has_positions(j) for j in range(b.num_joints)])
-        it.rig_ctx = rigs.context(
-            it.plan, b, it.after.motion, self.context, self.model_fps, it.rig_ctx.scale, has_pos
-        )
+        assert it.plan is not None and it.before is not None and it.after is not None
+        it.rig_ctx = rigs.context(it.plan, it.before.motion, it.after.motion, self.context, self.model_fps)
 
     # ------------------------------------------------------------------ models
     def _run_ain(self, items: list[_Item]) -> None:

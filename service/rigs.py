@@ -18,16 +18,16 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.clip import Motion
 from dmin.motion.image import Layout
+from dmin.motion.kinematics import ancestors
 from dmin.motion.resample import frame_count, resample
 from dmin.motion.rig import ModelRig, Retarget, RigError, RigMap, map_rig, model_rig, same_rest_pose
+from dmin.service.clips import FPS_RTOL, Match, leg_scale, match_skeleton
 from dmin.service.errors import APIError
 
 Array = np.ndarray
 
 MIN_FPS, MAX_FPS = 10.0, 240.0
 DEFAULT_FPS = 30.0  # the model's rate when no model is loaded (slerp only)
-# Relative tolerance for "the model's frame rate".
-FPS_RTOL = 1e-3
 
 
 @dataclass(frozen=True)
@@ -35,13 +35,15 @@ class RigPlan:
     """How one clip skeleton reaches the model.
 
     kind: 'native' or 'retarget'; order: (Jm,) for native, the clip joint of each model joint;
-    rig: the role mapping (both kinds; for reports); up: the requested up axis or None."""
+    rig: the role mapping (both kinds; for reports); up: the requested up axis or None; scale:
+    the native plan's leg scale (service.clips.leg_scale), 1 for a retarget (it fits its own)."""
 
     kind: str
     rig: RigMap
     model: ModelRig
     order: Array | None
     up: str | None
+    scale: float = 1.0
 
 
 def _rig_error(err: RigError) -> APIError:
@@ -54,6 +56,22 @@ _MAX_PLANS = 256
 
 def model_of(layout: Layout) -> ModelRig:
     return model_rig(tuple(layout.names), tuple(layout.parents), tuple(map(tuple, layout.offsets)), layout.root)
+
+
+def plan_clip(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | None) -> RigPlan:
+    """The plan of clip ``m``: the exact name-and-hierarchy match of the model's joints first
+    (service.clips.match_skeleton, memoised), the rig recognition otherwise."""
+    try:
+        native: Array | None = match_skeleton(m, layout, joint_map).order
+    except APIError:
+        native = None  # not the model's own skeleton: the rig mapping decides
+    return plan(m, layout, joint_map, up, native)
+
+
+def match_of(p: RigPlan) -> Match:
+    """A native plan as the pipeline's model-order stages read it: the permutation and scale."""
+    assert p.kind == "native" and p.order is not None  # a native plan has its order
+    return Match(order=p.order, scale=p.scale)
 
 
 def plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | None, native: Array | None) -> RigPlan:
@@ -72,7 +90,7 @@ def plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | 
     rig, model, order = got
     if order is not None and up in (None, "y") and same_rest_pose(m.lpos[-1][order], model):
         if up == "y" or _upright(m, order, model):
-            return RigPlan("native", rig, model, order, up)
+            return RigPlan("native", rig, model, order, up, leg_scale(m, order, layout))
     # another rig, or the model's joints in another zero pose or lying in another world: the
     # retarget reads the poses themselves
     return RigPlan("retarget", rig, model, None, up)
@@ -95,19 +113,10 @@ def _upright(m: Motion, order: Array, model: ModelRig) -> bool:
     if head < 0:
         return True
     g = m.lrot[-1, order[hips]]
-    for a in _ancestors_of(model, hips):
+    for a in ancestors(model.parents, hips)[1:]:
         g = quat.mul(m.lrot[-1, order[a]], g)
     v = quat.mul_vec(g, model.bones[hips, head])
     return int(np.argmax(np.abs(v))) == 1 and v[1] > 0
-
-
-def _ancestors_of(model: ModelRig, j: int) -> list[int]:
-    out = []
-    j = int(model.parents[j])
-    while j >= 0:
-        out.append(j)
-        j = int(model.parents[j])
-    return out
 
 
 def _same_skeleton(rig: RigMap, parents: Array, model: ModelRig) -> Array | None:
@@ -162,9 +171,8 @@ def _edges(m: Motion, c: int, ratio: float, before: bool) -> tuple[Array, Array]
     return resample(m.lrot, m.lpos, at)
 
 
-def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float, scale: float, has_positions: Array) -> Context:
-    """The model-skeleton context of ``b`` -> gap -> ``a`` (see :class:`Context`).
-    ``scale``: the native plan's leg scale (service.clips)."""
+def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float) -> Context:
+    """The model-skeleton context of ``b`` -> gap -> ``a`` (see :class:`Context`)."""
     ratio = b.fps / model_fps
     br, bp = _edges(b, c, ratio, before=True)
     ar, ap = _edges(a, c, ratio, before=False)
@@ -174,9 +182,10 @@ def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float, scale: f
         o = p.order
         assert o is not None  # a native plan has its order
         lrot = np.concatenate([br[:, o], ar[:, o]])
-        lpos = np.concatenate([bp[:, o], ap[:, o]]) * scale
-        return Context(lrot, lpos, None, scale, key0, key1)
+        lpos = np.concatenate([bp[:, o], ap[:, o]]) * p.scale
+        return Context(lrot, lpos, None, p.scale, key0, key1)
     rl, pl = np.concatenate([br, ar]), np.concatenate([bp, ap])
+    has_positions = np.array([b.has_positions(j) for j in range(b.num_joints)])
     try:
         rt = Retarget.fit(p.rig, p.model, b.parents, key0[0], key0[1], b.end_sites, has_positions, p.up)
     except RigError as err:
@@ -225,13 +234,20 @@ def max_frames(max_gap: int, fps: float, model_fps: float) -> int:
 
 
 def describe(p: RigPlan, m: Motion, fps: float, retarget: Retarget | None) -> dict:
-    """The mapping as plain data, for ``POST /rig`` and the response."""
+    """The mapping as plain data, for ``POST /rig``. A native plan feeds every clip joint to the
+    model (a permutation: the root joint with no body role too), so nothing is carried or
+    missing; a retarget maps the role joints and carries the rest."""
     rig, model = p.rig, p.model
-    mapped = {m.names[int(c)]: model.names[k] for k, c in enumerate(rig.clip_of) if c >= 0}
+    roles = {r: m.names[j] for r, j in sorted(rig.roles.items())}
+    if p.kind == "native":
+        assert p.order is not None  # a native plan has its order
+        joints = {m.names[int(c)]: model.names[k] for k, c in enumerate(p.order)}
+        return {"kind": p.kind, "joints": joints, "roles": roles, "carried": [], "missing": [],
+                "up": "y", "scale": float(p.scale), "fps": fps}  # fmt: skip
     return {
         "kind": p.kind,
-        "joints": mapped,
-        "roles": {r: m.names[j] for r, j in sorted(rig.roles.items())},
+        "joints": {m.names[int(c)]: model.names[k] for k, c in enumerate(rig.clip_of) if c >= 0},
+        "roles": roles,
         "carried": [m.names[j] for j in rig.carried],
         "missing": [model.names[k] for k, c in enumerate(rig.clip_of) if c < 0 and model.role_of[k]],
         "up": retarget.up_axis if retarget is not None else "y",

@@ -16,18 +16,9 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.canonical import UP, Rigid
 from dmin.motion.image import Layout
+from dmin.motion.kinematics import with_ancestors
 
 Array = np.ndarray
-
-
-def _needed(parents: list[int], joints: list[int]) -> list[int]:
-    """``joints`` and all their ancestors, parents first."""
-    keep: set[int] = set()
-    for j in joints:
-        while j >= 0 and j not in keep:
-            keep.add(j)
-            j = parents[j]
-    return sorted(keep)
 
 
 def subset_positions(lrot: Array, lpos: Array, parents: list[int], joints: list[int]) -> Array:
@@ -35,7 +26,7 @@ def subset_positions(lrot: Array, lpos: Array, parents: list[int], joints: list[
 
     Rotation matrices: one conversion for the needed joints, then one matmul per joint down
     the chain (quaternion products cost ~10 numpy calls each on these small arrays)."""
-    need = _needed(parents, joints)
+    need = with_ancestors(parents, joints)
     with_kids = {parents[k] for k in need}
     mats = quat.to_matrix(lrot[..., need, :])  # (..., len(need), 3, 3)
     col = {j: k for k, j in enumerate(need)}

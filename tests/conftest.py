@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dmin.service.engine import Engine
+from dmin.service.pipeline import Pipeline
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -105,3 +107,16 @@ def onnx_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     if not bvhs:
         pytest.skip("no BVH to take a skeleton from")
     return _stand_in_pair(tmp_path_factory.mktemp("models"), bvhs[0])
+
+
+@pytest.fixture(scope="module")
+def engine(onnx_pair: tuple[Path, Path]) -> Engine:
+    """The onnxruntime pair of ``onnx_pair``, warmed up, for the modules that run the pipeline."""
+    e = Engine(*onnx_pair)
+    e.warm_up()
+    return e
+
+
+@pytest.fixture
+def pipeline(engine: Engine) -> Pipeline:
+    return Pipeline(engine)

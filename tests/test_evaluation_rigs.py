@@ -15,10 +15,6 @@ from dmin.service.pipeline import Pipeline
 FIX = Path(__file__).resolve().parent / "fixtures"
 
 
-@pytest.fixture(scope="module")
-def engine(onnx_pair: tuple[Path, Path]) -> Engine:
-    return Engine(*onnx_pair)
-
 
 def test_windows_cut_context_gap_context() -> None:
     m = read_bvh(FIX / "cmu" / "salsa_01_cut.bvh")  # 150 frames at 60 fps

@@ -63,10 +63,6 @@ def test_blend_keeps_the_upper_body_and_interpolates_the_legs() -> None:
     np.testing.assert_allclose(t, fk(r, p, m.parents)[1][:, lay.leg_joints], atol=1e-9)
 
 
-@pytest.fixture(scope="module")
-def engine(onnx_pair: tuple[Path, Path]) -> Engine:
-    return Engine(*onnx_pair)
-
 
 def test_body_alpha_reads_how_fast_the_joints_turn() -> None:
     c, j = 10, 5

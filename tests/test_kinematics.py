@@ -95,3 +95,13 @@ def test_ik_rot_inverts_fk_rot():
     back = ik_rot(fk_rot(lrot, parents), parents)
     np.testing.assert_allclose(np.abs(quat.dot(back, lrot)), 1.0, atol=1e-12)
     assert children_of(parents, 1) == [2, 3] and children_of(parents, 5) == []
+
+
+def test_ancestors_and_subsets() -> None:
+    from dmin.motion.kinematics import ancestors, subset_parents, with_ancestors
+
+    parents = [-1, 0, 1, 1, 3, 0]
+    assert ancestors(parents, 4) == [4, 3, 1, 0]
+    keep = with_ancestors(parents, [4, 5])
+    assert keep == [0, 1, 3, 4, 5]
+    assert list(subset_parents(parents, keep)) == [-1, 0, 1, 2, 0]

@@ -27,17 +27,6 @@ FIXTURE_BVHS = sorted(glob.glob(str(ROOT / "tests" / "fixtures" / "bandai" / "*.
 ]
 
 
-@pytest.fixture(scope="module")
-def engine(onnx_pair: tuple[Path, Path]) -> Engine:
-    e = Engine(*onnx_pair)
-    e.warm_up()
-    return e
-
-
-@pytest.fixture
-def pipeline(engine: Engine) -> Pipeline:
-    return Pipeline(engine)
-
 
 def _req(**kw: object) -> InterpolateRequest:
     base = {"before": BVHClip(bvh=WALK), "after": BVHClip(bvh=WAVE), "frames": 30}

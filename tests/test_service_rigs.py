@@ -15,7 +15,6 @@ from dmin.motion.kinematics import fk
 from dmin.motion.resample import resample
 from dmin.motion.variants import BANDAI, CONVENTIONS, add_leaf, insert_joint, reorient, z_up
 from dmin.service import rigs
-from dmin.service.engine import Engine
 from dmin.service.errors import APIError
 from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import BVHClip, InterpolateRequest
@@ -27,17 +26,6 @@ REACTIDLE = ROOT / "tests" / "fixtures" / "reactidle" / "001_acted_cut.bvh"
 MARTIAL = ROOT / "tests" / "fixtures" / "cmu" / "martial_03_cut.bvh"
 SALSA = ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh"
 
-
-@pytest.fixture(scope="module")
-def engine(onnx_pair: tuple[Path, Path]) -> Engine:
-    e = Engine(*onnx_pair)
-    e.warm_up()
-    return e
-
-
-@pytest.fixture
-def pipeline(engine: Engine) -> Pipeline:
-    return Pipeline(engine)
 
 
 def _bvh(m: Motion) -> BVHClip:

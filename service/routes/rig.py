@@ -9,11 +9,9 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-import numpy as np
-from dmin.motion.clip import Motion
 from dmin.service import rigs
 from dmin.service.body import is_json, media_type, parse_model, unsupported_media_type
-from dmin.service.clips import leg_scale, match_skeleton, parse_clip
+from dmin.service.clips import parse_clip
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import APIError, ErrorResponse
 from dmin.service.pipeline import Pipeline
@@ -93,35 +91,17 @@ def inspect_rig(pipeline: Pipeline, req: RigRequest) -> RigResponse:
         raise APIError(503, "model_unavailable", "no model is loaded; the rig mapping is onto the model's skeleton")
     m = parse_clip(req.clip, "clip", pipeline.limits)
     lay = pipeline.engine.layout
-    up = None if req.up == "auto" else req.up
-    try:
-        match = match_skeleton(m, lay, req.joint_map)
-    except APIError:
-        match = None  # not the model's own skeleton: the rig mapping decides
-    p = rigs.plan(m, lay, req.joint_map, up, None if match is None else match.order)
+    p = rigs.plan_clip(m, lay, req.joint_map, None if req.up == "auto" else req.up)
     retarget = None
     if p.kind == "retarget":
         # The fit of a transition is made on the last before-frame; with the clip on both sides
         # of a gap that is this clip's last frame.
-        has_pos = np.array([m.has_positions(j) for j in range(m.num_joints)])
-        retarget = rigs.context(p, m, m, pipeline.context, pipeline.model_fps, 1.0, has_pos).retarget
+        retarget = rigs.context(p, m, m, pipeline.context, pipeline.model_fps).retarget
     out: dict[str, Any] = rigs.describe(p, m, m.fps, retarget)
-    if p.kind == "native":
-        out.update(_native(p, m, lay, match))
     reason = _unsupported(m.fps, pipeline.model_fps)
     return RigResponse(
         **out, frames=m.num_frames, model_fps=pipeline.model_fps, supported=reason is None, reason=reason
     )
-
-
-def _native(p: rigs.RigPlan, m: Motion, lay: Any, match: Any) -> dict[str, Any]:
-    """A native plan feeds every clip joint to the model (a permutation), the root joint with no
-    body role included: the whole permutation, nothing carried, and the leg scale it applies."""
-    order = p.order
-    assert order is not None  # a native plan has its order
-    joints = {m.names[int(c)]: lay.names[k] for k, c in enumerate(order)}
-    scale = match.scale if match is not None else leg_scale(m, order, lay)
-    return {"joints": joints, "carried": [n for n in m.names if n not in joints], "missing": [], "scale": float(scale)}
 
 
 def _unsupported(fps: float, model_fps: float) -> str | None:
