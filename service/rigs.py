@@ -62,7 +62,7 @@ def plan_clip(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: s
     """The plan of clip ``m``: the exact name-and-hierarchy match of the model's joints first
     (service.clips.match_skeleton, memoised), the rig recognition otherwise."""
     try:
-        native: Array | None = match_skeleton(m, layout, joint_map).order
+        native: Match | None = match_skeleton(m, layout, joint_map)
     except APIError:
         native = None  # not the model's own skeleton: the rig mapping decides
     return plan(m, layout, joint_map, up, native)
@@ -74,23 +74,25 @@ def match_of(p: RigPlan) -> Match:
     return Match(order=p.order, scale=p.scale)
 
 
-def plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | None, native: Array | None) -> RigPlan:
+def plan(m: Motion, layout: Layout, joint_map: dict[str, str] | None, up: str | None, native: Match | None) -> RigPlan:
     """The plan for clip ``m``; ``native``: the exact name-and-hierarchy match of the model's
-    joints (service.clips.match_skeleton), or None when there is none. The role mapping is
+    joints (service.clips.match_skeleton, its order and leg scale), or None when there is none. The role mapping is
     memoised per skeleton; whether the clip is the model's own (its zero pose, its up axis) is
     read from its frames on every call."""
     key = (tuple(m.names), m.parents.tobytes(), tuple(sorted(joint_map.items())) if joint_map else (), id(layout),
-           None if native is None else native.tobytes())  # fmt: skip
+           None if native is None else native.order.tobytes())  # fmt: skip
     got = _PLANS.get(key)
     if got is None:
-        got = _map(m, layout, joint_map, native)
+        got = _map(m, layout, joint_map, None if native is None else native.order)
         if len(_PLANS) >= _MAX_PLANS:
             _PLANS.clear()
         _PLANS[key] = got
     rig, model, order = got
     if order is not None and up in (None, "y") and same_rest_pose(m.lpos[-1][order], model):
         if up == "y" or _upright(m, order, model):
-            return RigPlan("native", rig, model, order, up, leg_scale(m, order, layout))
+            # the exact match has measured the legs already; a renamed skeleton measures them here
+            scale = native.scale if native is not None else leg_scale(m, order, layout)
+            return RigPlan("native", rig, model, order, up, scale)
     # another rig, or the model's joints in another zero pose or lying in another world: the
     # retarget reads the poses themselves
     return RigPlan("retarget", rig, model, None, up)
