@@ -17,7 +17,7 @@ Register = Callable[[argparse._SubParsersAction], None]
 def _registrars() -> list[Register]:
     regs: list[Register] = []
     # Each module's ``register`` only adds parsers; it must not import torch at import time.
-    for mod_name in ("dmin.motion.dataset", "dmin.training.cli", "dmin.export.cli", "dmin.evaluation.cli", "dmin.service.cli", "dmin.evaluation.render", "dmin.evaluation.rigs"):
+    for mod_name in ("dmin.motion.dataset", "dmin.training.cli", "dmin.export.cli", "dmin.evaluation.cli", "dmin.service.cli", "dmin.service.bulk_cli", "dmin.evaluation.render", "dmin.evaluation.rigs"):
         # Every subsystem ships in the wheel (torch is imported inside the train/export
         # commands), so a failing import is a bug to see, not a subcommand to hide.
         mod = __import__(mod_name, fromlist=["register"])

@@ -1,0 +1,355 @@
+"""Bulk transitions (``dmin batch``): the rows of a job and the worker that runs them.
+
+A job is a list of :class:`Row` (one transition each: two BVH files, an optional length and
+request options), read from a manifest (CSV or JSON lines) or made from a folder of clips
+(:func:`folder_rows`). A :class:`Worker` holds one model session (the service's own
+:class:`~dmin.service.engine.Engine` and :class:`~dmin.service.pipeline.Pipeline`, no HTTP) and
+runs a chunk of :class:`Task` through ``Pipeline.interpolate_batch`` exactly as ``POST
+/interpolate/batch`` runs the items of one body; each row comes back as an :class:`Outcome`,
+failed ones with their error, never as an exception. Driving the workers (processes or Ray),
+resuming and the results table are in :mod:`dmin.service.bulk_job`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+log = logging.getLogger(__name__)
+
+# The request fields a row may set in ``options`` (frames has its own column; the output is
+# always BVH, in the before clip's skeleton).
+OPTION_KEYS = frozenset({"method", "ik", "include_context", "joint_map"})
+COLUMNS = ("before", "after", "frames", "options", "name")
+Pairs = Literal["all", "consecutive"]
+
+
+class ManifestError(ValueError):
+    """The manifest as a whole cannot be read (missing file, bad header): the job cannot start."""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One transition of a job. ``index``: 0-based position in the manifest; ``name``: the
+    output file (a plain ``.bvh`` file name, unique in the job); ``error``: why the row cannot
+    run (it is reported, the job goes on)."""
+
+    index: int
+    before: Path | None
+    after: Path | None
+    frames: int | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+    name: str = ""
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class Task:
+    """A row as a worker runs it: the clips' BVH texts and the request fields."""
+
+    index: int
+    before: str
+    after: str
+    frames: int | None
+    options: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a worker returns for a task: ``bvh`` (the transition, as ``dmin interpolate`` writes
+    it) or ``error`` (``"code: message"``); ``ms``: the row's share of its chunk's wall time."""
+
+    index: int
+    bvh: str | None = None
+    frames: int | None = None
+    frames_source: str = ""
+    method: str = ""
+    ik_applied: bool = False
+    ms: float = 0.0
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class Model:
+    """How a worker builds its session: the ONNX pair and the service settings that shape
+    results (picklable, so that it travels to worker processes and Ray actors)."""
+
+    generator_path: Path
+    ain_path: Path
+    intra_threads: int = 1
+    inter_threads: int = 1
+    batch_threads: int = 1
+    max_frames: int = 20_000
+    max_joints: int = 512
+    max_bytes: int = 16 * 1024 * 1024
+    max_gap: int | None = None
+    inplace: bool = True
+
+    @classmethod
+    def from_settings(cls, s: Any, batch_threads: int = 1) -> Model:
+        """From a :class:`~dmin.service.settings.Settings` (the ``DMIN_*`` variables)."""
+        return cls(
+            generator_path=Path(s.generator_path),
+            ain_path=Path(s.ain_path),
+            intra_threads=s.ort_intra_op_threads,
+            inter_threads=s.ort_inter_op_threads,
+            batch_threads=batch_threads,
+            max_frames=s.max_frames,
+            max_joints=s.max_joints,
+            max_bytes=s.max_body_bytes,
+            max_gap=s.max_gap,
+            inplace=s.inplace_gate,
+        )
+
+
+# ---------------------------------------------------------------- manifest
+
+
+def _frames(v: Any, where: str) -> int | None:
+    if v is None or (isinstance(v, str) and not v.strip()):
+        return None
+    if isinstance(v, str) and v.strip().isascii() and v.strip().isdigit():
+        v = int(v.strip())
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ValueError(f"{where}: frames must be a positive integer, got {v!r}")
+    return v
+
+
+def _options(v: Any, where: str) -> dict[str, Any]:
+    if v is None or (isinstance(v, str) and not v.strip()):
+        return {}
+    if isinstance(v, str):
+        try:
+            v = json.loads(v)
+        except ValueError as exc:
+            raise ValueError(f"{where}: options is not JSON: {exc}") from None
+    if not isinstance(v, dict):
+        raise ValueError(f"{where}: options must be a JSON object")
+    unknown = sorted(set(v) - OPTION_KEYS)
+    if unknown:
+        raise ValueError(f"{where}: unknown options {unknown} (allowed: {sorted(OPTION_KEYS)})")
+    return v
+
+
+def _name(v: Any, index: int, before: Path | None, after: Path | None, where: str) -> str:
+    if v is None or (isinstance(v, str) and not v.strip()):
+        b = before.stem if before else "before"
+        a = after.stem if after else "after"
+        return f"{index:06d}-{b}-{a}.bvh"
+    if not isinstance(v, str) or "/" in v or "\\" in v or v.strip() in (".", "..") or v != v.strip():
+        raise ValueError(f"{where}: name must be a plain file name, got {v!r}")
+    return v if v.lower().endswith(".bvh") else v + ".bvh"
+
+
+def _path(v: Any, base: Path, col: str, where: str) -> Path:
+    if not isinstance(v, str) or not v.strip():
+        raise ValueError(f"{where}: {col} is missing")
+    p = Path(v.strip())
+    return p if p.is_absolute() else base / p
+
+
+def make_row(index: int, rec: dict[str, Any], base: Path, where: str) -> Row:
+    """One manifest record -> a Row; a record that cannot run becomes a Row with ``error``."""
+    before = after = None
+    try:
+        unknown = sorted(set(rec) - set(COLUMNS))
+        if unknown:
+            raise ValueError(f"{where}: unknown fields {unknown} (allowed: {list(COLUMNS)})")
+        before = _path(rec.get("before"), base, "before", where)
+        after = _path(rec.get("after"), base, "after", where)
+        return Row(
+            index,
+            before,
+            after,
+            _frames(rec.get("frames"), where),
+            _options(rec.get("options"), where),
+            _name(rec.get("name"), index, before, after, where),
+        )
+    except ValueError as exc:
+        return Row(index, before, after, name=f"{index:06d}-invalid.bvh", error=f"bad_row: {exc}")
+
+
+def read_manifest(path: Path) -> list[Row]:
+    """Rows of a CSV (header: before, after[, frames, options, name]) or JSON lines manifest
+    (``.jsonl``/``.ndjson``/``.json``, or a first character ``{``); relative paths are taken
+    from the manifest's folder. A bad row is a Row with ``error``; only an unreadable file or
+    CSV header raises :class:`ManifestError`."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ManifestError(f"cannot read manifest {path}: {exc}") from None
+    base = path.parent
+    if path.suffix.lower() in (".jsonl", ".ndjson", ".json") or text.lstrip().startswith("{"):
+        return _json_lines(text, base, path.name)
+    return _csv(text, base, path.name)
+
+
+def _json_lines(text: str, base: Path, label: str) -> list[Row]:
+    rows: list[Row] = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        where = f"{label} line {lineno}"
+        try:
+            rec = json.loads(line)
+        except ValueError as exc:
+            rec = exc
+        if not isinstance(rec, dict):
+            why = f"not JSON: {rec}" if isinstance(rec, ValueError) else "not a JSON object"
+            rows.append(
+                Row(
+                    len(rows),
+                    None,
+                    None,
+                    name=f"{len(rows):06d}-invalid.bvh",
+                    error=f"bad_row: {where}: {why}",
+                )
+            )
+            continue
+        rows.append(make_row(len(rows), rec, base, where))
+    return rows
+
+
+def _csv(text: str, base: Path, label: str) -> list[Row]:
+    reader = csv.DictReader(text.splitlines())
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    if "before" not in header or "after" not in header:
+        raise ManifestError(f"{label}: the CSV header must name before and after, got {header}")
+    unknown = sorted(set(header) - set(COLUMNS))
+    if unknown:
+        raise ManifestError(f"{label}: unknown columns {unknown} (allowed: {list(COLUMNS)})")
+    reader.fieldnames = header
+    rows: list[Row] = []
+    for rec in reader:
+        if not any((v or "").strip() for k, v in rec.items() if k is not None):
+            continue  # a blank line
+        where = f"{label} line {reader.line_num}"
+        if None in rec:  # more cells than header columns
+            rows.append(
+                Row(
+                    len(rows),
+                    None,
+                    None,
+                    name=f"{len(rows):06d}-invalid.bvh",
+                    error=f"bad_row: {where}: too many cells",
+                )
+            )
+            continue
+        rows.append(make_row(len(rows), dict(rec), base, where))
+    return rows
+
+
+def folder_rows(folder: Path, pairs: Pairs) -> list[Row]:
+    """Rows between the ``*.bvh`` files of a folder, by name: ``consecutive`` (each clip into
+    the next one, n - 1 rows) or ``all`` (every ordered pair of two different clips, n (n - 1))."""
+    clips = sorted(p for p in folder.glob("*.bvh") if p.is_file())
+    if pairs == "consecutive":
+        pairs_ = list(zip(clips, clips[1:], strict=False))
+    elif pairs == "all":
+        pairs_ = [(a, b) for a in clips for b in clips if a != b]
+    else:
+        raise ValueError(f"pairs must be 'all' or 'consecutive', got {pairs!r}")
+    return [Row(i, a, b, name=_name(None, i, a, b, "")) for i, (a, b) in enumerate(pairs_)]
+
+
+def with_defaults(rows: Iterable[Row], frames: int | None, options: dict[str, Any]) -> list[Row]:
+    """The job-wide length and options (the command line's) under each row's own."""
+    out = []
+    for r in rows:
+        out.append(
+            Row(
+                r.index,
+                r.before,
+                r.after,
+                r.frames if r.frames is not None else frames,
+                {**options, **r.options},
+                r.name,
+                r.error,
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------- worker
+
+
+def _error(exc: BaseException) -> str:
+    from dmin.service.errors import APIError
+    from dmin.service.pipeline import InternalError
+
+    if isinstance(exc, APIError):
+        return f"{exc.code}: {exc.message}"
+    if isinstance(exc, InternalError):
+        exc = exc.original
+    return f"internal_error: {type(exc).__name__}: {exc}"
+
+
+class Worker:
+    """One model session: builds the Engine and Pipeline once, then runs chunks of tasks."""
+
+    def __init__(self, model: Model) -> None:
+        from dmin.service.clips import ClipLimits
+        from dmin.service.engine import Engine
+        from dmin.service.pipeline import Pipeline
+
+        m = model
+        self.engine = Engine(
+            m.generator_path, m.ain_path, m.intra_threads, m.inter_threads, batch_threads=m.batch_threads
+        )
+        self.engine.warm_up()
+        self.pipeline = Pipeline(
+            self.engine, ClipLimits(m.max_frames, m.max_joints, m.max_bytes), m.max_gap, inplace=m.inplace
+        )
+
+    def run(self, tasks: list[Task]) -> list[Outcome]:
+        """One outcome per task, in order. The valid ones run as one ``interpolate_batch`` call
+        (clips sent by several tasks are parsed once, as in ``POST /interpolate/batch``)."""
+        from dmin.service.schemas import BVHClip, InterpolateRequest
+        from pydantic import ValidationError
+
+        t0 = time.perf_counter()
+        reqs: list[InterpolateRequest] = []
+        slots: list[int] = []
+        results: list[Any] = [None] * len(tasks)
+        for k, t in enumerate(tasks):
+            try:
+                req = InterpolateRequest(
+                    before=BVHClip(bvh=t.before),
+                    after=BVHClip(bvh=t.after),
+                    frames=t.frames,
+                    output="bvh",
+                    **t.options,
+                )
+            except ValidationError as exc:
+                e = exc.errors(include_url=False)[0]
+                results[k] = f"validation_error: {'.'.join(str(x) for x in e['loc'])}: {e['msg']}"
+                continue
+            except Exception as exc:  # a task that cannot become a request is that row's error
+                results[k] = _error(exc)
+                continue
+            reqs.append(req)
+            slots.append(k)
+        if reqs:
+            try:
+                done = self.pipeline.interpolate_batch(reqs, batch_request=True)
+            except Exception as exc:  # the pipeline reports per item; this is a fault of the chunk
+                log.exception("a chunk of %d rows failed", len(reqs))
+                done = [exc] * len(reqs)
+            for k, r in zip(slots, done, strict=True):
+                results[k] = r
+        ms = 1000.0 * (time.perf_counter() - t0) / max(1, len(tasks))
+        out = []
+        for t, r in zip(tasks, results, strict=True):
+            if isinstance(r, str):
+                out.append(Outcome(t.index, ms=ms, error=r))
+            elif isinstance(r, BaseException):
+                out.append(Outcome(t.index, ms=ms, error=_error(r)))
+            else:
+                out.append(Outcome(t.index, r.bvh, r.frames, r.frames_source, r.method, r.ik_applied, ms))
+        return out
