@@ -72,7 +72,8 @@ KEYWORDS = {"{", "}", "JOINT", "End", "OFFSET", "CHANNELS", "ROOT", "MOTION"}
 
 def writable_name(name: str) -> bool:
     """Whether a joint name survives a BVH file: read back as written (printable, single spaces,
-    none at the ends, no braces) and not a keyword."""
+    none at the ends, no braces) and not a keyword. (The reader keeps runs of spaces too; the
+    JSON form stays with single ones, what every BVH tool reads alike.)"""
     return (
         bool(name)
         and name.isprintable()
@@ -254,8 +255,12 @@ class _Skeleton:
 class _Tokens:
     def __init__(self, header: str, eof_line: int) -> None:
         self.toks: list[tuple[str, int]] = []
-        for i, line in enumerate(header.split("\n"), start=1):
-            self.toks.extend((t, i) for t in _TOKEN.findall(line))
+        self.spans: list[tuple[int, int]] = []  # each token's columns in its line
+        self.lines = header.split("\n")
+        for i, line in enumerate(self.lines, start=1):
+            for m in _TOKEN.finditer(line):
+                self.toks.append((m.group(), i))
+                self.spans.append(m.span())
         self.i = 0
         self.eof_line = eof_line
 
@@ -283,6 +288,15 @@ class _Tokens:
             self.i += 1
         return out
 
+    def rest_as_text(self, line: int) -> str:
+        """:meth:`rest_of_line` as the line spells it, from its first token to its last: a
+        joint name keeps the spaces between its words (joining the tokens made "a  b" "a b",
+        a name the client's own file does not have)."""
+        first = self.i
+        if not self.rest_of_line(line):
+            return ""
+        return self.lines[line - 1][self.spans[first][0] : self.spans[self.i - 1][1]]
+
 
 def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton:
     toks = _Tokens(header, eof_line)
@@ -302,10 +316,9 @@ def _parse_hierarchy(header: str, limits: BVHLimits, eof_line: int) -> _Skeleton
     stack: list[list[int]] = []
 
     def open_joint(kw_line: int, parent: int) -> None:
-        name_toks = toks.rest_of_line(kw_line)
-        if not name_toks:
+        name = toks.rest_as_text(kw_line)
+        if not name:
             raise BVHError("joint without a name", kw_line)
-        name = " ".join(name_toks)
         if name in KEYWORDS:
             raise BVHError(f"joint named {_clip(name)!r}, a BVH keyword (missing name?)", kw_line)
         if name in seen:

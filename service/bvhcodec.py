@@ -144,6 +144,12 @@ def _to_motions(skel: Skeleton, values: Array, frame_times: list[float]) -> list
 _NUMERIC = b"0123456789.-+eE \n"
 
 
+# The block is converted in slices of about this many bytes: orjson makes a Python float (an
+# object and a list slot) of every number, several times the text's own size, so a whole
+# block at once was the peak of a large request's memory; a slice's worth is all it holds now.
+_SLICE_BYTES = 1 << 20
+
+
 def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int) -> Array | None:
     """Rows [start, stop) of the (total, num_channels) block as float64, or None when this
     reader cannot vouch for the whole block (then np.loadtxt reads it)."""
@@ -156,19 +162,28 @@ def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int)
     b = b.strip()
     if b" \n" in b:
         b = b.replace(b" \n", b"\n")  # writers that end every line with a space
-    s = b"[[" + b.replace(b"\n", b"],[").replace(b" ", b",") + b"]]"
-    try:
-        rows = _loads(s)
-    except ValueError:
+    lines = b.split(b"\n")
+    del b
+    if len(lines) != total:
         return None
-    if len(rows) != total or set(map(len, rows)) != {num_channels}:
-        return None
+    step = max(1, _SLICE_BYTES * total // max(1, sum(map(len, lines))))
+    kept: list[list[float]] = []
+    for i in range(0, total, step):
+        part = lines[i : i + step]
+        try:
+            rows = _loads(b"[[" + b"],[".join(part).replace(b" ", b",") + b"]]")
+        except ValueError:
+            return None
+        if set(map(len, rows)) != {num_channels}:
+            return None
+        lo, hi = max(start, i), min(stop, i + len(part))
+        if lo < hi:
+            kept.extend(rows[lo - i : hi - i])
     # JSON reads "-0" as the integer 0, BVH readers as -0.0: a kept frame with that token (rare:
     # writers print floats) goes to np.loadtxt. Tokens are single-space separated here.
-    lines = b.rsplit(b"\n", total - start)[1:] if stop == total and start else b.split(b"\n", stop)[start:stop]
-    if b" -0 " in b" " + b" ".join(lines) + b" ":
+    if b" -0 " in b" " + b" ".join(lines[start:stop]) + b" ":
         return None
-    return np.array(rows[start:stop], dtype=np.float64)
+    return np.array(kept, dtype=np.float64)
 
 
 @dataclass

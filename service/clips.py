@@ -6,7 +6,7 @@ route, the batch route and the CLI report client mistakes the same way.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -27,10 +27,60 @@ _OFFSET_ATOL = 1e-3
 
 
 @dataclass(frozen=True)
+class WorkBudget:
+    """What one request may cost, in joint-frames (one joint in one frame, read or written): the
+    measure that parsing, the conversions, the IK's neighbours and the output all grow with.
+
+    max_work: one transition's joints x (frames of both clips read + frames written, the
+    transition and, with ``include_context`` in BVH, the clips echoed); max_batch_work: the same
+    summed over one batch body (a clip text sent by many items is read once, so counted once);
+    max_output: joints x generated frames in one response (summed over a batch), which bounds
+    the response's arrays."""
+
+    max_work: int = 4_000_000
+    max_batch_work: int = 6_000_000
+    max_output: int = 1_000_000
+
+
+def too_much_work(what: str, cost: int, limit: int, setting: str) -> APIError:
+    """The 422 of a request over one of its budgets, naming the budget."""
+    return APIError(
+        422,
+        "too_much_work",
+        f"{what} is {cost:,} joint-frames (joints x frames read and written), more than the "
+        f"budget of {limit:,} ({setting})",
+        {"work": cost, "limit": limit, "budget": setting},
+    )
+
+
+@dataclass
+class BatchLedger:
+    """Running totals of one batch body against its budget, charged item by item in order."""
+
+    budget: WorkBudget
+    work: int = 0
+    output: int = 0
+    read: set[tuple] = field(default_factory=set)  # clip keys already counted
+
+    def charge(self, work: int, output: int) -> None:
+        if self.work + work > self.budget.max_batch_work:
+            raise too_much_work(
+                "the batch with this item", self.work + work, self.budget.max_batch_work, "DMIN_MAX_BATCH_WORK"
+            )
+        if self.output + output > self.budget.max_output:
+            raise too_much_work(
+                "the batch's output with this item", self.output + output, self.budget.max_output, "DMIN_MAX_OUTPUT"
+            )
+        self.work += work
+        self.output += output
+
+
+@dataclass(frozen=True)
 class ClipLimits:
     max_frames: int = 20_000
     max_joints: int = 512
     max_bytes: int = 16 * 1024 * 1024
+    work: WorkBudget | None = None  # None: no budget (local tools)
 
     def bvh(self) -> BVHLimits:
         return BVHLimits(max_joints=self.max_joints, max_frames=self.max_frames, max_bytes=self.max_bytes)

@@ -30,7 +30,15 @@ from dmin.motion.image import decode, place
 from dmin.motion.interp import interp
 from dmin.service import inplace, rigs
 from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
-from dmin.service.clips import ClipLimits, Match, bvh_error, check_pair, parse_clip
+from dmin.service.clips import (
+    BatchLedger,
+    ClipLimits,
+    Match,
+    bvh_error,
+    check_pair,
+    parse_clip,
+    too_much_work,
+)
 from dmin.service.engine import Engine
 from dmin.service.errors import APIError
 from dmin.service.schemas import (
@@ -213,10 +221,12 @@ class Pipeline:
         now = time.perf_counter()
         items = [_Item(r, now if t0s is None else t0s[k], index=k) for k, r in enumerate(reqs)]
         memo: dict[tuple, Clip | APIError] | None = {} if batch_request else None
+        work = self.limits.work
+        ledger = BatchLedger(work) if batch_request and work is not None else None
         results: list[InterpolateResponse | Exception | None] = [None] * len(items)  # by index
         chunks = self._chunks(items) if batch_request else [items]
         if len(chunks) == 1:
-            self._front(items, memo)
+            self._front(items, memo, ledger)
             self._batched(
                 items, lambda todo: self._run_generator(todo, batch_request), "generator", self._generates
             )
@@ -227,7 +237,7 @@ class Pipeline:
             # and prepares the next chunk and finishes the previous one.
             running: tuple[list[_Item], Any] | None = None  # (chunk, its forward pass)
             for chunk in chunks:
-                self._front(chunk, memo)
+                self._front(chunk, memo, ledger)
                 started = self._submit_generator(chunk)
                 if running is not None:
                     self._collect_generator(running[1])
@@ -250,9 +260,11 @@ class Pipeline:
         k = -(-rest // PIPELINE_CHUNK)
         return [items[:first]] + [items[first + i * rest // k : first + (i + 1) * rest // k] for i in range(k)]
 
-    def _front(self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None) -> None:
+    def _front(
+        self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None, ledger: BatchLedger | None = None
+    ) -> None:
         """Everything before the generator: parse, the context windows, the AIN."""
-        self._parse_all(items, memo)
+        self._parse_all(items, memo, ledger)
         self._batched(items, self._prepare, "prepare", lambda it: self._needs_window(it))
         self._batched(items, self._run_ain, "ain", lambda it: it.n is None)
 
@@ -360,17 +372,20 @@ class Pipeline:
 
     # ------------------------------------------------------------------ parse
     def _keeps(self, req: InterpolateRequest) -> tuple[Keep | None, Keep | None]:
-        # Only the frames the model reads are converted, unless the output repeats the clips.
-        if req.output == "bvh" and req.include_context:
-            return None, None
+        # Only the frames the model reads are converted, whatever the output: the clips that
+        # include_context repeats are the client's own frame lines (Pipeline._bvh), and
+        # converting every frame of two long clips cost several times the whole request.
         # The context's span in seconds, at any frame rate.
         return ("last", self.context, self.model_fps), ("first", self.context, self.model_fps)
 
-    def _parse_all(self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None) -> None:
+    def _parse_all(
+        self, items: list[_Item], memo: dict[tuple, Clip | APIError] | None, ledger: BatchLedger | None = None
+    ) -> None:
         """Parse every item's clips. The BVH texts of all items go through one
         :meth:`BVHCodec.read_many` (clips of one skeleton become quaternions together). With a
         ``memo`` (the items of one batch body), items that send the same clip text in the same
-        role parse it once."""
+        role parse it once. With a ``ledger`` (the batch body's budget), each item is charged
+        in order, its clip texts only the first time the batch reads them."""
         t = time.perf_counter()
         store: dict[tuple, Clip | APIError] = memo if memo is not None else {}
         jobs: list[tuple[str, Keep | None]] = []  # (BVH text, keep) to read
@@ -398,6 +413,8 @@ class Pipeline:
         for it, keys in wanted:
             got = [None if k is None else store[k] for k in keys]
             self._guard(it, lambda it, got=got: self._parse(it, got))
+            if ledger is not None:
+                self._guard(it, lambda it, keys=keys: self._charge(it, keys, ledger))
         ms = 1000.0 * (time.perf_counter() - t)
         for it, _ in wanted:
             it.timing["parse"] = round(ms, 3)
@@ -440,6 +457,43 @@ class Pipeline:
                     {"frames": req.frames, "max": limit, "max_seconds": self.max_gap / self.model_fps},
                 )
             it.n, it.source = req.frames, "request"
+        self._check_work(it)
+
+    # ------------------------------------------------------------------ work budget
+    def _cost(self, it: _Item) -> tuple[int, int, int]:
+        """(joint-frames read, written, generated) of a parsed item: every frame of both clips
+        is read; the transition is written (at most the longest gap when the AIN chooses), and
+        the clips again with include_context in BVH."""
+        assert it.before is not None and it.after is not None
+        b, a, req = it.before, it.after, it.req
+        joints = b.motion.num_joints
+        n = req.frames if req.frames is not None else rigs.max_frames(self.max_gap, b.motion.fps, self.model_fps)
+        read = joints * (b.total + a.total)
+        generated = joints * n
+        echoed = read if req.output == "bvh" and req.include_context else 0
+        return read, generated + echoed, generated
+
+    def _check_work(self, it: _Item) -> None:
+        budget = self.limits.work
+        if budget is None:
+            return
+        read, written, generated = self._cost(it)
+        if read + written > budget.max_work:
+            raise too_much_work("this transition", read + written, budget.max_work, "DMIN_MAX_WORK")
+        if generated > budget.max_output:
+            raise too_much_work("this transition's output", generated, budget.max_output, "DMIN_MAX_OUTPUT")
+
+    def _charge(self, it: _Item, keys: list[tuple | None], ledger: BatchLedger) -> None:
+        """Charge an item to its batch: a clip text the batch has read already costs nothing
+        more to read (the memo parsed it once)."""
+        assert it.before is not None and it.after is not None
+        read, written, generated = self._cost(it)
+        joints = it.before.motion.num_joints
+        for key, clip in zip(keys, (it.before, it.after), strict=True):
+            if key is not None and key in ledger.read:
+                read -= joints * clip.total
+        ledger.charge(read + written, generated)
+        ledger.read.update(k for k in keys if k is not None)
 
     # ------------------------------------------------------------------ prepare
     def _needs_window(self, it: _Item) -> bool:
@@ -803,16 +857,25 @@ class Pipeline:
             lines = cast(list[str], it.lines)  # set by _frame_lines
             if ctx:
                 # The clips' own frame lines, verbatim: the seams reproduce the input exactly.
-                after = (
-                    a.bvh.frame_lines()
-                    if a.bvh is not None and a.bvh.skeleton.header == skel.header
-                    else self.codec.frame_lines(skel, a.motion.lrot, a.motion.lpos)
-                )
+                if a.bvh is not None and a.bvh.skeleton.header == skel.header:
+                    after = a.bvh.frame_lines()
+                else:
+                    full = self._whole(a, it.req.after)
+                    after = self.codec.frame_lines(skel, full.lrot, full.lpos)
                 lines = [*b.bvh.frame_lines(), *lines, *after]
             return self.codec.write(skel, b.motion.frame_time, lines)
         if ctx:
-            lrot = np.concatenate([b.motion.lrot, it.lrot, a.motion.lrot])
-            lpos = np.concatenate([b.motion.lpos, it.lpos, a.motion.lpos])
+            bm, am = self._whole(b, it.req.before), self._whole(a, it.req.after)
+            lrot = np.concatenate([bm.lrot, it.lrot, am.lrot])
+            lpos = np.concatenate([bm.lpos, it.lpos, am.lpos])
         else:
             lrot, lpos = it.lrot, it.lpos
         return write_bvh(b.motion.with_frames(lrot, lpos))
+
+    def _whole(self, clip: Clip, sent: Any) -> Motion:
+        """Every frame of a clip that was parsed for its context window only (_keeps): read
+        again in full, for the rare output that repeats a clip in another skeleton's layout."""
+        if clip.start == 0 and clip.motion.num_frames == clip.total:
+            return clip.motion
+        assert isinstance(sent, BVHClip)  # the JSON clip form is always read whole
+        return self.codec.read(sent.bvh, self.limits.bvh(), None).motion

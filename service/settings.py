@@ -54,6 +54,21 @@ class Settings(BaseSettings):
     max_joints: int = Field(512, ge=1, description="joints per skeleton")
     max_gap: int | None = Field(None, ge=1, description="gap length; never more than the model's max_gap")
     max_batch_items: int = Field(64, ge=1, description="items in one /interpolate/batch request")
+    # Work budgets, in joint-frames (one joint in one frame, read or written): what a request's
+    # time and memory grow with, where the limits above bound each factor alone (512 joints x
+    # 20,000 frames fit them). The defaults keep one request of the heaviest shape within about
+    # a second on one core (docs/security.md, "Work budgets").
+    max_work: int = Field(
+        4_000_000,
+        ge=1,
+        description="one transition's joints x (frames of both clips read + frames written); 422 too_much_work above",
+    )
+    max_batch_work: int = Field(
+        6_000_000, ge=1, description="the same summed over one /interpolate/batch body (a repeated clip counted once)"
+    )
+    max_output: int = Field(
+        1_000_000, ge=1, description="joints x generated frames in one response, summed over a batch (bounds its size)"
+    )
     max_benchmark_runs: int = Field(200, ge=1, description="bound on GET /benchmark?runs=N")
     max_benchmark_work: int = Field(
         6000, ge=1, description="bound on GET /benchmark's runs x the sum of its gaps (generated frames)"

@@ -8,7 +8,7 @@ import threading
 from dataclasses import dataclass, field
 
 from dmin.service.batcher import Batcher
-from dmin.service.clips import ClipLimits
+from dmin.service.clips import ClipLimits, WorkBudget
 from dmin.service.engine import Engine
 from dmin.service.metrics import Metrics
 from dmin.service.pipeline import Pipeline
@@ -31,7 +31,8 @@ class ServiceState:
 
     def limits(self) -> ClipLimits:
         s = self.settings
-        return ClipLimits(max_frames=s.max_frames, max_joints=s.max_joints, max_bytes=s.max_body_bytes)
+        work = WorkBudget(max_work=s.max_work, max_batch_work=s.max_batch_work, max_output=s.max_output)
+        return ClipLimits(max_frames=s.max_frames, max_joints=s.max_joints, max_bytes=s.max_body_bytes, work=work)
 
     def load(self) -> None:
         """Create the onnxruntime sessions (once) and the pipeline around them."""

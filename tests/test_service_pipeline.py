@@ -324,7 +324,7 @@ def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypa
     bad = BVHClip(bvh=WALK.replace("Frames:", "Frames: x", 1))
     reqs = [
         _req(frames=30, output="bvh"),
-        _req(frames=10, include_context=True, output="bvh"),  # needs every frame: its own parse
+        _req(frames=10, include_context=True, output="bvh"),  # the context window too: shared
         _req(frames=45, before=BVHClip(bvh=WAVE), after=BVHClip(bvh=WALK)),
         _req(frames=30, before=bad),
         _req(frames=30, before=bad),
@@ -335,9 +335,10 @@ def test_shared_clips_parse_once_and_change_nothing(pipeline: Pipeline, monkeypa
     real = pipeline.codec.read_many
     monkeypatch.setattr(pipeline.codec, "read_many", lambda jobs, lim: calls.extend(jobs) or real(jobs, lim))
     shared = pipeline.interpolate_batch(reqs, batch_request=True)
-    # walk/wave as before/after with the 10-frame keep, the same with every frame (include_context),
-    # wave as before, walk as after, and the bad clip: 7 reads for 12 clips.
-    assert len(calls) == 7
+    # walk/wave as before/after with the 10-frame keep (include_context echoes the clients' own
+    # frame lines, so it converts no more), wave as before, walk as after, and the bad clip: 5
+    # reads for 12 clips.
+    assert len(calls) == 5
     for a, b in zip(alone, shared, strict=True):
         if isinstance(a, Exception):
             assert isinstance(b, APIError) and isinstance(a, APIError) and a.code == b.code and a.message == b.message
