@@ -37,8 +37,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from dmin.ik import _mat
-from dmin.motion import quat
+from dmin.motion import quat, rotmat
 
 Array = np.ndarray
 
@@ -155,12 +154,12 @@ def ccd(
         # sweep only the effector's position matters, not its rotation: one matmul saved a step.
         for k in range(first, last + 1):
             pg, pp = (G[k - 1], P[k - 1]) if k else (base_g, base_p)
-            P[k] = pp + _mat.apply(pg, offs[k])
+            P[k] = pp + rotmat.apply(pg, offs[k])
             if k < last or last_rotation:
                 G[k] = pg @ L[k]
 
     def errors(s: int) -> Array:
-        return _mat.norm(P[s] - tgt[s])  # (..., F, C)
+        return rotmat.norm(P[s] - tgt[s])  # (..., F, C)
 
     if tolerance is None:
         bones = chain_offs[..., 1:, :]  # the bones inside the chains: each slot's offset but the root's
@@ -190,9 +189,9 @@ def ccd(
                     # The reach step needs the hinge's parent to aim after it, in this sweep.
                     hinge[s].step(s, e, L, G, P, tgt[e], w[s], max_bend, parent_g(s), reach=s > first)
                 else:
-                    r = _mat.between(P[e] - P[s], tgt[e] - P[s], None if w[s] == 1.0 else float(w[s]))
+                    r = rotmat.between(P[e] - P[s], tgt[e] - P[s], None if w[s] == 1.0 else float(w[s]))
                     G[s] = r @ G[s]
-                    L[s] = _mat.t(parent_g(s)) @ G[s]
+                    L[s] = rotmat.t(parent_g(s)) @ G[s]
                 update(s + 1, e, last_rotation=False)
             used[e] += 1
             if exact:
@@ -213,7 +212,7 @@ def ccd(
     changed = sorted(set(changed))
     if changed:
         idx = chains[:, changed].T.ravel()  # slot-major, matching the stack below
-        new_q = _mat.to_quat(np.concatenate([L[s] for s in changed], axis=-3))
+        new_q = rotmat.to_quat(np.concatenate([L[s] for s in changed], axis=-3))
         out[..., idx, :] = quat.align(new_q, lrot[..., idx, :])
 
     info = _info(chains, eff_slots, err_before, {s: errors(s) for s in eff_slots}, used)
@@ -247,7 +246,7 @@ def _local_matrices(lrot: Array, parents: Array, chains: Array) -> tuple[Array, 
             need.add(j)
             j = int(parents[j])
     joints = sorted(need) + [int(j) for j in chains.ravel()]
-    return _mat.from_quat(lrot[..., joints, :]), {j: i for i, j in enumerate(joints)}
+    return rotmat.from_quat(lrot[..., joints, :]), {j: i for i, j in enumerate(joints)}
 
 
 def _bases(
@@ -264,7 +263,7 @@ def _bases(
                 memo[j] = (m, lpos[..., j, :])
             else:
                 pg, pp = world(int(parents[j]))
-                memo[j] = (pg @ m, pp + _mat.apply(pg, lpos[..., j, :]))
+                memo[j] = (pg @ m, pp + rotmat.apply(pg, lpos[..., j, :]))
         return memo[j]
 
     bases = [int(parents[r]) for r in roots]
@@ -274,7 +273,7 @@ def _bases(
     gs, ps = [], []
     for b in bases:
         if b < 0:
-            gs.append(np.broadcast_to(_mat.EYE, shape[:-1] + (3, 3)))
+            gs.append(np.broadcast_to(rotmat.EYE, shape[:-1] + (3, 3)))
             ps.append(np.zeros(shape[:-1] + (3,)))
         else:
             g, p = world(b)
@@ -301,39 +300,39 @@ class _Hinge:
     def setup(cls, lk: Array, o_in: Array, o_out: Array) -> _Hinge:
         """lk: the hinge's local rotation matrices; o_in: its offset (the bone into it, in the
         parent frame); o_out: its child's offset (the bone out of it, in its own frame)."""
-        into = o_in / np.maximum(_mat.norm(o_in), 1e-9)[..., None]
-        out = _mat.apply(lk, o_out)
-        out = out / np.maximum(_mat.norm(out), 1e-9)[..., None]
-        c = _mat.apply(_mat.skew(into), out)  # per-frame bend axis, length sin(bend)
+        into = o_in / np.maximum(rotmat.norm(o_in), 1e-9)[..., None]
+        out = rotmat.apply(lk, o_out)
+        out = out / np.maximum(rotmat.norm(out), 1e-9)[..., None]
+        c = rotmat.apply(rotmat.skew(into), out)  # per-frame bend axis, length sin(bend)
         # Mean axis of each clip (batch entry) and chain, over its frames only: batch entries
         # must not influence each other.
         mean = c.sum(axis=-3, keepdims=True)  # (..., 1, C, 3)
-        n = _mat.norm(mean)[..., None]
+        n = rotmat.norm(mean)[..., None]
         if np.any(n <= 1e-6):
             # A chain straight in every frame has no bend plane at all: take one orthogonal to
             # the incoming bone so that the solve still runs (the plane is then arbitrary).
             first_in = into[..., :1, :, :]
             fallback = np.cross(first_in, np.array([0.0, 0.0, 1.0]))
-            weak = _mat.norm(fallback)[..., None] < 1e-6
+            weak = rotmat.norm(fallback)[..., None] < 1e-6
             fallback = np.where(weak, np.cross(first_in, np.array([1.0, 0.0, 0.0])), fallback)
-            fallback = fallback / _mat.norm(fallback)[..., None]
+            fallback = fallback / rotmat.norm(fallback)[..., None]
             mean = np.where(n > 1e-6, mean / np.maximum(n, 1e-12), fallback)
         else:
             mean = mean / n
         # Orient each frame's axis with the mean one: a slightly hyperextended frame then reads
         # as a small negative bend about the common axis, not a positive one about a flipped axis.
-        sign = np.sign(_mat.dot(c, mean))[..., None]
+        sign = np.sign(rotmat.dot(c, mean))[..., None]
         axis = sign * c + _HINGE_PRIOR * mean  # at least _HINGE_PRIOR long
-        axis = axis / _mat.norm(axis)[..., None]
-        ks = _mat.skew(o_in)
-        k = _mat.skew(axis)
+        axis = axis / rotmat.norm(axis)[..., None]
+        ks = rotmat.skew(o_in)
+        k = rotmat.skew(axis)
         hinge = cls(
             axis=axis,
             into=o_in,
             into_skew=ks,
-            into_a=_mat.dot(o_in, axis),
+            into_a=rotmat.dot(o_in, axis),
             k=k,
-            k2=axis[..., :, None] * axis[..., None, :] - _mat.EYE,
+            k2=axis[..., :, None] * axis[..., None, :] - rotmat.EYE,
             bend=np.zeros(axis.shape[:-1]),
         )
         hinge.bend = hinge.angle_from_into(out)
@@ -343,9 +342,9 @@ class _Hinge:
         """Signed angle (..., F, C) from the incoming bone to v (parent frame) about the axis,
         measured in the plane orthogonal to it."""
         a = self.axis
-        cross = _mat.apply(self.into_skew, v)
-        flat = _mat.dot(self.into, v) - self.into_a * _mat.dot(a, v)
-        return np.arctan2(_mat.dot(a, cross), flat)
+        cross = rotmat.apply(self.into_skew, v)
+        flat = rotmat.dot(self.into, v) - self.into_a * rotmat.dot(a, v)
+        return np.arctan2(rotmat.dot(a, cross), flat)
 
     def step(
         self,
@@ -363,28 +362,28 @@ class _Hinge:
         """One step of hinge slot s for effector slot e (see the module docstring): updates
         L[s], G[s] and the bend; pg is the parent's world rotation."""
         a = self.axis
-        u = _mat.apply_t(pg, P[e] - P[s])  # effector from the hinge, parent frame
-        ua = _mat.dot(u, a)
+        u = rotmat.apply_t(pg, P[e] - P[s])  # effector from the hinge, parent frame
+        ua = rotmat.dot(u, a)
         if reach:
             k, ka = self.into, self.into_a  # the parent joint -> hinge bone
-            kk, uu = _mat.dot(k, k), _mat.dot(u, u)
+            kk, uu = rotmat.dot(k, k), rotmat.dot(u, u)
             d = target - P[s - 1]
             # |k + R(phi) u|^2 = |k|^2 + |u|^2 + 2 ka ua + 2 |k_perp| |u_perp| cos(angle(k, R u)):
             # solve for the angle that makes it |target - parent|^2.
             scale = 2.0 * np.sqrt(np.maximum(kk - ka * ka, 0.0) * np.maximum(uu - ua * ua, 0.0))
-            cos = (_mat.dot(d, d) - kk - uu - 2.0 * ka * ua) / np.maximum(scale, 1e-12)
+            cos = (rotmat.dot(d, d) - kk - uu - 2.0 * ka * ua) / np.maximum(scale, 1e-12)
             want = np.arccos(np.clip(cos, -1.0, 1.0))  # on the positive (natural) bend side
             step = want - self.angle_from_into(u)
         else:
-            v = _mat.apply_t(pg, target - P[s])
-            cross = _mat.apply(_mat.skew(u), v)
-            step = np.arctan2(_mat.dot(a, cross), _mat.dot(u, v) - ua * _mat.dot(v, a))
+            v = rotmat.apply_t(pg, target - P[s])
+            cross = rotmat.apply(rotmat.skew(u), v)
+            step = np.arctan2(rotmat.dot(a, cross), rotmat.dot(u, v) - ua * rotmat.dot(v, a))
         if weight != 1.0:
             step = step * weight
         b0 = self.bend
         self.bend = np.clip(b0 + step, np.minimum(b0, 0.0), np.maximum(b0, max_bend))
         phi = (self.bend - b0)[..., None, None]
-        r = _mat.EYE + np.sin(phi) * self.k + (1.0 - np.cos(phi)) * self.k2
+        r = rotmat.EYE + np.sin(phi) * self.k + (1.0 - np.cos(phi)) * self.k2
         L[s] = r @ L[s]
         G[s] = pg @ L[s]
 

@@ -33,9 +33,9 @@ from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
-from dmin.ik import _mat
 from dmin.ik.ccd import _bases, _local_matrices, ccd
 from dmin.ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, LEG_LENGTH, TOE_HEIGHT, contacts
+from dmin.motion import rotmat
 
 Array = np.ndarray
 
@@ -121,7 +121,7 @@ def joint_positions(lrot: Array, lpos: Array, parents: Array | Sequence[int], jo
     # Treat every joint as a one-joint chain: its parent's world frame is the chain base.
     mats, col = _local_matrices(lrot, parents, np.asarray(joints)[:, None])
     g, p = _bases(mats, col, lpos, parents, np.asarray(joints), lrot.shape[:-2] + (len(joints),))
-    return p + _mat.apply(g, lpos[..., joints, :])
+    return p + rotmat.apply(g, lpos[..., joints, :])
 
 
 def leg_length(lpos: Array, legs: LegChains | Sequence[Sequence[int]]) -> Array:

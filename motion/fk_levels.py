@@ -2,8 +2,10 @@
 
 ``kinematics.fk`` loops over joints; here the joints of one depth in the hierarchy (both upper
 legs and the spine, then both knees and the chest, ...) go through one numpy call, so a 100-joint
-rig costs as many calls as its hierarchy is deep. Same arguments, same results (tested against
-``kinematics.fk`` to float precision).
+rig costs as many calls as its hierarchy is deep, and the products are 3x3 matrices
+(:mod:`dmin.motion.rotmat`: one call each). Same arguments, the same rotations and positions
+(tested against ``kinematics.fk`` to float precision); the world quaternions come back with
+w >= 0.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from dmin.motion import quat
+from dmin.motion import rotmat
 
 Array = np.ndarray
 
@@ -38,24 +40,34 @@ def roots(parents: Array | list[int]) -> Array:
 
 
 def fk(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Array]:
-    """Local -> global: lrot (..., J, 4), lpos (..., J, 3) -> grot (..., J, 4), gpos (..., J, 3)."""
-    grot = np.empty(lrot.shape, dtype=np.result_type(lrot, np.float64))
+    """Local -> global: lrot (..., J, 4), lpos (..., J, 3) -> grot (..., J, 4) (w >= 0),
+    gpos (..., J, 3)."""
+    gm, gpos = fk_matrices(lrot, lpos, parents)
+    return rotmat.to_quat(gm), gpos
+
+
+def fk_matrices(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Array]:
+    """:func:`fk` with the world rotations as matrices (..., J, 3, 3): for callers that only
+    need positions, or that go on with matrices."""
+    m = rotmat.from_quat(np.asarray(lrot, dtype=np.float64))
+    gm = np.empty_like(m)
     gpos = np.empty(lpos.shape, dtype=np.result_type(lpos, np.float64))
     r = roots(parents)
-    grot[..., r, :] = lrot[..., r, :]
+    gm[..., r, :, :] = m[..., r, :, :]
     gpos[..., r, :] = lpos[..., r, :]
     for idx, par in levels(parents):
-        gp = grot[..., par, :]
-        gpos[..., idx, :] = quat.mul_vec(gp, lpos[..., idx, :]) + gpos[..., par, :]
-        grot[..., idx, :] = quat.mul(gp, lrot[..., idx, :])
-    return grot, gpos
+        gp = gm[..., par, :, :]
+        gpos[..., idx, :] = rotmat.apply(gp, lpos[..., idx, :]) + gpos[..., par, :]
+        gm[..., idx, :, :] = gp @ m[..., idx, :, :]
+    return gm, gpos
 
 
 def fk_rot(lrot: Array, parents: Array | list[int]) -> Array:
-    """Global rotations only: lrot (..., J, 4) -> grot (..., J, 4)."""
-    grot = np.empty(lrot.shape, dtype=np.result_type(lrot, np.float64))
+    """Global rotations only: lrot (..., J, 4) -> grot (..., J, 4) (w >= 0)."""
+    m = rotmat.from_quat(np.asarray(lrot, dtype=np.float64))
+    gm = np.empty_like(m)
     r = roots(parents)
-    grot[..., r, :] = lrot[..., r, :]
+    gm[..., r, :, :] = m[..., r, :, :]
     for idx, par in levels(parents):
-        grot[..., idx, :] = quat.mul(grot[..., par, :], lrot[..., idx, :])
-    return grot
+        gm[..., idx, :, :] = gm[..., par, :, :] @ m[..., idx, :, :]
+    return rotmat.to_quat(gm)

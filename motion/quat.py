@@ -159,7 +159,7 @@ def between(v0: Array, v1: Array, eps: float = _EPS) -> Array:
     """Shortest rotation taking direction v0 (..., 3) onto v1 (..., 3)."""
     v0 = v0 / np.maximum(np.linalg.norm(v0, axis=-1, keepdims=True), eps)
     v1 = v1 / np.maximum(np.linalg.norm(v1, axis=-1, keepdims=True), eps)
-    c = np.cross(v0, v1)
+    c = cross(v0, v1)
     w = 1.0 + np.sum(v0 * v1, axis=-1, keepdims=True)
     q = np.concatenate([w, c], axis=-1)
     # Opposite vectors: any axis orthogonal to v0 works.

@@ -23,6 +23,8 @@ def resample(lrot: Array, lpos: Array, at: Array) -> tuple[Array, Array]:
     hi = np.minimum(lo + 1, f - 1)
     t = (at - lo)[:, None]
     exact = t[:, 0] == 0.0
+    if exact.all():  # a whole-number rate ratio (60 or 120 fps to 30) picks frames
+        return lrot[lo], lpos[lo]
     r = quat.slerp(lrot[lo], lrot[hi], t[..., None])
     r[exact] = lrot[lo[exact]]
     p = lpos[lo] * (1.0 - t[..., None]) + lpos[hi] * t[..., None]

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from dmin.motion import quat
+from dmin.motion import quat, rotmat
 from dmin.motion.clip import Motion
 from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
@@ -387,7 +387,7 @@ def _two_vector(a1: Array, b1: Array, a2: Array, b2: Array) -> Array:
     y = b2 - n * np.dot(b2, n)
     if np.linalg.norm(x) < 1e-9 or np.linalg.norm(y) < 1e-9:
         return r1
-    angle = np.arctan2(np.dot(np.cross(x, y), n), np.dot(x, y))
+    angle = np.arctan2(np.dot(quat.cross(x, y), n), np.dot(x, y))
     return quat.mul(quat.from_angle_axis(np.asarray(angle), n), r1)
 
 
@@ -484,12 +484,21 @@ class Retarget:
         return out
 
     # ------------------------------------------------------------------ transfer
+    @property
+    def keep(self) -> list[int]:
+        """The clip joints the transfer reads: the mapped joints and their ancestors (sorted)."""
+        return self._keep
+
     def to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
         """Clip frames lrot (..., F, Jc, 4), lpos (..., F, Jc, 3) -> the model skeleton's
         lrot (..., F, Jm, 4), lpos (..., F, Jm, 3) in model units, Y up."""
+        return self.kept_to_model(lrot[..., self._keep, :], lpos[..., self._keep, :])
+
+    def kept_to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
+        """:meth:`to_model` of the :attr:`keep` joints only: lrot (..., F, K, 4), lpos (..., F, K, 3)."""
         model, clip_of = self.model, self.rig.clip_of
         col = {j: k for k, j in enumerate(self._keep)}
-        g, p = fk(lrot[..., self._keep, :], lpos[..., self._keep, :], self._sub_parents)
+        g, p = fk(lrot, lpos, self._sub_parents)
         jm = len(model.names)
         shape = lrot.shape[:-2]
         mapped = np.flatnonzero(clip_of >= 0)
@@ -523,46 +532,62 @@ class Retarget:
         """Model frames lrot (F, Jm, 4), lpos (F, Jm, 3) -> the clip's lrot (F, Jc, 4), lpos
         (F, Jc, 3). Joints no model joint maps to take their local transforms from the key frames
         key0 and key1 ((Jc, 4), (Jc, 3)) interpolated at ``u`` (F,) in [0, 1]."""
+        out_rot, out_pos = interpolate_keys(key0, key1, u)
+        out_rot[:, self._keep], out_pos[:, self._keep] = self.to_clip_kept(lrot, lpos, key0, key1, u)
+        return out_rot, out_pos
+
+    def to_clip_kept(self, lrot: Array, lpos: Array, key0: tuple[Array, Array], key1: tuple[Array, Array], u: Array) -> tuple[Array, Array]:
+        """:meth:`to_clip` of the :attr:`keep` joints only: (F, K, 4), (F, K, 3). The other
+        clip joints are :func:`interpolate_keys` of the key frames."""
         model, clip_of, parents = self.model, self.rig.clip_of, self.parents
         mg, mp = fk(lrot, lpos, model.parents)
-        t = np.asarray(u, dtype=np.float64)[:, None, None]
-        out_rot = quat.slerp(key0[0][None], key1[0][None], t)
-        out_pos = key0[1][None] * (1.0 - t) + key1[1][None] * t
         keep, sub = self._keep, self._sub_parents
+        local, out_pos = interpolate_keys((key0[0][keep], key0[1][keep]), (key1[0][keep], key1[1][keep]), u)
+        col = {j: k for k, j in enumerate(keep)}
         # For each kept clip joint, the model joint it plays (-1: none, it keeps its local).
         plays = np.full(len(keep), -1, dtype=np.int64)
-        col = {j: k for k, j in enumerate(keep)}
-        for m, c in enumerate(clip_of):
-            if c >= 0:
-                plays[col[int(c)]] = m
+        on_model = np.flatnonzero(clip_of >= 0)
+        plays[[col[int(c)] for c in clip_of[on_model]]] = on_model
         on = np.flatnonzero(plays >= 0)
         want = np.empty((len(lrot), len(keep), 4))
         want[:, on] = quat.mul(quat.mul(quat.inv(self.up), mg[:, plays[on]]), quat.inv(self.offset[plays[on]]))
-        local = out_rot[:, keep]
-        g = np.empty_like(want)
+        # The loop runs on matrices (one matmul a level where quaternions take dozens of calls).
+        w, lm = rotmat.from_quat(want), rotmat.from_quat(local)
+        g = np.empty_like(w)
         for r in roots(sub):
-            g[:, r] = want[:, r] if plays[r] >= 0 else local[:, r]
-            local[:, r] = g[:, r]
+            g[:, r] = w[:, r] if plays[r] >= 0 else lm[:, r]
+            lm[:, r] = g[:, r]
         for idx, par in levels(sub):
             hit = plays[idx] >= 0
             i, pi = idx[hit], par[hit]
-            g[:, i] = want[:, i]
-            local[:, i] = quat.inv_mul(g[:, pi], want[:, i])
+            g[:, i] = w[:, i]
+            lm[:, i] = rotmat.t(g[:, pi]) @ w[:, i]
             i, pi = idx[~hit], par[~hit]
-            g[:, i] = quat.mul(g[:, pi], local[:, i])
-        out_rot[:, keep] = quat.normalize(local)
-        # The hips' world position, through the joint whose position channels carry it.
-        hips = self.rig.roles["hips"]
+            g[:, i] = g[:, pi] @ lm[:, i]
+        local = rotmat.to_quat(lm)
+        # The hips' world position, through the joint whose position channels carry it: down
+        # the chain from the root with the world rotations the loop found.
+        hips = col[self.rig.roles["hips"]]
         target = mp[:, model.root].copy()
         target[:, 1] -= self.floor
         target = quat.mul_vec(quat.inv(self.up), target / self.scale)
-        _, p = fk(out_rot[:, keep], out_pos[:, keep], sub)
-        delta = target - p[:, col[hips]]
+        chain = ancestors(sub, hips)[::-1]
+        at = out_pos[:, chain[0]]
+        for a, k in zip(chain, chain[1:], strict=False):
+            at = at + rotmat.apply(g[:, a], out_pos[:, k])
+        delta = target - at
         par = int(parents[self.carrier])
         if par >= 0:
-            delta = quat.inv_mul_vec(g[:, col[par]], delta)
-        out_pos[:, self.carrier] += delta
-        return out_rot, out_pos
+            delta = rotmat.apply_t(g[:, col[par]], delta)
+        out_pos[:, col[self.carrier]] += delta
+        return local, out_pos
+
+
+def interpolate_keys(key0: tuple[Array, Array], key1: tuple[Array, Array], u: Array) -> tuple[Array, Array]:
+    """Local transforms between two key frames ((J, 4), (J, 3) each) at ``u`` (F,) in [0, 1]:
+    rotations by SLERP, positions by LERP -> (F, J, 4), (F, J, 3)."""
+    t = np.asarray(u, dtype=np.float64)[:, None, None]
+    return quat.slerp(key0[0][None], key1[0][None], t), key0[1][None] * (1.0 - t) + key1[1][None] * t
 
 
 def _up_axis(gpos: dict[str, Array]) -> str:
@@ -729,5 +754,5 @@ def _bend_twist(g: Array, axis: Array, a: Array, b: Array) -> Array:
     bent = (np.linalg.norm(x, axis=-1) >= 0.2 * np.linalg.norm(a2, axis=-1)) & (
         np.linalg.norm(y, axis=-1) >= 0.2 * np.linalg.norm(b, axis=-1)
     )
-    angle = np.arctan2(np.sum(np.cross(x, y) * axis, axis=-1), np.sum(x * y, axis=-1))
+    angle = np.arctan2(np.sum(quat.cross(x, y) * axis, axis=-1), np.sum(x * y, axis=-1))
     return quat.mul(quat.from_angle_axis(np.where(bent, angle, 0.0), axis), g)

@@ -20,7 +20,16 @@ from dmin.motion.clip import Motion
 from dmin.motion.image import Layout
 from dmin.motion.kinematics import ancestors
 from dmin.motion.resample import frame_count, resample
-from dmin.motion.rig import ModelRig, Retarget, RigError, RigMap, map_rig, model_rig, same_rest_pose
+from dmin.motion.rig import (
+    ModelRig,
+    Retarget,
+    RigError,
+    RigMap,
+    interpolate_keys,
+    map_rig,
+    model_rig,
+    same_rest_pose,
+)
 from dmin.service.clips import FPS_RTOL, Match, leg_scale, match_skeleton
 from dmin.service.errors import APIError
 
@@ -164,35 +173,39 @@ class Context:
     key1: tuple[Array, Array]  # the clip's first after-frame
 
 
-def _edges(m: Motion, c: int, ratio: float, before: bool) -> tuple[Array, Array]:
+def _edges(m: Motion, c: int, ratio: float, before: bool, joints: list[int] | None = None) -> tuple[Array, Array]:
     """C frames at the model's rate ending at the clip's last frame (before) or starting at its
-    first (after); clips shorter than that repeat their edge frame."""
+    first (after), of ``joints`` (default all); clips shorter than that repeat their edge frame."""
     f = m.num_frames
     k = np.arange(c, dtype=np.float64)
     at = (f - 1) - (c - 1 - k) * ratio if before else k * ratio
-    return resample(m.lrot, m.lpos, at)
+    if joints is None:
+        return resample(m.lrot, m.lpos, at)
+    return resample(m.lrot[:, joints], m.lpos[:, joints], at)
 
 
 def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float) -> Context:
     """The model-skeleton context of ``b`` -> gap -> ``a`` (see :class:`Context`)."""
     ratio = b.fps / model_fps
-    br, bp = _edges(b, c, ratio, before=True)
-    ar, ap = _edges(a, c, ratio, before=False)
     key0 = (b.lrot[-1], b.lpos[-1])
     key1 = (a.lrot[0], a.lpos[0])
     if p.kind == "native":
         o = p.order
         assert o is not None  # a native plan has its order
+        br, bp = _edges(b, c, ratio, before=True)
+        ar, ap = _edges(a, c, ratio, before=False)
         lrot = np.concatenate([br[:, o], ar[:, o]])
         lpos = np.concatenate([bp[:, o], ap[:, o]]) * p.scale
         return Context(lrot, lpos, None, p.scale, key0, key1)
-    rl, pl = np.concatenate([br, ar]), np.concatenate([bp, ap])
     has_positions = np.array([b.has_positions(j) for j in range(b.num_joints)])
     try:
         rt = Retarget.fit(p.rig, p.model, b.parents, key0[0], key0[1], b.end_sites, has_positions, p.up)
     except RigError as err:
         raise _rig_error(err) from None
-    lrot, lpos = rt.to_model(rl, pl)
+    # Only the joints the transfer reads are resampled.
+    br, bp = _edges(b, c, ratio, before=True, joints=rt.keep)
+    ar, ap = _edges(a, c, ratio, before=False, joints=rt.keep)
+    lrot, lpos = rt.kept_to_model(np.concatenate([br, ar]), np.concatenate([bp, ap]))
     lpos = rt.ground(lrot, lpos)
     return Context(quat.normalize(lrot), lpos, rt, 1.0, key0, key1)
 
@@ -206,6 +219,7 @@ def back(p: RigPlan, ctx: Context, lrot: Array, lpos: Array, n_clip: int) -> tup
     mr = np.concatenate([ctx.lrot[c - 1 : c], lrot, ctx.lrot[c : c + 1]])
     mp = np.concatenate([ctx.lpos[c - 1 : c], lpos, ctx.lpos[c : c + 1]])
     u = np.linspace(0.0, 1.0, n + 2)
+    at = np.arange(1, n_clip + 1, dtype=np.float64) * (n + 1) / (n_clip + 1)
     if ctx.retarget is None:
         assert p.order is not None  # native
         inv = np.empty_like(p.order)
@@ -214,11 +228,14 @@ def back(p: RigPlan, ctx: Context, lrot: Array, lpos: Array, n_clip: int) -> tup
         # Clip joints are all model joints here; position channels keep their scale.
         cr[0], cp[0] = ctx.key0
         cr[-1], cp[-1] = ctx.key1
-    else:
-        cr, cp = ctx.retarget.to_clip(mr, mp, ctx.key0, ctx.key1, u)
-    cr = quat.unroll(cr, axis=0)
-    at = np.arange(1, n_clip + 1, dtype=np.float64) * (n + 1) / (n_clip + 1)
-    return resample(cr, cp, at)
+        return resample(quat.unroll(cr, axis=0), cp, at)
+    # The joints the model does not drive are the keys' interpolation, straight at the clip's
+    # times; the driven ones are resampled from the model's.
+    rt = ctx.retarget
+    out_rot, out_pos = interpolate_keys(ctx.key0, ctx.key1, at / (n + 1))
+    kr, kp = rt.to_clip_kept(mr, mp, ctx.key0, ctx.key1, u)
+    out_rot[:, rt.keep], out_pos[:, rt.keep] = resample(quat.unroll(kr, axis=0), kp, at)
+    return out_rot, out_pos
 
 
 def model_frames(n_clip: int, fps: float, model_fps: float) -> int:

@@ -1,9 +1,11 @@
-"""Small rotation-matrix kernels for the IK inner loops.
+"""Rotation matrices: small kernels for the loops that run on a few dozen rotations at a time.
 
-The solver works on arrays of a few dozen rotations (frames x chains), where numpy's per-call
-overhead (about a microsecond per operation) dominates the arithmetic. A 3x3 ``matmul`` is one
-call where a quaternion product is about forty, so the inner loops run on matrices and convert
-from and to quaternions once per solve. Matrices act on column vectors: ``apply(R, v) = R v``.
+Where an array holds a few dozen rotations (frames x joints of one level, frames x leg chains),
+numpy's per-call overhead dominates the arithmetic: a 3x3 ``matmul`` is one call where a
+quaternion product is about forty. The IK solver (:mod:`dmin.ik.ccd`) and the depth-level FK
+(:mod:`dmin.motion.fk_levels`) run their loops on matrices and convert from and to quaternions
+(:mod:`dmin.motion.quat`, (w, x, y, z)) once. Matrices act on column vectors:
+``apply(R, v) = R v``.
 """
 
 from __future__ import annotations
