@@ -15,6 +15,8 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import os
+import socket
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -63,7 +65,8 @@ class Task:
 @dataclass(frozen=True)
 class Outcome:
     """What a worker returns for a task: ``bvh`` (the transition, as ``dmin interpolate`` writes
-    it) or ``error`` (``"code: message"``); ``ms``: the row's share of its chunk's wall time."""
+    it) or ``error`` (``"code: message"``); ``ms``: the row's share of its chunk's wall time;
+    ``worker``: ``host:pid`` of the process that ran it."""
 
     index: int
     bvh: str | None = None
@@ -73,6 +76,7 @@ class Outcome:
     ik_applied: bool = False
     ms: float = 0.0
     error: str | None = None
+    worker: str = ""
 
 
 @dataclass(frozen=True)
@@ -344,12 +348,15 @@ class Worker:
             for k, r in zip(slots, done, strict=True):
                 results[k] = r
         ms = 1000.0 * (time.perf_counter() - t0) / max(1, len(tasks))
+        me = f"{socket.gethostname()}:{os.getpid()}"
         out = []
         for t, r in zip(tasks, results, strict=True):
             if isinstance(r, str):
-                out.append(Outcome(t.index, ms=ms, error=r))
+                out.append(Outcome(t.index, ms=ms, error=r, worker=me))
             elif isinstance(r, BaseException):
-                out.append(Outcome(t.index, ms=ms, error=_error(r)))
+                out.append(Outcome(t.index, ms=ms, error=_error(r), worker=me))
             else:
-                out.append(Outcome(t.index, r.bvh, r.frames, r.frames_source, r.method, r.ik_applied, ms))
+                out.append(
+                    Outcome(t.index, r.bvh, r.frames, r.frames_source, r.method, r.ik_applied, ms, worker=me)
+                )
         return out

@@ -43,6 +43,7 @@ FIELDS = (
     "method",
     "ik_applied",
     "ms",
+    "worker",
     "error",
 )
 CLIP_CACHE = 512  # clip texts kept by the driver (a library's clips recur over many rows)
@@ -171,6 +172,7 @@ def _record(row: Row, status: str, out: Outcome | None = None, error: str | None
         rec.update({k: o[k] for k in ("frames", "frames_source", "method", "ik_applied")})
     if out is not None:
         rec["ms"] = round(out.ms, 3)
+        rec["worker"] = out.worker or None
         error = error or out.error
     rec["error"] = error
     return rec
