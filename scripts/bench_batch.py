@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from dmin.motion.bvh import read_bvh
-from dmin.service.bulk import Model, Outcome, Row, Task
+from dmin.service.bulk import Outcome, Row, Task, worker_settings
 from dmin.service.bulk_job import Backend, local_backend, run_job
 from dmin.service.settings import EXAMPLES_DIR, Settings
 
@@ -107,8 +107,8 @@ def main() -> int:
 
     configs: list[tuple[str, int, Any]] = [
         # As `dmin batch -j N` sizes them: the cores a process does not need run its forward passes.
-        ("local processes", 1, lambda: local_backend(Model.from_settings(settings, max(1, cores // 1)), 1)),
-        ("local processes", 2, lambda: local_backend(Model.from_settings(settings, max(1, cores // 2)), 2)),
+        ("local processes", 1, lambda: local_backend(worker_settings(settings, max(1, cores // 1)), 1)),
+        ("local processes", 2, lambda: local_backend(worker_settings(settings, max(1, cores // 2)), 2)),
     ]
     ray: Any = None
     if not args.no_ray:
@@ -121,7 +121,7 @@ def main() -> int:
 
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
         configs.append(
-            ("Ray, local instance", 2, lambda: ray_backend("auto", Model.from_settings(settings, 1), 2))
+            ("Ray, local instance", 2, lambda: ray_backend("auto", worker_settings(settings, 1), 2))
         )
 
     results: list[dict[str, Any]] = []

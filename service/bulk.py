@@ -21,7 +21,10 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
+
+if TYPE_CHECKING:
+    from dmin.service.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -79,37 +82,11 @@ class Outcome:
     worker: str = ""
 
 
-@dataclass(frozen=True)
-class Model:
-    """How a worker builds its session: the ONNX pair and the service settings that shape
-    results (picklable, so that it travels to worker processes and Ray actors)."""
-
-    generator_path: Path
-    ain_path: Path
-    intra_threads: int = 1
-    inter_threads: int = 1
-    batch_threads: int = 1
-    max_frames: int = 20_000
-    max_joints: int = 512
-    max_bytes: int = 16 * 1024 * 1024
-    max_gap: int | None = None
-    inplace: bool = True
-
-    @classmethod
-    def from_settings(cls, s: Any, batch_threads: int = 1) -> Model:
-        """From a :class:`~dmin.service.settings.Settings` (the ``DMIN_*`` variables)."""
-        return cls(
-            generator_path=Path(s.generator_path),
-            ain_path=Path(s.ain_path),
-            intra_threads=s.ort_intra_op_threads,
-            inter_threads=s.ort_inter_op_threads,
-            batch_threads=batch_threads,
-            max_frames=s.max_frames,
-            max_joints=s.max_joints,
-            max_bytes=s.max_body_bytes,
-            max_gap=s.max_gap,
-            inplace=s.inplace_gate,
-        )
+def worker_settings(settings: Settings, batch_threads: int = 1) -> Settings:
+    """The service's settings (the ``DMIN_*`` variables: model files, limits, threads) as a
+    worker runs them: the server's, but with its own number of batch threads (a worker's share
+    of the cores). Settings pickle, so they travel to worker processes and Ray actors."""
+    return settings.model_copy(update={"batch_threads": batch_threads})
 
 
 # ---------------------------------------------------------------- manifest
@@ -295,21 +272,18 @@ def _error(exc: BaseException) -> str:
 
 
 class Worker:
-    """One model session: builds the Engine and Pipeline once, then runs chunks of tasks."""
+    """One model session (the service's Engine and Pipeline, built once), for chunks of tasks."""
 
-    def __init__(self, model: Model) -> None:
-        from dmin.service.clips import ClipLimits
-        from dmin.service.engine import Engine
-        from dmin.service.pipeline import Pipeline
+    def __init__(self, settings: Settings) -> None:
+        from dmin.service.state import ServiceState
 
-        m = model
-        self.engine = Engine(
-            m.generator_path, m.ain_path, m.intra_threads, m.inter_threads, batch_threads=m.batch_threads
-        )
-        self.engine.warm_up()
-        self.pipeline = Pipeline(
-            self.engine, ClipLimits(m.max_frames, m.max_joints, m.max_bytes), m.max_gap, inplace=m.inplace
-        )
+        # The server's own construction of the engine and pipeline (limits, gates, threads), so
+        # that a row gives what POST /interpolate gives.
+        state = ServiceState(settings)
+        state.load()
+        assert state.engine is not None and state.pipeline is not None
+        state.engine.warm_up()
+        self.engine, self.pipeline = state.engine, state.pipeline
 
     def run(self, tasks: list[Task]) -> list[Outcome]:
         """One outcome per task, in order. The valid ones run as one ``interpolate_batch`` call

@@ -85,7 +85,7 @@ def _cores() -> int:
 
 
 def _batch(args: argparse.Namespace) -> int:
-    from dmin.service.bulk import ManifestError, Model, folder_rows, read_manifest, with_defaults
+    from dmin.service.bulk import ManifestError, folder_rows, read_manifest, with_defaults, worker_settings
     from dmin.service.bulk_job import local_backend, run_job
     from dmin.service.cli import _settings
 
@@ -124,12 +124,11 @@ def _batch(args: argparse.Namespace) -> int:
     if args.ray is not None:
         from dmin.service.bulk_ray import ray_backend
 
-        backend = ray_backend(args.ray, Model.from_settings(settings, batch_threads=1), args.bulk_workers)
+        backend = ray_backend(args.ray, worker_settings(settings, batch_threads=1), args.bulk_workers)
     else:
         n = args.bulk_workers or _cores()
         # The cores left over by the processes run the forward passes of each one's batches.
-        model = Model.from_settings(settings, batch_threads=max(1, _cores() // n))
-        backend = local_backend(model, n)
+        backend = local_backend(worker_settings(settings, batch_threads=max(1, _cores() // n)), n)
     s = run_job(rows, args.out, backend, args.chunk_size, args.progress)
     sys.stdout.write(
         f"{args.out}: {s.rows} rows, {s.written} written, {s.skipped} already there, {s.failed} failed "

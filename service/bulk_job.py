@@ -24,9 +24,12 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from dmin.service.bulk import Model, Outcome, Row, Task, Worker
+from dmin.service.bulk import Outcome, Row, Task, Worker
+
+if TYPE_CHECKING:
+    from dmin.service.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +77,9 @@ class Summary:
 _WORKER: Worker | None = None  # the one model session of a worker process
 
 
-def _init_process(model: Model) -> None:
+def _init_process(settings: Settings) -> None:
     global _WORKER
-    _WORKER = Worker(model)
+    _WORKER = Worker(settings)
 
 
 def _run_in_process(tasks: list[Task]) -> list[Outcome]:
@@ -89,13 +92,13 @@ def failed(tasks: list[Task], exc: BaseException) -> list[Outcome]:
     return [Outcome(t.index, error=f"worker_failed: {type(exc).__name__}: {exc}") for t in tasks]
 
 
-def local_backend(model: Model, workers: int) -> Backend:
+def local_backend(settings: Settings, workers: int) -> Backend:
     """``workers`` processes on this machine, one model session each; 1 runs in this process.
     At most two chunks per process are in flight (bounded memory, busy workers)."""
 
     def run(chunks: Iterable[list[Task]]) -> Iterator[list[Outcome]]:
         if workers <= 1:
-            w = Worker(model)
+            w = Worker(settings)
             for c in chunks:
                 yield w.run(c)
             return
@@ -104,7 +107,7 @@ def local_backend(model: Model, workers: int) -> Backend:
         # spawn, not fork: the driver has threads (the progress bar's) that fork would copy.
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_init_process, initargs=(model,)
+            workers, mp_context=ctx, initializer=_init_process, initargs=(settings,)
         ) as pool:
             it = iter(chunks)
             running: dict[Future[list[Outcome]], list[Task]] = {}

@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from dmin.service.bulk import Model, Outcome, Task, Worker
+from dmin.service.bulk import Outcome, Task, Worker
 from dmin.service.bulk_job import Backend, failed
+
+if TYPE_CHECKING:
+    from dmin.service.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -25,8 +28,8 @@ IN_FLIGHT = 2  # chunks per actor: one running, one queued so the actor never wa
 class _Session:
     """The actor's body: one Worker (Engine + Pipeline) for the actor's lifetime."""
 
-    def __init__(self, model: Model) -> None:
-        self.worker = Worker(model)
+    def __init__(self, settings: Settings) -> None:
+        self.worker = Worker(settings)
 
     def run(self, tasks: list[Task]) -> list[Outcome]:
         return self.worker.run(tasks)
@@ -51,7 +54,7 @@ def _connect(address: str, workers: int | None) -> tuple[Any, bool]:
     return ray, True
 
 
-def ray_backend(address: str, model: Model, workers: int | None = None) -> Backend:
+def ray_backend(address: str, settings: Settings, workers: int | None = None) -> Backend:
     """A backend of ``workers`` actors (default: one per CPU of the cluster), 1 CPU each."""
 
     def run(chunks: Iterable[list[Task]]) -> Iterator[list[Outcome]]:
@@ -59,7 +62,7 @@ def ray_backend(address: str, model: Model, workers: int | None = None) -> Backe
         try:
             n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
             actor_cls = ray.remote(num_cpus=1)(_Session)
-            actors = [actor_cls.remote(model) for _ in range(n)]
+            actors = [actor_cls.remote(settings) for _ in range(n)]
             log.info("ray: %d workers", n)
             yield from _dispatch(ray, actors, chunks)
             for a in actors:

@@ -22,7 +22,6 @@ import pytest
 from dmin.motion.bvh import read_bvh
 from dmin.service.bulk import (
     ManifestError,
-    Model,
     Outcome,
     Row,
     Task,
@@ -31,6 +30,7 @@ from dmin.service.bulk import (
     with_defaults,
 )
 from dmin.service.bulk_job import RESULTS_TABLE, Backend, local_backend, run_job
+from dmin.service.settings import Settings
 from readiness import wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,8 +42,9 @@ CMU = FIXTURES / "cmu" / "salsa_01_cut.bvh"
 
 
 @pytest.fixture(scope="module")
-def model(onnx_pair: tuple[Path, Path]) -> Model:
-    return Model(*onnx_pair)
+def settings(onnx_pair: tuple[Path, Path]) -> Settings:
+    """The service settings of the workers (one batch thread each, as ``dmin batch -j 2``)."""
+    return Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], batch_threads=1)
 
 
 def _table(out: Path) -> list[dict[str, str]]:
@@ -173,7 +174,7 @@ def test_folder_pairs_and_defaults(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- running
 
 
-def test_bad_rows_are_reported_not_fatal(tmp_path: Path, model: Model) -> None:
+def test_bad_rows_are_reported_not_fatal(tmp_path: Path, settings: Settings) -> None:
     rows = [
         Row(0, WALK, WAVE, 10, {}, "good.bvh"),
         Row(1, tmp_path / "missing.bvh", WAVE, 10, {}, "missing.bvh"),
@@ -182,7 +183,7 @@ def test_bad_rows_are_reported_not_fatal(tmp_path: Path, model: Model) -> None:
         Row(4, None, None, name="bad-row.bvh", error="bad_row: job.csv line 6: after is missing"),
         Row(5, WAVE, WALK, None, {"method": "slerp"}, "good-ain.bvh"),
     ]
-    s = run_job(rows, tmp_path / "out", local_backend(model, 1), chunk_size=4, progress=False)
+    s = run_job(rows, tmp_path / "out", local_backend(settings, 1), chunk_size=4, progress=False)
     assert (s.rows, s.written, s.skipped, s.failed) == (6, 2, 0, 4)
     t = _table(tmp_path / "out")
     assert [r["row"] for r in t] == [str(i) for i in range(6)]
@@ -203,15 +204,15 @@ def test_bad_rows_are_reported_not_fatal(tmp_path: Path, model: Model) -> None:
     assert read_bvh(tmp_path / "out" / "good.bvh").num_frames == 10
 
 
-def test_resume_skips_written_rows(tmp_path: Path, model: Model) -> None:
+def test_resume_skips_written_rows(tmp_path: Path, settings: Settings) -> None:
     out = tmp_path / "out"
     rows = _rows(_pairs()[:4]) + [Row(4, tmp_path / "later.bvh", WAVE, 10, {}, "later.bvh")]
-    first = run_job(rows, out, local_backend(model, 1), chunk_size=2, progress=False)
+    first = run_job(rows, out, local_backend(settings, 1), chunk_size=2, progress=False)
     assert (first.written, first.failed) == (4, 1)
     before = {p.name: p.read_text() for p in out.glob("*.bvh")}
     (out / rows[1].name).unlink()  # as if the job had been stopped before this row
     shutil.copy(WALK, tmp_path / "later.bvh")  # the failed row can run now
-    counting = Counting(local_backend(model, 1))
+    counting = Counting(local_backend(settings, 1))
     second = run_job(rows, out, counting, chunk_size=2, progress=False)
     assert sorted(counting.sent) == [1, 4]
     assert (second.written, second.skipped, second.failed) == (2, 3, 0)
@@ -220,7 +221,7 @@ def test_resume_skips_written_rows(tmp_path: Path, model: Model) -> None:
     assert t[0]["frames"] == "10" and t[0]["method"] == "dmin"  # the earlier run's record
     assert (out / rows[1].name).read_text() == before[rows[1].name]
     assert not list(out.glob(".*.tmp"))
-    third = Counting(local_backend(model, 1))
+    third = Counting(local_backend(settings, 1))
     assert run_job(rows, out, third, progress=False).skipped == 5 and third.sent == []
 
 
@@ -247,7 +248,9 @@ def _same_motion(a: str, b: str) -> None:
     np.testing.assert_allclose(ma.lpos, mb.lpos, atol=1e-3)
 
 
-def test_outputs_equal_post_interpolate(tmp_path: Path, model: Model, onnx_pair: tuple[Path, Path]) -> None:
+def test_outputs_equal_post_interpolate(
+    tmp_path: Path, settings: Settings, onnx_pair: tuple[Path, Path]
+) -> None:
     from dmin.service.app import create_app
     from dmin.service.settings import Settings
     from fastapi.testclient import TestClient
@@ -256,9 +259,9 @@ def test_outputs_equal_post_interpolate(tmp_path: Path, model: Model, onnx_pair:
     frames = [10, 30, 10, 45]
     rows = [Row(i, a, b, n, {}, f"{i}.bvh") for i, ((a, b), n) in enumerate(zip(pairs, frames, strict=True))]
     no_ik = [Row(r.index, r.before, r.after, r.frames, {"ik": False}, r.name) for r in rows]
-    one = run_job(rows, tmp_path / "one", local_backend(model, 1), chunk_size=1, progress=False)
-    chunked = run_job(rows, tmp_path / "chunked", local_backend(model, 1), chunk_size=4, progress=False)
-    plain = run_job(no_ik, tmp_path / "no-ik", local_backend(model, 1), chunk_size=4, progress=False)
+    one = run_job(rows, tmp_path / "one", local_backend(settings, 1), chunk_size=1, progress=False)
+    chunked = run_job(rows, tmp_path / "chunked", local_backend(settings, 1), chunk_size=4, progress=False)
+    plain = run_job(no_ik, tmp_path / "no-ik", local_backend(settings, 1), chunk_size=4, progress=False)
     assert one.written == chunked.written == plain.written == 4
     with TestClient(create_app(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1]))) as client:
         wait_ready(client)
@@ -274,8 +277,8 @@ def test_outputs_equal_post_interpolate(tmp_path: Path, model: Model, onnx_pair:
             )
 
 
-def _reference(tmp_path: Path, model: Model, rows: list[Row], chunk: int) -> dict[str, str]:
-    run_job(rows, tmp_path / "reference", local_backend(model, 1), chunk_size=chunk, progress=False)
+def _reference(tmp_path: Path, settings: Settings, rows: list[Row], chunk: int) -> dict[str, str]:
+    run_job(rows, tmp_path / "reference", local_backend(settings, 1), chunk_size=chunk, progress=False)
     return {r.name: (tmp_path / "reference" / r.name).read_text() for r in rows}
 
 
@@ -288,10 +291,10 @@ def _check_against(out: Path, rows: list[Row], want: dict[str, str]) -> set[str]
     return {r["worker"] for r in t}
 
 
-def test_two_local_processes(tmp_path: Path, model: Model) -> None:
+def test_two_local_processes(tmp_path: Path, settings: Settings) -> None:
     rows = _rows(_pairs() * 2)
-    want = _reference(tmp_path, model, rows, chunk=3)
-    s = run_job(rows, tmp_path / "out", local_backend(model, 2), chunk_size=3, progress=False)
+    want = _reference(tmp_path, settings, rows, chunk=3)
+    s = run_job(rows, tmp_path / "out", local_backend(settings, 2), chunk_size=3, progress=False)
     assert (s.written, s.failed) == (len(rows), 0)
     workers = _check_against(tmp_path / "out", rows, want)
     assert 1 <= len(workers) <= 2 and not any(w.endswith(f":{os.getpid()}") for w in workers)
@@ -334,13 +337,13 @@ def local_ray() -> Iterator[Any]:
         ray.shutdown()
 
 
-def test_ray_local_instance(tmp_path: Path, model: Model, local_ray: Any) -> None:
+def test_ray_local_instance(tmp_path: Path, settings: Settings, local_ray: Any) -> None:
     from dmin.service.bulk_ray import ray_backend
 
     rows = _rows(_pairs() * 2) + [Row(12, WALK, CMU, 10, {}, "mismatch.bvh")]
-    want = _reference(tmp_path, model, rows[:-1], chunk=3)
+    want = _reference(tmp_path, settings, rows[:-1], chunk=3)
     # "auto" with Ray already initialised in this process: that instance (2 CPUs), kept running.
-    s = run_job(rows, tmp_path / "out", ray_backend("auto", model, workers=2), chunk_size=3, progress=False)
+    s = run_job(rows, tmp_path / "out", ray_backend("auto", settings, workers=2), chunk_size=3, progress=False)
     assert local_ray.is_initialized()
     assert (s.written, s.failed) == (len(rows) - 1, 1)
     t = _table(tmp_path / "out")
