@@ -17,6 +17,7 @@ from dmin.service import __version__
 from dmin.service.bench import CLIP_PAIR
 from dmin.service.deps import require_token
 from dmin.service.errors import APIError, install_handlers
+from dmin.service.memory import limit_malloc_arenas
 from dmin.service.middleware import BodyLimitMiddleware, ObservabilityMiddleware
 from dmin.service.routes import benchmark, health, interpolate, length, metrics, model, rig, ui
 from dmin.service.schemas import BatchRequest, InterpolateRequest, LengthRequest
@@ -104,23 +105,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     app.add_middleware(ObservabilityMiddleware, metrics=state.metrics)
     return app
-
-
-_M_ARENA_MAX = -8  # glibc <malloc.h>
-
-
-def limit_malloc_arenas(n: int) -> bool:
-    """Cap glibc's malloc arenas for the threads created from now on (``mallopt``; the same as
-    MALLOC_ARENA_MAX=n in the environment). Under load at concurrency 32 this keeps the server
-    at ~215 MB instead of ~310 MB (docs/benchmarks.md, "Load"). False where there is no glibc."""
-    import ctypes
-
-    # The process's own symbols (libc included): no ctypes.util.find_library, which runs
-    # ldconfig in a subprocess at every start.
-    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
-    if mallopt is None:  # macOS, Windows: no mallopt
-        return False
-    return bool(mallopt(_M_ARENA_MAX, int(n)))
 
 
 def _openapi_schema(app: FastAPI) -> dict[str, Any]:

@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 from dmin.service.errors import APIError, from_validation_error
 from fastapi import Request
+from fastapi.concurrency import run_in_threadpool
 from orjson import loads as _loads
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import FormData
@@ -134,6 +135,28 @@ def load_json(body: bytes, depth_limit: int) -> Any:
     return obj
 
 
+# Bodies from this size are parsed in a worker thread: the depth scan, orjson and pydantic hold
+# the GIL and the event loop for as long as the body is large, and /health and every other
+# connection wait meanwhile. Below it the thread hop costs more than the parse.
+OFF_LOOP_FROM = 64 * 1024
+
+
+async def parse_body(request: Request, model: type[M], depth_limit: int) -> M:
+    """The request's JSON body as ``model`` (:func:`parse_model`), off the event loop when large."""
+    body = await request.body()
+    if len(body) < OFF_LOOP_FROM:
+        return parse_model(body, model, depth_limit)
+    return await run_in_threadpool(parse_model, body, model, depth_limit)
+
+
+async def load_body(request: Request, depth_limit: int) -> Any:
+    """The request's JSON body as Python objects (:func:`load_json`), off the event loop when large."""
+    body = await request.body()
+    if len(body) < OFF_LOOP_FROM:
+        return load_json(body, depth_limit)
+    return await run_in_threadpool(load_json, body, depth_limit)
+
+
 def validate(obj: Any, model: type[M], loc: tuple[str, ...] = ("body",)) -> M:
     try:
         return model.model_validate(obj)
@@ -228,7 +251,13 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
                 )
             raw = await part.read() if hasattr(part, "read") else str(part).encode()
             try:
-                text = raw.decode("utf-8-sig") if isinstance(raw, bytes) else raw
+                text = (
+                    raw
+                    if not isinstance(raw, bytes)
+                    else raw.decode("utf-8-sig")
+                    if len(raw) < OFF_LOOP_FROM
+                    else await run_in_threadpool(raw.decode, "utf-8-sig")
+                )
             except UnicodeDecodeError:
                 raise APIError(
                     422, "invalid_bvh", f"{key}: the file is not UTF-8 text", {"clip": key}
@@ -264,4 +293,6 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
             obj[key] = v
     finally:
         await form.close()
-    return validate(obj, model)
+    if sum(len(v["bvh"]) for v in (obj["before"], obj["after"])) < OFF_LOOP_FROM:
+        return validate(obj, model)
+    return await run_in_threadpool(validate, obj, model)

@@ -1,7 +1,9 @@
 """Pure ASGI middleware (no BaseHTTPMiddleware: it buffers and costs a task per request).
 
 - :class:`BodyLimitMiddleware` refuses a body over the limit before it is read: from its
-  Content-Length when it has one, else by counting the bytes as they stream in.
+  Content-Length when it has one, else by counting the bytes as they stream in. After a
+  request that moved a megabyte or more it has glibc give the freed memory back
+  (:func:`service.memory.release_soon`).
 - :class:`ObservabilityMiddleware` gives each request an id (``X-Request-ID``), records the
   Prometheus request metrics by route template, and turns any exception that escaped the app
   into a 500 in the error shape, logged with the id, so that the process keeps serving.
@@ -17,6 +19,7 @@ import re
 import time
 from typing import Any
 
+from dmin.service import memory
 from dmin.service.errors import APIError, BodyTooLarge, error_content
 from dmin.service.metrics import Metrics
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -83,11 +86,14 @@ class BodyLimitMiddleware:
             return message
 
         started = False
+        sent = 0
 
         async def tracked_send(message: Message) -> None:
-            nonlocal started
+            nonlocal started, sent
             if message["type"] == "http.response.start":
                 started = True
+            elif message["type"] == "http.response.body":
+                sent += len(message.get("body", b""))
             await send(message)
 
         try:
@@ -97,6 +103,10 @@ class BodyLimitMiddleware:
             if started:
                 raise
             await _send_json(send, 413, error_content(exc.code, exc.message, exc.details, rid))
+        finally:
+            # The request's buffers are garbage now; glibc would keep their pages (service.memory).
+            if received + sent >= memory.TRIM_FROM:
+                memory.release_soon()
 
 
 class ObservabilityMiddleware:

@@ -367,9 +367,34 @@ def test_ain_chooses_a_class(pipeline: Pipeline, engine: Engine) -> None:
 
 
 def test_short_clips_are_padded(pipeline: Pipeline) -> None:
-    short = read_bvh(WALK).slice(0, 3)
-    resp = pipeline.interpolate(_req(before=BVHClip(bvh=write_bvh(short)), frames=12))
-    assert resp.frames == 12
+    """A clip shorter than the context repeats its edge frame: the first frame of a short
+    before clip, the last of a short after clip. The same clips padded by hand (long enough to
+    need nothing) give the same transition and the same AIN answer; padding with the other edge
+    does not (the AIN reads every context frame; the generator leans on the keys)."""
+    walk, wave = read_bvh(WALK), read_bvh(WAVE)
+    c = pipeline.context
+    # Frames far apart, so that the two edges differ.
+    before = walk.with_frames(walk.lrot[[5, 15, 25]], walk.lpos[[5, 15, 25]])
+    after = wave.with_frames(wave.lrot[[0, 20, 40]], wave.lpos[[0, 20, 40]])
+
+    def padded(m: object, at_start: bool, edge: int) -> BVHClip:
+        r, p = m.lrot, m.lpos  # type: ignore[attr-defined]
+        rr, pp = np.repeat(r[[edge]], c + 2 - len(r), 0), np.repeat(p[[edge]], c + 2 - len(r), 0)
+        r, p = (np.concatenate([rr, r]), np.concatenate([pp, p])) if at_start else (np.concatenate([r, rr]), np.concatenate([p, pp]))
+        return BVHClip(bvh=write_bvh(m.with_frames(r, p)))  # type: ignore[attr-defined]
+
+    def run(b: BVHClip, a: BVHClip) -> tuple[np.ndarray, np.ndarray]:
+        resp = pipeline.interpolate(_req(before=b, after=a, frames=12, ik=False))
+        assert resp.frames == 12
+        return np.asarray(resp.transition.rotations), np.asarray(pipeline.predict_length(b, a).probabilities)
+
+    rot, probs = run(BVHClip(bvh=write_bvh(before)), BVHClip(bvh=write_bvh(after)))
+    right_rot, right_probs = run(padded(before, True, 0), padded(after, False, -1))
+    # float32 inference and BVH's six decimals: the same input to ~0.1 degree at most.
+    assert _same_rotation(rot, right_rot) < 1e-5
+    np.testing.assert_allclose(probs, right_probs, atol=1e-5)
+    for wrong in (run(padded(before, True, -1), padded(after, False, -1)), run(padded(before, True, 0), padded(after, False, 0))):
+        assert np.abs(probs - wrong[1]).max() > 1e-4
 
 
 # ---------------------------------------------------------------- skeleton matching
@@ -759,3 +784,76 @@ def test_sibling_order_mismatch_names_the_joint(pipeline: Pipeline) -> None:
     d = e.value.details
     assert e.value.code == "skeleton_mismatch" and d["same_names_other_hierarchy"]
     assert d["first_difference"]["before"] == "UpperLeg_L" and d["first_difference"]["after"] == "UpperLeg_R"
+
+
+# ---------------------------------------------------------------- work budgets
+
+
+def _frames_of(text: str) -> int:
+    return read_bvh(text).num_frames
+
+
+def _budgeted(engine: Engine, **kw: int) -> Pipeline:
+    from dmin.service.clips import WorkBudget
+
+    return Pipeline(engine, ClipLimits(work=WorkBudget(**kw)))
+
+
+def test_a_transition_over_its_work_budget_is_422(engine: Engine) -> None:
+    joints = len(read_bvh(WALK).names)
+    read = joints * (_frames_of(WALK) + _frames_of(WAVE))
+    cost = read + joints * 30  # both clips read, 30 frames written
+    assert not isinstance(_budgeted(engine, max_work=cost).interpolate_batch([_req(frames=30)])[0], Exception)
+    out = _budgeted(engine, max_work=cost - 1).interpolate_batch([_req(frames=30)])[0]
+    assert isinstance(out, APIError) and (out.status, out.code) == (422, "too_much_work")
+    assert out.details == {"work": cost, "limit": cost - 1, "budget": "DMIN_MAX_WORK"}
+    assert "DMIN_MAX_WORK" in out.message
+    # The clips echoed in BVH count as written; the AIN's choice counts as the longest gap.
+    echo = _budgeted(engine, max_work=cost).interpolate_batch([_req(frames=30, output="bvh", include_context=True)])[0]
+    assert isinstance(echo, APIError) and echo.details["work"] == cost + read
+    ain = _budgeted(engine, max_work=cost).interpolate_batch([_req(frames=None)])[0]
+    assert isinstance(ain, APIError) and ain.details["work"] == read + joints * engine.max_gap
+    gen = _budgeted(engine, max_output=joints * 30 - 1).interpolate_batch([_req(frames=30)])[0]
+    assert isinstance(gen, APIError) and gen.details["budget"] == "DMIN_MAX_OUTPUT"
+
+
+def test_a_batch_is_charged_in_order_and_a_repeated_clip_once(engine: Engine) -> None:
+    joints = len(read_bvh(WALK).names)
+    read = joints * (_frames_of(WALK) + _frames_of(WAVE))
+    first = read + joints * 30
+    # The second item sends the same texts in the same roles: only its 30 frames cost more.
+    p = _budgeted(engine, max_batch_work=first + joints * 30)
+    out = p.interpolate_batch([_req(frames=30), _req(frames=30), _req(frames=1)], batch_request=True)
+    assert not isinstance(out[0], Exception) and not isinstance(out[1], Exception)
+    assert isinstance(out[2], APIError) and out[2].code == "too_much_work"
+    assert out[2].details["budget"] == "DMIN_MAX_BATCH_WORK"
+    # Other clips (the pair swapped) are read again: that item is over.
+    p = _budgeted(engine, max_batch_work=first + joints * 30)
+    out = p.interpolate_batch(
+        [_req(frames=30), _req(frames=30, before=BVHClip(bvh=WAVE), after=BVHClip(bvh=WALK))], batch_request=True
+    )
+    assert not isinstance(out[0], Exception)
+    assert isinstance(out[1], APIError) and out[1].details["work"] == 2 * first
+    # The response's generated frames, summed over the batch.
+    p = _budgeted(engine, max_output=joints * 50)
+    out = p.interpolate_batch([_req(frames=30), _req(frames=20), _req(frames=1)], batch_request=True)
+    assert [isinstance(o, APIError) for o in out] == [False, False, True]
+    assert isinstance(out[2], APIError) and out[2].details["budget"] == "DMIN_MAX_OUTPUT"
+    # Micro-batched separate requests are each their own budget.
+    assert not any(isinstance(o, Exception) for o in p.interpolate_batch([_req(frames=30)] * 3))
+
+
+def test_include_context_echoes_the_clips_without_converting_them(pipeline: Pipeline) -> None:
+    """The echoed clips are the client's own lines; an after clip whose header is spelled
+    otherwise is read whole again and written in the before clip's layout."""
+    b, a = read_bvh(WALK), read_bvh(WAVE)
+    out = pipeline.interpolate(_req(frames=12, output="bvh", include_context=True))
+    back = read_bvh(out.bvh)
+    assert back.num_frames == b.num_frames + 12 + a.num_frames
+    assert out.bvh.split("\n")[-a.num_frames - 1 : -1] == WAVE.strip().split("\n")[-a.num_frames :]
+    other = WAVE.replace("HIERARCHY", "HIERARCHY ", 1)  # same skeleton, another header text
+    odd = pipeline.interpolate(_req(frames=12, output="bvh", include_context=True, after=BVHClip(bvh=other)))
+    m = read_bvh(odd.bvh)
+    assert m.num_frames == back.num_frames
+    np.testing.assert_allclose(m.lpos[-a.num_frames :], a.lpos, atol=1e-5)
+    assert _same_rotation(m.lrot[-a.num_frames :], a.lrot) < 1e-9

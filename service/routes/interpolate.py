@@ -5,11 +5,13 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+import numpy as np
 from dmin.service.body import (
+    OFF_LOOP_FROM,
     is_json,
-    load_json,
+    load_body,
     media_type,
-    parse_model,
+    parse_body,
     read_interpolate_form,
     unsupported_media_type,
     validate,
@@ -77,7 +79,7 @@ async def interpolate(
             request, InterpolateRequest, settings.max_json_depth, settings.max_body_bytes
         )
     elif is_json(mt):
-        req = parse_model(await request.body(), InterpolateRequest, settings.max_json_depth)
+        req = await parse_body(request, InterpolateRequest, settings.max_json_depth)
     else:
         raise unsupported_media_type(mt, "application/json or multipart/form-data")
     # Concurrent requests are micro-batched; the CPU work runs in a worker thread, off the event
@@ -90,7 +92,16 @@ async def interpolate(
     if isinstance(out, Exception):
         raise out
     _count(state, out)
-    return JSONBytes(interpolate_payload(out))
+    if not _large(out):
+        return JSONBytes(interpolate_payload(out))
+    # A large response is serialised off the event loop, as its request was parsed.
+    return JSONBytes(await run_in_threadpool(lambda: dumps(interpolate_payload(out))))
+
+
+def _large(out: InterpolateResponse) -> bool:
+    """Whether a response's JSON is about body.OFF_LOOP_FROM bytes or more (a rotation's four
+    numbers are some 40 bytes of it)."""
+    return 40 * np.size(out.transition.rotations) // 4 >= OFF_LOOP_FROM or len(out.bvh or "") >= OFF_LOOP_FROM
 
 
 @router.post(
@@ -114,7 +125,7 @@ async def interpolate_batch(
     mt = media_type(request)
     if not is_json(mt):
         raise unsupported_media_type(mt, "application/json")
-    obj = load_json(await request.body(), settings.max_json_depth)
+    obj = await load_body(request, settings.max_json_depth)
     if not isinstance(obj, dict) or set(obj) != {"items"} or not isinstance(obj["items"], list):
         raise APIError(
             422,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dmin.service.body import is_json, media_type, parse_model, unsupported_media_type
+from dmin.service.body import is_json, media_type, parse_body, unsupported_media_type
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import ErrorResponse
 from dmin.service.schemas import LengthRequest, LengthResponse
@@ -29,5 +29,5 @@ async def predict_length(request: Request, pipeline: PipelineDep, settings: Sett
     mt = media_type(request)
     if not is_json(mt):
         raise unsupported_media_type(mt, "application/json")
-    req = parse_model(await request.body(), LengthRequest, settings.max_json_depth)
+    req = await parse_body(request, LengthRequest, settings.max_json_depth)
     return await run_in_threadpool(pipeline.predict_length, req.before, req.after, req.joint_map, req.up)

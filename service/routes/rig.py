@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from dmin.service import rigs
-from dmin.service.body import is_json, media_type, parse_model, unsupported_media_type
+from dmin.service.body import is_json, media_type, parse_body, unsupported_media_type
 from dmin.service.clips import parse_clip
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import APIError, ErrorResponse
@@ -81,7 +81,7 @@ async def rig(request: Request, pipeline: PipelineDep, settings: SettingsDep) ->
     mt = media_type(request)
     if not is_json(mt):
         raise unsupported_media_type(mt, "application/json")
-    req = parse_model(await request.body(), RigRequest, settings.max_json_depth)
+    req = await parse_body(request, RigRequest, settings.max_json_depth)
     return await run_in_threadpool(inspect_rig, pipeline, req)
 
 
