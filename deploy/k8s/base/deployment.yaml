@@ -78,12 +78,13 @@ spec:
                   key: token
             - name: PYTHONDONTWRITEBYTECODE
               value: "1"
-          # Sized from docs/benchmarks.md (docs/deploy.md, "Resources"): one process uses about
-          # one core and stays below 256 MiB resident under sustained load.
+          # Sized from docs/benchmarks.md (docs/deploy.md, "Resources"): one process is bound to
+          # about one core by the GIL; the request covers the largest resident size measured
+          # (a foreign rig under load) with headroom, the limit bounds a runaway.
           resources:
             requests:
               cpu: "1"
-              memory: 256Mi
+              memory: 320Mi
             limits:
               cpu: "2"
               memory: 512Mi
