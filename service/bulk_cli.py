@@ -129,7 +129,13 @@ def _batch(args: argparse.Namespace) -> int:
         n = args.bulk_workers or _cores()
         # The cores left over by the processes run the forward passes of each one's batches.
         backend = local_backend(worker_settings(settings, batch_threads=max(1, _cores() // n)), n)
-    s = run_job(rows, args.out, backend, args.chunk_size, args.progress)
+    from dmin.service.engine import ModelLoadError
+
+    try:
+        s = run_job(rows, args.out, backend, args.chunk_size, args.progress)
+    except ModelLoadError as exc:  # one in-process worker: a model that cannot load stops the job
+        sys.stderr.write(f"dmin batch: {exc}\n")
+        return 2
     sys.stdout.write(
         f"{args.out}: {s.rows} rows, {s.written} written, {s.skipped} already there, {s.failed} failed "
         f"({s.seconds:.1f} s, {s.per_second:.1f} transitions/s); see {args.out / 'results.csv'}\n"

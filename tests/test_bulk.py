@@ -300,6 +300,18 @@ def test_two_local_processes(tmp_path: Path, settings: Settings) -> None:
     assert 1 <= len(workers) <= 2 and not any(w.endswith(f":{os.getpid()}") for w in workers)
 
 
+def test_broken_workers_are_reported(tmp_path: Path, onnx_pair: tuple[Path, Path]) -> None:
+    """Worker processes that cannot even start (a model file gone after the job began) fail
+    their rows, reported; the job itself completes and the next run retries them."""
+    gone = tmp_path / "gone.onnx"
+    bad = Settings(generator_path=gone, ain_path=onnx_pair[1], batch_threads=1)
+    rows = _rows(_pairs()[:4])
+    s = run_job(rows, tmp_path / "out", local_backend(bad, 2), chunk_size=1, progress=False)
+    assert (s.written, s.failed) == (0, 4)
+    t = _table(tmp_path / "out")
+    assert all(r["status"] == "error" and r["error"].startswith("worker_failed:") for r in t), t
+
+
 def test_cli_folder_job(
     tmp_path: Path, onnx_pair: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -343,7 +355,9 @@ def test_ray_local_instance(tmp_path: Path, settings: Settings, local_ray: Any) 
     rows = _rows(_pairs() * 2) + [Row(12, WALK, CMU, 10, {}, "mismatch.bvh")]
     want = _reference(tmp_path, settings, rows[:-1], chunk=3)
     # "auto" with Ray already initialised in this process: that instance (2 CPUs), kept running.
-    s = run_job(rows, tmp_path / "out", ray_backend("auto", settings, workers=2), chunk_size=3, progress=False)
+    s = run_job(
+        rows, tmp_path / "out", ray_backend("auto", settings, workers=2), chunk_size=3, progress=False
+    )
     assert local_ray.is_initialized()
     assert (s.written, s.failed) == (len(rows) - 1, 1)
     t = _table(tmp_path / "out")
