@@ -59,15 +59,16 @@ def ray_backend(address: str, settings: Settings, workers: int | None = None) ->
 
     def run(chunks: Iterable[list[Task]]) -> Iterator[list[Outcome]]:
         ray, started = _connect(address, workers)
+        actors: list[Any] = []
         try:
             n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
             actor_cls = ray.remote(num_cpus=1)(_Session)
             actors = [actor_cls.remote(settings) for _ in range(n)]
             log.info("ray: %d workers", n)
             yield from _dispatch(ray, actors, chunks)
-            for a in actors:
-                ray.kill(a)
         finally:
+            for a in actors:  # their sessions go with them, on a shared cluster too
+                ray.kill(a)
             if started:
                 ray.shutdown()
 
