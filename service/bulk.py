@@ -171,8 +171,19 @@ def read_manifest(path: Path) -> list[Row]:
     return _csv(text, base, path.name)
 
 
+def _claim(row: Row, taken: set[str], where: str) -> Row:
+    """A row whose output name an earlier row has is an error (it would overwrite that file)."""
+    key = row.name.lower()  # case-insensitive file systems
+    if row.error is None and key in taken:
+        why = f"bad_row: {where}: name {row.name!r} is taken by an earlier row"
+        return Row(row.index, row.before, row.after, name=f"{row.index:06d}-invalid.bvh", error=why)
+    taken.add(key)
+    return row
+
+
 def _json_lines(text: str, base: Path, label: str) -> list[Row]:
     rows: list[Row] = []
+    taken: set[str] = set()
     for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
@@ -193,7 +204,7 @@ def _json_lines(text: str, base: Path, label: str) -> list[Row]:
                 )
             )
             continue
-        rows.append(make_row(len(rows), rec, base, where))
+        rows.append(_claim(make_row(len(rows), rec, base, where), taken, where))
     return rows
 
 
@@ -207,6 +218,7 @@ def _csv(text: str, base: Path, label: str) -> list[Row]:
         raise ManifestError(f"{label}: unknown columns {unknown} (allowed: {list(COLUMNS)})")
     reader.fieldnames = header
     rows: list[Row] = []
+    taken: set[str] = set()
     for rec in reader:
         if not any((v or "").strip() for k, v in rec.items() if k is not None):
             continue  # a blank line
@@ -222,7 +234,7 @@ def _csv(text: str, base: Path, label: str) -> list[Row]:
                 )
             )
             continue
-        rows.append(make_row(len(rows), dict(rec), base, where))
+        rows.append(_claim(make_row(len(rows), dict(rec), base, where), taken, where))
     return rows
 
 

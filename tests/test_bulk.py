@@ -100,9 +100,10 @@ def test_csv_manifest(tmp_path: Path) -> None:
         "clips/walk.bvh,clips/walk.bvh,,{bad,\n"
         "clips/walk.bvh,clips/walk.bvh,,,a/b\n"  # a name with a folder
         "clips/walk.bvh,clips/walk.bvh,,,,extra\n"
+        "clips/walk.bvh,clips/walk.bvh,,,MINE\n"  # the name of row 1 (on a case-insensitive disk)
     )
     rows = read_manifest(m)
-    assert [r.index for r in rows] == list(range(9))
+    assert [r.index for r in rows] == list(range(10))
     good, named = rows[0], rows[1]
     assert (
         good.error is None and good.before == clips / "walk.bvh" and good.frames == 30 and good.options == {}
@@ -118,7 +119,7 @@ def test_csv_manifest(tmp_path: Path) -> None:
         and "positive integer" in str(bad[4])
     )
     assert "unknown options ['output']" in str(bad[5]) and "not JSON" in str(bad[6])
-    assert "plain file name" in str(bad[7]) and "too many cells" in str(bad[8])
+    assert "plain file name" in str(bad[7]) and "too many cells" in str(bad[8]) and "is taken" in str(bad[9])
     assert len({r.name for r in rows}) == len(rows)
 
 
