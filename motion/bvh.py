@@ -176,6 +176,15 @@ def parse_bvh(text: str | bytes, limits: BVHLimits | None = None) -> Motion:
     return _build_motion(skel, values, frame_time)
 
 
+def parse_hierarchy(header: str, limits: BVHLimits | None = None) -> Motion:
+    """The skeleton of a BVH text's HIERARCHY part (the text before its MOTION line) as a
+    Motion with no frames, read and checked exactly as :func:`parse_bvh` reads it."""
+    limits = limits or DEFAULT_LIMITS
+    header = _decode(header, limits)  # NUL bytes and the size, as parse_bvh checks them first
+    skel = _parse_hierarchy(header, limits, eof_line=header.count("\n") + 1)
+    return _build_motion(skel, np.zeros((0, sum(len(c) for c in skel.channels))), 1.0)
+
+
 def _decode(text: str | bytes, limits: BVHLimits) -> str:
     if isinstance(text, bytes):
         if len(text) > limits.max_bytes:

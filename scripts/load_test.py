@@ -12,6 +12,16 @@ multipart files, with output bvh; /interpolate/batch (4 items); /predict-length;
 The server's RSS is read from /proc after a short warm-up (start) and at the end; the run stops
 by itself after --seconds (each request has a timeout; the server is terminated at the end).
 Prints a summary and writes JSON (--out). Only 127.0.0.1 is contacted.
+
+``--heavy`` measures the work budgets' other side instead: after --warmup seconds of the mix
+above at concurrency 2 (the warm RSS), ``--concurrency`` clients send the heaviest requests the
+default budgets accept (two 512-joint clips filling the body limit; the same with the clips
+echoed in BVH; a batch of 512-joint items up to DMIN_MAX_OUTPUT), pre-encoded, while one more
+client asks ``/health`` every 10 ms on its own connection. It prints the /health p50/p99/max
+during the load (target: p99 <= 50 ms) and the RSS every half second for 10 s after the last
+heavy request (target: back within 20% of the warm RSS by then):
+
+    python scripts/load_test.py --heavy --seconds 30 --concurrency 8 --out heavy.json
 """
 
 from __future__ import annotations
@@ -59,6 +69,139 @@ def requests_mix() -> list[tuple[str, str, dict[str, Any]]]:
     ]
 
 
+def chain_bvh(joints: int, frames: int, seed: int) -> str:
+    """A chain of ``joints`` joints (a root with six channels, the rest three), ``frames``
+    frames of one-digit angles: the most joint-frames a body of a given size can hold."""
+    lines = ["HIERARCHY", "ROOT j0", "{", "  OFFSET 0 0 0", "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    for j in range(1, joints):
+        lines += [f"JOINT j{j}", "{", "  OFFSET 0 1 0", "  CHANNELS 3 Zrotation Xrotation Yrotation"]
+    lines += ["End Site", "{", "  OFFSET 0 1 0", "}"] + ["}"] * joints
+    values = np.random.default_rng(seed).integers(0, 10, (frames, 6 + 3 * (joints - 1)))
+    rows = [" ".join(map(str, r)) for r in values.tolist()]
+    return "\n".join([*lines, "MOTION", f"Frames: {frames}", "Frame Time: 0.0333333", *rows]) + "\n"
+
+
+def heavy_mix() -> list[tuple[str, str, bytes]]:
+    """(name, path, JSON body) of the heaviest requests the default settings accept."""
+    from dmin.service.settings import Settings
+
+    s = Settings()
+    joints, gap = s.max_joints, 90
+    per_frame = 2 * (6 + 3 * (joints - 1)) + 1  # one digit and a space per channel, "\n" as two
+    # Two clips within the body limit and the work budget (read + the gap written).
+    big = min((s.max_body_bytes - 200 * joints) // (2 * per_frame), (s.max_work - joints * gap) // (2 * joints))
+    # Echoed in BVH, the clips count twice.
+    echo = min(big, (s.max_work - joints * gap) // (4 * joints))
+    items = s.max_output // (joints * gap)
+    one = chain_bvh(joints, 1, 2)
+
+    def body(obj: dict[str, Any]) -> bytes:
+        return json.dumps(obj).encode()
+
+    pair = {"before": {"bvh": chain_bvh(joints, big, 0)}, "after": {"bvh": chain_bvh(joints, big, 1)}}
+    ctx = {"before": {"bvh": chain_bvh(joints, echo, 0)}, "after": {"bvh": chain_bvh(joints, echo, 1)}}
+    item = {"before": {"bvh": one}, "after": {"bvh": one}, "frames": gap, "method": "slerp"}
+    return [
+        ("heavy-pair", "/interpolate", body({**pair, "frames": gap, "method": "slerp"})),
+        ("heavy-echo", "/interpolate", body({**ctx, "frames": gap, "method": "slerp", "output": "bvh", "include_context": True})),
+        ("heavy-batch", "/interpolate/batch", body({"items": [item] * items})),
+    ]
+
+
+def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]:
+    """Warm RSS, then the heavy mix at --concurrency with /health probed, then 10 s of RSS."""
+    mix = requests_mix()
+    heavy = heavy_mix()
+    stop_at = {"warm": False, "heavy": False, "probe": False}
+    lat: dict[str, list[float]] = {name: [] for name, _, _ in heavy}
+    health: list[float] = []
+    errors: list[str] = []
+    lock = threading.Lock()
+
+    def light(i: int) -> None:
+        order = itertools.cycle(mix[i:] + mix[:i])
+        with httpx.Client(base_url=base, timeout=60) as c:
+            while not stop_at["warm"]:
+                name, path, kw = next(order)
+                r = c.post(path, **kw) if kw else c.get(path)
+                if not ok(name, r):
+                    with lock:
+                        errors.append(f"{name}: {r.status_code} {r.text[:200]}")
+
+    def worker(i: int) -> None:
+        order = itertools.cycle(heavy[i % len(heavy) :] + heavy[: i % len(heavy)])
+        headers = {"content-type": "application/json"}
+        with httpx.Client(base_url=base, timeout=120) as c:
+            while not stop_at["heavy"]:
+                name, path, content = next(order)
+                t0 = time.perf_counter()
+                try:
+                    r = c.post(path, content=content, headers=headers)
+                    good = r.status_code == 200 and b'"error"' not in r.content
+                    why = f"{name}: {r.status_code} {r.text[:200]}"
+                except Exception as exc:  # noqa: BLE001 - counted as an error
+                    good, why = False, f"{name}: {exc!r}"
+                with lock:
+                    (lat[name].append(time.perf_counter() - t0) if good else errors.append(why))
+
+    def probe() -> None:
+        with httpx.Client(base_url=base, timeout=30) as c:
+            while not stop_at["probe"]:
+                t0 = time.perf_counter()
+                r = c.get("/health")
+                dt = time.perf_counter() - t0
+                if r.status_code == 200:
+                    health.append(dt)
+                time.sleep(max(0.0, 0.01 - dt))
+
+    warm = [threading.Thread(target=light, args=(i,), daemon=True) for i in range(2)]
+    for t in warm:
+        t.start()
+    time.sleep(args.warmup)
+    stop_at["warm"] = True
+    for t in warm:
+        t.join(70)
+    time.sleep(1.0)
+    rss_warm = rss_mb(pid)
+
+    prober = threading.Thread(target=probe, daemon=True)
+    prober.start()
+    threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(args.concurrency)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    peak = rss_warm
+    while time.perf_counter() - t0 < args.seconds:
+        time.sleep(0.25)
+        peak = max(peak, rss_mb(pid))
+    stop_at["heavy"] = True
+    for t in threads:
+        t.join(130)
+    stop_at["probe"] = True
+    prober.join(30)
+    # After the last heavy response: the RSS every half second for 10 s.
+    after = []
+    t1 = time.perf_counter()
+    while (dt := time.perf_counter() - t1) <= 10.0:
+        after.append((round(dt, 1), round(rss_mb(pid), 1)))
+        time.sleep(0.5)
+    ms = lambda a, q: round(1000 * float(np.percentile(a, q)), 1) if a else None  # noqa: E731
+    rss_10s = after[-1][1]
+    return {
+        "concurrency": args.concurrency,
+        "seconds": args.seconds,
+        "requests": {k: {"n": len(v), "p50_ms": ms(v, 50), "max_ms": ms(v, 100)} for k, v in lat.items()},
+        "errors": len(errors),
+        "first_errors": errors[:5],
+        "health": {"n": len(health), "p50_ms": ms(health, 50), "p99_ms": ms(health, 99), "max_ms": ms(health, 100)},
+        "rss_mb": {"warm": round(rss_warm, 1), "peak": round(peak, 1), "after_10s": rss_10s},
+        "rss_after_mb": after,
+        "rss_after_10s_vs_warm_pct": round(100 * (rss_10s - rss_warm) / rss_warm, 1),
+        "cpus": os.cpu_count(),
+        "loadavg_1m": round(os.getloadavg()[0], 2),
+    }
+
+
 def ok(name: str, r: httpx.Response) -> bool:
     if r.status_code != 200:
         return False
@@ -76,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--concurrency", type=int, default=32)
     ap.add_argument("--warmup", type=float, default=5.0, help="seconds of load before the start RSS")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--heavy", action="store_true", help="the heaviest accepted requests, /health and RSS (above)")
     args = ap.parse_args(argv)
 
     port = free_port()
@@ -91,6 +235,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         ready_s = time.perf_counter() - t_start
         rss_ready = rss_mb(proc.pid)
+        if args.heavy:
+            heavy = heavy_phase(base, proc.pid, args)
+            heavy["ready_s"] = round(ready_s, 2)
+            sys.stdout.write(json.dumps(heavy, indent=2) + "\n")
+            if args.out:
+                args.out.write_text(json.dumps(heavy, indent=2) + "\n")
+            good = heavy["errors"] == 0 and (heavy["health"]["p99_ms"] or 0) <= 50
+            return 0 if good and heavy["rss_after_10s_vs_warm_pct"] <= 20 else 1
 
         mix = requests_mix()
         lock = threading.Lock()

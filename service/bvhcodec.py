@@ -2,13 +2,13 @@
 
 Clients send the same skeleton in every request, and parsing its HIERARCHY is most of the cost
 of :func:`motion.bvh.read_bvh` on a short clip (~1-2 ms for a Bandai header). :class:`BVHCodec`
-keeps an LRU of the headers it has seen. A header it has not seen goes through ``read_bvh``
-(which then also reports every error, with its line). For a known header only the MOTION block
+keeps an LRU of the headers it has seen. A header it has not seen is read alone
+(:func:`motion.bvh.parse_hierarchy`, the reader's own code) and cached. Then only the MOTION block
 is read here, with the same channel mapping and the same :func:`motion.quat.from_euler` as
 ``read_bvh``, so the frames are identical (tests check it bit for bit); every frame is parsed
 as numbers, but only the frames the request needs become quaternions (the transition reads 10
 frames on each side). Whenever the fast path meets anything unusual it hands the whole text to
-``read_bvh``, so errors always come from the one reader.
+``read_bvh`` (so does a header that does not parse), so errors always come from the one reader.
 
 Writing reuses the client's own header text verbatim and writes the frames with the column
 layout and number format of :func:`motion.bvh.write_bvh` (both through
@@ -26,7 +26,16 @@ from typing import cast
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.bvh import NUMBER, BVHError, BVHLimits, count, format_rows, load_values, parse_bvh
+from dmin.motion.bvh import (
+    NUMBER,
+    BVHError,
+    BVHLimits,
+    count,
+    format_rows,
+    load_values,
+    parse_bvh,
+    parse_hierarchy,
+)
 from dmin.motion.clip import POSITION_CHANNELS, Motion
 from orjson import loads as _loads
 
@@ -261,10 +270,30 @@ class BVHCodec:
             skel = self._cache.get(header)
             if skel is not None:
                 self._cache.move_to_end(header)
+        if skel is None:
+            skel = self._learn(header, limits)
         if skel is None or len(skel.template.names) > limits.max_joints:
             return self._slow(text, limits, header, keep)
         fast = self._read_frames(skel, text, end, limits, keep)
         return fast if fast is not None else self._slow(text, limits, header, keep)
+
+    def _learn(self, header: str, limits: BVHLimits) -> Skeleton | None:
+        """A new header's skeleton, from the header alone: its frames then take the fast path
+        like a known header's (read_bvh converted every frame of the file, in calls that hold
+        the GIL for as long as the file is long). None when read_bvh should see the file."""
+        try:
+            m = parse_hierarchy(header, limits)
+        except BVHError:
+            return None  # read_bvh reports it, with its line
+        if not m.channels or not any(m.channels):
+            return None
+        skel = _skeleton(m, header)
+        with self._lock:
+            self._cache[header] = skel
+            self._cache.move_to_end(header)
+            while len(self._cache) > self._max:
+                self._cache.popitem(last=False)
+        return skel
 
     def _slow(
         self, text: str, limits: BVHLimits, header: str | None, keep: Keep | None = None
