@@ -92,3 +92,6 @@ class Batcher:
             for j, r in zip(live, results, strict=True):
                 if not j.future.done():
                     j.future.set_result(r)
+            # Not kept while waiting for the next batch: a large request and its response would
+            # stay in memory as long as this worker is idle.
+            del jobs, live, results, j, r

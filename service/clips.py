@@ -39,7 +39,7 @@ class WorkBudget:
 
     max_work: int = 4_000_000
     max_batch_work: int = 6_000_000
-    max_output: int = 1_000_000
+    max_output: int = 500_000
 
 
 def too_much_work(what: str, cost: int, limit: int, setting: str) -> APIError:

@@ -37,7 +37,9 @@ def _libc() -> Any:
 
 _LIBC = _libc()
 _TRIM = getattr(_LIBC, "malloc_trim", None)
-_trimming = threading.Lock()
+_wanted = threading.Event()
+_started = threading.Lock()
+_thread: threading.Thread | None = None
 
 
 def limit_malloc_arenas(n: int) -> bool:
@@ -59,21 +61,28 @@ def release() -> bool:
     return bool(_TRIM(0))
 
 
-def _release_once() -> None:
-    try:
-        release()
-    finally:
-        _trimming.release()
+def _trimmer() -> None:
+    while True:
+        _wanted.wait()
+        # Cleared before the trim: a request that ends during it asks for one more, so the
+        # last heavy request is always followed by a trim that starts after its memory is free.
+        _wanted.clear()
+        try:
+            release()
+        except Exception:  # never let the trimmer die; the next request asks again
+            log.exception("malloc_trim failed")
 
 
 def release_soon() -> bool:
-    """:func:`release` in a background thread, unless one is already running (its trim covers
-    this request's memory too). Returns whether a thread was started."""
-    if _TRIM is None or not _trimming.acquire(blocking=False):
+    """:func:`release` in the background trimmer thread (started on first use): requests that
+    end while it trims get one more trim, not one each. False where there is no glibc."""
+    global _thread
+    if _TRIM is None:
         return False
-    try:
-        threading.Thread(target=_release_once, name="dmin-malloc-trim", daemon=True).start()
-    except RuntimeError:  # no new threads (interpreter shutting down)
-        _trimming.release()
-        return False
+    _wanted.set()
+    if _thread is None:
+        with _started:
+            if _thread is None:
+                _thread = threading.Thread(target=_trimmer, name="dmin-malloc-trim", daemon=True)
+                _thread.start()
     return True

@@ -67,7 +67,7 @@ class Settings(BaseSettings):
         6_000_000, ge=1, description="the same summed over one /interpolate/batch body (a repeated clip counted once)"
     )
     max_output: int = Field(
-        1_000_000, ge=1, description="joints x generated frames in one response, summed over a batch (bounds its size)"
+        500_000, ge=1, description="joints x generated frames in one response, summed over a batch (bounds its size)"
     )
     max_benchmark_runs: int = Field(200, ge=1, description="bound on GET /benchmark?runs=N")
     max_benchmark_work: int = Field(
