@@ -152,3 +152,79 @@ def test_from_euler_property(angles, order):
     q = quat.from_euler(np.array(angles), order)
     ref = Rotation.from_euler(order, angles, degrees=True).as_quat()
     assert abs(abs(float(quat.dot(q, np.r_[ref[3], ref[:3]]))) - 1.0) < 1e-12
+
+
+def test_slerp_matches_scipy_on_either_sign():
+    """scipy's Slerp (rotation vectors of the relative rotation: always the shorter arc) as the
+    reference, with b given in either sign: a 20 degree blend must never pass through 170."""
+    from scipy.spatial.transform import Slerp
+
+    rng = np.random.default_rng(7)
+    a = rand_quats(rng, (40,))
+    # Partners from 1 to 179 degrees away, half of them with the sign that points the long way.
+    angle = np.radians(np.linspace(1.0, 179.0, 40))
+    b = quat.mul(a, quat.from_angle_axis(angle, rng.normal(size=(40, 3))))
+    b = np.where((np.arange(40) % 2 == 0)[:, None], -b, b)
+    ts = np.array([0.0, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0])
+    for k in range(40):
+        ref = Slerp([0.0, 1.0], to_scipy(np.stack([a[k], b[k]])))(ts).as_quat()
+        got = quat.slerp(np.broadcast_to(a[k], (len(ts), 4)), np.broadcast_to(b[k], (len(ts), 4)), ts[:, None])
+        same_rotation(got, np.concatenate([ref[:, 3:], ref[:, :3]], axis=-1), atol=1e-10)
+    # Nearly equal rotations take the nlerp fallback: still on the arc.
+    tiny = quat.mul(a, quat.from_angle_axis(np.full(40, 1e-9), rng.normal(size=(40, 3))))
+    same_rotation(quat.slerp(a, -tiny, 0.5), a, atol=1e-12)
+
+
+def test_lerp_nlerp_and_align():
+    rng = np.random.default_rng(8)
+    a, b = rand_quats(rng, (10,)), rand_quats(rng, (10,))
+    np.testing.assert_allclose(quat.lerp(a, b, 0.25), 0.75 * a + 0.25 * b)
+    np.testing.assert_allclose(quat.nlerp(a, -b, 0.3), quat.nlerp(a, b, 0.3))  # sign-blind
+    far = np.where(quat.dot(a, b)[:, None] < 0, b, -b)  # every partner in the other hemisphere
+    np.testing.assert_allclose(quat.align(far, a), -far)
+    np.testing.assert_allclose(quat.align(-far, a), -far)
+
+
+def test_unroll_two_frames_and_leaves_its_input():
+    q = quat.normalize(np.array([[1.0, 0.2, 0.0, 0.0], [-1.0, -0.1, 0.0, 0.0]]))
+    before = q.copy()
+    u = quat.unroll(q)
+    np.testing.assert_allclose(u[1], -q[1])
+    np.testing.assert_array_equal(q, before)
+
+
+def test_angle_axis_values_and_unnormalised_axes():
+    q = quat.from_angle_axis(np.array([0.5, 2.0]), np.array([[0.0, 0.0, 3.0], [0.0, -2.0, 0.0]]))
+    np.testing.assert_allclose(q, [[np.cos(0.25), 0, 0, np.sin(0.25)], [np.cos(1.0), 0, -np.sin(1.0), 0]], atol=1e-12)
+    angle, axis = quat.to_angle_axis(q)
+    np.testing.assert_allclose(angle, [0.5, 2.0], atol=1e-12)
+    np.testing.assert_allclose(axis, [[0, 0, 1], [0, -1, 0]], atol=1e-12)
+    # Batched over more than one axis, as the IK and the rig step call it.
+    rng = np.random.default_rng(9)
+    qs = rand_quats(rng, (3, 5))
+    ang, ax = quat.to_angle_axis(qs)
+    np.testing.assert_allclose(np.linalg.norm(ax, axis=-1), 1.0, atol=1e-12)
+    same_rotation(quat.from_angle_axis(ang, ax), qs)
+
+
+def test_conversions_batched_over_several_axes():
+    rng = np.random.default_rng(10)
+    q = rand_quats(rng, (3, 4, 5))
+    np.testing.assert_allclose(quat.mul(quat.conj(q), q), quat.eye((3, 4, 5)), atol=1e-12)
+    same_rotation(quat.from_matrix(quat.to_matrix(q)), q)
+    for order in ORDERS:
+        same_rotation(quat.from_euler(quat.to_euler(q, order), order), q, atol=1e-12)
+
+
+def test_between_opposite_directions():
+    for v in ([1.0, 0, 0], [0, 0, 2.0], [0.3, -0.4, 0.5]):
+        v0 = np.array(v)
+        r = quat.between(v0, -v0)
+        np.testing.assert_allclose(quat.mul_vec(r, v0), -v0, atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(r), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("order", ["XYZX", "", "XW"])
+def test_from_euler_refuses_four_letters_and_others(order):
+    with pytest.raises(ValueError, match="bad Euler order"):
+        quat.from_euler(np.zeros(max(len(order), 1)), order)

@@ -75,14 +75,35 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     assert out.num_frames == 30 and out.names == a.names and out.channels == a.channels
     assert out.frame_time == pytest.approx(a.frame_time)
     assert _same_rotation(out.lrot, rot) < 1e-6
-    # Round trip: the written BVH reads back to itself.
-    again = read_bvh(d["bvh"])
-    np.testing.assert_array_equal(again.lpos, out.lpos)
+    # Round trip through the service: its own BVH goes back in as a clip (accepted, in the same
+    # skeleton), and the frames it echoes with include_context are the ones sent.
+    r = httpx.post(
+        server["base"] + "/interpolate",
+        json={
+            "before": {"bvh": d["bvh"]},
+            "after": {"bvh": after},
+            "frames": 5,
+            "method": "slerp",
+            "output": "bvh",
+            "include_context": True,
+        },
+        timeout=30,
+    )
+    assert r.status_code == 200, r.text
+    back = read_bvh(r.json()["bvh"])
+    assert back.names == a.names and back.channels == a.channels
+    assert back.num_frames == 30 + 5 + b.num_frames
+    np.testing.assert_allclose(back.lpos[:30], out.lpos, atol=1e-6)
+    assert _same_rotation(back.lrot[:30], out.lrot) < 1e-12
+    # The second transition starts from the last frame the first one wrote.
+    first = np.asarray(r.json()["transition"]["rotations"])[0]
+    assert _same_rotation(first, out.lrot[-1]) < _same_rotation(first, b.lrot[0])
 
 
 def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
-    """Interp puts frame k of n at t = k / (n + 1) between the keys: 0 and 1 are the keys."""
-    from dmin.motion import quat
+    """Interp puts frame k of n at t = k / (n + 1) between the keys: 0 and 1 are the keys. The
+    expectation is scipy's Slerp per joint, not the service's own quaternion code."""
+    from scipy.spatial.transform import Rotation, Slerp
 
     before, after = pair
     a, b = read_bvh(before), read_bvh(after)
@@ -94,8 +115,11 @@ def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
     ).json()
     rot = _check_transition(d, n)
     t = np.arange(1, n + 1)[:, None, None] / (n + 1)
-    expect = quat.slerp(a.lrot[-1][None], b.lrot[0][None], t)
-    np.testing.assert_allclose(quat.align(rot, expect), expect, atol=1e-6)  # the JSON has 6 decimals
+    for j in range(rot.shape[1]):
+        keys = np.stack([a.lrot[-1, j], b.lrot[0, j]])
+        ref = Slerp([0.0, 1.0], Rotation.from_quat(keys[:, [1, 2, 3, 0]]))(t[:, 0, 0]).as_quat()[:, [3, 0, 1, 2]]
+        unit = rot[:, j] / np.linalg.norm(rot[:, j], axis=-1, keepdims=True)  # 6 decimals
+        assert _same_rotation(unit, ref) < 1e-10, j  # 1 - |cos(half angle)|: ~1e-5 degree
     hips = np.asarray(d["transition"]["joint_positions"]["Hips"])
     np.testing.assert_allclose(hips, a.lpos[-1, 1] + t[:, :, 0] * (b.lpos[0, 1] - a.lpos[-1, 1]), atol=1e-5)
 
