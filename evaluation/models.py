@@ -69,7 +69,8 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
             for b in range(len(lrot))
         ]
         canv = np.stack([w.canvas for w in wins]).astype(np.float32)
-        mask = np.stack([w.mask for w in wins]).astype(np.float32)
+        # A model from before inner keys and root paths reads the first two mask channels.
+        mask = np.stack([w.mask for w in wins]).astype(np.float32)[..., : session.get_inputs()[1].shape[-1]]
         outs = []
         for i in range(0, len(canv), batch_size):
             (out,) = session.run(

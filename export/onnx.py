@@ -61,7 +61,13 @@ def training_data(data: dict | None) -> tuple[str, str]:
     return "; ".join(parts), lic
 
 
-def _example_generator_inputs(layout: Layout, batch: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+_MASKS = {
+    2: "(B, T, 2) gap rows, real context rows",
+    3: "(B, T, 3) gap rows, known rows (context and inner keys), gap rows with a given root position",
+}
+
+
+def _example_generator_inputs(layout: Layout, channels: int, batch: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     rng = np.random.default_rng(0)
     c = layout.context
     ms, ks = [], []
@@ -70,7 +76,7 @@ def _example_generator_inputs(layout: Layout, batch: int = 3) -> tuple[torch.Ten
         img = rng.normal(size=(2 * c, layout.width)).astype(np.float32)
         canvas, mask, _ = place(img[:c], img[c:], n, layout.canvas)
         ms.append(canvas)
-        ks.append(mask)
+        ks.append(mask[:, :channels])
     return torch.from_numpy(np.stack(ms)), torch.from_numpy(np.stack(ks))
 
 
@@ -115,7 +121,7 @@ def export_generator(
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval().cpu()
     with torch.no_grad():
-        _export(model, _example_generator_inputs(layout), path, ["motion", "mask"], ["motion_out"])
+        _export(model, _example_generator_inputs(layout, model.cfg.mask_channels), path, ["motion", "mask"], ["motion_out"])
     _check_symbolic_batch(path)
     meta = {
         "dmin.kind": "generator",
@@ -124,7 +130,7 @@ def export_generator(
         "dmin.training_data": training_data(data)[0],
         "dmin.license": training_data(data)[1],
         "dmin.config": json.dumps({"model": config_dict(model.cfg), **(extra or {})}),
-        "dmin.inputs": json.dumps({"motion": "(B, T, D) raw motion image", "mask": "(B, T, 2) gap rows, real context rows"}),
+        "dmin.inputs": json.dumps({"motion": "(B, T, D) raw motion image", "mask": _MASKS[model.cfg.mask_channels]}),
     }
     _set_metadata(path, meta)
     log.info("wrote %s (%.1f MB)", path, path.stat().st_size / 1e6)

@@ -8,8 +8,10 @@ Per frame (one image row), the columns are
 in the canonical frame of the last frame before the gap (:mod:`motion.canonical`), with the
 quaternions sign-continuous along time. The generator's canvas has ``canvas`` rows: ``context``
 frames before the gap, the gap, ``context`` frames after it, centred, with the rows outside that
-block repeating the nearest context frame. ``mask`` (T, 2) marks the gap rows (column 0) and
-the real context rows (column 1).
+block repeating the nearest context frame. ``mask`` (T, 3) marks the gap rows (column 0), the
+known rows (column 1: the real context rows, and inner keys: known poses inside the gap,
+:func:`add_keys`) and the gap rows whose root position is given (column 2: a root path,
+:func:`add_root_path`). A model trained before inner keys and root paths reads columns 0-1.
 
 Everything here is numpy: training, the benchmark and the service build their inputs with the
 same functions, so the network never sees a layout it was not trained on.
@@ -28,6 +30,7 @@ from dmin.motion.kinematics import fk
 Array = np.ndarray
 
 CANVAS = 112
+MASK_CHANNELS = 3  # gap rows, known rows, rows with a given root position
 CONTEXT = 10
 MAX_GAP = 90
 
@@ -194,7 +197,7 @@ def _ancestors(parents: list[int], j: int) -> list[int]:
 class Window:
     """One transition request turned into the network's canvas.
 
-    canvas (T, D), mask (T, 2), gap: (start, stop) rows of the gap in the canvas, xf: the
+    canvas (T, D), mask (T, 3), gap: (start, stop) rows of the gap in the canvas, xf: the
     transform clip -> canonical frame, ref_lpos (J, 3) the last before-frame's local positions.
     """
 
@@ -208,7 +211,7 @@ class Window:
 def place(before_img: Array, after_img: Array, n: int, canvas: int = CANVAS) -> tuple[Array, Array, tuple[int, int]]:
     """Lay out context images around a gap of n rows.
 
-    before_img (C, D), after_img (C2, D) -> canvas (T, D), mask (T, 2), gap (start, stop).
+    before_img (C, D), after_img (C2, D) -> canvas (T, D), mask (T, 3), gap (start, stop).
     """
     c1, c2 = len(before_img), len(after_img)
     total = c1 + n + c2
@@ -222,11 +225,27 @@ def place(before_img: Array, after_img: Array, n: int, canvas: int = CANVAS) -> 
     img[s:e] = before_img[-1]  # placeholder; the graph interpolates the gap itself
     img[e : e + c2] = after_img
     img[e + c2 :] = after_img[-1]
-    mask = np.zeros((canvas, 2), dtype=np.float32)
+    mask = np.zeros((canvas, MASK_CHANNELS), dtype=np.float32)
     mask[s:e, 0] = 1.0
     mask[o:s, 1] = 1.0
     mask[e : e + c2, 1] = 1.0
     return img, mask, (s, e)
+
+
+def add_keys(canvas: Array, mask: Array, rows: Array, images: Array) -> None:
+    """Inner keys, in place: canvas rows ``rows`` (K,) (inside the gap) become the known image
+    rows ``images`` (K, D). canvas (..., T, D), mask (..., T, 3)."""
+    canvas[..., rows, :] = images
+    mask[..., rows, 0] = 0.0
+    mask[..., rows, 1] = 1.0
+
+
+def add_root_path(canvas: Array, mask: Array, rows: Array, root: Array, layout: Layout) -> None:
+    """A root path, in place: the root position columns of gap rows ``rows`` (K,) become
+    ``root`` (K, 3) (canonical frame, model units), marked in mask column 2."""
+    c = 4 * layout.num_joints
+    canvas[..., rows, c : c + 3] = root
+    mask[..., rows, 2] = 1.0
 
 
 def make_window(

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dmin.motion.image import Layout
+from dmin.motion.image import MASK_CHANNELS, Layout
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +140,9 @@ class Engine:
         self.fps = _find_fps(layout_d, config, _json_meta(ameta, "dmin.config")) or DEFAULT_FPS
         self._gen_in = [i.name for i in self._gen.get_inputs()]
         self._gen_out = self._gen.get_outputs()[0].name
+        # 3: the model reads inner keys and a root path (motion.image's mask); 2: an older model.
+        width = self._gen.get_inputs()[1].shape[-1]
+        self.mask_channels = int(width) if isinstance(width, int) else 2
         self._ain_in = self._ain.get_inputs()[0].name
         self._ain_out = self._ain.get_outputs()[0].name
         self.metadata = {
@@ -173,11 +176,12 @@ class Engine:
         return self._warm.is_set()
 
     def generate(self, canvas: Array, mask: Array, split: bool = False) -> Array:
-        """canvas (B, T, D), mask (B, T, 2) float32 -> (B, T, D). ``split``: an explicit batch,
-        run as parallel chunks when it is big enough (``batch_threads``)."""
+        """canvas (B, T, D), mask (B, T, 3) float32 (:func:`dmin.motion.image.place`) -> (B, T, D).
+        ``split``: an explicit batch, run as parallel chunks when it is big enough
+        (``batch_threads``). A model of fewer mask channels gets the first ones."""
         t0 = time.perf_counter()
         canvas = np.ascontiguousarray(canvas, dtype=np.float32)
-        mask = np.ascontiguousarray(mask, dtype=np.float32)
+        mask = np.ascontiguousarray(mask[..., : self.mask_channels], dtype=np.float32)
         if split and self._pool is not None and len(canvas) >= SPLIT_BATCH:
             parts = np.array_split(np.arange(len(canvas)), self._split)
             runs = [self._pool.submit(self._run_generator, canvas[p], mask[p]) for p in parts]
@@ -225,7 +229,7 @@ class Engine:
         d = lay.width
         canvas = np.zeros((1, lay.canvas, d), dtype=np.float32)
         canvas[..., 0 : 4 * lay.num_joints : 4] = 1.0  # identity quaternions
-        mask = np.zeros((1, lay.canvas, 2), dtype=np.float32)
+        mask = np.zeros((1, lay.canvas, MASK_CHANNELS), dtype=np.float32)
         mid = lay.canvas // 2
         mask[0, mid - 15 : mid + 15, 0] = 1.0
         mask[0, mid - 25 : mid - 15, 1] = 1.0

@@ -118,3 +118,74 @@ def test_seams_are_velocity_matched():
     assert torch.equal(y[0, ~gap], x[0, ~gap])
     q = y[0, gap, : 4 * J].reshape(-1, J, 4)
     torch.testing.assert_close(torch.linalg.vector_norm(q, dim=-1), torch.ones(q.shape[:2]), atol=1e-5, rtol=0)
+
+
+def _single_gap_reference(motion: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
+    """The interpolation between the two rows around one gap, written out row by row."""
+    out = motion.clone()
+    for b in range(len(motion)):
+        rows = torch.nonzero(gap[b] > 0.5)[:, 0]
+        s, e = int(rows[0]), int(rows[-1]) + 1
+        xa, xb = motion[b, s - 1].clone(), motion[b, e].clone()
+        qa, qb = xa[: 4 * J].reshape(J, 4), xb[: 4 * J].reshape(J, 4)
+        flip = (qa * qb).sum(-1) < 0
+        qb[flip] = -qb[flip]
+        xb[: 4 * J] = qb.reshape(-1)
+        for k, t in enumerate(range(s, e), start=1):
+            out[b, t] = xa + (xb - xa) * k / (e - s + 1)
+    return out
+
+
+@pytest.mark.parametrize("n", [1, 2, 30, 90])
+def test_interpolation_of_one_gap(n):
+    g = Generator(GeneratorConfig(channels=16, max_channels=16))
+    x, m = _canvas(n, seed=n)
+    torch.testing.assert_close(g.interpolate(x, m[..., 0]), _single_gap_reference(x, m[..., 0]))
+
+
+def test_inner_keys_split_the_interpolation_and_are_kept():
+    """Known rows inside the gap: each run of gap rows goes straight between its own ends, and
+    the keys come out exactly (the generated rows around them are velocity-matched)."""
+    g = _perturbed(GeneratorConfig(channels=16, max_channels=16))
+    x, m = _canvas(40, seed=3)
+    s = int(torch.nonzero(m[0, :, 0] > 0.5)[0])
+    rng = np.random.default_rng(1)
+    keys = [s + 9, s + 10, s + 25]
+    key_rows = torch.from_numpy(rng.normal(size=(3, D)).astype(np.float32))
+    x[0, keys] = key_rows
+    m[0, keys, 0], m[0, keys, 1] = 0.0, 1.0
+    lerp = g.interpolate(x, m[..., 0])
+    torch.testing.assert_close(lerp[0, keys], key_rows)
+    a, b = x[0, s + 10, 4 * J :], x[0, s + 25, 4 * J :]  # the run between the second and third key
+    torch.testing.assert_close(lerp[0, s + 17, 4 * J :], a + (b - a) * 7 / 15)
+    with torch.no_grad():
+        y = g(x, m)
+    torch.testing.assert_close(y[0, keys], key_rows)
+    assert torch.isfinite(y).all()
+
+
+def test_root_path_replaces_the_interpolated_root():
+    g = Generator(GeneratorConfig(channels=16, max_channels=16, seam_frames=0)).eval()
+    x, m = _canvas(20, seed=4)
+    s = int(torch.nonzero(m[0, :, 0] > 0.5)[0])
+    rows = torch.arange(s + 2, s + 12)
+    path = torch.randn(len(rows), 3)
+    x[0, rows, 4 * J : 4 * J + 3] = path
+    m[0, rows, 2] = 1.0
+    with torch.no_grad():
+        y = g(x, m)
+    # An untrained network is the filled canvas: the path where it is given.
+    torch.testing.assert_close(y[0, rows, 4 * J : 4 * J + 3], path)
+    plain = g.interpolate(x, m[..., 0])
+    torch.testing.assert_close(y[0, s + 15, 4 * J : 4 * J + 3], plain[0, s + 15, 4 * J : 4 * J + 3])
+
+
+def test_a_two_channel_model_and_mask():
+    """Models from before inner keys read (gap, known); a 3-channel model given a 2-channel
+    mask reads it as no root path."""
+    x, m = _canvas(15)
+    old = _perturbed(GeneratorConfig(channels=16, max_channels=16, mask_channels=2))
+    new = _perturbed(GeneratorConfig(channels=16, max_channels=16))
+    with torch.no_grad():
+        assert old(x, m).shape == x.shape
+        torch.testing.assert_close(new(x, m[..., :2]), new(x, m))

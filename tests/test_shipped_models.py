@@ -42,7 +42,8 @@ def test_beats_interpolation_on_a_test_clip(generator, start, n):
     layout = Layout.from_json(generator.get_modelmeta().custom_metadata_map["dmin.layout"])
     a, b = start + 10, start + 10 + n
     w = make_window(m.lrot[start:a], m.lpos[start:a], m.lrot[b : b + 10], m.lpos[b : b + 10], n, layout)
-    (out,) = generator.run(None, {"motion": w.canvas[None], "mask": w.mask[None]})
+    mask = w.mask[None][..., : generator.get_inputs()[1].shape[-1]]
+    (out,) = generator.run(None, {"motion": w.canvas[None], "mask": mask})
     lrot, lpos, _ = read_transition(w, out[0], layout)
     _, g_true = fk(m.lrot[a:b], m.lpos[a:b], m.parents)
     _, g_dmin = fk(lrot, lpos, m.parents)

@@ -15,6 +15,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dmin.motion.dataset import prepare  # noqa: E402
+from dmin.motion.image import Layout  # noqa: E402
 from dmin.training.model import AINConfig, GeneratorConfig  # noqa: E402
 from dmin.training.train import (  # noqa: E402
     AINTrainConfig,
@@ -271,3 +272,36 @@ def test_cli_training_options(multi_cache, tmp_path):
     tc = ck["train_config"]
     assert tc["source_weights"] == {"a": 0.4, "b": 0.6}
     assert tc["augment"] == {"mirror": True, "speed_min": 0.9, "speed_max": 1.1, "yaw_deg": 2.0}
+
+
+def test_conditioning_adds_keys_and_root_paths_inside_the_gap():
+    from dmin.motion.image import place
+    from dmin.training.data import Conditioning, condition
+
+    layout = Layout.from_skeleton(
+        ["Hips", "UpperLeg_L", "LowerLeg_L", "Foot_L", "Toes_L", "UpperLeg_R", "LowerLeg_R", "Foot_R", "Toes_R"],
+        [-1, 0, 1, 2, 3, 0, 5, 6, 7], np.ones((9, 3)),
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    keys, paths = 0, 0
+    for _ in range(200):
+        n = int(rng.integers(1, 60))
+        img = rng.normal(size=(20, layout.width)).astype(np.float32)
+        canvas, mask, (s, e) = place(img[:10], img[10:], n, layout.canvas)
+        target = canvas.copy()
+        target[s:e] = rng.normal(size=(n, layout.width))
+        before = canvas.copy(), mask.copy()
+        condition(rng, canvas, target, mask, (s, e), layout, Conditioning(keys=(0.4, 0.2, 0.2, 0.2), root_path=0.5))
+        inner = np.flatnonzero((mask[:, 1] > 0.5) & (before[1][:, 1] < 0.5))
+        assert np.all((inner >= s) & (inner < e)) and len(inner) <= min(3, n - 1)
+        np.testing.assert_array_equal(canvas[inner], target[inner])
+        assert np.all(mask[inner, 0] == 0.0) and mask[s:e, 0].sum() == n - len(inner)
+        rows = np.flatnonzero(mask[:, 2] > 0.5)
+        assert np.all(mask[rows, 0] == 1.0)
+        c = 4 * layout.num_joints
+        np.testing.assert_array_equal(canvas[rows, c : c + 3], target[rows, c : c + 3])
+        untouched = np.setdiff1d(np.arange(layout.canvas), np.union1d(inner, rows))
+        np.testing.assert_array_equal(canvas[untouched], before[0][untouched])
+        keys += len(inner) > 0
+        paths += len(rows) > 0
+    assert 80 < keys < 160 and 60 < paths < 140

@@ -32,6 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--relu", action="store_true", help="ablation: ReLU instead of Swish in the residual blocks")
     g.add_argument("--unet", action="store_true", help="ablation: u-net merges (concat) instead of the hourglass")
     g.add_argument("--no-gan", action="store_true", help="ablation: without the discriminator")
+    g.add_argument("--keys", default="0.5,0.25,0.15,0.1", metavar="P0,P1,P2,P3", help="probabilities of 0-3 random inner keys per training window")
+    g.add_argument("--root-path", type=float, default=0.25, metavar="P", help="probability that a training window gets a root path")
+    g.add_argument("--plain", action="store_true", help="ablation: no inner keys or root paths (a two-channel mask, as models before 3.0)")
     for name in _LOSSES:
         g.add_argument(f"--w-{name}", type=float, default=None, help=f"weight of the {name} loss (0 disables it)")
     g.set_defaults(func=_run_generator)
@@ -80,6 +83,7 @@ def _augment(args: argparse.Namespace) -> Augment:
 
 
 def _run_generator(args: argparse.Namespace) -> int:
+    from dmin.training.data import Conditioning
     from dmin.training.losses import LossWeights
     from dmin.training.model import GeneratorConfig
     from dmin.training.train import TrainConfig, train_generator
@@ -94,10 +98,12 @@ def _run_generator(args: argparse.Namespace) -> int:
         d_lr=args.d_lr, gan=not args.no_gan, max_minutes=args.max_minutes, val_every=args.val_every, seed=args.seed, threads=args.threads,
         device=args.device, resume=not args.no_resume, weights=weights,
         source_weights=_weights(args.source_weights), augment=_augment(args),
+        conditioning=Conditioning(keys=tuple(float(p) for p in args.keys.split(",")), root_path=args.root_path),
     )  # fmt: skip
     widths = {k: getattr(args, k) for k in ("channels", "levels", "growth", "max_channels") if getattr(args, k) is not None}
     mc = GeneratorConfig(
         **widths, adain=not args.no_adain, swish=not args.relu, arch="unet" if args.unet else "hourglass",
+        mask_channels=2 if args.plain else 3,
     )  # fmt: skip
     train_generator(cfg, mc)
     return 0

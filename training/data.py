@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.canonical import canonicalize
-from dmin.motion.image import Layout, encode, place
+from dmin.motion.image import Layout, add_keys, add_root_path, encode, place
 from dmin.motion.kinematics import fk
 from dmin.training.augment import Mirror, span, speed_window
 
@@ -47,9 +47,44 @@ class Augment:
 
 
 @dataclass
+class Conditioning:
+    """Random inner keys and root paths on training windows, so that one model serves plain
+    transitions, transitions through keys and transitions along a path (:mod:`motion.image`'s
+    mask columns 1 and 2).
+
+    keys: probabilities of 0, 1, 2, 3 inner keys (ground-truth rows inside the gap, at random
+    frames); root_path: the probability that a window's root position is given, for all its gap
+    rows (half of those windows) or a random part of them. All zeros: plain windows only."""
+
+    keys: tuple[float, ...] = (0.5, 0.25, 0.15, 0.1)
+    root_path: float = 0.25
+
+    @property
+    def on(self) -> bool:
+        return any(p > 0 for p in self.keys[1:]) or self.root_path > 0
+
+
+def condition(rng: np.random.Generator, canvas: Array, target: Array, mask: Array, gap: tuple[int, int], layout: Layout, cond: Conditioning) -> None:
+    """Give one window (canvas, target (T, D), mask (T, 3), gap (start, stop)) its random inner
+    keys and root path, in place (see :class:`Conditioning`)."""
+    s, e = gap
+    n = e - s
+    p = np.asarray(cond.keys, dtype=np.float64)
+    k = min(int(rng.choice(len(p), p=p / p.sum())), n - 1)
+    if k > 0:
+        rows = s + np.sort(rng.choice(n, size=k, replace=False))
+        add_keys(canvas, mask, rows, target[rows])
+    if rng.random() < cond.root_path:
+        free = np.flatnonzero(mask[s:e, 0] > 0.5) + s
+        rows = free if rng.random() < 0.5 else free[rng.random(len(free)) < rng.uniform(0.2, 0.8)]
+        c = 4 * layout.num_joints
+        add_root_path(canvas, mask, rows, target[rows, c : c + 3], layout)
+
+
+@dataclass
 class Batch:
     """motion (B, T, D) canvas with the gap unknown, target (B, T, D) the ground truth canvas,
-    mask (B, T, 2), ref_lpos (B, J, 3), gaps (B,) int, present (B, J) 1.0 for the joints the
+    mask (B, T, 3), ref_lpos (B, J, 3), gaps (B,) int, present (B, J) 1.0 for the joints the
     clip really has, cols (B, D) the same per image column (:func:`column_mask`)."""
 
     motion: Array
@@ -153,8 +188,10 @@ class WindowSampler:
         source: Array | None = None,
         source_weights: Array | None = None,
         augment: Augment | None = None,
+        conditioning: Conditioning | None = None,
     ) -> None:
         self.lrot, self.lpos = lrot, lpos
+        self.conditioning = conditioning
         self.starts, self.lengths = np.asarray(starts), np.asarray(lengths)
         self.layout = layout
         self.rng = np.random.default_rng(seed)
@@ -235,20 +272,27 @@ class WindowSampler:
         yaw = float(np.deg2rad(self.rng.uniform(-aug.yaw_deg, aug.yaw_deg))) if aug.yaw_deg > 0 else 0.0
         return (*fast_window(lrot, lpos, gpos, start, n, self.layout, yaw), present)
 
-    def sample(self, batch: int, gaps: Array | None = None) -> Batch:
+    def sample(self, batch: int, gaps: Array | None = None, plain: bool = False) -> Batch:
+        """``batch`` windows (gaps drawn unless given), conditioned (:class:`Conditioning`)
+        unless ``plain``."""
         if gaps is None:
             top = self.max_gap
             gaps = gap_lengths(self.rng, batch, top, short=min(45, top))
         items = [self.window(int(n)) for n in gaps]
         motion, target, mask, ref, present = (np.stack(x) for x in zip(*items, strict=True))
+        cond = self.conditioning
+        if cond is not None and cond.on and not plain:
+            for i, n in enumerate(gaps):
+                s = int(np.flatnonzero(mask[i, :, 0] > 0.5)[0])
+                condition(self.rng, motion[i], target[i], mask[i], (s, s + int(n)), self.layout, cond)
         present = present.astype(np.float32)
         return Batch(motion, target, mask, ref, np.asarray(gaps), present, column_mask(present, self.layout))
 
 
 def fixed_windows(sampler: WindowSampler, count: int, gaps: tuple[int, ...] = (5, 15, 30, 45)) -> Batch:
-    """A deterministic validation set: ``count`` windows spread over ``gaps``."""
+    """A deterministic validation set: ``count`` plain windows spread over ``gaps``."""
     per = np.repeat(np.asarray(gaps), int(np.ceil(count / len(gaps))))[:count]
-    return sampler.sample(len(per), gaps=per)
+    return sampler.sample(len(per), gaps=per, plain=True)
 
 
 def normalisation(sampler: WindowSampler, windows: int = 2048, eps_quat: float = 0.05, eps_pos: float = 2.0) -> tuple[Array, Array]:

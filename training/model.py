@@ -40,6 +40,9 @@ class GeneratorConfig:
     swish: bool = True
     arch: str = "hourglass"  # or "unet"
     seam_frames: int = 5  # inference only: frames over which the seams are velocity-matched (0: off)
+    # 2: the mask is (gap rows, known rows); 3: also the gap rows whose root position is given
+    # (a root path). Known rows inside the gap are inner keys either way.
+    mask_channels: int = 3
 
 
 @dataclass
@@ -132,7 +135,7 @@ class Generator(nn.Module):
         super().__init__()
         self.cfg = cfg
         d, c = cfg.width, cfg.channels
-        cin = d + 2  # normalised image + gap mask + context mask
+        cin = d + cfg.mask_channels  # normalised image + the mask's channels
         self.register_buffer("mean", torch.zeros(d))
         self.register_buffer("std", torch.ones(d))
         self.encoder = nn.Sequential(nn.Conv1d(cin, c, 3, padding=1), _act(cfg.swish), ResBlock(c, cfg.swish))
@@ -150,35 +153,34 @@ class Generator(nn.Module):
         self.std.copy_(std)
 
     def interpolate(self, motion: Tensor, gap: Tensor) -> Tensor:
-        """Fill the gap rows of motion (B, T, D) linearly between the keys around it."""
-        B, T, D = motion.shape
+        """Fill the gap rows of motion (B, T, D) linearly between the known rows around each
+        (the context on both sides, and any inner keys: rows that are not gap rows inside it)."""
+        prev, nxt = _neighbours(gap)
+        return _lerp_rows(motion, gap, prev, nxt, self.cfg.num_joints)
+
+    def _fill(self, motion: Tensor, mask: Tensor) -> Tensor:
+        """:meth:`interpolate`, with the given root path (mask channel 2) in place of the
+        interpolated root where there is one."""
+        gap = mask[..., 0]
+        filled = self.interpolate(motion, gap)
+        if self.cfg.mask_channels < 3:
+            return filled
         j = self.cfg.num_joints
-        nxt = F.pad(gap[:, 1:], (0, 1))  # gap[t + 1]
-        prv = F.pad(gap[:, :-1], (1, 0))  # gap[t - 1]
-        key_a = ((1.0 - gap) * nxt).unsqueeze(-1)  # the row just before the gap
-        key_b = ((1.0 - gap) * prv).unsqueeze(-1)  # the row just after it
-        xa = (motion * key_a).sum(1, keepdim=True)  # (B, 1, D)
-        xb = (motion * key_b).sum(1, keepdim=True)
-        qa = xa[..., : 4 * j].reshape(B, 1, j, 4)
-        qb = xb[..., : 4 * j].reshape(B, 1, j, 4)
-        sign = torch.where((qa * qb).sum(-1, keepdim=True) < 0.0, -1.0, 1.0)
-        xb = torch.cat([(qb * sign).reshape(B, 1, 4 * j), xb[..., 4 * j :]], dim=-1)
-        k = torch.cumsum(gap, dim=1) * gap
-        n = gap.sum(1, keepdim=True)
-        alpha = (k / (n + 1.0)).unsqueeze(-1)
-        lerp = xa + (xb - xa) * alpha
-        g = gap.unsqueeze(-1)
-        return motion * (1.0 - g) + lerp * g
+        path = (mask[..., 2] * gap).unsqueeze(-1)  # (B, T, 1)
+        root = filled[..., 4 * j : 4 * j + 3] * (1.0 - path) + motion[..., 4 * j : 4 * j + 3] * path
+        return torch.cat([filled[..., : 4 * j], root, filled[..., 4 * j + 3 :]], dim=-1)
 
     def forward_raw(self, motion: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """motion (B, T, D) raw image, mask (B, T, 2) -> (composited output (B, T, D) raw,
+        """motion (B, T, D) raw image, mask (B, T, M) -> (composited output (B, T, D) raw,
         network output before compositing (B, T, D) normalised)."""
         B, T, D = motion.shape
         j = self.cfg.num_joints
+        m = self.cfg.mask_channels
+        mask = mask[..., :m] if mask.shape[-1] >= m else F.pad(mask, (0, m - mask.shape[-1]))  # no root path given
         gap, known = mask[..., 0], mask[..., 1]
-        filled = self.interpolate(motion, gap)
+        filled = self._fill(motion, mask)
         z = (filled - self.mean) / self.std
-        x = torch.cat([z, mask], dim=-1).transpose(1, 2)  # (B, D + 2, T)
+        x = torch.cat([z, mask], dim=-1).transpose(1, 2)  # (B, D + M, T)
         h = self.decoder(self.hourglass(self.encoder(x)))  # (B, C, T)
         if self.adain is not None:
             started = (torch.cumsum(gap, dim=1) > 0).to(gap.dtype)
@@ -194,7 +196,7 @@ class Generator(nn.Module):
         return filled * (1.0 - g) + raw * g, raw_z
 
     def forward(self, motion: Tensor, mask: Tensor, raw: bool = False) -> Tensor | tuple[Tensor, Tensor]:
-        """motion (B, T, D), mask (B, T, 2) -> (B, T, D); with raw=True also the network's
+        """motion (B, T, D), mask (B, T, M) -> (B, T, D); with raw=True also the network's
         normalised output before compositing (training goes through here so that
         DistributedDataParallel sees the call). Inference adds :meth:`match_seams`."""
         out = self.forward_raw(motion, mask)
@@ -203,39 +205,30 @@ class Generator(nn.Module):
         return self.match_seams(motion, out[0], mask[..., 0]) if self.cfg.seam_frames > 0 else out[0]
 
     def match_seams(self, motion: Tensor, out: Tensor, gap: Tensor) -> Tensor:
-        """Velocity-match the transition to the context at both seams.
+        """Velocity-match each run of generated rows to the known rows at both its ends.
 
-        The first generated row is pulled toward the linear extrapolation of the last two
-        context rows before the gap, the last one toward the backward extrapolation of the
-        first two after it, with the correction fading out over ``seam_frames`` rows (the
-        inertialisation games use): the generated motion keeps its shape, and the seams lose
-        the velocity step that a per-frame loss leaves behind. motion/out (B, T, D), gap (B, T).
+        The first generated row of a run is pulled toward the linear extrapolation of the two
+        rows before it, the last one toward the backward extrapolation of the two after it,
+        with the correction fading out over ``seam_frames`` rows (the inertialisation games
+        use): the generated motion keeps its shape, and the seams lose the velocity step that a
+        per-frame loss leaves behind. At the context the two rows are context rows; at an inner
+        key, the key and the generated row beyond it. motion/out (B, T, D), gap (B, T).
         """
         B, T, D = out.shape
         j, k = self.cfg.num_joints, float(self.cfg.seam_frames)
-        nxt = F.pad(gap[:, 1:], (0, 1))
-        prv = F.pad(gap[:, :-1], (1, 0))
-        key_a = (1.0 - gap) * nxt  # row s - 1
-        key_b = (1.0 - gap) * prv  # row e
-        key_a2 = F.pad(key_a[:, 1:], (0, 1))  # row s - 2
-        key_b2 = F.pad(key_b[:, :-1], (1, 0))  # row e + 1
-        row = lambda m, x: (x * m.unsqueeze(-1)).sum(1, keepdim=True)  # noqa: E731
-        xa, xa2, xb, xb2 = row(key_a, motion), row(key_a2, motion), row(key_b, motion), row(key_b2, motion)
-        qa, qb = xa[..., : 4 * j].reshape(B, 1, j, 4), xb[..., : 4 * j].reshape(B, 1, j, 4)
-        sign = torch.where((qa * qb).sum(-1, keepdim=True) < 0.0, -1.0, 1.0)
-
-        def flip(x: Tensor) -> Tensor:
-            return torch.cat([(x[..., : 4 * j].reshape(B, 1, j, 4) * sign).reshape(B, 1, 4 * j), x[..., 4 * j :]], -1)
-
-        xb, xb2 = flip(xb), flip(xb2)
-        idx = torch.cumsum(gap, dim=1) * gap  # 1..n inside the gap
-        n = gap.sum(1, keepdim=True)
-        ridx = (n + 1.0 - idx) * gap  # n..1
-        first = row(gap * (idx == 1.0).to(gap.dtype), out)
-        last = row(gap * (ridx == 1.0).to(gap.dtype), out)
+        prev, nxt = _neighbours(gap)
+        at = lambda x, i: x.gather(1, i.clamp(0, T - 1).unsqueeze(-1).expand(B, T, D))  # noqa: E731
+        xa, xa2, xb, xb2 = at(out, prev), at(out, prev - 1), at(out, nxt), at(out, nxt + 1)
+        sign = _hemisphere(xa, xb, j)
+        xb = _flip(xb, sign, j)
+        xb2 = _flip(xb2, sign, j)
+        first, last = at(out, prev + 1), at(out, nxt - 1)
+        t = torch.arange(T, device=gap.device, dtype=gap.dtype).unsqueeze(0)
+        idx = (t - prev.to(gap.dtype)) * gap  # 1.. from the known row before
+        ridx = (nxt.to(gap.dtype) - t) * gap  # 1.. to the known row after
         wa = (torch.clamp(1.0 - (idx - 1.0) / k, 0.0, 1.0) ** 2 * gap).unsqueeze(-1)
         wb = (torch.clamp(1.0 - (ridx - 1.0) / k, 0.0, 1.0) ** 2 * gap).unsqueeze(-1)
-        # Short gaps: both corrections reach the same rows; share rather than add them.
+        # Short runs: both corrections reach the same rows; share rather than add them.
         share = torch.clamp(wa + wb, min=1.0)
         res = out + (wa * (2.0 * xa - xa2 - first) + wb * (2.0 * xb - xb2 - last)) / share
         q = res[..., : 4 * j].reshape(B, T, j, 4)
@@ -243,6 +236,48 @@ class Generator(nn.Module):
         res = torch.cat([q.reshape(B, T, 4 * j), res[..., 4 * j :]], dim=-1)
         g = gap.unsqueeze(-1)
         return out * (1.0 - g) + res * g
+
+
+def _neighbours(gap: Tensor) -> tuple[Tensor, Tensor]:
+    """gap (B, T) -> for every row, the index of the nearest non-gap row before it (prev) and
+    after it (nxt), (B, T) int64 each. Gap rows are always enclosed by context rows."""
+    B, T = gap.shape
+    t = torch.arange(T, device=gap.device)
+    known = gap < 0.5  # (B, T)
+    before = t.unsqueeze(1) > t.unsqueeze(0)  # (T, T): s < t
+    # The largest known s < t, as max over s of (s + 1) where allowed (0 where none).
+    score = torch.where(known.unsqueeze(1) & before.unsqueeze(0), t.unsqueeze(0).unsqueeze(0) + 1, 0)
+    prev = score.amax(-1) - 1  # (B, T)
+    score = torch.where(known.unsqueeze(1) & before.transpose(0, 1).unsqueeze(0), T - t.unsqueeze(0).unsqueeze(0), 0)
+    nxt = T - score.amax(-1)
+    return prev, nxt
+
+
+def _hemisphere(xa: Tensor, xb: Tensor, j: int) -> Tensor:
+    """-1 where a joint's quaternion in rows xb (B, T, D) is in the other hemisphere from xa's,
+    (B, T, j, 1)."""
+    B, T, _ = xa.shape
+    qa, qb = xa[..., : 4 * j].reshape(B, T, j, 4), xb[..., : 4 * j].reshape(B, T, j, 4)
+    return torch.where((qa * qb).sum(-1, keepdim=True) < 0.0, -1.0, 1.0)
+
+
+def _flip(x: Tensor, sign: Tensor, j: int) -> Tensor:
+    B, T, _ = x.shape
+    return torch.cat([(x[..., : 4 * j].reshape(B, T, j, 4) * sign).reshape(B, T, 4 * j), x[..., 4 * j :]], -1)
+
+
+def _lerp_rows(motion: Tensor, gap: Tensor, prev: Tensor, nxt: Tensor, j: int) -> Tensor:
+    """Gap rows of motion (B, T, D) linearly between rows prev and nxt (B, T) of each; the
+    quaternions of the row after are taken in the hemisphere of the row before."""
+    B, T, D = motion.shape
+    xa = motion.gather(1, prev.clamp(0, T - 1).unsqueeze(-1).expand(B, T, D))
+    xb = motion.gather(1, nxt.clamp(0, T - 1).unsqueeze(-1).expand(B, T, D))
+    xb = _flip(xb, _hemisphere(xa, xb, j), j)
+    t = torch.arange(T, device=gap.device, dtype=motion.dtype).unsqueeze(0)
+    span = (nxt - prev).to(motion.dtype).clamp_min(1.0)
+    alpha = ((t - prev.to(motion.dtype)) / span).unsqueeze(-1)
+    g = gap.unsqueeze(-1)
+    return motion * (1.0 - g) + (xa + (xb - xa) * alpha) * g
 
 
 class Discriminator(nn.Module):

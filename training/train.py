@@ -22,7 +22,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from dmin.motion.dataset import HELDOUT, TRAIN, VALIDATION, Cache, load_cache
 from dmin.motion.image import Layout
-from dmin.training.data import Augment, Batch, WindowSampler, fixed_windows, normalisation
+from dmin.training.data import Augment, Batch, Conditioning, WindowSampler, fixed_windows, normalisation
 from dmin.training.losses import LossWeights, fk_image, reconstruction_losses
 from dmin.training.model import AIN, AINConfig, Discriminator, Generator, GeneratorConfig
 from torch import nn
@@ -56,6 +56,8 @@ class TrainConfig:
     # every training source must be named). Empty: clips in proportion to their windows.
     source_weights: dict[str, float] = field(default_factory=dict)
     augment: Augment = field(default_factory=Augment)
+    # Random inner keys and root paths on the training windows (validation stays plain).
+    conditioning: Conditioning = field(default_factory=Conditioning)
     heldout_windows: int = 128  # fixed validation windows per held-out group of the cache
 
 
@@ -255,6 +257,7 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
     layout, tr, va, held, cache = _samplers(
         cfg.cache, {"canvas": model_cfg.canvas}, seed=cfg.seed + 1000 * d.rank, weights=cfg.source_weights, augment=cfg.augment
     )
+    tr.conditioning = cfg.conditioning if model_cfg.mask_channels >= 3 else Conditioning(keys=(1.0,), root_path=0.0)
     data = data_summary(cache)
     model_cfg.width, model_cfg.num_joints = layout.width, layout.num_joints
     g = Generator(model_cfg).to(d.device)
