@@ -375,6 +375,48 @@ def test_token(onnx_pair: tuple[Path, Path]) -> None:
         ok = {"Authorization": "Bearer s3cret"}
         assert c.post("/interpolate", json=BODY, headers=ok).status_code == 200
         assert c.get("/model", headers=ok).status_code == 200
+        # Every route of the app but the open ones, whatever routes are added later: a wrong
+        # token is a 401 before the body is read.
+        from fastapi.routing import APIRoute
+
+        def walk(routes: list) -> Iterator[APIRoute]:
+            for r in routes:
+                if isinstance(r, APIRoute):
+                    yield r
+                elif hasattr(r, "original_router"):  # an included router (FastAPI >= 0.13x)
+                    yield from walk(r.original_router.routes)
+
+        open_paths = {"/health", "/ready", "/", "/static/{name}"}
+        routes = [r for r in walk(c.app.routes) if r.path not in open_paths]  # type: ignore[attr-defined]
+        assert {"/predict-length", "/interpolate/batch", "/rig"} <= {r.path for r in routes}
+        for route in routes:
+            path = route.path.replace("{name}", "walk.bvh")
+            for method in route.methods - {"HEAD"}:
+                r = c.request(method, path, json=BODY, headers={"Authorization": "Bearer wrong"})
+                _error(r, 401, "unauthorized")
+        assert c.post("/predict-length", json={"before": BODY["before"], "after": BODY["after"]}, headers=ok).status_code == 200
+
+
+def test_ain_answer_is_clamped_to_max_gap(onnx_pair: tuple[Path, Path]) -> None:
+    """DMIN_MAX_GAP bounds the AIN's choice too (its classes start at 5 frames), on both routes."""
+    with _client(onnx_pair, max_gap=3) as c:
+        wait_ready(c)
+        d = c.post("/interpolate", json={**BODY, "frames": None}).json()
+        assert d["frames_source"] == "ain" and d["frames"] == 3 and len(d["transition"]["rotations"]) == 3
+        d = c.post("/predict-length", json={"before": BODY["before"], "after": BODY["after"]}).json()
+        assert d["frames"] == 3
+        _error(c.post("/interpolate", json={**BODY, "frames": 4}), 422, "gap_too_long")
+
+
+def test_work_budgets_from_the_environment(onnx_pair: tuple[Path, Path]) -> None:
+    with _client(onnx_pair, max_work=1000, max_output=500) as c:
+        wait_ready(c)
+        e = _error(c.post("/interpolate", json=BODY), 422, "too_much_work")
+        assert e["details"]["budget"] == "DMIN_MAX_WORK" and "DMIN_MAX_WORK" in e["message"]
+        res = c.post("/interpolate/batch", json={"items": [BODY]}).json()["results"]
+        assert res[0]["error"]["code"] == "too_much_work"
+        m = c.get("/model").json()
+        assert m["limits"]["max_work"] == 1000 and m["limits"]["max_output"] == 500
 
 
 def test_cors(onnx_pair: tuple[Path, Path], client: TestClient) -> None:

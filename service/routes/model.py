@@ -56,5 +56,9 @@ async def model(pipeline: PipelineDep, settings: SettingsDep) -> ModelInfo:
             "max_gap": pipeline.max_gap,
             "max_batch_items": settings.max_batch_items,
             "max_benchmark_runs": settings.max_benchmark_runs,
+            "max_benchmark_work": settings.max_benchmark_work,
+            "max_work": settings.max_work,
+            "max_batch_work": settings.max_batch_work,
+            "max_output": settings.max_output,
         },
     )
