@@ -78,6 +78,35 @@ JSONClip = Annotated[dict[str, Any], WithJsonSchema(_CLIP_FORM_SCHEMA)]
 UpAxis = Literal["auto", "y", "-y", "z", "-z", "x", "-x"]
 
 
+class Key(BaseModel):
+    """A known pose inside the transition: frame ``frame`` (1..n) of the answer is this pose."""
+
+    model_config = ConfigDict(extra="forbid")
+    frame: Annotated[int, Field(strict=True, ge=1)] = Field(description="frame of the transition, 1..n (the clip's frame rate)")
+    bvh: str | None = Field(None, description="the pose as one BVH frame line in the before clip's channel layout (BVH clips)")
+    rotations: list[list[float]] | None = Field(None, description="(J, 4) local unit quaternions (w, x, y, z), the clip's joints")
+    root_position: list[float] | None = Field(None, description="(3,) local position of the hierarchy root (with rotations)")
+    joint_positions: dict[str, list[float]] | None = Field(
+        None, description="{joint: (3,)} position channels of other joints (with rotations; default: the before clip's last frame)"
+    )
+
+
+class PathPoint(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    frame: Annotated[int, Field(strict=True, ge=1)] = Field(description="frame of the transition, 1..n")
+    position: list[float] = Field(description="(3,) world position of the trajectory joint (the response's trajectory)")
+
+
+class RootPath(BaseModel):
+    """World positions of the trajectory joint for some or all transition frames."""
+
+    model_config = ConfigDict(extra="forbid")
+    points: list[PathPoint] = Field(min_length=1, description="the path, one point per frame it names")
+    weight: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
+        1.0, description="1: the root passes through every point; less: that share of the way from the generated root"
+    )
+
+
 class InterpolateRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
@@ -120,6 +149,10 @@ class InterpolateRequest(BaseModel):
         description="{clip joint: model joint}: overrides the rig recognition for those joints (may be partial)",
     )
     up: UpAxis = Field("auto", description="the clip's up axis; auto: found from the clip (head above feet)")
+    keys: list[Key] | None = Field(
+        None, description="known poses inside the transition (needs frames): the answer passes exactly through each"
+    )
+    root_path: RootPath | None = Field(None, description="a path for the trajectory joint to follow (needs frames)")
 
 
 class Transition(BaseModel):
