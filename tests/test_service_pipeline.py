@@ -440,6 +440,35 @@ def test_scaled_skeleton_gives_a_scaled_transition(pipeline: Pipeline) -> None:
     )
 
 
+def test_leg_scale_measures_thigh_and_shin(pipeline: Pipeline, engine: Engine) -> None:
+    """The clip's size is its leg length, hip to knee to foot: a character with short thighs and
+    long shins is scaled by the whole leg (measured here independently, from the last frame's
+    bone vectors), not by either bone."""
+    import time
+
+    from dmin.service.pipeline import _Item
+
+    lay = engine.layout
+    m = read_bvh(WALK)
+    knees, feet = [c[1] for c in lay.legs], [c[2] for c in lay.legs]
+    lpos, offsets = m.lpos.copy(), m.offsets.copy()
+    lpos[:, knees] *= 0.6  # the thigh: the knee's offset from the hip
+    lpos[:, feet] *= 1.5  # the shin: the foot's offset from the knee
+    offsets[knees] *= 0.6
+    offsets[feet] *= 1.5
+    odd = m.with_frames(m.lrot, lpos)
+    odd.offsets = offsets
+    bone = lambda p, js: np.linalg.norm(p[js], axis=-1)  # noqa: E731
+    clip_leg = float(np.mean(bone(lpos[-1], knees) + bone(lpos[-1], feet)))
+    model_leg = float(np.mean(bone(np.asarray(lay.offsets), knees) + bone(np.asarray(lay.offsets), feet)))
+    it = _Item(_req(before=BVHClip(bvh=write_bvh(odd)), after=BVHClip(bvh=write_bvh(odd))), time.perf_counter())
+    pipeline._parse_all([it], None)
+    pipeline._prepare([it])
+    assert it.error is None and it.match is not None
+    assert it.match.scale == pytest.approx(model_leg / clip_leg, rel=1e-9)
+    assert abs(it.match.scale - 1.0) > 0.05  # the proportions changed the leg's length
+
+
 def test_slerp_on_any_skeleton(pipeline: Pipeline) -> None:
     tiny = """HIERARCHY
 ROOT root
