@@ -125,7 +125,7 @@ def _skeleton(m: Motion, header: str) -> Skeleton:
     )
 
 
-def _to_motions(skel: Skeleton, values: Array, frame_times: list[float]) -> list[Motion]:
+def to_motions(skel: Skeleton, values: Array, frame_times: list[float]) -> list[Motion]:
     """(G, F, C) channel values of G clips of one skeleton -> G Motions, exactly as motion.bvh
     builds each (every step is elementwise or per clip, so batching changes no bit). One numpy
     pass for the whole group: ~10 numpy calls whatever G, where clip by clip costs ~0.3 ms each."""
@@ -227,7 +227,7 @@ class BVHCodec:
     ) -> list[ParsedBVH | BVHError]:
         """:meth:`read` for many (text, keep) pairs: each result is a ParsedBVH or the BVHError
         that clip raised. Clips of one skeleton that keep as many frames become quaternions
-        together (:func:`_to_motions`)."""
+        together (:func:`to_motions`)."""
         out: list[ParsedBVH | BVHError | None] = [None] * len(jobs)
         pending: dict[tuple[int, int], list[tuple[int, _Pending]]] = {}
         for i, (text, keep) in enumerate(jobs):
@@ -242,7 +242,7 @@ class BVHCodec:
                 pending.setdefault((id(p.skeleton), len(p.rows)), []).append((i, p))
         for group in pending.values():
             skel = group[0][1].skeleton
-            motions = _to_motions(
+            motions = to_motions(
                 skel, np.stack([p.rows for _, p in group]), [p.frame_time for _, p in group]
             )
             for (i, p), m in zip(group, motions, strict=True):
