@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -141,6 +142,49 @@ def test_bad_model_file_fails_the_lifespan(
 # ---------------------------------------------------------------- SIGTERM under load
 
 
+def _accepts(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+    except (ConnectionRefusedError, ConnectionResetError):  # closed, or closing under the probe
+        return False
+    return True
+
+
+def _read_head(sock: socket.socket) -> bytes:
+    """Bytes up to the end of one response head (interim responses included)."""
+    buf = b""
+    while b"\r\n\r\n" not in buf:
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        buf += chunk
+    return buf
+
+
+def _read_response(sock: socket.socket) -> tuple[int, bytes]:
+    """(status, body) of the final response on ``sock`` (Content-Length framed)."""
+    buf = b""
+    while True:
+        while b"\r\n\r\n" not in buf:
+            chunk = sock.recv(65536)
+            if not chunk:
+                raise ConnectionError(f"closed after {buf[:200]!r}")
+            buf += chunk
+        head, _, buf = buf.partition(b"\r\n\r\n")
+        status = int(head.split(b" ", 2)[1])
+        if status != 100:
+            break
+    length = next(
+        int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")[1:] if line.lower().startswith(b"content-length:")
+    )
+    while len(buf) < length:
+        chunk = sock.recv(1 << 20)
+        if not chunk:
+            raise ConnectionError(f"closed after {len(buf)} of {length} bytes")
+        buf += chunk
+    return status, buf[:length]
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_sigterm_under_load_drops_nothing(
     onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int, workers: int
@@ -153,30 +197,53 @@ def test_sigterm_under_load_drops_nothing(
         wait_ready(base, proc, 120, log)
 
         n = 8
-        barrier = threading.Barrier(n + 1, timeout=60)
+        body = json.dumps({"items": [BODY] * 3}).encode()
+        head = (
+            f"POST /interpolate/batch HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\nExpect: 100-continue\r\n\r\n"
+        ).encode()
+        # In flight for certain: each request's headers are sent, and the server's "100 Continue"
+        # (uvicorn sends it when the route starts reading the body) is waited for, before the
+        # signal; the bodies follow only after it, so no request can finish before it lands.
+        continued = [threading.Event() for _ in range(n)]
+        signalled = threading.Event()
         results: list[Any] = [None] * n
-        # Slow enough to be in flight when SIGTERM lands, short enough for the 5 s grace.
-        slow = {"items": [BODY] * 3}
 
         def worker(i: int) -> None:
-            with httpx.Client(base_url=base, timeout=60) as c:
-                try:
-                    for _ in range(2):  # warm, keep-alive connection
-                        c.post("/interpolate", json={**BODY, "frames": 5}).raise_for_status()
-                    barrier.wait()
-                    r = c.post("/interpolate/batch", json=slow)
-                    ok = r.status_code == 200 and all("error" not in x for x in r.json()["results"])
-                    results[i] = ok or r.status_code
-                except Exception as exc:  # noqa: BLE001 - recorded, asserted below
-                    results[i] = repr(exc)
+            try:
+                with socket.create_connection(("127.0.0.1", free_port), timeout=60) as sock:
+                    sock.sendall(head)
+                    got = _read_head(sock)
+                    if not got.startswith(b"HTTP/1.1 100"):
+                        results[i] = got[:200]
+                        return
+                    continued[i].set()
+                    assert signalled.wait(60)
+                    sock.sendall(body)
+                    status, payload = _read_response(sock)
+                    ok = status == 200 and all("error" not in x for x in json.loads(payload)["results"])
+                    results[i] = ok or status
+            except Exception as exc:  # noqa: BLE001 - recorded, asserted below
+                results[i] = repr(exc)
+            finally:
+                continued[i].set()
 
         threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(n)]
         for t in threads:
             t.start()
-        barrier.wait()
-        time.sleep(0.3)  # the requests are on the wire and being served
+        for e in continued:
+            assert e.wait(60), "a request was never taken up by the server"
+        assert all(r is None for r in results), results  # every one waiting for its body
         kids = descendants(proc.pid)[1:]
         proc.send_signal(signal.SIGTERM)
+        if workers == 1:
+            # The bodies go once the server has begun its shutdown (its listening socket is
+            # closed): the requests are then served in the drain itself. (With workers the
+            # supervisor holds the socket until they exit.)
+            deadline = time.monotonic() + 30
+            while _accepts(free_port):
+                assert time.monotonic() < deadline, "the server never stopped listening"
+        signalled.set()
         for t in threads:
             t.join(60)
         rc = proc.wait(30)
