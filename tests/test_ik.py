@@ -480,9 +480,17 @@ def test_fix_legs_is_the_same_in_any_unit(s: float) -> None:
     out, info_s = fix_legs(lrot, lpos * s, PARENTS, LEGS, pred * s, before * s, after * s)
     np.testing.assert_array_equal(info_s["planted"], info["planted"])
     np.testing.assert_array_equal(info_s["contacts"], info["contacts"])
-    assert _angles_deg(out, ref).max() < 1.0
+    # Bounds from the IK's own tolerance (ik.fix.TOLERANCE for a leg of LEG_LENGTH, scaled to
+    # this one): positions within twice it, joints within the angle that moves the shortest
+    # leg bone by as much.
+    from dmin.ik.contacts import LEG_LENGTH
+    from dmin.ik.fix import TOLERANCE
+
     leg = 81.0  # thigh + shin of the scene's skeleton
-    np.testing.assert_allclose(positions(out, lpos * s) / s, positions(ref, lpos), atol=0.005 * leg)
+    tol = 2 * TOLERANCE * leg / LEG_LENGTH
+    shortest = min(float(np.linalg.norm(lpos[0, j])) for chain in LEGS.chains for j in chain[1:])
+    assert _angles_deg(out, ref).max() <= np.degrees(tol / shortest)
+    np.testing.assert_allclose(positions(out, lpos * s) / s, positions(ref, lpos), atol=tol)
 
 
 def test_fix_legs_batch_of_mixed_units_equals_each_alone() -> None:

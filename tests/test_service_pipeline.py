@@ -243,6 +243,25 @@ def test_batch_equals_singles(pipeline: Pipeline) -> None:
         assert _same_rotation(a, b) < (1e-3 if r.ik else 1e-5)  # float32 batched kernels
 
 
+def ik_tolerance(engine: Engine) -> float:
+    """The leg IK's tolerance on the model's skeleton: ik.fix.TOLERANCE, given for a leg of
+    ik.contacts.LEG_LENGTH, scaled by this leg's length (as fix_legs scales it)."""
+    from dmin.ik.contacts import LEG_LENGTH
+    from dmin.ik.fix import TOLERANCE
+
+    off = np.asarray(engine.layout.offsets)
+    leg = np.mean([sum(float(np.linalg.norm(off[j])) for j in c[1:3]) for c in engine.layout.legs])
+    return TOLERANCE * leg / LEG_LENGTH
+
+
+def ik_angle_bound(engine: Engine) -> float:
+    """Degrees: the angle that moves the shortest bone of the leg chains by twice the IK's
+    tolerance, the most a joint of two solutions within the tolerance of one target differs."""
+    off = np.asarray(engine.layout.offsets)
+    shortest = min(float(np.linalg.norm(off[j])) for chain in engine.layout.legs for j in chain[1:])
+    return float(np.degrees(2 * ik_tolerance(engine) / shortest))
+
+
 def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
     from dmin.service.engine import SPLIT_BATCH
 
@@ -300,8 +319,11 @@ def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None
         assert (a.frames, a.frames_source, a.method) == (b.frames, b.frames_source, b.method)
         ra, rb = np.asarray(a.transition.rotations), np.asarray(b.transition.rotations)
         if r.ik and r.method == "dmin":
-            # CCD stops when its whole batch meets the tolerance: chunks agree to that.
-            assert _same_rotation(ra, rb) < 1e-3
+            # CCD stops when its whole batch meets the tolerance, so chunks agree to that
+            # (ik_angle_bound), not bit for bit.
+            unit = lambda q: q / np.linalg.norm(q, axis=-1, keepdims=True)  # noqa: E731 - 6 decimals
+            angle = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(unit(ra) * unit(rb), axis=-1)), 0.0, 1.0)))
+            assert angle.max() <= ik_angle_bound(e), (angle.max(), ik_angle_bound(e))
         else:
             np.testing.assert_array_equal(ra, rb)
             assert a.bvh == b.bvh
@@ -737,8 +759,7 @@ def _world(resp: object, m: object, s: float) -> np.ndarray:
 )
 def test_ik_results_are_the_same_in_any_unit(pipeline: Pipeline, pair: tuple[str, str], frames: int, s: float) -> None:
     """The Bandai pair in metres, decimetres, inches and millimetres with IK on: the same
-    rotations (within 1 degree per joint) and, rescaled, the same positions (within 0.5 % of
-    the leg length) as in centimetres. The IK's contact heights, speed and tolerance follow
+    rotations and, rescaled, the same positions as in centimetres, to the CCD's tolerance. The IK's contact heights, speed and tolerance follow
     the skeleton (they were centimetres: in metres every foot was "planted")."""
     bandai = ROOT / "tests" / "fixtures" / "bandai"
     before, after = bandai / pair[0], bandai / pair[1]
@@ -756,11 +777,14 @@ def test_ik_results_are_the_same_in_any_unit(pipeline: Pipeline, pair: tuple[str
 
     ref, got = run(1.0), run(s)
     q_ref, q = np.asarray(ref.transition.rotations), np.asarray(got.transition.rotations)  # type: ignore[attr-defined]
+    q_ref, q = (x / np.linalg.norm(x, axis=-1, keepdims=True) for x in (q_ref, q))  # 6 decimals
     angle = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(q_ref * q, axis=-1)), 0.0, 1.0)))
-    assert angle.max() < 1.0, angle.max()
-    leg = 80.0665  # cm, hip -> knee -> foot of the Bandai skeleton
+    # The IK's own tolerance bounds both (the issue's target, 1 degree and 0.5 % of the leg,
+    # is far looser): the joints within ik_angle_bound, their positions within twice it.
+    assert pipeline.engine is not None
+    assert angle.max() <= ik_angle_bound(pipeline.engine), angle.max()
     err = np.abs(_world(got, ref_m, s) / s - _world(ref, ref_m, 1.0)).max()
-    assert err < 0.005 * leg, err
+    assert err <= 2 * ik_tolerance(pipeline.engine), err
 
 
 def test_far_and_huge_coordinates_are_422(pipeline: Pipeline) -> None:
