@@ -484,6 +484,13 @@ class Retarget:
         return out
 
     # ------------------------------------------------------------------ transfer
+    def point_to_model(self, points: Array) -> Array:
+        """World points (..., 3) of the clip (its units and up axis) -> the model's world (model
+        units, Y up, the floor fixed by :meth:`ground`): where :meth:`to_model` puts the hips."""
+        out = quat.mul_vec(self.up, np.asarray(points, dtype=np.float64)) * self.scale
+        out[..., 1] += self.floor
+        return out
+
     @property
     def keep(self) -> list[int]:
         """The clip joints the transfer reads: the mapped joints and their ancestors (sorted)."""

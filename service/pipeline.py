@@ -26,9 +26,10 @@ from dmin.motion import quat
 from dmin.motion.bvh import BVHError, write_bvh
 from dmin.motion.canonical import Rigid, apply
 from dmin.motion.clip import Motion
-from dmin.motion.image import decode, place
+from dmin.motion.image import add_keys, add_root_path, decode, place
 from dmin.motion.interp import interp
-from dmin.service import inplace, rigs
+from dmin.motion.kinematics import ancestors
+from dmin.service import conditions, inplace, rigs
 from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
 from dmin.service.clips import (
     BatchLedger,
@@ -49,7 +50,7 @@ from dmin.service.schemas import (
     Timing,
     Transition,
 )
-from dmin.service.window import context_images
+from dmin.service.window import context_images, encode_rows, to_canonical
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +121,7 @@ class _Item:
     rig_ctx: rigs.Context | None = None
     clip_n: int | None = None  # with a plan: the transition length in the clip's frames
     keys: tuple[Array, Array, Array, Array] | None = None  # the key frames as decode gives frames
+    cond: conditions.Conditions | None = None  # inner keys and a root path, in the clip's skeleton
     lines: list[str] | None = None  # the transition's BVH frame lines, when output is bvh
     rounded: tuple | None = None  # (rotations, positions, trajectory, its joint) for the response
     error: Exception | None = None
@@ -458,6 +460,8 @@ class Pipeline:
                 )
             it.n, it.source = req.frames, "request"
         self._check_work(it)
+        bvh = it.before.bvh
+        it.cond = conditions.read(req, it.before.motion, bvh.skeleton if bvh is not None else None, it.n)
 
     # ------------------------------------------------------------------ work budget
     def _cost(self, it: _Item) -> tuple[int, int, int]:
@@ -532,6 +536,10 @@ class Pipeline:
                 {"reason": err.code, **(err.details or {})},
             ) from None
         it.match = match
+        if it.cond is not None and it.req.method == "dmin" and self.engine.mask_channels < 3:
+            raise APIError(
+                422, "keys_unsupported", "the served model was not trained for keys or a root path; use method 'slerp'", {}
+            )
 
     def _prepare(self, items: list[_Item]) -> None:
         for it in items:
@@ -632,9 +640,51 @@ class Pipeline:
         for it in items:
             assert it.ctx is not None and it.n is not None  # set by _prepare and _parse/_run_ain
             canvas, mask, it.gap = place(it.ctx[:c], it.ctx[c:], it.n, lay.canvas)
+            if it.cond is not None:
+                self._condition(it, canvas, mask)
             canvases.append(canvas)
             masks.append(mask)
         return np.stack(canvases), np.stack(masks)
+
+    def _to_model(self, it: _Item, lrot: Array, lpos: Array) -> tuple[Array, Array]:
+        """Poses of the clip's skeleton (K, Jc, 4), (K, Jc, 3) -> the model's skeleton, in the
+        model's units and world (the frame its context was made in)."""
+        rc = it.rig_ctx
+        if rc is not None and rc.retarget is not None:
+            rt = rc.retarget
+            r, p = rt.kept_to_model(lrot[:, rt.keep], lpos[:, rt.keep])
+            return quat.normalize(r), p
+        o = it.plan.order if it.plan is not None else cast(Match, it.match).order
+        s = rc.scale if rc is not None else cast(Match, it.match).scale
+        assert o is not None  # a native plan has its order
+        return lrot[:, o], lpos[:, o] * s
+
+    def _path_to_model(self, it: _Item, path: Array) -> Array:
+        """Trajectory-joint world positions (P, 3) of the clip -> the model root's, model units."""
+        rc = it.rig_ctx
+        if rc is not None and rc.retarget is not None:
+            return rc.retarget.point_to_model(path)
+        return path * (rc.scale if rc is not None else cast(Match, it.match).scale)
+
+    def _model_frames(self, it: _Item, frames: Array) -> Array:
+        n_clip = it.clip_n if it.plan is not None else it.n
+        return conditions.model_rows(frames, cast(int, n_clip), cast(int, it.n))
+
+    def _condition(self, it: _Item, canvas: Array, mask: Array) -> None:
+        """The item's inner keys and root path into its canvas (T, D) and mask (T, 3)."""
+        cond, xf, lay = cast(conditions.Conditions, it.cond), cast(Rigid, it.xf), cast(Engine, self.engine).layout
+        s = it.gap[0]
+        c = lay.context
+        if cond.has_keys:
+            r, p = self._to_model(it, cond.lrot, cond.lpos)
+            ref = cast(Array, it.ctx)[c - 1, slice(*lay.columns["quat"])].reshape(lay.num_joints, 4)
+            rows = s - 1 + self._model_frames(it, cond.frames)
+            add_keys(canvas, mask, rows, encode_rows(r, p, lay, xf, ref.astype(np.float64)))
+        if cond.has_path:
+            rows = s - 1 + self._model_frames(it, cond.path_frames)
+            free = mask[rows, 0] > 0.5  # a key's row has its root already
+            pts = to_canonical(self._path_to_model(it, cond.path), xf)
+            add_root_path(canvas, mask, rows[free], pts[free], lay)
 
     def _take_outputs(self, items: list[_Item], out: Array) -> None:
         for it, o in zip(items, out, strict=True):
@@ -702,6 +752,19 @@ class Pipeline:
             lpos, legs = lpos / scale, legs / scale  # back to the clip's size
             for k, it in enumerate(group):
                 it.lrot, it.lpos, it.legs = lrot[k], lpos[k], legs[k]
+                if it.cond is not None and it.cond.has_path:
+                    self._guard(it, self._follow_path)
+
+    def _follow_path(self, it: _Item) -> None:
+        """The generated root onto the item's root path (model skeleton, before the IK: the
+        legs then follow the root)."""
+        cond, lay = cast(conditions.Conditions, it.cond), cast(Engine, self.engine).layout
+        path = self._path_to_model(it, cond.path)
+        if it.plan is None:
+            path = path / cast(Match, it.match).scale  # decode gives the clip's size
+        frames = self._model_frames(it, cond.path_frames)
+        root = lay.root
+        it.lpos = conditions.follow_path(cast(Array, it.lrot), cast(Array, it.lpos), np.asarray(lay.parents), root, root, frames, path, cond.weight)
 
     def _gate(self, items: list[_Item]) -> None:
         """service.inplace: transitions between two standing clips keep their legs still."""
@@ -715,7 +778,7 @@ class Pipeline:
         low = set(inplace.lower_body(lay))
         turning = inplace.body_alpha(quats, [j for j in range(lay.num_joints) if j not in low], self.model_fps)
         for it, a, a_body in zip(items, weights, turning, strict=True):
-            if min(a, a_body) < 1.0:
+            if min(a, a_body) < 1.0 and it.cond is None:  # keys and paths say how it moves
                 assert it.keys is not None and it.lrot is not None and it.lpos is not None and it.legs is not None
                 k = it.keys
                 it.lrot, it.lpos, it.legs = inplace.blend(
@@ -725,6 +788,15 @@ class Pipeline:
     def _slerp(self, it: _Item) -> None:
         assert it.before is not None and it.after is not None and it.n is not None
         b, a, n = it.before.motion, it.after.motion, it.n
+        if it.cond is not None:
+            # Piecewise through the keys, then along the path: the Interp baseline of both.
+            it.lrot, it.lpos = conditions.through_keys((b.lrot[-1], b.lpos[-1]), (a.lrot[0], a.lpos[0]), it.cond, n)
+            if it.cond.has_path:
+                j = self._root(it)
+                carrier = next((k for k in ancestors(b.parents, j) if b.has_positions(k)), 0)
+                it.lpos = conditions.follow_path(it.lrot, it.lpos, b.parents, j, carrier, it.cond.path_frames, it.cond.path, it.cond.weight)
+            conditions.pin(it.lrot, it.lpos, it.cond)
+            return
         lrot = np.concatenate([b.lrot[-1:], np.repeat(b.lrot[-1:], n, 0), a.lrot[:1]])[None]
         lpos = np.concatenate([b.lpos[-1:], np.repeat(b.lpos[-1:], n, 0), a.lpos[:1]])[None]
         r, p = interp(lrot, lpos, slice(1, 1 + n))
@@ -762,15 +834,17 @@ class Pipeline:
             if it.plan is not None:
                 assert it.rig_ctx is not None and it.clip_n is not None  # set by _match/_run_ain
                 self._guard(it, lambda it: self._rig_back(it))
-                continue
-            inv = it.match.inverse
-            it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
+            else:
+                inv = it.match.inverse
+                it.lrot, it.lpos = it.lrot[:, inv], it.lpos[:, inv]
+            if it.error is None and it.cond is not None:
+                conditions.pin(it.lrot, it.lpos, it.cond)
 
     @staticmethod
     def _rig_back(it: _Item) -> None:
         assert it.plan is not None and it.rig_ctx is not None and it.clip_n is not None
         assert it.lrot is not None and it.lpos is not None
-        it.lrot, it.lpos = rigs.back(it.plan, it.rig_ctx, it.lrot, it.lpos, it.clip_n)
+        it.lrot, it.lpos = rigs.back(it.plan, it.rig_ctx, it.lrot, it.lpos, it.clip_n, it.cond)
 
     def _frame_lines(self, items: list[_Item]) -> None:
         """BVH frame lines of the transitions, one Euler conversion and one formatting pass per

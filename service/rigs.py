@@ -25,12 +25,12 @@ from dmin.motion.rig import (
     Retarget,
     RigError,
     RigMap,
-    interpolate_keys,
     map_rig,
     model_rig,
     same_rest_pose,
 )
 from dmin.service.clips import FPS_RTOL, Match, leg_scale, match_skeleton
+from dmin.service.conditions import Conditions, through_keys
 from dmin.service.errors import APIError
 
 Array = np.ndarray
@@ -210,9 +210,10 @@ def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float) -> Conte
     return Context(quat.normalize(lrot), lpos, rt, 1.0, key0, key1)
 
 
-def back(p: RigPlan, ctx: Context, lrot: Array, lpos: Array, n_clip: int) -> tuple[Array, Array]:
+def back(p: RigPlan, ctx: Context, lrot: Array, lpos: Array, n_clip: int, cond: Conditions | None = None) -> tuple[Array, Array]:
     """Generated model frames lrot (n, Jm, 4), lpos (n, Jm, 3) (model units after IK) ->
-    the transition in the client's skeleton and frame rate: (n_clip, Jc, 4), (n_clip, Jc, 3)."""
+    the transition in the client's skeleton and frame rate: (n_clip, Jc, 4), (n_clip, Jc, 3).
+    The clip joints no model joint drives go through the inner keys of ``cond``."""
     c = len(ctx.lrot) // 2
     n = len(lrot)
     # The model's key frames on both sides, so that the resampling spans key to key.
@@ -232,7 +233,7 @@ def back(p: RigPlan, ctx: Context, lrot: Array, lpos: Array, n_clip: int) -> tup
     # The joints the model does not drive are the keys' interpolation, straight at the clip's
     # times; the driven ones are resampled from the model's.
     rt = ctx.retarget
-    out_rot, out_pos = interpolate_keys(ctx.key0, ctx.key1, at / (n + 1))
+    out_rot, out_pos = through_keys(ctx.key0, ctx.key1, cond, n_clip)
     kr, kp = rt.to_clip_kept(mr, mp, ctx.key0, ctx.key1, u)
     out_rot[:, rt.keep], out_pos[:, rt.keep] = resample(quat.unroll(kr, axis=0), kp, at)
     return out_rot, out_pos

@@ -103,7 +103,9 @@ class RootPath(BaseModel):
     model_config = ConfigDict(extra="forbid")
     points: list[PathPoint] = Field(min_length=1, description="the path, one point per frame it names")
     weight: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
-        1.0, description="1: the root passes through every point; less: that share of the way from the generated root"
+        1.0,
+        description="1: the root passes through every point; less: the model is given the path and the root moves "
+        "only that share of the rest of the way from the generated root (slerp: from the interpolation)",
     )
 
 

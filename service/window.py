@@ -73,3 +73,24 @@ def context_images(lrot: Array, lpos: Array, layout: Layout, ref: int) -> tuple[
     ref_lpos = lpos[:, ref].copy()
     ref_lpos[:, 0] = quat.mul_vec(rot, ref_lpos[:, 0]) + xf.pos
     return img, xf, ref_lpos, gpos[:, :, 1:]
+
+
+def encode_rows(lrot: Array, lpos: Array, layout: Layout, xf: Rigid, ref_quats: Array) -> Array:
+    """Poses lrot (K, J, 4), lpos (K, J, 3) of the model skeleton in the clip's frame -> image
+    rows (K, D) in the canonical frame ``xf`` of a window (one Rigid) that
+    :func:`context_images` made, each quaternion in the hemisphere of ``ref_quats`` (J, 4) (the
+    window's last context frame before the gap): inner keys of that window."""
+    parents = list(layout.parents)
+    cols = [layout.root, *layout.leg_joints]
+    gpos = subset_positions(lrot, lpos, parents, cols)  # (K, 9, 3)
+    q = lrot.copy()
+    q[:, 0] = quat.mul(xf.rot[None], lrot[:, 0])
+    q = quat.align(q, ref_quats[None])
+    pos = quat.mul_vec(xf.rot[None, None], gpos) + xf.pos[None, None]
+    k = len(lrot)
+    return np.concatenate([q.reshape(k, -1), pos.reshape(k, -1)], axis=-1).astype(np.float32)
+
+
+def to_canonical(points: Array, xf: Rigid) -> Array:
+    """World points (..., 3) of the clip's frame (model units) -> a window's canonical frame."""
+    return quat.mul_vec(xf.rot, points) + xf.pos

@@ -109,6 +109,13 @@ def onnx_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return _stand_in_pair(tmp_path_factory.mktemp("models"), bvhs[0])
 
 
+@pytest.fixture(scope="session")
+def two_channel_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The stand-in pair, whose generator takes the two-channel mask of models from before
+    inner keys and root paths."""
+    return _stand_in_pair(tmp_path_factory.mktemp("two-channel"), ROOT / "service" / "examples" / "walk.bvh")
+
+
 @pytest.fixture(scope="module")
 def engine(onnx_pair: tuple[Path, Path]) -> Engine:
     """The onnxruntime pair of ``onnx_pair``, warmed up, for the modules that run the pipeline."""
