@@ -577,3 +577,36 @@ def test_format_rows_small_numbers_only(scale: float) -> None:
     v = np.random.default_rng(3).normal(size=(9, 31)) * scale  # one integer digit everywhere
     row = " ".join(["%.6f"] * v.shape[1])
     assert format_rows(v) == [row % tuple(r) for r in v.tolist()]
+
+
+@pytest.mark.parametrize("name", ["Left  Arm", "a \t b", "x   y z"])
+def test_spaces_inside_a_joint_name_survive(name: str) -> None:
+    """A name is the line's text from its first word to its last, as written: joining the words
+    made "Left  Arm" "Left Arm", a name the client's file does not have."""
+    from dmin.service.bvhcodec import BVHCodec
+
+    text = f"""HIERARCHY
+ROOT Hips
+{{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT {name}  {{
+    OFFSET 1 0 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    End Site
+    {{
+      OFFSET 0 1 0
+    }}
+  }}
+}}
+MOTION
+Frames: 1
+Frame Time: 0.0333333
+0 0 0 0 0 0 10 20 30
+"""
+    m = parse_bvh(text)
+    assert m.names == ["Hips", name]
+    assert parse_bvh(write_bvh(m)).names == ["Hips", name]
+    codec = BVHCodec()
+    for _ in range(2):  # new header, then cached
+        assert codec.read(text, BVHLimits()).motion.names == ["Hips", name]

@@ -14,6 +14,8 @@ from dmin.motion.bvh import BVHLimits, read_bvh, read_bvh_file, write_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.clipjson import ClipError, clip_to_motion, motion_to_clip
 from dmin.motion.kinematics import fk
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 FIXTURES = Path(__file__).parent / "fixtures" / "bandai"
 BANDAI = sorted(FIXTURES.glob("*.bvh"))
@@ -233,3 +235,30 @@ def test_names_that_cannot_survive_bvh_are_refused(name: str) -> None:
     good["skeleton"]["joints"][1]["name"] = "Left Arm 2"
     good["skeleton"]["joints"][2]["parent"] = "Left Arm 2"
     assert parse_bvh(write_bvh(clip_to_motion(good))).names[1] == "Left Arm 2"
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.characters(categories=("L", "N", "P", "S", "Zs", "Zl", "Zp", "Cc", "Cf")),
+            st.sampled_from([" ", "  ", "\t", "{", "}", "\u00a0", "\u2028", "\x00", "End", "ROOT", "MOTION", "Site"]),
+        ),
+        min_size=1,
+        max_size=8,
+    ).map("".join)
+)
+def test_any_json_name_is_refused_or_survives_bvh(name: str) -> None:
+    """The JSON form's names against the BVH name grammar: a name is refused as one BVH cannot
+    hold, or the service's BVH output of the clip reads back with that very name."""
+    from dmin.motion.bvh import parse_bvh
+
+    clip = small_clip()
+    clip["skeleton"]["joints"][1]["name"] = name
+    clip["skeleton"]["joints"][2]["parent"] = name
+    try:
+        m = clip_to_motion(clip)
+    except ClipError as exc:
+        assert exc.path.startswith("skeleton.joints["), str(exc)  # refused as a name, never elsewhere
+        return
+    assert parse_bvh(write_bvh(m)).names == m.names
