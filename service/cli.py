@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import signal
 import sys
 from pathlib import Path
@@ -46,6 +47,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--include-context", action="store_true", help="write before + transition + after as one clip"
     )
     p.add_argument("--joint-map", type=Path, default=None, help="JSON file {clip joint: model joint}")
+    p.add_argument(
+        "--key",
+        dest="keys",
+        action="append",
+        default=[],
+        metavar="FRAME:BVH_FILE[:CLIP_FRAME]",
+        help="a key inside the gap: transition frame FRAME (1..n, needs --frames) is the pose of frame "
+        "CLIP_FRAME of BVH_FILE (0-based, negative from the end; default 0, its first), a clip of BEFORE's "
+        "skeleton; repeatable",
+    )
+    p.add_argument(
+        "--root-path",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help='JSON file: a root path, [{"frame": k, "position": [x, y, z]}, ...] or {"points": [...], '
+        '"weight": w} (world positions of the trajectory joint; needs --frames)',
+    )
     _model_args(p)
     p.set_defaults(func=_interpolate)
 
@@ -159,6 +178,111 @@ def _joint_map(path: Path | None) -> dict[str, str] | None:
     return m
 
 
+_FRAME_TIME = re.compile(r"^[ \t]*Frame[ \t]+Time[ \t]*:[^\n]*$", re.MULTILINE)
+
+
+def _parse_key(spec: str) -> tuple[int, Path, int]:
+    """``FRAME:BVH_FILE[:CLIP_FRAME]`` -> (frame, path, clip frame). A path that itself holds a
+    colon is taken whole when it names a file."""
+    head, sep, rest = spec.partition(":")
+    try:
+        frame = int(head)
+    except ValueError:
+        frame = None
+    if not sep or frame is None or not rest:
+        raise SystemExit(f"dmin: --key {spec!r}: expected FRAME:BVH_FILE[:CLIP_FRAME], e.g. 15:pose.bvh:0")
+    clip_frame = 0
+    path, sep, tail = rest.rpartition(":")
+    if sep and path and not Path(rest).is_file():
+        try:
+            clip_frame = int(tail)
+        except ValueError:
+            path = rest
+    else:
+        path = rest
+    return frame, Path(path), clip_frame
+
+
+def _frame_rows(text: str, num_frames: int, num_channels: int) -> list[str] | None:
+    """The frame lines of a BVH text as the file writes its numbers (None: not laid out as
+    ``num_frames`` rows of ``num_channels`` numbers)."""
+    m = _FRAME_TIME.search(text.split("MOTION", 1)[-1])
+    if m is None:
+        return None
+    toks = text.split("MOTION", 1)[-1][m.end() :].split()
+    if len(toks) != num_frames * num_channels or num_channels == 0:
+        return None
+    return [" ".join(toks[k * num_channels : (k + 1) * num_channels]) for k in range(num_frames)]
+
+
+def _keys(specs: list[str], before_text: str) -> list[dict] | None:
+    """The request's ``keys`` from ``--key`` options: each the pose of one frame of a BVH clip
+    of BEFORE's skeleton. Sent as that frame's line of the file when the clip has BEFORE's
+    channel layout (the service reads it as it reads BEFORE), else as rotations and positions."""
+    if not specs:
+        return None
+    from dmin.motion.bvh import BVHError, read_bvh
+
+    try:
+        before = read_bvh(before_text)
+    except BVHError:
+        return None  # the pipeline reports the before clip itself
+    index = {n: j for j, n in enumerate(before.names)}
+    out: list[dict] = []
+    for spec in specs:
+        frame, path, clip_frame = _parse_key(spec)
+        text = _read(path)
+        try:
+            m = read_bvh(text)
+        except BVHError as exc:
+            raise SystemExit(f"dmin: --key {spec!r}: {path}: {exc}") from None
+        if not -m.num_frames <= clip_frame < m.num_frames:
+            raise SystemExit(f"dmin: --key {spec!r}: {path} has {m.num_frames} frames (0..{m.num_frames - 1})")
+        k = clip_frame % m.num_frames
+        if set(m.names) != set(index):
+            extra = sorted(set(m.names) ^ set(index))[:5]
+            raise SystemExit(f"dmin: --key {spec!r}: {path} is not in BEFORE's skeleton (joints differ: {extra})")
+        if m.names == before.names and m.channels == before.channels:
+            rows = _frame_rows(text.replace("\r\n", "\n").replace("\r", "\n"), m.num_frames, sum(map(len, m.channels)))
+            if rows is not None:
+                out.append({"frame": frame, "bvh": rows[k]})
+                continue
+        order = [m.names.index(n) for n in before.names]
+        rot, pos = m.lrot[k][order], m.lpos[k][order]
+        key: dict = {"frame": frame, "rotations": rot.tolist(), "root_position": pos[0].tolist()}
+        moving = {before.names[j]: pos[j].tolist() for j in range(1, before.num_joints) if before.has_positions(j)}
+        if moving:
+            key["joint_positions"] = moving
+        out.append(key)
+    return out
+
+
+def _root_path(path: Path | None) -> dict | None:
+    """``--root-path``: a JSON list of points or an object {"points", "weight"} (checked by the
+    request model and the service, which name a bad point)."""
+    if path is None:
+        return None
+    try:
+        v = json.loads(_read(path))
+    except ValueError as exc:
+        raise SystemExit(f"dmin: {path} is not JSON: {exc}") from None
+    if isinstance(v, list):
+        return {"points": v}
+    if isinstance(v, dict):
+        return v
+    raise SystemExit(f'dmin: {path} must hold a list of points or {{"points": [...], "weight": w}}')
+
+
+def _validation_message(exc: Exception) -> str:
+    """The first problem pydantic found; in keys or root_path, with where it is (keys[1].frame)."""
+    err = exc.errors(include_url=False)[0]  # type: ignore[attr-defined]
+    loc = err.get("loc", ())
+    if not loc or loc[0] not in ("keys", "root_path"):
+        return str(err["msg"])
+    where = "".join(f"[{x}]" if isinstance(x, int) else f".{x}" for x in loc).lstrip(".")
+    return f"{where}: {err['msg']}"
+
+
 def _fail(exc: Exception) -> int:
     from dmin.service.errors import APIError
 
@@ -177,9 +301,10 @@ def _interpolate(args: argparse.Namespace) -> int:
 
     # slerp with an explicit length needs no model at all.
     pipeline = _pipeline(args, need_model=not (args.method == "slerp" and args.frames is not None))
+    before_text = _read(args.before)
     try:
         req = InterpolateRequest(
-            before=BVHClip(bvh=_read(args.before)),
+            before=BVHClip(bvh=before_text),
             after=BVHClip(bvh=_read(args.after)),
             frames=args.frames,
             method=args.method,
@@ -187,9 +312,11 @@ def _interpolate(args: argparse.Namespace) -> int:
             output="bvh",
             include_context=args.include_context,
             joint_map=_joint_map(args.joint_map),
+            keys=_keys(args.keys, before_text),
+            root_path=_root_path(args.root_path),
         )
     except ValidationError as exc:
-        sys.stderr.write(f"dmin: {exc.errors(include_url=False)[0]['msg']}\n")
+        sys.stderr.write(f"dmin: {_validation_message(exc)}\n")
         return 2
     try:
         resp = pipeline.interpolate(req)
