@@ -456,3 +456,57 @@ def test_malloc_arenas_are_capped_at_start(onnx_pair: tuple[Path, Path], monkeyp
     monkeypatch.undo()
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         assert app_module.limit_malloc_arenas(2) is True
+
+
+def test_heavy_requests_give_memory_back(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """After a request that moved a megabyte or more the freed heap goes back to the kernel
+    (service.memory); small requests do not pay for a trim."""
+    from dmin.service import memory
+
+    calls: list[int] = []
+    monkeypatch.setattr(memory, "release_soon", lambda: calls.append(1) or True)
+    assert client.get("/health").status_code == 200
+    assert calls == []
+    big = {**BODY, "before": {"bvh": WALK + " " * memory.TRIM_FROM}}
+    assert client.post("/interpolate", json=big).status_code == 200
+    assert calls == [1]
+
+
+def test_memory_release_without_glibc(monkeypatch: pytest.MonkeyPatch) -> None:
+    import platform
+
+    from dmin.service import memory
+
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert memory.release_soon() is True
+        assert isinstance(memory.release(), bool)
+    monkeypatch.setattr(memory, "_TRIM", None)
+    assert memory.release() is False and memory.release_soon() is False
+
+
+def test_large_bodies_are_parsed_off_the_event_loop(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A body of body.OFF_LOOP_FROM bytes or more is parsed in a worker thread (orjson and
+    pydantic hold the event loop for as long as the body is large); a small one is not."""
+    import dmin.service.body as body
+
+    seen: list[str] = []
+    real = body.run_in_threadpool
+
+    async def spy(fn, *args, **kw):  # noqa: ANN001, ANN002, ANN003, ANN202
+        seen.append(getattr(fn, "__name__", "?"))
+        return await real(fn, *args, **kw)
+
+    monkeypatch.setattr(body, "run_in_threadpool", spy)
+    from dmin.motion.bvh import write_bvh
+
+    short = write_bvh(read_bvh(WALK).slice(0, 3))
+    small = {"before": {"bvh": short}, "after": {"bvh": short}, "frames": 5}
+    assert len(json.dumps(small)) < body.OFF_LOOP_FROM
+    assert client.post("/interpolate", json=small).status_code == 200
+    assert seen == []
+    pad = " " * body.OFF_LOOP_FROM
+    big = {**BODY, "before": {"bvh": WALK + pad}}
+    assert client.post("/interpolate", json=big).status_code == 200
+    assert client.post("/interpolate/batch", json={"items": [big]}).status_code == 200
+    assert client.post("/predict-length", json={"before": big["before"], "after": BODY["after"]}).status_code == 200
+    assert seen == ["parse_model", "load_json", "parse_model"]
