@@ -610,3 +610,61 @@ Frame Time: 0.0333333
     codec = BVHCodec()
     for _ in range(2):  # new header, then cached
         assert codec.read(text, BVHLimits()).motion.names == ["Hips", name]
+
+
+# ---------------------------------------------------------------- mutants the suite did not notice
+
+
+@pytest.mark.parametrize(
+    "name, ok",
+    [("Left Arm 2", True), ("Hips", True), ("a  b", False), ("a{", False), ("b}", False), ("End Site", False),
+     ("MOTION", False), (" a", False), ("", False), ("a\tb", False)],
+)
+def test_writable_name(name: str, ok: bool) -> None:
+    from dmin.motion.bvh import writable_name
+
+    assert writable_name(name) is ok
+
+
+def test_error_lines_and_messages_at_the_edges() -> None:
+    head = TINY.split("MOTION")[0]
+    # A hierarchy cut short: the error is on the line after the last one.
+    e = _err(head[: head.index("\tJOINT tip")])
+    assert e.line == head[: head.index("\tJOINT tip")].count("\n") + 1 and "truncated" in e.message
+    e = _err(head)  # no MOTION at all
+    assert e.line == head.count("\n") + 1 and "no MOTION" in e.message
+    nul = TINY.replace("JOINT tip", "JOINT t\x00ip")
+    assert _err(nul).line == _line_of(nul, "t\x00ip")
+    e = _err(TINY.replace("Frames:\t2", "Frames: " + "9" * 30))
+    assert "9" * 20 + "... frames" in str(e) and "9" * 21 not in str(e)
+    e = _err(TINY.replace("Frames:\t2", "Frames: " + "9" * 20))  # exactly the clip's length: whole
+    assert "9" * 20 + " frames" in str(e)
+    e = _err(TINY.replace("\t\t}\n\t}\n}\n", "\t\t}\n\t}\n"))  # the root never closed
+    assert f"(opened on line {_line_of(TINY, '{')})" in str(e)
+
+
+def test_blank_lines_around_the_motion_header_are_skipped() -> None:
+    text = TINY.replace("MOTION\n", "MOTION\n\n  \n").replace("Frames:\t2\n", "Frames:\t2\n\n")
+    np.testing.assert_array_equal(read_bvh(text).lpos, read_bvh(TINY).lpos)
+
+
+def test_size_limits_at_the_boundary(tmp_path: Path) -> None:
+    n = len(TINY.encode())
+    assert read_bvh(TINY, BVHLimits(max_bytes=n)).num_frames == 2  # exactly the limit: read
+    assert "more than the limit" in _err(TINY, BVHLimits(max_bytes=n - 1)).message
+    f = tmp_path / "tiny.bvh"
+    f.write_text(TINY)
+    assert read_bvh_file(f, BVHLimits(max_bytes=n)).num_frames == 2
+    with pytest.raises(BVHError, match="more than the limit"):
+        read_bvh_file(f, BVHLimits(max_bytes=n - 1))
+
+
+def test_parse_hierarchy_alone() -> None:
+    from dmin.motion.bvh import parse_hierarchy
+
+    m = parse_hierarchy(TINY.split("MOTION")[0])  # default limits
+    ref = read_bvh(TINY)
+    assert m.num_frames == 0 and m.names == ref.names and m.channels == ref.channels
+    np.testing.assert_array_equal(m.offsets, ref.offsets)
+    with pytest.raises(BVHError, match="NUL"):
+        parse_hierarchy(TINY.split("MOTION")[0].replace("mid", "m\x00id"))
