@@ -375,10 +375,14 @@ def evaluate_gap(
     batch_size: int = 256,
     progress: bool = True,
     joints: list[int] | None = None,
+    given: Callable[[Array, Array, slice], object] | None = None,
 ) -> GapResult:
     """Score every method on one gap length over all windows; ``joints`` (default all): the
     joints the metrics look at (a group of clips without toes is not scored on the stand-in
-    toes a rig mapping gave them)."""
+    toes a rig mapping gave them). ``given`` (a conditioned protocol, :mod:`evaluation.keys`):
+    a function of the ground-truth batch (lrot (B, F, J, 4), lpos (B, F, J, 3)) and the gap
+    whose result every method then receives as a fourth argument (the inner keys, a root path);
+    the gap frames a method sees stay hidden either way."""
     s, e = CONTEXT, CONTEXT + gap
     length = e + CONTEXT
     if windows.lrot.shape[1] < length:
@@ -402,8 +406,9 @@ def evaluate_gap(
             acc.add("foot_skate", sk.sum(), cnt.sum())
         acc.add("seam_jump", metrics.seam_jump(gt_gpos[:, :, jl], s, e).sum(), b)
         in_r, in_p = hide_gap(gt_r, gt_p, gap_sl)
+        extra = () if given is None else (given(gt_r, gt_p, gap_sl),)
         for name, method in methods.items():
-            fill_r, fill_p = method(in_r, in_p, gap_sl)
+            fill_r, fill_p = method(in_r, in_p, gap_sl, *extra)
             if fill_r.shape != (b, gap, *gt_r.shape[2:]) or fill_p.shape != (b, gap, *gt_p.shape[2:]):
                 raise ValueError(
                     f"method {name!r} returned {fill_r.shape}, {fill_p.shape} for a gap of {gap}"
@@ -440,16 +445,19 @@ def evaluate_gap(
 def evaluate(
     windows: Windows,
     gaps: list[int] | tuple[int, ...],
-    methods: Mapping[str, Method],
+    methods: Mapping[str, Callable[..., tuple[Array, Array]]],
     parents: Array,
     roles: Roles,
     stats: TrainStats,
     batch_size: int = 256,
     progress: bool = True,
     joints: list[int] | None = None,
+    given: Callable[[Array, Array, slice], object] | None = None,
 ) -> dict[int, GapResult]:
     """:func:`evaluate_gap` for every gap length."""
-    return {g: evaluate_gap(windows, g, methods, parents, roles, stats, batch_size, progress, joints) for g in gaps}
+    return {
+        g: evaluate_gap(windows, g, methods, parents, roles, stats, batch_size, progress, joints, given) for g in gaps
+    }
 
 
 # --------------------------------------------------------------------------------------------

@@ -25,7 +25,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="quality benchmark (LaFAN1 protocol) on the test split",
         description="L2Q, L2P, NPSS, foot skate and seam jump per method and gap length, on 65-frame "
         "test windows every 40 frames. Baselines: zero-velocity and Interp; --model adds DMIN "
-        "(and DMIN+IK with --ik); --ain evaluates the gap-length network.",
+        "(and DMIN+IK with --ik); --ain evaluates the gap-length network; --keys adds the inner-key and "
+        "root-path protocol (evaluation.keys).",
     )
     p.add_argument(
         "--cache", default=os.environ.get("DMIN_CACHE"), help="dataset cache .npz (default: $DMIN_CACHE)"
@@ -49,7 +50,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--skip-benchmark", action="store_true", help="only the AIN evaluation")
+    p.add_argument(
+        "--keys",
+        action="store_true",
+        help="also the protocol with an inner key at the middle of a 30- and a 45-frame gap and with the "
+        "ground-truth root path given (evaluation.keys; baselines Interp through the keys and along the "
+        "path; DMIN needs a generator with the 3-channel mask)",
+    )
+    p.add_argument(
+        "--skip-benchmark", action="store_true", help="skip the main benchmark (the AIN and --keys sections still run)"
+    )
     p.add_argument(
         "--rig",
         metavar="DIR",
@@ -110,6 +120,16 @@ def run(args: argparse.Namespace) -> int:
     }
     md_parts: list[str] = []
 
+    stats_cache: list[bm.TrainStats] = []
+
+    def train_stats() -> bm.TrainStats:
+        """The training statistics, computed (or read) once for every section that needs them."""
+        if not stats_cache:
+            stats_path = args.stats or (os.path.join(args.out, "train_stats.npz") if args.out else None)
+            fp = bm.cache_fingerprint(args.cache)
+            stats_cache.append(bm.load_or_compute_stats(cache, roles, stats_path, fp, progress))
+        return stats_cache[0]
+
     sessions: dict[str, Any] = {}
     if args.model or args.ain:
         import onnxruntime as ort
@@ -133,8 +153,7 @@ def run(args: argparse.Namespace) -> int:
             methods["DMIN"] = models.make_generator_method(sessions["model"], layout)
             if args.ik:
                 methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout)
-        stats_path = args.stats or (os.path.join(args.out, "train_stats.npz") if args.out else None)
-        stats = bm.load_or_compute_stats(cache, roles, stats_path, bm.cache_fingerprint(args.cache), progress)
+        stats = train_stats()
         main, groups = bm.eval_groups(cache)
         windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
         n_clips = len(np.unique(windows.clip))
@@ -192,6 +211,11 @@ def run(args: argparse.Namespace) -> int:
                 md_parts.append(bm.ratio_markdown(entry["ratio"]["ratios"], gaps, best))
             report["groups"][grp.name] = entry
 
+    if getattr(args, "keys", False):
+        rc = _keys_section(args, cache, names, parents, roles, train_stats(), sessions.get("model"), report, md_parts)
+        if rc:
+            return rc
+
     if args.ain or args.ain_baseline:
         from dmin.evaluation import models
 
@@ -231,6 +255,45 @@ def run(args: argparse.Namespace) -> int:
         with open(os.path.join(args.out, "benchmark.json"), "w") as f:
             json.dump(report, f, indent=2)
         log.info("wrote %s/benchmark.md and benchmark.json", args.out)
+    return 0
+
+
+def _keys_section(
+    args: argparse.Namespace,
+    cache: Any,
+    names: list[str],
+    parents: np.ndarray,
+    roles: Any,
+    stats: Any,
+    session: Any,
+    report: dict[str, Any],
+    md_parts: list[str],
+) -> int:
+    """The --keys protocol on the main test set: report["keys"] and its Markdown."""
+    from dmin.evaluation import benchmark as bm
+    from dmin.evaluation import keys, models
+
+    dmin: dict[str, keys.KeyMethod] = {}
+    unavailable: dict[str, str] = {}
+    if session is not None:
+        layout = models.layout_of(session)
+        models.check_skeleton(layout, names, parents)
+        why = keys.not_applicable(session)
+        if why:
+            unavailable = {m: why for m in (["DMIN", "DMIN+IK"] if args.ik else ["DMIN"])}
+        else:
+            dmin = keys.make_dmin_methods(session, layout, ik=args.ik)
+    main, _ = bm.eval_groups(cache)
+    # The main benchmark's windows (65 frames hold the longest gap of the protocol, 45).
+    windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
+    if len(windows) == 0:
+        sys.stderr.write("dmin evaluate: no test window for --keys\n")
+        return 1
+    section = keys.evaluate_keys(
+        windows, parents, roles, stats, dmin, unavailable, keys.KEY_GAPS, args.batch_size, not args.no_progress, main.joints
+    )
+    report["keys"] = section
+    md_parts.append(keys.markdown(section))
     return 0
 
 
