@@ -303,6 +303,7 @@ def test_blender_nla_strips(blender_python: str, service: str, tmp_path: Path) -
     # The panel draws every setting and both operators.
     for name in ("url", "dmin_token", "before_action", "after_action", "auto_gap", "frames", "method", "ik", "result",
                  "joint_map", "bvh_path", "fps", "dmin.guess_joint_map", "dmin.interpolate",
+                 "use_keys", "keys_action", "use_root_path", "root_path_weight",
                  "before_bvh", "after_bvh", "import_scale", "dmin.import_bvh_pair"):
         assert name in res["panel"], name
     assert any(p.startswith("label:30 frames (requested)") for p in res["panel"])
@@ -311,6 +312,7 @@ def test_blender_nla_strips(blender_python: str, service: str, tmp_path: Path) -
     ((track, strips),) = lay["nla"]
     assert [s[2:] for s in strips] == [[1.0, 240.0], [241.0, 270.0], [271.0, 289.0]]
     assert strips[0][1] == Path(BEFORE).stem and strips[1][1].startswith("DMIN ")
+    assert "keys" not in res["request"] and "root_path" not in res["request"]  # nothing keyed in the gap
     # The wave file's armature has another Hips OFFSET than the walk's: a copy keyed for this one.
     assert strips[2][1].startswith(Path(AFTER).stem) and strips[2][1].endswith("(on dataset-2_walk_normal_010)")
 
@@ -356,3 +358,45 @@ def test_blender_one_frame_gap(blender_python: str, service: str, tmp_path: Path
     ((_, strips),) = res["layout"]["nla"]
     assert [s[1] for s in strips] == ["walk", "DMIN walk \u2192 wave", "wave"]
     assert [s[2] for s in strips] == [1.0, 42.0, 43.0]
+
+
+@pytest.mark.slow
+def test_blender_keys_inside_the_gap(blender_python: str, service: str, tmp_path: Path) -> None:
+    """Poses blocked in the armature's active action inside the gap go as keys (frames counted
+    from the gap's first frame); Blender then shows exactly those poses at those frames."""
+    res = _scenario(blender_python, service, tmp_path / "keys.json", BEFORE, AFTER, "--frames", "30",
+                    "--block", "10:200", "--block", "22:120", "--block", "40:100")  # 40: after the gap
+    req = res["request"]
+    assert [k["frame"] for k in req["keys"]] == [10, 22] and "root_path" not in req
+    assert "through 2 keys" in res["last_result"] and res["blocking_kept"]
+    _check(res, BEFORE, AFTER)
+    f1 = res["layout"]["before_last"]
+    walk = _fk_file(BEFORE)
+    bones = res["bone_names"]
+    for k, src in ((10, 200), (22, 120)):
+        got = _world(res, range(f1 + k, f1 + k + 1), bones)[0]
+        assert np.abs(got - walk[src]).max() < TOL_CM, f"key at gap frame {k}"
+    # A neighbour is not the key pose: the key is a frame of the motion, not a hold.
+    assert np.abs(_world(res, range(f1 + 9, f1 + 10), bones)[0] - walk[200]).max() > 0.1
+
+
+@pytest.mark.slow
+def test_blender_root_path(blender_python: str, service: str, tmp_path: Path) -> None:
+    """Keys off, Root Path on: the hips' keyed locations inside the gap are the path (in the
+    service's trajectory coordinates), and the inserted transition's hips pass through them."""
+    res = _scenario(blender_python, service, tmp_path / "path.json", BEFORE, AFTER, "--frames", "30",
+                    "--result", "ACTION", "--block", "8:235", "--block", "16:238", "--no-keys", "--root-path")
+    req, ans = res["request"], res["answer"]
+    assert "keys" not in req and ans["trajectory_joint"] == "Hips"
+    pts = req["root_path"]["points"]
+    assert [p["frame"] for p in pts] == [8, 16] and req["root_path"]["weight"] == 1.0
+    hips = res["bone_names"].index("Hips")
+    walk = _fk_file(BEFORE)
+    traj = np.asarray(ans["transition"]["trajectory"])
+    f1 = res["layout"]["before_last"]
+    for p, src in zip(pts, (235, 238), strict=True):
+        np.testing.assert_allclose(p["position"], walk[src, hips], atol=1e-3)
+        np.testing.assert_allclose(traj[p["frame"] - 1], p["position"], atol=1e-3)
+        got = _world(res, range(f1 + p["frame"], f1 + p["frame"] + 1), res["bone_names"])[0, hips]
+        np.testing.assert_allclose(got, p["position"], atol=TOL_CM)
+    _check(res, BEFORE, AFTER)

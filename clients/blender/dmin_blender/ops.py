@@ -96,6 +96,60 @@ def _source(action: bpy.types.Action, target_ob: bpy.types.Object, target: Rig) 
     return _Source(action, owner, r, s, owner is target_ob or rig.same_rest(r, target))
 
 
+def keys_action_of(props: Any, ob: bpy.types.Object) -> bpy.types.Action | None:
+    """The action holding the poses blocked inside the gap: the Keys Action setting, else the
+    armature's active action when it is neither Before nor After."""
+    if props.keys_action is not None:
+        return props.keys_action
+    ad = ob.animation_data
+    act = ad.action if ad is not None else None
+    if act is None or act in (props.before_action, props.after_action):
+        return None
+    return act
+
+
+def gap_conditions(props: Any, ob: bpy.types.Object, target: Rig, before: _Source, positions: list[bool],
+                   f1: int, n: int | None) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+    """The request's ``keys`` and ``root_path`` from the keys action: its keyframed poses at the
+    frames strictly inside the gap (f1, f1 + n + 1), numbered from the gap's first frame (1), and
+    the trajectory bone's keyed positions there as path points. ``n`` None: the AIN chooses, and
+    anything keyed after the before clip is an error (a key needs the gap's length)."""
+    action = keys_action_of(props, ob)
+    if action is None or not (props.use_keys or props.use_root_path):
+        return [], None
+    hi = None if n is None else f1 + n + 1
+    key_frames = rig.keyframes_between(action, ob, f1, hi) if props.use_keys else []
+    traj = rig.moving_joint(before.sampled, positions)
+    path_frames = (rig.keyframes_between(action, ob, f1, hi, [target.names[traj]], "location")
+                   if props.use_root_path else [])
+    if not key_frames and not path_frames:
+        return [], None
+    if n is None:
+        raise RigError(f"action {action.name!r} has keys after the before clip: set the transition length "
+                       "(turn Auto off), or turn Keys / Root Path off")
+    frames = sorted(set(key_frames) | set(path_frames))
+    s = rig.sample(action, ob, target, frames)
+    at = {f: k for k, f in enumerate(frames)}
+    keys_out = []
+    for f in key_frames:
+        rot, pos = s.rot[at[f]], s.pos[at[f]]
+        key: dict[str, Any] = {"frame": f - f1, "rotations": [[rig.round7(x) for x in q] for q in rot],
+                               "root_position": [rig.round7(x) for x in pos[0]]}
+        moving = {target.names[j]: [rig.round7(x) for x in pos[j]] for j in range(1, len(pos)) if positions[j]}
+        if moving:
+            key["joint_positions"] = moving
+        keys_out.append(key)
+    # The result replaces the armature's active action (NLA: clears it): keep the blocking.
+    action.use_fake_user = True
+    path = None
+    if path_frames:
+        points = [{"frame": f - f1, "position": [rig.round7(x) for x in
+                                                 rig.clip_position(target, s.rot[at[f]], s.pos[at[f]], traj)]}
+                  for f in path_frames]
+        path = {"points": points, "weight": float(props.root_path_weight)}
+    return keys_out, path
+
+
 def _fps(context: bpy.types.Context, props: Any) -> float:
     if props.fps > 0:
         return float(props.fps)
@@ -160,6 +214,12 @@ class DMIN_OT_interpolate(bpy.types.Operator):
         jm = joint_map_of(props)
         if jm:
             body["joint_map"] = jm
+        f1 = rig.action_range(before.action)[1]
+        inner, path = gap_conditions(props, ob, target, before, positions, f1, body["frames"])
+        if inner:
+            body["keys"] = inner
+        if path is not None:
+            body["root_path"] = path
         url = url_of(context)
         _check_online(url)
         wm = context.window_manager
@@ -223,6 +283,10 @@ class DMIN_OT_interpolate(bpy.types.Operator):
                 f.write(resp.get("bvh") or "")
         ms = 1000.0 * (time.perf_counter() - t0)
         extra = " + IK" if resp.get("ik_applied") else ""
+        if inner:
+            extra += f", through {len(inner)} key{'s' if len(inner) > 1 else ''}"
+        if path is not None:
+            extra += f", along a root path ({len(path['points'])} points)"
         how = "chosen by the AIN" if resp.get("frames_source") == "ain" else "requested"
         summary = (f"{n} frames ({how}), {resp.get('method')}{extra}, frames {f1 + 1}-{f1 + n}, in {where}; "
                    f"{ms:.0f} ms")

@@ -189,16 +189,64 @@ def _rotation_source(props: dict[tuple[str, int], Any], mode: str) -> str | None
     return None
 
 
-def sample(action: bpy.types.Action, ob: bpy.types.Object, rig: Rig) -> Sampled:
-    """``action`` as the armature ``ob`` (described by ``rig``) plays it, frame by frame.
+def keyframes_between(action: bpy.types.Action, ob: bpy.types.Object | None, lo: int, hi: int | None,
+                      bones: list[str] | None = None, prop: str | None = None) -> list[int]:
+    """The frames (rounded, sorted, each once) strictly between ``lo`` and ``hi`` (None: no upper
+    end) at which ``action`` has a keyframe on a bone's F-curve; only ``bones`` and only the
+    property ``prop`` ("location", ...) when given."""
+    out: set[int] = set()
+    for name, props in bone_curves(action, ob).items():
+        if bones is not None and name not in bones:
+            continue
+        for (p, _), fc in props.items():
+            if prop is not None and p != prop:
+                continue
+            for kp in fc.keyframe_points:
+                f = int(round(kp.co[0]))
+                if f > lo and (hi is None or f < hi):
+                    out.add(f)
+    return sorted(out)
+
+
+def moving_joint(s: Sampled, positions: list[bool]) -> int:
+    """The bone whose clip-space position is the service's trajectory (the first joint whose
+    position channels move, as the service finds it; the hips of most rigs), else the root."""
+    for j in range(len(positions)):
+        if j == 0 or positions[j]:
+            column = [fr[j] for fr in s.pos]
+            if any((v - column[0]).length > 1e-6 for v in column):
+                return j
+    return 0
+
+
+def clip_position(rig: Rig, rot: list[Quaternion], pos: list[Vector], j: int) -> Vector:
+    """Clip-space position of bone ``j`` in one sampled pose (clip-space locals): forward
+    kinematics through its ancestors, as the service computes the trajectory."""
+    chain = []
+    k = j
+    while k >= 0:
+        chain.append(k)
+        k = rig.parents[k]
+    chain.reverse()
+    p, q = pos[chain[0]].copy(), rot[chain[0]].copy()
+    for k in chain[1:]:
+        p = p + q @ pos[k]
+        q = q @ rot[k]
+    return p
+
+
+def sample(action: bpy.types.Action, ob: bpy.types.Object, rig: Rig, frames: list[int] | None = None) -> Sampled:
+    """``action`` as the armature ``ob`` (described by ``rig``) plays it, frame by frame (at
+    ``frames`` when given, else at every frame of its range).
 
     F-curves are evaluated directly (no scene frame changes); a channel the action does not
     animate stays at its rest value."""
     curves = bone_curves(action, ob)
     if not any(n in curves for n in rig.names):
         raise RigError(f"action {action.name!r} animates none of the bones of {ob.name}")
-    f0, f1 = action_range(action)
-    frames = list(range(f0, f1 + 1))
+    if frames is None:
+        f0, f1 = action_range(action)
+        frames = list(range(f0, f1 + 1))
     has_loc = [any(p == "location" for p, _ in curves.get(n, {})) for n in rig.names]
     pose_bones = ob.pose.bones
     basis_loc: list[list[Vector]] = []
@@ -254,6 +302,9 @@ def sample(action: bpy.types.Action, ob: bpy.types.Object, rig: Rig) -> Sampled:
 def _r(v: float) -> float:
     # Seven decimals: below float32 noise for rotations and for centimetres alike.
     return round(float(v), 7)
+
+
+round7 = _r
 
 
 def to_clip(rig: Rig, s: Sampled, fps: float, first: int = 0, last: int | None = None,

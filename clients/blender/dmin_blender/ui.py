@@ -38,6 +38,18 @@ class DMIN_ArmatureSettings(bpy.types.PropertyGroup):
                              description="Also write before + transition + after as one BVH here (empty: don't)")
     fps: FloatProperty(name="Clip FPS", default=0.0, min=0.0, soft_max=240.0,
                        description="Frame rate of the actions; 0: the scene's")
+    use_keys: BoolProperty(name="Keys in Gap", default=True,
+                           description="Send the poses keyed inside the gap (in the Keys Action) as keys: the "
+                                       "transition passes exactly through each. Nothing is sent when none is keyed there")
+    keys_action: PointerProperty(name="Keys Action", type=bpy.types.Action, poll=_object_action,
+                                 description="The action holding the poses blocked inside the gap (empty: the "
+                                             "armature's active action, when it is neither Before nor After)")
+    use_root_path: BoolProperty(name="Root Path", default=False,
+                                description="Send the hips' (trajectory bone's) keyed locations inside the gap, in "
+                                            "the Keys Action, as a root path for the transition to follow")
+    root_path_weight: FloatProperty(name="Weight", default=1.0, min=0.0, max=1.0,
+                                    description="1: the root passes through every path point; less: that share of "
+                                                "the way from the generated root")
     last_result: StringProperty(name="Last Result", default="", options={"SKIP_SAVE"})
     rig_summary: StringProperty(name="Rig", default="", options={"SKIP_SAVE"},
                                 description="How the service maps this armature's bones (Guess Joint Map)")
@@ -115,6 +127,14 @@ class DMIN_PT_panel(bpy.types.Panel):
             box = col.box()
             for line in props.rig_summary.split("\n"):
                 box.label(text=line)
+        box = col.box()
+        box.prop(props, "use_keys")
+        box.prop(props, "keys_action")
+        row = box.row(align=True)
+        row.prop(props, "use_root_path", toggle=True)
+        sub = row.row(align=True)
+        sub.enabled = props.use_root_path
+        sub.prop(props, "root_path_weight")
         col.prop(props, "bvh_path")
         col.prop(props, "fps")
 

@@ -3,6 +3,7 @@ importer, run the add-on's operator against a live service, and dump what the te
 
     python scenario.py --url http://127.0.0.1:PORT --before a.bvh --after b.bvh --out result.json
         [--frames 30 | --auto] [--result NLA|ACTION] [--scale 1.0] [--rename] [--bvh out.bvh]
+        [--block K:F ...] [--no-keys] [--root-path [--root-weight W]]
 
 The JSON written to --out holds the request and the answer exchanged with the service (recorded
 around the add-on's client), the frame layout, and the world positions of every bone head at
@@ -117,6 +118,11 @@ def main() -> int:
                     help="install the add-on as an extension zip (else: import it from the source tree and register)")
     ap.add_argument("--import-with-addon", action="store_true", help="import the pair with the add-on's operator")
     ap.add_argument("--bad-token-first", action="store_true", help="first try with a wrong token (must fail cleanly)")
+    ap.add_argument("--block", action="append", default=[], metavar="K:F",
+                    help="key the before clip's frame F (0-based) at gap frame K into a new active action (blocking)")
+    ap.add_argument("--no-keys", dest="use_keys", action="store_false", help="turn the add-on's Keys in Gap off")
+    ap.add_argument("--root-path", action="store_true", help="turn the add-on's Root Path on")
+    ap.add_argument("--root-weight", type=float, default=1.0)
     args = ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])
     logging.basicConfig(level=logging.INFO)
 
@@ -172,6 +178,27 @@ def main() -> int:
     props.ik = args.ik
     props.result = args.result
     props.bvh_path = args.bvh
+    props.use_keys = args.use_keys
+    props.use_root_path = args.root_path
+    props.root_path_weight = args.root_weight
+
+    blocking = None
+    if args.block:
+        # An animator's blocking: a new action, active on the armature, with whole poses keyed
+        # at frames inside the gap (here poses of the before clip, so that the test knows them).
+        rig = importlib.import_module(pkg_name + ".rig")
+        keys = importlib.import_module(pkg_name + ".keys")
+        target = rig.build_rig(arm_b)
+        s = rig.sample(act_b, arm_b, target)
+        f1 = int(round(act_b.frame_range[1]))
+        pairs = [tuple(int(x) for x in b.split(":")) for b in args.block]
+        act, slot, bag = keys.new_action("Blocking", arm_b)
+        frames = [f1 + k for k, _ in pairs]
+        keys.write_keys(bag, arm_b, target, frames, [s.basis_loc[f] for _, f in pairs],
+                        [s.basis_rot[f] for _, f in pairs], s.has_loc)
+        arm_b.animation_data.action = act
+        arm_b.animation_data.action_slot = slot
+        blocking = {"frames": frames, "source_frames": [f for _, f in pairs], "action": act.name}
 
     guessed = None
     offline = None
@@ -240,7 +267,8 @@ def main() -> int:
         "bone_names": [b.name for b in arm_b.data.bones], "original_names": names0, "renames": renames,
         "guessed_joint_map": guessed, "rig_summary": props.rig_summary, "offline_guess": offline,
         "last_result": props.last_result, "scale": args.scale,
-        "failed_first": failed_first, "panel": drawn, "addon_module": pkg_name,
+        "failed_first": failed_first, "panel": drawn, "addon_module": pkg_name, "blocking": blocking,
+        "blocking_kept": blocking is not None and bpy.data.actions[blocking["action"]].use_fake_user,
         "fps": scene.render.fps / scene.render.fps_base, "seconds": time.perf_counter() - t0,
         "blender": bpy.app.version_string,
     }
