@@ -232,10 +232,31 @@ def test_preview_page_in_chromium(browser_tools: tuple[str, str], onnx_pair: tup
     assert a["source"] == "ain" and "chosen by the AIN" in res["auto_status"]
     assert a["segments"] == [41, a["frames"], 41] and a["numFrames"] == 82 + a["frames"]
 
+    # Keys from both clips: listed by transition frame, sent, marked on the timeline, and the
+    # stitched answer holds each key's pose at its frame (the bundled walk -> wave, 41 frames each).
+    assert "Key not added: the clip has frames 1\u201341, not 99" in res["key_refused"]
+    assert res["key_list"] == ["frame 10 \u2190 before frame 20", "frame 22 \u2190 after frame 5"]
+    assert res["keys_sent"] == [10, 22] and "through 2 keys" in res["keys_status"]
+    assert [float(x.rstrip("%")) for x in res["key_marks"]] == pytest.approx([100 * 50 / 111, 100 * 62 / 111], abs=1e-3)
+    assert res["label_key"].endswith("transition \u00b7 key") and res["label_after_key"].endswith("transition")
+    k = read_bvh(Path(res["keys_bvh_path"]))
+    walk, wave = read_bvh(ROOT / "service" / "examples" / "walk.bvh"), read_bvh(ROOT / "service" / "examples" / "wave.bvh")
+    assert k.num_frames == 41 + 30 + 41
+    for frame, clip, src in ((10, walk, 19), (22, wave, 4)):
+        d = np.abs(np.sum(k.lrot[41 + frame - 1] * clip.lrot[src], axis=-1))
+        assert np.degrees(2 * np.arccos(np.clip(d, 0, 1))).max() < 1e-3
+        np.testing.assert_allclose(k.lpos[41 + frame - 1, 0], clip.lpos[src, 0], atol=1e-3)
+    assert "keys[0]: frame 10 is outside the transition's 1..8" in res["keys_outside"]
+    assert "(change or remove that key)" in res["keys_outside"] and res["keys_marked"] == [res["key_list"][0]]
+    assert "keys need a set gap: turn auto off" in res["keys_auto"]
+    assert res["keys_cleared"] == 0
+    assert len(res["keys_refusals"]) == 2 and all("422" in e for e in res["keys_refusals"])
+
     shot = out / "web-preview.png"
     assert shot.stat().st_size > 10_000
     keep = ROOT / "artifacts" / "web"
     keep.mkdir(parents=True, exist_ok=True)
     shutil.copy(shot, keep / "web-preview.png")
+    shutil.copy(out / "web-keys.png", keep / "web-keys.png")
     if os.environ.get("DMIN_UPDATE_DOC_IMAGES"):
         shutil.copy(shot, ROOT / "docs" / "images" / "web-preview.png")

@@ -1,9 +1,12 @@
 // The preview page: pick two clips, ask POST /interpolate for before + transition + after as
 // one BVH (and the Interp baseline for the same gap when asked), play it as a 3D skeleton. A
-// chosen clip also goes to POST /rig: the Rig panel shows how the service maps its joints.
+// chosen clip also goes to POST /rig: the Rig panel shows how the service maps its joints. Keys
+// (a frame of either clip as the pose at a transition frame) go with the request and are marked
+// on the timeline.
 
 import * as THREE from "three";
 import { countFrames, parseBVH, trajectoryJoint, worldPositions } from "./bvh.js";
+import { addKey, checkKey, errorHint, keyLabel, markPositions, requestKeys } from "./keys.js";
 import { rigFailure, rigSummary } from "./rig.js";
 import { COLORS, Viewer } from "./viewer.js";
 
@@ -11,7 +14,8 @@ const $ = (id) => document.getElementById(id);
 const state = {
   before: null, // {name, text}
   after: null,
-  dmin: null, // {resp, clip}
+  dmin: null, // {resp, clip, keys: transition frames of the keys it went through}
+  keys: [], // [{source, clipFrame, at}], sorted by at
   interp: null,
   rig: null, // {name, info} or {name, error}: the last POST /rig answer shown
   frame: 0,
@@ -41,9 +45,12 @@ async function call(path, options = {}) {
   const body = isJSON ? await r.json() : await r.text();
   if (!r.ok) {
     const e = isJSON && body.error ? body.error : { code: `http_${r.status}`, message: String(body).slice(0, 200) };
-    const hint = r.status === 401 ? " (enter the service token under Service)" : "";
+    const what = r.status === 401 ? "enter the service token under Service" : errorHint(e.code);
     if (r.status === 401) $("service").open = true;
-    throw new Error(`${e.message}${hint}`);
+    const err = new Error(what ? `${e.message} (${what})` : e.message);
+    err.code = e.code;
+    err.details = e.details;
+    throw err;
   }
   return body;
 }
@@ -156,7 +163,7 @@ function clipFromBVH(text, nBefore, nTransition) {
 }
 
 function request(method, frames) {
-  return {
+  const body = {
     before: { bvh: state.before.text },
     after: { bvh: state.after.text },
     frames,
@@ -165,6 +172,53 @@ function request(method, frames) {
     output: "bvh",
     include_context: true,
   };
+  if (state.keys.length) body.keys = requestKeys(state.keys, state);
+  return body;
+}
+
+function gap() {
+  return $("auto").checked ? null : Number($("frames").value);
+}
+
+function showKeys(bad = -1) {
+  $("key-list").replaceChildren(...state.keys.map((k, i) => {
+    const li = document.createElement("li");
+    if (i === bad) li.className = "error";
+    const remove = cell("button", "\u00d7");
+    remove.type = "button";
+    remove.title = "remove this key";
+    remove.addEventListener("click", () => {
+      state.keys.splice(i, 1);
+      showKeys();
+    });
+    li.append(cell("span", keyLabel(k)), remove);
+    return li;
+  }));
+  $("key-clear").disabled = state.keys.length === 0;
+}
+
+function addKeyFromForm() {
+  const key = { source: $("key-source").value, clipFrame: Number($("key-clip-frame").value), at: Number($("key-at").value) };
+  try {
+    checkKey(key, state, gap());
+  } catch (e) {
+    status(`Key not added: ${e.message}.`, "error");
+    return;
+  }
+  state.keys = addKey(state.keys, key);
+  showKeys();
+  status(`Key at transition frame ${key.at}: ${key.source} frame ${key.clipFrame}.`);
+}
+
+function showMarks() {
+  const clip = state.dmin?.clip;
+  const at = clip ? markPositions(state.dmin.keys, clip.segments[0], clip.numFrames) : [];
+  $("key-marks").replaceChildren(...at.map((x, i) => {
+    const mark = document.createElement("i");
+    mark.style.left = `${(100 * x).toFixed(3)}%`;
+    mark.title = `key at transition frame ${state.dmin.keys[i]}`;
+    return mark;
+  }));
 }
 
 async function fetchInterp() {
@@ -179,10 +233,11 @@ async function interpolate() {
   button.disabled = true;
   try {
     status("Interpolating\u2026");
-    const frames = $("auto").checked ? null : Number($("frames").value);
-    const resp = await call("interpolate", { method: "POST", body: JSON.stringify(request("dmin", frames)) });
+    const body = request("dmin", gap());
+    const resp = await call("interpolate", { method: "POST", body: JSON.stringify(body) });
     const nBefore = countFrames(state.before.text);
-    state.dmin = { resp, clip: clipFromBVH(resp.bvh, nBefore, resp.frames) };
+    state.dmin = { resp, clip: clipFromBVH(resp.bvh, nBefore, resp.frames), keys: (body.keys || []).map((k) => k.frame) };
+    showKeys();
     state.interp = null;
     if ($("show-interp").checked) await fetchInterp();
     const dl = $("download");
@@ -193,12 +248,16 @@ async function interpolate() {
     dl.classList.remove("disabled");
     dl.removeAttribute("aria-disabled");
     const how = resp.frames_source === "ain" ? "chosen by the AIN" : "requested";
-    status(`${resp.frames} transition frames (${how}), ${resp.method}${resp.ik_applied ? " + IK" : ""}, ` +
+    const nk = state.dmin.keys.length;
+    const through = nk ? `, through ${nk} key${nk > 1 ? "s" : ""}` : "";
+    status(`${resp.frames} transition frames (${how}), ${resp.method}${resp.ik_applied ? " + IK" : ""}${through}, ` +
       `${resp.timing_ms.total.toFixed(0)} ms on the server.`, "ok");
     setupView(nBefore + Math.floor(resp.frames / 2));
     play(true);
   } catch (e) {
     status(e.message, "error");
+    // A refused key is marked in the list (the service names it by its index in the request).
+    showKeys(e.code === "invalid_key" && Number.isInteger(e.details?.key) ? e.details.key : -1);
   } finally {
     button.disabled = !(state.before && state.after);
   }
@@ -212,6 +271,7 @@ function setupView(frame) {
       name: "Interp" });
   }
   viewer.setClips(clips);
+  showMarks();
   const s = $("scrubber");
   s.max = String(state.dmin.clip.numFrames - 1);
   s.disabled = false;
@@ -226,7 +286,8 @@ function show(frame) {
   $("scrubber").value = String(state.frame);
   const [nb, nt] = clip.segments;
   const seg = state.frame < nb ? "before" : state.frame < nb + nt ? "transition" : "after";
-  $("frame-label").textContent = `${state.frame + 1} / ${clip.numFrames} \u00b7 ${seg}`;
+  const key = seg === "transition" && state.dmin.keys.includes(state.frame - nb + 1) ? " \u00b7 key" : "";
+  $("frame-label").textContent = `${state.frame + 1} / ${clip.numFrames} \u00b7 ${seg}${key}`;
   $("frame-label").dataset.segment = seg;
 }
 
@@ -280,6 +341,11 @@ function main() {
   $("use-examples").addEventListener("click", useExamples);
   $("interpolate").addEventListener("click", interpolate);
   $("auto").addEventListener("change", () => { $("frames").disabled = $("auto").checked; });
+  $("key-add").addEventListener("click", addKeyFromForm);
+  $("key-clear").addEventListener("click", () => {
+    state.keys = [];
+    showKeys();
+  });
   $("play").addEventListener("click", () => play(!state.playing));
   $("scrubber").addEventListener("input", (e) => {
     play(false);

@@ -6,9 +6,11 @@
 //
 // Uploads the pair, interpolates, scrubs to frames in the before clip and in the transition,
 // reads the canvas pixels back, shows the Interp result beside, downloads the BVH and takes
-// screenshots. Prints one JSON object with what it measured; tests/test_web.py checks it.
+// screenshots; then adds keys from both clips, interpolates through them and reads the answer
+// and the timeline marks, and makes the service refuse them (422s shown). Prints one JSON object with what it measured; tests/test_web.py checks it.
 
 import { parseArgs } from "node:util";
+import { writeFileSync } from "node:fs";
 import path from "node:path";
 import { chromium } from "playwright-core";
 
@@ -144,6 +146,47 @@ try {
     const { clip, resp } = window.dminPreview.state.dmin;
     return { source: resp.frames_source, frames: resp.frames, segments: clip.segments, numFrames: clip.numFrames };
   });
+
+  // Keys: frame 20 of the before clip at transition frame 10, frame 5 of the after clip at 22.
+  await page.uncheck("#auto");
+  await page.fill("#frames", "30");
+  const addKey = async (source, clipFrame, at) => {
+    await page.fill("#key-clip-frame", String(clipFrame));
+    await page.selectOption("#key-source", source);
+    await page.fill("#key-at", String(at));
+    await page.click("#key-add");
+  };
+  await addKey("after", 5, 22);
+  await addKey("before", 20, 10);
+  await addKey("before", 99, 12); // the walk has 41 frames: refused on the page
+  result.key_refused = await page.textContent("#status");
+  result.key_list = await page.$$eval("#key-list li span", (els) => els.map((e) => e.textContent));
+  const interpolate = async () => {
+    await page.click("#interpolate");
+    await page.waitForSelector("#status.ok, #status.error", { timeout: 60000 });
+    return page.textContent("#status");
+  };
+  result.keys_status = await interpolate();
+  result.keys_sent = await page.evaluate(() => window.dminPreview.state.dmin.keys);
+  result.key_marks = await page.$$eval("#key-marks i", (els) => els.map((e) => e.style.left));
+  const nbKeys = await page.evaluate(() => window.dminPreview.state.dmin.clip.segments[0]);
+  await scrubTo(page, nbKeys + 10 - 1);
+  result.label_key = await page.textContent("#frame-label");
+  await scrubTo(page, nbKeys + 11 - 1);
+  result.label_after_key = await page.textContent("#frame-label");
+  await page.screenshot({ path: path.join(args.out, "web-keys.png") });
+  result.keys_bvh_path = path.join(args.out, "keys.bvh");
+  writeFileSync(result.keys_bvh_path, await page.evaluate(() => window.dminPreview.state.dmin.resp.bvh));
+  // The service's 422s, shown: keys outside a shorter gap (the key named is marked), auto.
+  const seen = result.errors.length;
+  await page.fill("#frames", "8");
+  result.keys_outside = await interpolate();
+  result.keys_marked = await page.$$eval("#key-list li.error span", (els) => els.map((e) => e.textContent));
+  await page.check("#auto");
+  result.keys_auto = await interpolate();
+  result.keys_refusals = result.errors.splice(seen); // the browser logs each refused request
+  await page.click("#key-clear");
+  result.keys_cleared = await page.$$eval("#key-list li", (els) => els.length);
   for (const c of Object.values(result.census)) delete c.sample;
 } finally {
   await browser.close();
