@@ -14,6 +14,7 @@ from functools import lru_cache
 
 import numpy as np
 from dmin.motion import rotmat
+from dmin.motion.kinematics import subset_parents, with_ancestors
 
 Array = np.ndarray
 
@@ -60,6 +61,15 @@ def fk_matrices(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[A
         gpos[..., idx, :] = rotmat.apply(gp, lpos[..., idx, :]) + gpos[..., par, :]
         gm[..., idx, :, :] = gp @ m[..., idx, :, :]
     return gm, gpos
+
+
+def joint_positions(lrot: Array, lpos: Array, parents: Array | list[int], joints: list[int]) -> Array:
+    """World positions (..., len(joints), 3) of some joints, through their ancestors only:
+    lrot (..., J, 4), lpos (..., J, 3)."""
+    need = with_ancestors(parents, list(joints))
+    col = {j: k for k, j in enumerate(need)}
+    _, gpos = fk_matrices(lrot[..., need, :], lpos[..., need, :], subset_parents(parents, need))
+    return gpos[..., [col[j] for j in joints], :]
 
 
 def fk_rot(lrot: Array, parents: Array | list[int]) -> Array:

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.canonical import Rigid, apply, canonicalize
-from dmin.motion.kinematics import fk
+from dmin.motion.kinematics import ancestors, fk
 
 Array = np.ndarray
 
@@ -176,21 +176,11 @@ def decode(image: Array, layout: Layout, ref_lpos: Array) -> tuple[Array, Array,
     else:
         # The root's parent chain keeps the generated rotations; its world transform turns the
         # root's predicted world position into the local position channel.
-        chain = _ancestors(layout.parents, r)
+        chain = ancestors(layout.parents, r)[:0:-1]  # the root of the hierarchy down to r's parent
         sub_parents = [chain.index(layout.parents[c]) if k else -1 for k, c in enumerate(chain)]
         pgrot, pgpos = fk(lrot[..., chain, :], lpos[..., chain, :], sub_parents)
         lpos[..., r, :] = quat.inv_mul_vec(pgrot[..., -1, :], root_g - pgpos[..., -1, :])
     return lrot, lpos, legs
-
-
-def _ancestors(parents: list[int], j: int) -> list[int]:
-    """The joints from the hierarchy root down to ``j``'s parent."""
-    out = []
-    p = parents[j]
-    while p >= 0:
-        out.append(p)
-        p = parents[p]
-    return out[::-1]
 
 
 @dataclass

@@ -207,6 +207,7 @@ def main() -> int:
     ap.add_argument("--before", type=Path, default=EXAMPLES / "walk.bvh", help="the before clip of the HTTP runs")
     ap.add_argument("--after", type=Path, default=EXAMPLES / "wave.bvh", help="the after clip of the HTTP runs")
     ap.add_argument("--frames", type=int, default=30, help="the gap of the HTTP runs, in the clips' frames")
+    ap.add_argument("--keys", type=int, default=0, help="inner keys in the HTTP runs' request (poses of the before clip, spread over the gap)")
     args = ap.parse_args()
 
     from dmin.service.settings import Settings
@@ -250,6 +251,11 @@ def main() -> int:
         res["start_to_all_ready_s"] = time.perf_counter() - t0
         before, after = args.before.read_text(), args.after.read_text()
         item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": args.frames, "ik": True, "output": "bvh"}
+        if args.keys:
+            lines = before.split("Frame Time:", 1)[1].strip().split("\n")[1:]
+            step = args.frames / (args.keys + 1)
+            item["keys"] = [{"frame": round((k + 1) * step), "bvh": lines[len(lines) // 2 - 3 * k]} for k in range(args.keys)]
+        res["keys"] = args.keys
         one = request_bytes("/interpolate", json.dumps(item).encode(), port)
         batch1 = request_bytes("/interpolate/batch", json.dumps({"items": [item]}).encode(), port)
         batch32 = request_bytes("/interpolate/batch", json.dumps({"items": [item] * 32}).encode(), port)

@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 from dmin.motion import quat
+from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import Layout
 from dmin.motion.interp import interp_weights
 from dmin.motion.kinematics import ancestors
-from dmin.service.window import subset_positions
 
 Array = np.ndarray
 
@@ -93,5 +93,5 @@ def blend(
     keep = w[None, :, None] >= 1.0  # the generator's own frames, to the bit
     out_r = np.where(keep, lrot, quat.slerp(r_i, lrot, w[None, :, None]))
     out_p = np.where(keep, lpos, p_i * (1.0 - w[None, :, None]) + lpos * w[None, :, None])
-    target = subset_positions(out_r, out_p, list(layout.parents), list(layout.leg_joints))
+    target = joint_positions(out_r, out_p, list(layout.parents), list(layout.leg_joints))
     return out_r, out_p, target * (1.0 - low_a) + legs * low_a

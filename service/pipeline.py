@@ -26,6 +26,7 @@ from dmin.motion import quat
 from dmin.motion.bvh import BVHError, write_bvh
 from dmin.motion.canonical import Rigid, apply
 from dmin.motion.clip import Motion
+from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import add_keys, add_root_path, decode, place
 from dmin.motion.interp import interp
 from dmin.motion.kinematics import ancestors
@@ -148,22 +149,6 @@ def trajectory_joint(m: Motion) -> int:
         if len(hits):
             return int(hits[0])
     return 0
-
-
-def world_positions(lrot: Array, lpos: Array, parents: Array, j: int) -> Array:
-    """World position of joint j over frames (..., F, 3), through its ancestor chain only."""
-    chain = []
-    k = j
-    while k >= 0:
-        chain.append(k)
-        k = int(parents[k])
-    chain.reverse()
-    pos = lpos[..., chain[0], :]
-    rot = lrot[..., chain[0], :]
-    for k in chain[1:]:
-        pos = pos + quat.mul_vec(rot, lpos[..., k, :])
-        rot = quat.mul(rot, lrot[..., k, :])
-    return pos
 
 
 _ROLES = ("before", "after")
@@ -884,7 +869,7 @@ class Pipeline:
             parents = cast(Clip, group[0].before).motion.parents
             lrot = np.stack([cast(Array, it.lrot) for it in group])
             lpos = np.stack([cast(Array, it.lpos) for it in group])
-            traj = np.round(world_positions(lrot, lpos, parents, root), _DECIMALS)
+            traj = np.round(joint_positions(lrot, lpos, parents, [root])[..., 0, :], _DECIMALS)
             rot, pos = np.round(lrot, _DECIMALS), np.round(lpos, _DECIMALS)
             for k, it in enumerate(group):
                 it.rounded = (rot[k], pos[k], traj[k], root)

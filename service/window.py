@@ -15,32 +15,10 @@ from __future__ import annotations
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.canonical import UP, Rigid
+from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import Layout
-from dmin.motion.kinematics import with_ancestors
 
 Array = np.ndarray
-
-
-def subset_positions(lrot: Array, lpos: Array, parents: list[int], joints: list[int]) -> Array:
-    """World positions (..., len(joints), 3) from lrot (..., J, 4), lpos (..., J, 3).
-
-    Rotation matrices: one conversion for the needed joints, then one matmul per joint down
-    the chain (quaternion products cost ~10 numpy calls each on these small arrays)."""
-    need = with_ancestors(parents, joints)
-    with_kids = {parents[k] for k in need}
-    mats = quat.to_matrix(lrot[..., need, :])  # (..., len(need), 3, 3)
-    col = {j: k for k, j in enumerate(need)}
-    grot: dict[int, Array] = {}
-    gpos: dict[int, Array] = {}
-    for j in need:
-        p = parents[j]
-        if p < 0:
-            grot[j], gpos[j] = mats[..., col[j], :, :], lpos[..., j, :]
-            continue
-        gpos[j] = np.einsum("...ij,...j->...i", grot[p], lpos[..., j, :]) + gpos[p]
-        if j in with_kids:  # a leaf's world rotation is never needed
-            grot[j] = grot[p] @ mats[..., col[j], :, :]
-    return np.stack([gpos[j] for j in joints], axis=-2)
 
 
 def context_images(lrot: Array, lpos: Array, layout: Layout, ref: int) -> tuple[Array, Rigid, Array, Array]:
@@ -50,7 +28,7 @@ def context_images(lrot: Array, lpos: Array, layout: Layout, ref: int) -> tuple[
     leg joints in the clip's frame (B, F, 8, 3) (the IK's view of the context)."""
     parents = list(layout.parents)
     cols = [layout.root, *layout.leg_joints]
-    gpos = subset_positions(lrot, lpos, parents, cols)  # (B, F, 9, 3)
+    gpos = joint_positions(lrot, lpos, parents, cols)  # (B, F, 9, 3)
     g_ref = gpos[:, ref]
     h_l, h_r = 1 + layout.leg_joints.index(layout.hips[0]), 1 + layout.leg_joints.index(layout.hips[1])
     # motion.canonical.reference: facing = cross(left, up) on the ground, turned onto +X.
@@ -82,7 +60,7 @@ def encode_rows(lrot: Array, lpos: Array, layout: Layout, xf: Rigid, ref_quats: 
     window's last context frame before the gap): inner keys of that window."""
     parents = list(layout.parents)
     cols = [layout.root, *layout.leg_joints]
-    gpos = subset_positions(lrot, lpos, parents, cols)  # (K, 9, 3)
+    gpos = joint_positions(lrot, lpos, parents, cols)  # (K, 9, 3)
     q = lrot.copy()
     q[:, 0] = quat.mul(xf.rot[None], lrot[:, 0])
     q = quat.align(q, ref_quats[None])

@@ -46,3 +46,10 @@ def test_matrices_are_the_rotations_of_the_quaternions() -> None:
     v = np.array([0.3, -1.0, 2.0])
     np.testing.assert_allclose(gm @ v, quat.mul_vec(g, v), atol=1e-10)
     np.testing.assert_allclose(p, p0, atol=1e-9)
+
+
+def test_joint_positions_through_the_ancestors_only() -> None:
+    m = read_bvh(ROOT / "tests/fixtures/cmu/salsa_01_cut.bvh")
+    _, p0 = kinematics.fk(m.lrot[:7], m.lpos[:7], m.parents)
+    joints = [m.num_joints - 1, 3, 0]
+    np.testing.assert_allclose(fk_levels.joint_positions(m.lrot[:7], m.lpos[:7], m.parents, joints), p0[:, joints], atol=1e-9)

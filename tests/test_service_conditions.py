@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion.bvh import read_bvh, write_bvh
+from dmin.motion.fk_levels import joint_positions
 from dmin.motion.interp import interp
 from dmin.motion.resample import resample
 from dmin.service import conditions
 from dmin.service.engine import Engine
 from dmin.service.errors import APIError
-from dmin.service.pipeline import Pipeline, world_positions
+from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import BVHClip, InterpolateRequest
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -135,10 +136,10 @@ def test_through_keys_matches_resampled_interpolation() -> None:
 def test_follow_path_moves_the_joint_onto_the_points() -> None:
     lrot, lpos = WALK.lrot[:30], WALK.lpos[:30].copy()
     j = 1
-    before = world_positions(lrot, lpos, WALK.parents, j)
+    before = joint_positions(lrot, lpos, WALK.parents, [j])[:, 0]
     target = before[[5, 6]] + np.array([10.0, 0.0, 0.0])
     out = conditions.follow_path(lrot, lpos, WALK.parents, j, j, np.array([6, 7]), target, 1.0)
-    after = world_positions(lrot, out, WALK.parents, j)
+    after = joint_positions(lrot, out, WALK.parents, [j])[:, 0]
     np.testing.assert_allclose(after[[5, 6]], target, atol=1e-9)
     # Between a point and a seam the correction fades linearly (frames 0..29, seams -1 and 30).
     np.testing.assert_allclose(after[2, 0] - before[2, 0], 10.0 * 3 / 6, atol=1e-9)

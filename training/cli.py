@@ -18,6 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = tsub.add_parser("generator", help="train the DMIN generator + PatchGAN")
     _common(g, steps=8500, batch=32, out="runs/generator")
     g.add_argument("--lr", type=float, default=5e-4)
+    g.add_argument("--warmup", type=int, default=200, help="linear warm-up steps")
     g.add_argument("--lr-step", type=int, default=3500, help="halve the learning rate every N batches (the paper: 10k of 100k; scaled to our 8.5k)")
     g.add_argument("--d-lr", type=float, default=2e-5)
     g.add_argument("--val-every", type=int, default=1000)
@@ -34,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--no-gan", action="store_true", help="ablation: without the discriminator")
     g.add_argument("--keys", default="0.5,0.25,0.15,0.1", metavar="P0,P1,P2,P3", help="probabilities of 0-3 random inner keys per training window")
     g.add_argument("--root-path", type=float, default=0.25, metavar="P", help="probability that a training window gets a root path")
+    g.add_argument("--init", default="", metavar="PT|ONNX", help="fine-tune: start from this generator's weights (a checkpoint or an export)")
     g.add_argument("--plain", action="store_true", help="ablation: no inner keys or root paths (a two-channel mask, as models before 3.0)")
     for name in _LOSSES:
         g.add_argument(f"--w-{name}", type=float, default=None, help=f"weight of the {name} loss (0 disables it)")
@@ -94,11 +96,12 @@ def _run_generator(args: argparse.Namespace) -> int:
         if v is not None:
             setattr(weights, name, v)
     cfg = TrainConfig(
-        cache=args.cache, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, lr_step=args.lr_step,
+        cache=args.cache, out=args.out, steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup, lr_step=args.lr_step,
         d_lr=args.d_lr, gan=not args.no_gan, max_minutes=args.max_minutes, val_every=args.val_every, seed=args.seed, threads=args.threads,
         device=args.device, resume=not args.no_resume, weights=weights,
         source_weights=_weights(args.source_weights), augment=_augment(args),
         conditioning=Conditioning(keys=tuple(float(p) for p in args.keys.split(",")), root_path=args.root_path),
+        init=args.init,
     )  # fmt: skip
     widths = {k: getattr(args, k) for k in ("channels", "levels", "growth", "max_channels") if getattr(args, k) is not None}
     mc = GeneratorConfig(

@@ -59,6 +59,9 @@ class TrainConfig:
     # Random inner keys and root paths on the training windows (validation stays plain).
     conditioning: Conditioning = field(default_factory=Conditioning)
     heldout_windows: int = 128  # fixed validation windows per held-out group of the cache
+    # Start from another generator's weights (a checkpoint or an exported ONNX of the same
+    # widths): a fine-tune. Mask channels it lacks start at zero (the model then ignores them).
+    init: str = ""
 
 
 @dataclass
@@ -233,6 +236,34 @@ def load_generator(path: str | Path, map_location: str = "cpu") -> tuple[Generat
     return model, Layout.from_json(ck["layout"]), ck
 
 
+def init_generator(g: Generator, path: str | Path) -> None:
+    """Load weights and normalisation into ``g`` from a checkpoint (.pt) or an exported ONNX
+    (its initialisers carry the state dict's names). Input convolutions that read fewer mask
+    channels than ``g`` get zero weights for the new ones, so ``g`` starts as that model."""
+    path = Path(path)
+    if path.suffix == ".onnx":
+        import onnx
+        from onnx import numpy_helper
+
+        m = onnx.load(str(path))
+        state = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in m.graph.initializer}
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=False)["model"]
+    own = g.state_dict()
+    missing = [k for k in own if k not in state]
+    if missing:
+        raise ValueError(f"{path} lacks {len(missing)} of the generator's tensors (first: {missing[:3]}): other widths?")
+    for k, v in own.items():
+        w = state[k]
+        if w.shape != v.shape and w.dim() == 3 and w.shape[0] == v.shape[0] and w.shape[1] < v.shape[1]:
+            w = torch.cat([w, torch.zeros(w.shape[0], v.shape[1] - w.shape[1], w.shape[2])], dim=1)
+        if w.shape != v.shape:
+            raise ValueError(f"{path}: {k} is {tuple(w.shape)}, the generator's is {tuple(v.shape)}")
+        own[k] = w
+    g.load_state_dict(own)
+    log.info("initialised the generator from %s", path)
+
+
 @torch.no_grad()
 def validate(g: Generator, val: tuple[torch.Tensor, ...], layout: Layout, pos_std: torch.Tensor, w: LossWeights) -> dict[str, float]:
     """Validation losses of the model, and of the interpolation it starts from."""
@@ -277,8 +308,11 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
         wall = float(ck.get("wall_s", 0.0))
         log.info("resumed from %s at step %d", ck_path, step)
     else:
-        mean, std = normalisation(tr)
-        g.set_normalisation(torch.from_numpy(mean), torch.from_numpy(std))
+        if cfg.init:
+            init_generator(g, cfg.init)  # its normalisation too
+        else:
+            mean, std = normalisation(tr)
+            g.set_normalisation(torch.from_numpy(mean), torch.from_numpy(std))
         pos_std_np = position_std(tr)
     if d.world > 1:
         # Every rank must start from rank 0's normalisation and weights.
