@@ -32,6 +32,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 # Folder -> its name under dmin (pyproject.toml's package-dir).
@@ -117,6 +118,7 @@ def _variants(node: ast.AST) -> list[tuple[str, ast.AST]]:
     import copy
 
     out: list[tuple[str, ast.AST]] = []
+    m: Any  # the mutated copy, of the node's own type
     if isinstance(node, ast.Compare):
         for i, op in enumerate(node.ops):
             swap = _CMP_SWAP.get(type(op))
@@ -163,7 +165,7 @@ def mutants_of(path: Path) -> list[tuple[Mutant, tuple[int, int, int, int], str]
         if id(node) in docs or id(node) in anns or id(node) not in inside:
             continue
         for kind, new in _variants(node):
-            target = node.test if isinstance(node, ast.If | ast.While) else node
+            target: Any = node.test if isinstance(node, ast.If | ast.While) else node
             if getattr(target, "end_lineno", None) is None:
                 continue
             span = (target.lineno, target.col_offset, target.end_lineno, target.end_col_offset)
@@ -220,7 +222,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per mutant's test run")
     ap.add_argument("--scratch", type=Path, default=Path("/tmp/dmin-mutants"))
     ap.add_argument("--out", type=Path, help="JSON file for the results")
+    ap.add_argument("--only", type=Path, help="a previous --out: run only the mutants that survived there")
     args = ap.parse_args(argv)
+    again = None
+    if args.only:
+        again = {(m["path"], m["line"], m["kind"], m["mutated"]) for m in json.loads(args.only.read_text()) if m["status"] == "survived"}
 
     scratch_copy(args.scratch)
     t0 = time.perf_counter()
@@ -235,7 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     for rel in args.files:
         path = ROOT / rel
         found = mutants_of(path)
-        if args.max and len(found) > args.max:
+        if again is not None:
+            found = [f for f in found if (f[0].path, f[0].line, f[0].kind, f[0].mutated) in again]
+        elif args.max and len(found) > args.max:
             found = sorted(rng.sample(found, args.max), key=lambda f: f[0].line)
         target = args.scratch / rel
         original = target.read_text()
