@@ -56,8 +56,8 @@ class Settings(BaseSettings):
     max_batch_items: int = Field(64, ge=1, description="items in one /interpolate/batch request")
     # Work budgets, in joint-frames (one joint in one frame, read or written): what a request's
     # time and memory grow with, where the limits above bound each factor alone (512 joints x
-    # 20,000 frames fit them). The defaults keep one request of the heaviest shape within about
-    # a second on one core (docs/security.md, "Work budgets").
+    # 20,000 frames fit them). The defaults aim at about a second of one core for the heaviest
+    # request they accept (docs/security.md, "Work budgets"; scripts/load_test.py --heavy).
     max_work: int = Field(
         4_000_000,
         ge=1,
