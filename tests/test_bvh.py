@@ -653,8 +653,9 @@ def test_size_limits_at_the_boundary(tmp_path: Path) -> None:
     assert read_bvh(TINY, BVHLimits(max_bytes=n)).num_frames == 2  # exactly the limit: read
     assert "more than the limit" in _err(TINY, BVHLimits(max_bytes=n - 1)).message
     f = tmp_path / "tiny.bvh"
-    f.write_text(TINY)
-    assert read_bvh_file(f, BVHLimits(max_bytes=n)).num_frames == 2
+    f.write_bytes(TINY.rstrip("\n").encode())  # its last byte is its last value's
+    n = f.stat().st_size
+    np.testing.assert_array_equal(read_bvh_file(f, BVHLimits(max_bytes=n)).lpos, read_bvh(TINY).lpos)
     with pytest.raises(BVHError, match="more than the limit"):
         read_bvh_file(f, BVHLimits(max_bytes=n - 1))
 

@@ -516,3 +516,11 @@ def test_ccd_default_tolerance_follows_the_chain_length(s: float) -> None:
     out, info_s = ccd(lrot, lpos * s, PARENTS, LEFT, {j: t * s for j, t in targets.items()}, hinges=[5])
     assert info_s["iterations_per_effector"] == info["iterations_per_effector"]
     assert _angles_deg(out, ref).max() < 1e-4
+
+
+@pytest.mark.parametrize("chain", [[], [[]]])
+def test_ccd_refuses_empty_or_nested_chains(chain: list) -> None:
+    rng = np.random.default_rng(22)
+    lrot, lpos = natural_pose(rng, 2)
+    with pytest.raises(ValueError, match="non-empty list of joint indices"):
+        ccd(lrot, lpos, PARENTS, chain, {6: np.zeros((2, 3))})
