@@ -665,7 +665,9 @@ class Pipeline:
             ref = cast(Array, it.ctx)[c - 1, slice(*lay.columns["quat"])].reshape(lay.num_joints, 4)
             rows = s - 1 + self._model_frames(it, cond.frames)
             add_keys(canvas, mask, rows, encode_rows(r, p, lay, xf, ref.astype(np.float64)))
-        if cond.has_path:
+        if cond.has_path and cond.weight >= 1.0:
+            # A hard path is the model's to follow; a soft one moves its free answer afterwards
+            # (conditioned on the path, the answer would be on it whatever the weight).
             rows = s - 1 + self._model_frames(it, cond.path_frames)
             free = mask[rows, 0] > 0.5  # a key's row has its root already
             pts = to_canonical(self._path_to_model(it, cond.path), xf)

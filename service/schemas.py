@@ -104,8 +104,8 @@ class RootPath(BaseModel):
     points: list[PathPoint] = Field(min_length=1, description="the path, one point per frame it names")
     weight: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
         1.0,
-        description="1: the root passes through every point; less: the model is given the path and the root moves "
-        "only that share of the rest of the way from the generated root (slerp: from the interpolation)",
+        description="1: the model is given the path and the root passes through every point; less: the root the "
+        "model generates without it (slerp: the interpolation) moves that share of the way to each point",
     )
 
 

@@ -104,8 +104,8 @@ def test_the_root_follows_a_path(keyed: Pipeline, method: str) -> None:
     t2 = np.asarray(half.transition.trajectory)
     if method == "slerp":  # the same base answer: exactly half the way
         np.testing.assert_allclose(t2[9], traj[9] + shift / 2, atol=1e-3)
-    else:  # the network follows the path it is given; the weight then moves it part of the rest
-        assert np.linalg.norm(t2[9] - t[9]) <= np.linalg.norm(traj[9] - t[9]) + 1e-6
+    else:  # soft: the answer without the path, moved half the way
+        np.testing.assert_allclose(t2[9], traj[9] + (np.asarray(points[0]["position"]) - traj[9]) / 2, atol=1e-3)
 
 
 def test_a_foreign_rig_at_its_own_rate_passes_through_its_keys(keyed: Pipeline) -> None:
