@@ -524,3 +524,26 @@ def test_ccd_refuses_empty_or_nested_chains(chain: list) -> None:
     lrot, lpos = natural_pose(rng, 2)
     with pytest.raises(ValueError, match="non-empty list of joint indices"):
         ccd(lrot, lpos, PARENTS, chain, {6: np.zeros((2, 3))})
+
+
+@pytest.mark.parametrize("frames", [1, 2, 3, 7])
+def test_horizontal_speed_is_np_gradient_in_the_ground_plane(frames: int) -> None:
+    """Central differences inside, one-sided at the ends, as np.gradient; the up axis ignored."""
+    rng = np.random.default_rng(23)
+    p = rng.normal(size=(2, frames, 3)) * 10
+    got = horizontal_speed(p, up=1)
+    assert got.shape == (2, frames)
+    if frames < 2:
+        np.testing.assert_array_equal(got, 0.0)
+        return
+    flat = p.copy()
+    flat[..., 1] = 0.0
+    np.testing.assert_allclose(got, np.linalg.norm(np.gradient(flat, axis=-2), axis=-1), atol=1e-12)
+
+
+def test_at_run_end_holds_the_runs_last_frame() -> None:
+    from dmin.ik.fix import _at_run_end
+
+    pred = np.arange(6, dtype=np.float64)[:, None].repeat(3, axis=1)  # frame k is at k
+    np.testing.assert_array_equal(_at_run_end(pred, np.array(3))[:, 0], [0, 1, 2, 2, 2, 2])
+    np.testing.assert_array_equal(_at_run_end(pred, np.array(0))[:, 0], [0, 0, 0, 0, 0, 0])
