@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from dmin.motion import quat
 from dmin.motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
+from dmin.motion.clipjson import motion_to_clip
 from dmin.motion.image import Layout, context_image, make_window, read_transition
 from dmin.service.body import _WALK_BUDGET, _WALK_FROM, _depth_of, json_depth, load_json
 from dmin.service.bvhcodec import BVHCodec, _json_rows
@@ -441,6 +442,10 @@ def test_joint_map_renames(pipeline: Pipeline) -> None:
         np.testing.assert_array_equal(np.asarray(r.transition.rotations), np.asarray(plain.transition.rotations))
     with pytest.raises(APIError, match="does not have"):
         pipeline.interpolate(_req(joint_map={"nope": "Hips"}))
+    assert pipeline.engine is not None
+    with pytest.raises(APIError) as e:  # two clip joints onto one name: that name, only it
+        match_skeleton(read_bvh(WALK), pipeline.engine.layout, {"Spine": "Hips"})
+    assert e.value.code == "invalid_joint_map" and e.value.details == {"duplicates": ["Hips"]}
 
 
 def test_scaled_skeleton_gives_a_scaled_transition(pipeline: Pipeline) -> None:
@@ -581,6 +586,12 @@ def test_limits(engine: Engine) -> None:
     with pytest.raises(APIError) as e:
         p.interpolate(_req())
     assert e.value.code == "invalid_bvh" and "more than the limit of 20" in e.value.message
+    n = max(read_bvh(WALK).num_frames, read_bvh(WAVE).num_frames)
+    assert Pipeline(engine, ClipLimits(max_frames=n)).interpolate(_req()).frames == 30  # at the limit
+    clip = motion_to_clip(read_bvh(WALK))
+    with pytest.raises(APIError) as e:  # the JSON form, counted by the same check
+        Pipeline(engine, ClipLimits(max_frames=len(clip["rotations"]) - 1)).interpolate(_req(before=clip))
+    assert e.value.code in ("too_many_frames", "invalid_clip")
     p = Pipeline(engine, ClipLimits(), max_gap=40)
     with pytest.raises(APIError) as e:
         p.interpolate(_req(frames=41))
@@ -892,6 +903,7 @@ def test_a_batch_is_charged_in_order_and_a_repeated_clip_once(engine: Engine) ->
     out = p.interpolate_batch([_req(frames=30), _req(frames=20), _req(frames=1)], batch_request=True)
     assert [isinstance(o, APIError) for o in out] == [False, False, True]
     assert isinstance(out[2], APIError) and out[2].details["budget"] == "DMIN_MAX_OUTPUT"
+    assert out[2].details["work"] == joints * 51  # the batch's generated frames with this item
     # Micro-batched separate requests are each their own budget.
     assert not any(isinstance(o, Exception) for o in p.interpolate_batch([_req(frames=30)] * 3))
 
