@@ -41,8 +41,8 @@ CONTEXT = 10
 GAPS = (5, 15, 30, 45)
 TRAIN, VALIDATION, TEST, HELDOUT = 0, 1, 2, 3
 GROUND_TRUTH = "ground truth"
-METRICS = ("L2Q", "L2P", "NPSS", "foot_skate", "seam_jump")
-GT_METRICS = ("foot_skate", "seam_jump")
+METRICS = ("L2Q", "L2P", "NPSS", "foot_skate", "seam_jump", "key_jump")
+GT_METRICS = ("foot_skate", "seam_jump", "key_jump")
 
 # Joint-name candidates for the roles the benchmark needs (Bandai first, then common rigs).
 _ROLE_NAMES: dict[str, tuple[str, ...]] = {
@@ -407,6 +407,10 @@ def evaluate_gap(
         acc.add("seam_jump", metrics.seam_jump(gt_gpos[:, :, jl], s, e).sum(), b)
         in_r, in_p = hide_gap(gt_r, gt_p, gap_sl)
         extra = () if given is None else (given(gt_r, gt_p, gap_sl),)
+        # Inner keys (a conditioned protocol) have a seam of their own: key_jump.
+        key_frames = np.asarray(getattr(extra[0], "frames", [])) if extra else np.zeros(0)
+        if len(key_frames):
+            acc.add("key_jump", metrics.key_jump(gt_gpos[:, :, jl], key_frames).sum(), b)
         for name, method in methods.items():
             fill_r, fill_p = method(in_r, in_p, gap_sl, *extra)
             if fill_r.shape != (b, gap, *gt_r.shape[2:]) or fill_p.shape != (b, gap, *gt_p.shape[2:]):
@@ -434,6 +438,8 @@ def evaluate_gap(
                 sk, cnt = metrics.foot_skate(pr_gpos[:, s - 1 : e + 1], feet, contact)
                 acc.add("foot_skate", sk.sum(), cnt.sum())
             acc.add("seam_jump", metrics.seam_jump(pr_gpos[:, :, jl], s, e).sum(), b)
+            if len(key_frames):
+                acc.add("key_jump", metrics.key_jump(pr_gpos[:, :, jl], key_frames).sum(), b)
     return GapResult(
         gap=gap,
         n_windows=len(windows),
@@ -469,6 +475,7 @@ _METRIC_TITLES = {
     "NPSS": "NPSS (global quaternions)",
     "foot_skate": "Foot skate (cm/frame, contact frames of Foot/Toes)",
     "seam_jump": "Seam jump (cm/frame^2, mean of both seams)",
+    "key_jump": "Jump at the inner key (cm/frame^2)",
 }
 
 
@@ -486,6 +493,8 @@ def markdown(table: Mapping[str, Mapping[str, Mapping[str, float]]], gaps: list[
     """One Markdown table per metric: rows are methods, columns gap lengths."""
     lines: list[str] = []
     for metric in METRICS:
+        if not any(metric in cell for by_gap in table.values() for cell in by_gap.values()):
+            continue  # a metric of another protocol (key_jump without inner keys)
         lines.append(f"**{_METRIC_TITLES[metric]}**")
         lines.append("")
         lines.append("| method | " + " | ".join(f"gap {g}" for g in gaps) + " |")

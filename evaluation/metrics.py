@@ -10,7 +10,8 @@ get exactly the number a single batch over all windows would give.
 - :func:`npss_terms` / :func:`npss`: Normalised Power Spectrum Similarity (Gopalakrishnan et
   al. 2019) as the LaFAN1 reference computes it.
 - :func:`foot_skate`: horizontal speed of foot joints while they are in contact height.
-- :func:`seam_jump`: the velocity discontinuity where a transition meets its contexts.
+- :func:`seam_jump`: the velocity discontinuity where a transition meets its contexts;
+  :func:`key_jump` the same at inner keys.
 """
 
 from __future__ import annotations
@@ -114,6 +115,15 @@ def foot_skate(gpos: Array, feet: list[int], thresholds: Array, up: int = 1) -> 
     low = h < np.asarray(thresholds)[None, None, :]
     contact = low[:, 1:] & low[:, :-1]
     return np.sum(speed * contact, axis=(1, 2)), np.sum(contact, axis=(1, 2)).astype(np.float64)
+
+
+def key_jump(gpos: Array, frames: Array) -> Array:
+    """Velocity discontinuity at inner keys, per window: |(g[k+1] - g[k]) - (g[k] - g[k-1])| at
+    each key frame k (frames (K,) of the windows gpos (B, F, J, 3)), averaged over joints and
+    keys, in cm/frame^2 (B,): the seam jump of a key, which has generated frames on both sides."""
+    k = np.asarray(frames)
+    a = (gpos[:, k + 1] - gpos[:, k]) - (gpos[:, k] - gpos[:, k - 1])  # (B, K, J, 3)
+    return np.mean(np.linalg.norm(a, axis=-1), axis=(1, 2))
 
 
 def seam_jump(gpos: Array, start: int, stop: int) -> Array:

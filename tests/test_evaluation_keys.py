@@ -397,3 +397,15 @@ def test_cli_keys_with_a_three_channel_model(
     assert set(sec["path"]["path_error_cm"]) == {"DMIN", "DMIN+IK"}
     assert all(b["method"] == "DMIN+IK" and b["ratio"] is not None for b in sec["bars"])
     assert "### Bars" in (out / "benchmark.md").read_text()
+
+
+def test_key_jump_is_the_acceleration_at_the_key() -> None:
+    from dmin.evaluation.metrics import key_jump
+
+    t = np.arange(12, dtype=np.float64)
+    gpos = np.zeros((2, 12, 3, 3))
+    gpos[..., 0] = 2.0 * t[None, :, None]  # constant velocity: no jump anywhere
+    np.testing.assert_allclose(key_jump(gpos, np.array([5])), 0.0, atol=1e-12)
+    gpos[1, 6:, :, 1] += 3.0  # a step of 3 cm right after frame 5 of window 1
+    np.testing.assert_allclose(key_jump(gpos, np.array([5])), [0.0, 3.0])
+    np.testing.assert_allclose(key_jump(gpos, np.array([5, 8])), [0.0, 1.5])
