@@ -510,3 +510,19 @@ def test_large_bodies_are_parsed_off_the_event_loop(client: TestClient, monkeypa
     assert client.post("/interpolate/batch", json={"items": [big]}).status_code == 200
     assert client.post("/predict-length", json={"before": big["before"], "after": BODY["after"]}).status_code == 200
     assert seen == ["parse_model", "load_json", "parse_model"]
+
+
+def test_batch_size_limit_and_timing(onnx_pair: tuple[Path, Path]) -> None:
+    """DMIN_MAX_BATCH_ITEMS items are served, one more is 422; the batch's total time is the
+    pipeline's own, within the call's wall time."""
+    import time
+
+    with _client(onnx_pair, max_batch_items=2) as c:
+        wait_ready(c)
+        t0 = time.perf_counter()
+        r = c.post("/interpolate/batch", json={"items": [BODY, BODY]})
+        wall_ms = 1000 * (time.perf_counter() - t0)
+        assert r.status_code == 200 and len(r.json()["results"]) == 2
+        assert 0 < r.json()["timing_ms"]["total"] <= wall_ms
+        e = _error(c.post("/interpolate/batch", json={"items": [BODY] * 3}), 422, "too_many_items")
+        assert e["details"] == {"items": 3, "limit": 2}

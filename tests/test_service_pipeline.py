@@ -445,7 +445,7 @@ def test_joint_map_renames(pipeline: Pipeline) -> None:
     assert pipeline.engine is not None
     with pytest.raises(APIError) as e:  # two clip joints onto one name: that name, only it
         match_skeleton(read_bvh(WALK), pipeline.engine.layout, {"Spine": "Hips"})
-    assert e.value.code == "invalid_joint_map" and e.value.details == {"duplicates": ["Hips"]}
+    assert (e.value.status, e.value.code) == (422, "invalid_joint_map") and e.value.details == {"duplicates": ["Hips"]}
 
 
 def test_scaled_skeleton_gives_a_scaled_transition(pipeline: Pipeline) -> None:
@@ -550,12 +550,24 @@ def test_pair_checks() -> None:
     b.frame_time = 1 / 60
     with pytest.raises(APIError) as e:
         check_pair(a, b)
-    assert e.value.code == "frame_rate_mismatch"
+    assert (e.value.status, e.value.code) == (422, "frame_rate_mismatch")
     c = a.with_frames(a.lrot[:, :-1], a.lpos[:, :-1])
     c.names, c.parents, c.offsets, c.channels = a.names[:-1], a.parents[:-1], a.offsets[:-1], a.channels[:-1]
     with pytest.raises(APIError) as e:
         check_pair(a, c)
     assert e.value.code == "skeleton_mismatch" and e.value.details["only_in_before"] == ["Toes_R"]
+    # A joint without position channels: its OFFSET is its bone, and must agree.
+    rot_only = [*a.channels]
+    rot_only[3] = tuple(ch for ch in a.channels[3] if ch.endswith("rotation"))
+    a2, d = a.with_frames(a.lrot, a.lpos), a.with_frames(a.lrot, a.lpos)
+    a2.channels, d.channels = rot_only, list(rot_only)
+    d.offsets = a.offsets.copy()
+    d.offsets[3] += 1.0
+    with pytest.raises(APIError) as e:
+        check_pair(a2, d)
+    assert (e.value.status, e.value.code) == (422, "skeleton_mismatch") and e.value.details == {"joints": [a.names[3]]}
+    b.frame_time = a.frame_time * (1 + 0.5e-3)  # within the tolerance: the same rate
+    check_pair(a, b)
 
 
 def test_hierarchy_mismatch(engine: Engine) -> None:
