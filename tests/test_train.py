@@ -305,3 +305,32 @@ def test_conditioning_adds_keys_and_root_paths_inside_the_gap():
         keys += len(inner) > 0
         paths += len(rows) > 0
     assert 80 < keys < 160 and 60 < paths < 140
+
+
+def test_init_from_an_older_export_starts_as_that_model(tmp_path):
+    """--init: a two-channel export's weights in a three-channel generator (the new channel's
+    input weights zero) give the same output; a checkpoint of other widths is refused."""
+    from dmin.export.onnx import export_generator
+    from dmin.motion.bvh import read_bvh_file
+    from dmin.motion.image import place
+    from dmin.training.model import Generator
+    from dmin.training.train import init_generator
+
+    m = read_bvh_file(Path(__file__).resolve().parent.parent / "service" / "examples" / "walk.bvh")
+    layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
+    torch.manual_seed(0)
+    old = Generator(GeneratorConfig(**{**vars(TINY), "mask_channels": 2})).eval()
+    for p in old.parameters():  # trained-like: an export folds tensors that are all equal
+        torch.nn.init.normal_(p, std=1e-2)
+    path = export_generator(old, layout, tmp_path / "old.onnx", "old")
+    new = Generator(GeneratorConfig(**vars(TINY))).eval()
+    init_generator(new, path)
+    rng = np.random.default_rng(0)
+    img = rng.normal(size=(20, layout.width)).astype(np.float32)
+    c, mask, _ = place(img[:10], img[10:], 25, layout.canvas)
+    x, mk = torch.from_numpy(c)[None], torch.from_numpy(mask)[None]
+    with torch.no_grad():
+        torch.testing.assert_close(new(x, mk), old(x, mk[..., :2]), atol=1e-5, rtol=0)
+    wide = Generator(GeneratorConfig(**{**vars(TINY), "channels": 16, "max_channels": 16}))
+    with pytest.raises(ValueError, match="is"):
+        init_generator(wide, path)
