@@ -189,3 +189,26 @@ def test_a_two_channel_model_and_mask():
     with torch.no_grad():
         assert old(x, m).shape == x.shape
         torch.testing.assert_close(new(x, m[..., :2]), new(x, m))
+
+
+def test_seams_at_an_inner_key_share_one_velocity():
+    """A kink at an inner key (the rows on its two sides leave it at different velocities)
+    is smoothed: both runs leave the key at the central difference of its neighbours."""
+    g = Generator(GeneratorConfig(channels=16, max_channels=16))
+    x, m = _canvas(40, seed=5)
+    s = int(torch.nonzero(m[0, :, 0] > 0.5)[0])
+    k = s + 20
+    m[0, k, 0], m[0, k, 1] = 0.0, 1.0
+    t = torch.arange(T, dtype=torch.float32)[:, None]
+    out = x.clone()
+    c = slice(4 * J, D)  # positions: a straight line with a bend at the key
+    line = 3.0 * (t - k) + torch.where(t > k, 2.0 * (t - k), torch.zeros_like(t))
+    out[0, s : s + 40, c] = line[s : s + 40]
+    x[0, k, c] = line[k]
+    out[0, k] = x[0, k]
+    jump = lambda y: (y[0, k + 1, c] - 2 * y[0, k, c] + y[0, k - 1, c]).abs().max()  # noqa: E731
+    assert float(jump(out)) == pytest.approx(2.0)
+    with torch.no_grad():
+        res = g.match_seams(x, out, m[..., 0])
+    assert float(jump(res)) < 1e-4
+    torch.testing.assert_close(res[0, k], x[0, k])

@@ -207,12 +207,13 @@ class Generator(nn.Module):
     def match_seams(self, motion: Tensor, out: Tensor, gap: Tensor) -> Tensor:
         """Velocity-match each run of generated rows to the known rows at both its ends.
 
-        The first generated row of a run is pulled toward the linear extrapolation of the two
-        rows before it, the last one toward the backward extrapolation of the two after it,
+        The first generated row of a run is pulled toward the row before it plus the velocity
+        there, the last one toward the row after it minus the velocity there,
         with the correction fading out over ``seam_frames`` rows (the inertialisation games
         use): the generated motion keeps its shape, and the seams lose the velocity step that a
-        per-frame loss leaves behind. At the context the two rows are context rows; at an inner
-        key, the key and the generated row beyond it. motion/out (B, T, D), gap (B, T).
+        per-frame loss leaves behind. At the context the velocity is the context's; at an inner
+        key, the central difference of the generated rows on its two sides, so that both runs
+        leave the key at one velocity. motion/out (B, T, D), gap (B, T).
         """
         B, T, D = out.shape
         j, k = self.cfg.num_joints, float(self.cfg.seam_frames)
@@ -223,6 +224,13 @@ class Generator(nn.Module):
         xb = _flip(xb, sign, j)
         xb2 = _flip(xb2, sign, j)
         first, last = at(out, prev + 1), at(out, nxt - 1)
+        # A context row's velocity is the context's own; an inner key has generated rows on
+        # both sides, whose central difference both runs then share (a one-sided extrapolation
+        # on each side would only mirror the kink at the key).
+        inner_a = gap.gather(1, (prev - 1).clamp(0, T - 1)).unsqueeze(-1) > 0.5
+        inner_b = gap.gather(1, (nxt + 1).clamp(0, T - 1)).unsqueeze(-1) > 0.5
+        want_a = xa + torch.where(inner_a, 0.5 * (first - xa2), xa - xa2)
+        want_b = xb + torch.where(inner_b, 0.5 * (last - xb2), xb - xb2)
         t = torch.arange(T, device=gap.device, dtype=gap.dtype).unsqueeze(0)
         idx = (t - prev.to(gap.dtype)) * gap  # 1.. from the known row before
         ridx = (nxt.to(gap.dtype) - t) * gap  # 1.. to the known row after
@@ -230,7 +238,7 @@ class Generator(nn.Module):
         wb = (torch.clamp(1.0 - (ridx - 1.0) / k, 0.0, 1.0) ** 2 * gap).unsqueeze(-1)
         # Short runs: both corrections reach the same rows; share rather than add them.
         share = torch.clamp(wa + wb, min=1.0)
-        res = out + (wa * (2.0 * xa - xa2 - first) + wb * (2.0 * xb - xb2 - last)) / share
+        res = out + (wa * (want_a - first) + wb * (want_b - last)) / share
         q = res[..., : 4 * j].reshape(B, T, j, 4)
         q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-6)
         res = torch.cat([q.reshape(B, T, 4 * j), res[..., 4 * j :]], dim=-1)
