@@ -526,3 +526,19 @@ def test_batch_size_limit_and_timing(onnx_pair: tuple[Path, Path]) -> None:
         assert 0 < r.json()["timing_ms"]["total"] <= wall_ms
         e = _error(c.post("/interpolate/batch", json={"items": [BODY] * 3}), 422, "too_many_items")
         assert e["details"] == {"items": 3, "limit": 2}
+
+
+def test_benchmark_bounds_at_their_edges(onnx_pair: tuple[Path, Path]) -> None:
+    """runs x the sum of the gaps equal to DMIN_MAX_BENCHMARK_WORK runs, one more frame is 422;
+    gaps of 1 and of the model's longest are valid, 0 and one more are not."""
+    with _client(onnx_pair, max_benchmark_work=6) as c:
+        wait_ready(c)
+        assert c.get("/benchmark?runs=2&frames=1,2").status_code == 200
+        e = _error(c.get("/benchmark?runs=1&frames=7"), 422, "too_much_work")
+        assert e["details"] == {"work": 7, "limit": 6}
+        _error(c.get("/benchmark?runs=1&frames=0"), 422, "gap_too_long")
+    with _client(onnx_pair) as c:
+        wait_ready(c)
+        top = c.get("/model").json()["limits"]["max_gap"]
+        assert c.get(f"/benchmark?runs=1&frames=1,{top}").status_code == 200
+        _error(c.get(f"/benchmark?runs=1&frames={top + 1}"), 422, "gap_too_long")
