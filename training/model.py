@@ -218,19 +218,16 @@ class Generator(nn.Module):
         B, T, D = out.shape
         j, k = self.cfg.num_joints, float(self.cfg.seam_frames)
         prev, nxt = _neighbours(gap)
-        at = lambda x, i: x.gather(1, i.clamp(0, T - 1).unsqueeze(-1).expand(B, T, D))  # noqa: E731
-        xa, xa2, xb, xb2 = at(out, prev), at(out, prev - 1), at(out, nxt), at(out, nxt + 1)
+        xa, xa2, xb, xb2 = _rows(out, prev), _rows(out, prev - 1), _rows(out, nxt), _rows(out, nxt + 1)
+        first, last = _rows(out, prev + 1), _rows(out, nxt - 1)
         sign = _hemisphere(xa, xb, j)
-        xb = _flip(xb, sign, j)
-        xb2 = _flip(xb2, sign, j)
-        first, last = at(out, prev + 1), at(out, nxt - 1)
-        # A context row's velocity is the context's own; an inner key has generated rows on
-        # both sides, whose central difference both runs then share (a one-sided extrapolation
-        # on each side would only mirror the kink at the key).
-        inner_a = gap.gather(1, (prev - 1).clamp(0, T - 1)).unsqueeze(-1) > 0.5
-        inner_b = gap.gather(1, (nxt + 1).clamp(0, T - 1)).unsqueeze(-1) > 0.5
-        want_a = xa + torch.where(inner_a, 0.5 * (first - xa2), xa - xa2)
-        want_b = xb + torch.where(inner_b, 0.5 * (last - xb2), xb - xb2)
+        # The pull on each end, to the known row plus (minus) the velocity there: at the context
+        # the context's own, 2 xa - xa2 - first; at an inner key (the row beyond it is
+        # generated) the central difference of the generated rows on its two sides, so that
+        # both runs leave the key at one velocity: half of the same term (a one-sided
+        # extrapolation on each side would only mirror the kink at the key).
+        inner_a = _rows(gap.unsqueeze(-1), prev - 1)  # (B, T, 1): 1 where that row is generated
+        inner_b = _rows(gap.unsqueeze(-1), nxt + 1)
         t = torch.arange(T, device=gap.device, dtype=gap.dtype).unsqueeze(0)
         idx = (t - prev.to(gap.dtype)) * gap  # 1.. from the known row before
         ridx = (nxt.to(gap.dtype) - t) * gap  # 1.. to the known row after
@@ -238,7 +235,9 @@ class Generator(nn.Module):
         wb = (torch.clamp(1.0 - (ridx - 1.0) / k, 0.0, 1.0) ** 2 * gap).unsqueeze(-1)
         # Short runs: both corrections reach the same rows; share rather than add them.
         share = torch.clamp(wa + wb, min=1.0)
-        res = out + (wa * (want_a - first) + wb * (want_b - last)) / share
+        ca = wa * (1.0 - 0.5 * inner_a) / share  # (B, T, 1): the scalars first, then one
+        cb = wb * (1.0 - 0.5 * inner_b) / share  # product each over the (B, T, D) rows
+        res = out + ca * (2.0 * xa - xa2 - first) + cb * (_flip(2.0 * xb - xb2, sign, j) - last)
         q = res[..., : 4 * j].reshape(B, T, j, 4)
         q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-6)
         res = torch.cat([q.reshape(B, T, 4 * j), res[..., 4 * j :]], dim=-1)
@@ -250,15 +249,33 @@ def _neighbours(gap: Tensor) -> tuple[Tensor, Tensor]:
     """gap (B, T) -> for every row, the index of the nearest non-gap row before it (prev) and
     after it (nxt), (B, T) int64 each. Gap rows are always enclosed by context rows."""
     B, T = gap.shape
-    t = torch.arange(T, device=gap.device)
-    known = gap < 0.5  # (B, T)
-    before = t.unsqueeze(1) > t.unsqueeze(0)  # (T, T): s < t
-    # The largest known s < t, as max over s of (s + 1) where allowed (0 where none).
-    score = torch.where(known.unsqueeze(1) & before.unsqueeze(0), t.unsqueeze(0).unsqueeze(0) + 1, 0)
-    prev = score.amax(-1) - 1  # (B, T)
-    score = torch.where(known.unsqueeze(1) & before.transpose(0, 1).unsqueeze(0), T - t.unsqueeze(0).unsqueeze(0), 0)
-    nxt = T - score.amax(-1)
-    return prev, nxt
+    t = torch.arange(T, device=gap.device, dtype=gap.dtype).unsqueeze(0)  # (1, T)
+    known = (gap < 0.5).to(gap.dtype)
+    # Running max (min) by doubling: log2(T) shifted maxima of (B, T) rows, where a (B, T, T)
+    # comparison would cost the graph more than the network's own convolutions at batch 32.
+    before = _scan(known * (t + 1.0) - 1.0, torch.maximum, -1.0)  # t where known, else -1
+    after = _scan((known * (t - T) + T).flip(1), torch.minimum, float(T)).flip(1)  # else T
+    prev = F.pad(before[:, :-1], (1, 0), value=-1.0)  # the nearest known row strictly before
+    nxt = F.pad(after[:, 1:], (0, 1), value=float(T))  # strictly after
+    return prev.long(), nxt.long()
+
+
+def _scan(x: Tensor, op, fill: float) -> Tensor:  # type: ignore[no-untyped-def]
+    """Inclusive running ``op`` (torch.maximum / minimum) along dim 1 of x (B, T)."""
+    T = x.shape[1]
+    k = 1
+    while k < T:
+        x = op(x, F.pad(x[:, :-k], (k, 0), value=fill))
+        k *= 2
+    return x
+
+
+def _rows(x: Tensor, idx: Tensor) -> Tensor:
+    """Rows idx (B, T) (clamped to the canvas) of x (B, T, C) -> (B, T, C): one gather of the
+    flattened rows, not a per-element index tensor of x's size."""
+    B, T, C = x.shape
+    i = idx.clamp(0, T - 1) + torch.arange(B, device=x.device).unsqueeze(1) * T
+    return x.reshape(B * T, C).index_select(0, i.reshape(-1)).reshape(B, T, C)
 
 
 def _hemisphere(xa: Tensor, xb: Tensor, j: int) -> Tensor:
@@ -266,7 +283,8 @@ def _hemisphere(xa: Tensor, xb: Tensor, j: int) -> Tensor:
     (B, T, j, 1)."""
     B, T, _ = xa.shape
     qa, qb = xa[..., : 4 * j].reshape(B, T, j, 4), xb[..., : 4 * j].reshape(B, T, j, 4)
-    return torch.where((qa * qb).sum(-1, keepdim=True) < 0.0, -1.0, 1.0)
+    # sign(sign(d) + 1/2): -1 below 0, else 1 (onnxruntime's Less is slow on these arrays)
+    return torch.sign(torch.sign((qa * qb).sum(-1, keepdim=True)) + 0.5)
 
 
 def _flip(x: Tensor, sign: Tensor, j: int) -> Tensor:
@@ -278,8 +296,7 @@ def _lerp_rows(motion: Tensor, gap: Tensor, prev: Tensor, nxt: Tensor, j: int) -
     """Gap rows of motion (B, T, D) linearly between rows prev and nxt (B, T) of each; the
     quaternions of the row after are taken in the hemisphere of the row before."""
     B, T, D = motion.shape
-    xa = motion.gather(1, prev.clamp(0, T - 1).unsqueeze(-1).expand(B, T, D))
-    xb = motion.gather(1, nxt.clamp(0, T - 1).unsqueeze(-1).expand(B, T, D))
+    xa, xb = _rows(motion, prev), _rows(motion, nxt)
     xb = _flip(xb, _hemisphere(xa, xb, j), j)
     t = torch.arange(T, device=gap.device, dtype=motion.dtype).unsqueeze(0)
     span = (nxt - prev).to(motion.dtype).clamp_min(1.0)
