@@ -38,12 +38,12 @@ FIXTURES = Path(__file__).resolve().parent.parent / "tests" / "fixtures"
 
 
 def clip_pairs() -> list[tuple[Path, Path]]:
-    """Ordered pairs of different clips with the same skeleton (names and parents)."""
+    """Ordered pairs of different clips with the same skeleton (names and parents) and rate."""
     clips = sorted(EXAMPLES_DIR.glob("*.bvh")) + sorted(FIXTURES.glob("*/*.bvh"))
     groups: dict[tuple, list[Path]] = {}
     for p in clips:
         m = read_bvh(p)
-        groups.setdefault((tuple(m.names), tuple(int(x) for x in m.parents)), []).append(p)
+        groups.setdefault((tuple(m.names), tuple(int(x) for x in m.parents), round(m.fps, 3)), []).append(p)
     return [(a, b) for g in groups.values() for a in g for b in g if a != b]
 
 
