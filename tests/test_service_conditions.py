@@ -160,6 +160,8 @@ def test_follow_path_moves_the_joint_onto_the_points() -> None:
         ({"keys": [{"frame": 3, "rotations": [[1.0, 0.0, 0.0, 0.0]] * 22}]}, "invalid_key", "root_position"),
         ({"root_path": {"points": [{"frame": 40, "position": [0, 0, 0]}]}}, "invalid_root_path", "points[0]"),
         ({"root_path": {"points": [{"frame": 4, "position": [0, 0]}]}}, "invalid_root_path", "3 finite"),
+        ({"root_path": {"points": [{"frame": 4, "position": ["NaN", 0, 0]}]}}, "invalid_root_path", "3 finite"),
+        ({"keys": [{"frame": 3, "rotations": [["NaN", 0, 0, 0]] + [[1.0, 0.0, 0.0, 0.0]] * 21, "root_position": [0, 0, 0]}]}, "invalid_key", "non-finite"),
         ({"root_path": {"points": [{"frame": 4, "position": [0, 0, 1e12]}]}}, "coordinates_out_of_range", "points[0]"),
         ({"frames": None, "keys": [{"frame": 3, "bvh": _line(WALK_TEXT, 0)}]}, "frames_required", "frames"),
     ],
