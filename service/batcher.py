@@ -16,9 +16,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from dmin.service.offload import run_cpu
 from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import InterpolateRequest, InterpolateResponse
-from fastapi.concurrency import run_in_threadpool
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ class Batcher:
     async def submit(self, req: InterpolateRequest) -> InterpolateResponse | Exception:
         """The response, or the item's exception (APIError / InternalError) as a value."""
         if self._queue is None:  # not started (e.g. a bare pipeline in tests): run directly
-            return (await run_in_threadpool(self.pipeline.interpolate_batch, [req]))[0]
+            return (await run_cpu(self.pipeline.interpolate_batch, [req]))[0]
         job = _Job(req, time.perf_counter())
         await self._queue.put(job)
         return await job.future
@@ -79,7 +79,7 @@ class Batcher:
                 continue
             try:
                 # Each item's total includes its time in the queue.
-                results = await run_in_threadpool(
+                results = await run_cpu(
                     self.pipeline.interpolate_batch, [j.req for j in live], [j.t0 for j in live]
                 )
             except Exception as exc:  # interpolate_batch reports per item; this is a bug

@@ -16,8 +16,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 from dmin.service.errors import APIError, from_validation_error
+from dmin.service.offload import run_cpu
 from fastapi import Request
-from fastapi.concurrency import run_in_threadpool
 from orjson import loads as _loads
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import FormData
@@ -146,7 +146,7 @@ async def parse_body(request: Request, model: type[M], depth_limit: int) -> M:
     body = await request.body()
     if len(body) < OFF_LOOP_FROM:
         return parse_model(body, model, depth_limit)
-    return await run_in_threadpool(parse_model, body, model, depth_limit)
+    return await run_cpu(parse_model, body, model, depth_limit)
 
 
 async def load_body(request: Request, depth_limit: int) -> Any:
@@ -154,7 +154,7 @@ async def load_body(request: Request, depth_limit: int) -> Any:
     body = await request.body()
     if len(body) < OFF_LOOP_FROM:
         return load_json(body, depth_limit)
-    return await run_in_threadpool(load_json, body, depth_limit)
+    return await run_cpu(load_json, body, depth_limit)
 
 
 def validate(obj: Any, model: type[M], loc: tuple[str, ...] = ("body",)) -> M:
@@ -256,7 +256,7 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
                     if not isinstance(raw, bytes)
                     else raw.decode("utf-8-sig")
                     if len(raw) < OFF_LOOP_FROM
-                    else await run_in_threadpool(raw.decode, "utf-8-sig")
+                    else await run_cpu(raw.decode, "utf-8-sig")
                 )
             except UnicodeDecodeError:
                 raise APIError(
@@ -295,4 +295,4 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
         await form.close()
     if sum(len(v["bvh"]) for v in (obj["before"], obj["after"])) < OFF_LOOP_FROM:
         return validate(obj, model)
-    return await run_in_threadpool(validate, obj, model)
+    return await run_cpu(validate, obj, model)

@@ -490,13 +490,13 @@ def test_large_bodies_are_parsed_off_the_event_loop(client: TestClient, monkeypa
     import dmin.service.body as body
 
     seen: list[str] = []
-    real = body.run_in_threadpool
+    real = body.run_cpu
 
     async def spy(fn, *args, **kw):  # noqa: ANN001, ANN002, ANN003, ANN202
         seen.append(getattr(fn, "__name__", "?"))
         return await real(fn, *args, **kw)
 
-    monkeypatch.setattr(body, "run_in_threadpool", spy)
+    monkeypatch.setattr(body, "run_cpu", spy)
     from dmin.motion.bvh import write_bvh
 
     short = write_bvh(read_bvh(WALK).slice(0, 3))
@@ -510,6 +510,43 @@ def test_large_bodies_are_parsed_off_the_event_loop(client: TestClient, monkeypa
     assert client.post("/interpolate/batch", json={"items": [big]}).status_code == 200
     assert client.post("/predict-length", json={"before": big["before"], "after": BODY["after"]}).status_code == 200
     assert seen == ["parse_model", "load_json", "parse_model"]
+
+
+def test_cpu_work_runs_on_at_most_one_thread_per_core() -> None:
+    """service.offload: however many requests offload work at once, at most as many threads
+    as there are cores run it (the event loop then waits behind no more of them)."""
+    import threading
+
+    import anyio
+    from dmin.service import offload
+
+    lock = threading.Lock()
+    running, peak = [0], [0]
+    go = threading.Event()
+
+    def work(k: int) -> int:
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        go.wait(0.05)  # long enough for the others to pile up if they could
+        with lock:
+            running[0] -= 1
+        return k
+
+    async def main() -> list[int]:
+        out: list[int] = []
+
+        async def one(k: int) -> None:
+            out.append(await offload.run_cpu(work, k))
+
+        async with anyio.create_task_group() as tg:
+            for k in range(4 * offload._cores() + 2):
+                tg.start_soon(one, k)
+        return out
+
+    done = anyio.run(main)
+    assert sorted(done) == list(range(4 * offload._cores() + 2))
+    assert 1 <= peak[0] <= offload._cores()
 
 
 def test_batch_size_limit_and_timing(onnx_pair: tuple[Path, Path]) -> None:

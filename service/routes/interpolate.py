@@ -19,10 +19,10 @@ from dmin.service.body import (
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
 from dmin.service.errors import APIError, ErrorResponse, request_id_of
 from dmin.service.jsonio import JSONBytes, dumps, interpolate_payload
+from dmin.service.offload import run_cpu
 from dmin.service.pipeline import InternalError
 from dmin.service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
 from fastapi import APIRouter, Request, Response
-from fastapi.concurrency import run_in_threadpool
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ async def interpolate(
     if not _large(out):
         return JSONBytes(interpolate_payload(out))
     # A large response is serialised off the event loop, as its request was parsed.
-    return JSONBytes(await run_in_threadpool(lambda: dumps(interpolate_payload(out))))
+    return JSONBytes(await run_cpu(lambda: dumps(interpolate_payload(out))))
 
 
 def _large(out: InterpolateResponse) -> bool:
@@ -177,7 +177,7 @@ async def interpolate_batch(
         out = pipeline.interpolate_batch(valid, batch_request=True, on_result=ready) if valid else []
         return out, 1000.0 * (time.perf_counter() - t0)
 
-    outs, total = await run_in_threadpool(run)
+    outs, total = await run_cpu(run)
     it = iter(enumerate(outs))
     rid = request_id_of(request)
     results: list[bytes] = []

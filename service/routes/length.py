@@ -5,9 +5,9 @@ from __future__ import annotations
 from dmin.service.body import is_json, media_type, parse_body, unsupported_media_type
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import ErrorResponse
+from dmin.service.offload import run_cpu
 from dmin.service.schemas import LengthRequest, LengthResponse
 from fastapi import APIRouter, Request
-from fastapi.concurrency import run_in_threadpool
 
 router = APIRouter(tags=["interpolate"], dependencies=[Authorized])
 
@@ -30,4 +30,4 @@ async def predict_length(request: Request, pipeline: PipelineDep, settings: Sett
     if not is_json(mt):
         raise unsupported_media_type(mt, "application/json")
     req = await parse_body(request, LengthRequest, settings.max_json_depth)
-    return await run_in_threadpool(pipeline.predict_length, req.before, req.after, req.joint_map, req.up)
+    return await run_cpu(pipeline.predict_length, req.before, req.after, req.joint_map, req.up)
