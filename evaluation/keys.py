@@ -239,7 +239,8 @@ def make_dmin_methods(
     the generated foot and toe positions as ``evaluation.models.make_ik_method`` does; last, the
     key frames are set to the keys. Raises ValueError for a model without the 3-channel mask.
     """
-    from dmin.motion.image import add_keys, add_root_path, make_window, read_transition
+    from dmin.evaluation.models import run_windows
+    from dmin.motion.image import add_keys, add_root_path, make_window
 
     why = not_applicable(session)
     if why:
@@ -269,26 +270,12 @@ def make_dmin_methods(
                 imgs = key_images(w, lrot[b, s - 1], lpos[b, s - 1], given.lrot[b], given.lpos[b], layout)
                 add_keys(w.canvas, w.mask, w.gap[0] + offsets, imgs)
             wins.append(w)
-        canv = np.stack([w.canvas for w in wins]).astype(np.float32)
-        mask = np.stack([w.mask for w in wins]).astype(np.float32)
-        outs = []
-        for i in range(0, len(canv), batch_size):
-            (out,) = session.run(
-                ["motion_out"], {"motion": canv[i : i + batch_size], "mask": mask[i : i + batch_size]}
-            )
-            outs.append(out)
-        out_all = np.concatenate(outs, axis=0)
-        rs, ps, legs = zip(
-            *(read_transition(w, o, layout) for w, o in zip(wins, out_all, strict=True)), strict=True
-        )
-        # Unrolled from the last context frame so that the filled track continues its hemisphere.
-        r = quat.unroll(np.concatenate([lrot[:, s - 1 : s], np.stack(rs)], axis=1), axis=1)[:, 1:]
-        p = np.stack(ps)
+        r, p, legs = run_windows(session, wins, layout, lrot[:, s - 1], batch_size)
         if given.path is not None:
             d = np.linalg.norm(joint_world(r, p, parents, given.joint) - given.path, axis=-1)
             path_errors.setdefault(n, []).append((float(d.sum()), int(d.size)))
             p = on_path(r, p, parents, given.joint, given.path)
-        return r, p, np.stack(legs)
+        return r, p, legs
 
     def dmin(lrot: Array, lpos: Array, gap: slice, given: Given) -> tuple[Array, Array]:
         r, p, _ = generate(lrot, lpos, gap, given, dmin.path_errors)  # type: ignore[attr-defined]

@@ -46,6 +46,26 @@ def make_generator_method(session: Any, layout: Any, batch_size: int = 64) -> Me
     return method
 
 
+def run_windows(session: Any, wins: list, layout: Any, last_before: Array, batch_size: int) -> tuple[Array, Array, Array]:
+    """The generator over windows (``motion.image.Window``, one per batch item), batched:
+    -> lrot (B, n, J, 4), lpos (B, n, J, 3), leg positions (B, n, 8, 3) in the clips' frame;
+    the rotations unrolled from ``last_before`` (B, J, 4), the last context frame, so that the
+    filled track continues its hemisphere."""
+    from dmin.motion.image import read_transition
+
+    canv = np.stack([w.canvas for w in wins]).astype(np.float32)
+    # A model from before inner keys and root paths reads the first two mask channels.
+    mask = np.stack([w.mask for w in wins]).astype(np.float32)[..., : session.get_inputs()[1].shape[-1]]
+    outs = []
+    for i in range(0, len(canv), batch_size):
+        (out,) = session.run(["motion_out"], {"motion": canv[i : i + batch_size], "mask": mask[i : i + batch_size]})
+        outs.append(out)
+    out_all = np.concatenate(outs, axis=0)
+    rs, ps, legs = zip(*(read_transition(w, o, layout) for w, o in zip(wins, out_all, strict=True)), strict=True)
+    r = quat.unroll(np.concatenate([last_before[:, None], np.stack(rs)], axis=1), axis=1)[:, 1:]
+    return r, np.stack(ps), np.stack(legs)
+
+
 def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]:
     """The generator as a method, plus a variant that also returns the predicted world positions
     of the leg joints (B, n, 8, 3), in the windows' frame (the IK targets).
@@ -54,7 +74,7 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
     functions the service uses, so the benchmark scores what a request would get; only the
     network runs batched.
     """
-    from dmin.motion.image import make_window, read_transition
+    from dmin.motion.image import make_window
 
     def run(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array, Array]:
         c = layout.context
@@ -68,23 +88,7 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
             )
             for b in range(len(lrot))
         ]
-        canv = np.stack([w.canvas for w in wins]).astype(np.float32)
-        # A model from before inner keys and root paths reads the first two mask channels.
-        mask = np.stack([w.mask for w in wins]).astype(np.float32)[..., : session.get_inputs()[1].shape[-1]]
-        outs = []
-        for i in range(0, len(canv), batch_size):
-            (out,) = session.run(
-                ["motion_out"], {"motion": canv[i : i + batch_size], "mask": mask[i : i + batch_size]}
-            )
-            outs.append(out)
-        out_all = np.concatenate(outs, axis=0)
-        rs, ps, legs = zip(
-            *(read_transition(w, o, layout) for w, o in zip(wins, out_all, strict=True)), strict=True
-        )
-        r = np.stack(rs)
-        # Unroll from the last context frame so the filled track continues its hemisphere.
-        r = quat.unroll(np.concatenate([lrot[:, s - 1 : s], r], axis=1), axis=1)[:, 1:]
-        return r, np.stack(ps), np.stack(legs)
+        return run_windows(session, wins, layout, lrot[:, s - 1], batch_size)
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
         r, p, _ = run(lrot, lpos, gap)

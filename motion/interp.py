@@ -48,3 +48,10 @@ def interp(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
     r = quat.align(r, a_r)
     p = quat.lerp(a_p, b_p, tr)
     return r, p
+
+
+def interpolate_keys(key0: tuple[Array, Array], key1: tuple[Array, Array], u: Array) -> tuple[Array, Array]:
+    """Local transforms between two key frames ((J, 4), (J, 3) each) at ``u`` (F,) in [0, 1]:
+    rotations by SLERP, positions by LERP -> (F, J, 4), (F, J, 3)."""
+    t = np.asarray(u, dtype=np.float64)[:, None, None]
+    return quat.slerp(key0[0][None], key1[0][None], t), key0[1][None] * (1.0 - t) + key1[1][None] * t

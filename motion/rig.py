@@ -33,6 +33,7 @@ from dmin.motion import quat, rotmat
 from dmin.motion.clip import Motion
 from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
+from dmin.motion.interp import interpolate_keys
 from dmin.motion.kinematics import ancestors, subset_parents, with_ancestors
 
 Array = np.ndarray
@@ -588,13 +589,6 @@ class Retarget:
             delta = rotmat.apply_t(g[:, col[par]], delta)
         out_pos[:, col[self.carrier]] += delta
         return local, out_pos
-
-
-def interpolate_keys(key0: tuple[Array, Array], key1: tuple[Array, Array], u: Array) -> tuple[Array, Array]:
-    """Local transforms between two key frames ((J, 4), (J, 3) each) at ``u`` (F,) in [0, 1]:
-    rotations by SLERP, positions by LERP -> (F, J, 4), (F, J, 3)."""
-    t = np.asarray(u, dtype=np.float64)[:, None, None]
-    return quat.slerp(key0[0][None], key1[0][None], t), key0[1][None] * (1.0 - t) + key1[1][None] * t
 
 
 def _up_axis(gpos: dict[str, Array]) -> str:

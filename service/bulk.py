@@ -194,18 +194,15 @@ def _json_lines(text: str, base: Path, label: str) -> list[Row]:
             rec = exc
         if not isinstance(rec, dict):
             why = f"not JSON: {rec}" if isinstance(rec, ValueError) else "not a JSON object"
-            rows.append(
-                Row(
-                    len(rows),
-                    None,
-                    None,
-                    name=f"{len(rows):06d}-invalid.bvh",
-                    error=f"bad_row: {where}: {why}",
-                )
-            )
+            rows.append(_bad_row(len(rows), where, why))
             continue
         rows.append(_claim(make_row(len(rows), rec, base, where), taken, where))
     return rows
+
+
+def _bad_row(index: int, where: str, why: str) -> Row:
+    """A manifest line that is no row at all: reported in the results, never run."""
+    return Row(index, None, None, name=f"{index:06d}-invalid.bvh", error=f"bad_row: {where}: {why}")
 
 
 def _csv(text: str, base: Path, label: str) -> list[Row]:
@@ -224,15 +221,7 @@ def _csv(text: str, base: Path, label: str) -> list[Row]:
             continue  # a blank line
         where = f"{label} line {reader.line_num}"
         if None in rec:  # more cells than header columns
-            rows.append(
-                Row(
-                    len(rows),
-                    None,
-                    None,
-                    name=f"{len(rows):06d}-invalid.bvh",
-                    error=f"bad_row: {where}: too many cells",
-                )
-            )
+            rows.append(_bad_row(len(rows), where, "too many cells"))
             continue
         rows.append(_claim(make_row(len(rows), dict(rec), base, where), taken, where))
     return rows

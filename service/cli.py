@@ -166,13 +166,17 @@ def _read(path: Path) -> str:
         raise SystemExit(f"dmin: cannot read {path}: {exc}") from None
 
 
+def _read_json(path: Path) -> object:
+    try:
+        return json.loads(_read(path))
+    except ValueError as exc:
+        raise SystemExit(f"dmin: {path} is not JSON: {exc}") from None
+
+
 def _joint_map(path: Path | None) -> dict[str, str] | None:
     if path is None:
         return None
-    try:
-        m = json.loads(_read(path))
-    except ValueError as exc:
-        raise SystemExit(f"dmin: {path} is not JSON: {exc}") from None
+    m = _read_json(path)
     if not isinstance(m, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in m.items()):
         raise SystemExit(f"dmin: {path} must hold a JSON object of joint names")
     return m
@@ -262,10 +266,7 @@ def _root_path(path: Path | None) -> dict | None:
     request model and the service, which name a bad point)."""
     if path is None:
         return None
-    try:
-        v = json.loads(_read(path))
-    except ValueError as exc:
-        raise SystemExit(f"dmin: {path} is not JSON: {exc}") from None
+    v = _read_json(path)
     if isinstance(v, list):
         return {"points": v}
     if isinstance(v, dict):

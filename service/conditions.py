@@ -19,8 +19,8 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.bvh import NUMBER
 from dmin.motion.clip import Motion
+from dmin.motion.interp import interpolate_keys
 from dmin.motion.kinematics import ancestors
-from dmin.motion.rig import interpolate_keys
 from dmin.service.bvhcodec import Skeleton, to_motions
 from dmin.service.errors import APIError
 from dmin.service.schemas import InterpolateRequest, Key
