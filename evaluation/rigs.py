@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.bvh import read_bvh_file
+from dmin.motion.bvh import read_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.kinematics import fk
 from tqdm import tqdm
@@ -97,7 +97,7 @@ def evaluate_folder(
 
     assert pipeline.engine is not None, "the evaluation needs a model"
     model = rigs.model_of(pipeline.engine.layout)
-    clips = [(f.stem, read_bvh_file(f)) for f in files]
+    clips = [(f.stem, read_bvh(f)) for f in files]
     # One rig per clip (its windows share it): the mapping once, the fit per window's key frame.
     maps = {name: rig.map_rig(m.names, m.parents, model) for name, m in clips}
     out: dict[str, dict[str, dict[str, float]]] = {}

@@ -23,13 +23,13 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from dmin.export.onnx import export_ain, export_generator, random_models
-    from dmin.motion.bvh import read_bvh_file
+    from dmin.motion.bvh import read_bvh
     from dmin.motion.image import Layout
     from dmin.training.train import load_ain, load_generator
 
     out = Path(args.out)
     if args.random:
-        m = read_bvh_file(args.random)
+        m = read_bvh(args.random)
         random_models(Layout.from_skeleton(m.names, m.parents, m.offsets), out)
         return 0
     if not (args.generator or args.ain):

@@ -1,6 +1,7 @@
 """BVH reading and writing.
 
-``read_bvh(source, limits) -> Motion`` and ``write_bvh(m) -> str``. The :class:`Motion` has
+``read_bvh(path, limits) -> Motion`` for a file, ``parse_bvh(text_or_bytes, limits) -> Motion``
+for content, and ``write_bvh(m) -> str``. The :class:`Motion` has
 ``lrot`` (F, J, 4) unit quaternions (w, x, y, z), sign-unrolled in time, ``lpos`` (F, J, 3),
 ``offsets`` (J, 3), ``parents`` (J,), ``channels`` (J,) tuples of channel names in file order,
 ``end_sites`` {joint index: (3,) offset} and ``frame_time`` seconds.
@@ -33,6 +34,7 @@ import io
 import os
 import re
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +43,7 @@ from dmin.motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
 
 Array = np.ndarray
 
-__all__ = ["BVHError", "BVHLimits", "read_bvh", "read_bvh_file", "parse_bvh", "write_bvh"]
+__all__ = ["BVHError", "BVHLimits", "ChannelLayout", "channel_layout", "read_bvh", "parse_bvh", "write_bvh"]
 
 
 class BVHError(ValueError):
@@ -99,27 +101,11 @@ _FRAME_TIME = re.compile(r"\s*Frame\s+Time\s*:\s*(\S*)\s*\Z")
 # ----------------------------------------------------------------------------- reading
 
 
-def read_bvh(source: str | os.PathLike[str] | bytes, limits: BVHLimits | None = None) -> Motion:
-    """Read a BVH from text, bytes or a path.
-
-    ``bytes`` are the file's content; an ``os.PathLike`` is a file to read; a ``str`` is BVH text
-    when it starts with ``HIERARCHY`` (after whitespace) or contains a line break, else a path.
-    """
-    if isinstance(source, bytes | bytearray | memoryview):
-        return parse_bvh(bytes(source), limits)
-    if isinstance(source, os.PathLike):
-        return read_bvh_file(source, limits)
-    if isinstance(source, str):
-        if source.lstrip().startswith("HIERARCHY") or "\n" in source or "\r" in source:
-            return parse_bvh(source, limits)
-        if not os.path.isfile(source):
-            raise BVHError("input is neither BVH text (which starts with HIERARCHY) nor an existing file")
-        return read_bvh_file(source, limits)
-    raise TypeError(f"read_bvh expects str, bytes or a path, not {type(source).__name__}")
-
-
-def read_bvh_file(path: str | os.PathLike[str], limits: BVHLimits | None = None) -> Motion:
-    """Read a BVH file. I/O problems raise ``OSError``; bad content raises :class:`BVHError`."""
+def read_bvh(path: str | os.PathLike[str], limits: BVHLimits | None = None) -> Motion:
+    """Read a BVH file (:func:`parse_bvh` reads BVH content). I/O problems raise ``OSError``;
+    bad content raises :class:`BVHError`."""
+    if not isinstance(path, str | os.PathLike):
+        raise TypeError(f"read_bvh expects a path, not {type(path).__name__} (parse_bvh reads content)")
     limits = limits or DEFAULT_LIMITS
     size = os.path.getsize(path)
     if size > limits.max_bytes:
@@ -476,43 +462,92 @@ def _diagnose_values(block: str, first_line: int, num_frames: int, num_channels:
         raise BVHError(f"'Frames: {num_frames}' but only {row} motion lines (truncated file?)", last)
 
 
-def _build_motion(skel: _Skeleton, values: Array, frame_time: float) -> Motion:
-    num_frames = values.shape[0]
-    num_joints = len(skel.names)
-    offsets = np.array(skel.offsets, dtype=np.float64).reshape(num_joints, 3)
+# ----------------------------------------------------------------------------- channel layout
 
+
+@dataclass(frozen=True)
+class ChannelLayout:
+    """Where a skeleton's channels sit in a frame row of ``num_channels`` numbers. Rotations are
+    grouped by Euler order, so that each order is one vectorised conversion."""
+
+    num_channels: int
+    pos_src: Array  # (P,) columns of the position channels
+    pos_dst: Array  # (P,) their places in lpos flattened to (..., 3 J)
+    rot_groups: tuple[tuple[str, Array, Array], ...]  # (order, joints (k,), columns (k, len(order)))
+    write_index: Array  # (C,) each column's place in [lpos (F, 3 J) | Euler angles (F, 3 J)]
+
+
+def channel_layout(channels: Sequence[tuple[str, ...]], order: Sequence[int] | None = None) -> ChannelLayout:
+    """The layout of per-joint channel lists (canonical names) whose columns come joint by joint
+    in ``order`` (the joint indices, i.e. file order, by default)."""
+    nj = len(channels)
     pos_src: list[int] = []
     pos_dst: list[int] = []
-    rot_groups: dict[str, tuple[list[int], list[list[int]]]] = {}
+    write: list[int] = []
+    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
     col = 0
-    for j, chans in enumerate(skel.channels):
-        order = ""
+    for j in range(nj) if order is None else order:
+        rot = ""
         rot_cols: list[int] = []
-        for c in chans:
+        for c in channels[j]:
             if c in POSITION_CHANNELS:
                 pos_src.append(col)
                 pos_dst.append(3 * j + _AXIS[c[0]])
+                write.append(3 * j + _AXIS[c[0]])
             else:
-                order += c[0]
+                write.append(3 * (nj + j) + len(rot))
+                rot += c[0]
                 rot_cols.append(col)
             col += 1
-        if order:
-            js, cols = rot_groups.setdefault(order, ([], []))
+        if rot:
+            js, cols = groups.setdefault(rot, ([], []))
             js.append(j)
             cols.append(rot_cols)
+    return ChannelLayout(
+        num_channels=col,
+        pos_src=np.array(pos_src, dtype=np.int64),
+        pos_dst=np.array(pos_dst, dtype=np.int64),
+        rot_groups=tuple(
+            (o, np.array(js, dtype=np.int64), np.array(cols, dtype=np.int64)) for o, (js, cols) in groups.items()
+        ),
+        write_index=np.array(write, dtype=np.int64),
+    )
 
-    lpos = np.repeat(offsets[None], num_frames, axis=0)
-    if pos_src:
-        lpos.reshape(num_frames, num_joints * 3)[:, pos_dst] = values[:, pos_src]
-    if len(rot_groups) == 1 and next(iter(rot_groups.values()))[0] == list(range(num_joints)):
-        # Every joint rotates in the same order (the usual file): no scatter needed.
-        order, (_, cols) = next(iter(rot_groups.items()))
-        lrot = quat.from_euler(values[:, np.array(cols)], order)
-    else:
-        lrot = quat.eye((num_frames, num_joints))
-        for order, (js, cols) in rot_groups.items():
-            lrot[:, js] = quat.from_euler(values[:, np.array(cols)], order)
-    lrot = quat.unroll(lrot, axis=0)
+
+def rows_to_pose(layout: ChannelLayout, offsets: Array, values: Array) -> tuple[Array, Array]:
+    """Channel rows (..., F, C) -> lrot (..., F, J, 4), sign-unrolled over F, and lpos
+    (..., F, J, 3): the OFFSETs (J, 3) with the position channels written over them. Every step
+    is elementwise or per clip, so a batch of clips gives each clip's own bits."""
+    lead = values.shape[:-1]
+    nj = len(offsets)
+    lpos = np.broadcast_to(offsets, (*lead, nj, 3)).copy()
+    if layout.pos_src.size:
+        lpos.reshape(*lead, nj * 3)[..., layout.pos_dst] = values[..., layout.pos_src]
+    lrot = quat.eye((*lead, nj))
+    for order, js, cols in layout.rot_groups:
+        lrot[..., js, :] = quat.from_euler(values[..., cols], order)
+    return quat.unroll(lrot, axis=-3), lpos
+
+
+def pose_to_rows(layout: ChannelLayout, lrot: Array, lpos: Array) -> Array:
+    """lrot (F, J, 4), lpos (F, J, 3) -> channel rows (F, C). Euler angles come in scipy's
+    canonical ranges; a partial rotation layout is decomposed with its missing axes last and
+    keeps the first angles."""
+    n, nj = lrot.shape[0], lrot.shape[1]
+    euler = np.zeros((n, nj, 3))
+    for order, js, _ in layout.rot_groups:
+        full = order + "".join(a for a in "XYZ" if a not in order)
+        with warnings.catch_warnings():
+            # Gimbal lock: scipy zeroes the last angle, which still encodes the same rotation.
+            warnings.simplefilter("ignore", UserWarning)
+            euler[:, js, : len(order)] = quat.to_euler(lrot[:, js], full)[..., : len(order)]
+    src = np.concatenate([np.asarray(lpos, dtype=np.float64).reshape(n, 3 * nj), euler.reshape(n, 3 * nj)], axis=1)
+    return src[:, layout.write_index]
+
+
+def _build_motion(skel: _Skeleton, values: Array, frame_time: float) -> Motion:
+    offsets = np.array(skel.offsets, dtype=np.float64).reshape(len(skel.names), 3)
+    lrot, lpos = rows_to_pose(channel_layout(skel.channels), offsets, values)
     return Motion(
         names=skel.names,
         parents=np.array(skel.parents, dtype=np.int64),
@@ -580,35 +615,10 @@ def write_bvh(m: Motion, precision: int = 6) -> str:
     if len(order) != num_joints:
         raise ValueError("the parents array does not describe one tree")
 
-    # Columns in written order; Euler angles per rotation order, all frames at once.
-    num_frames = m.num_frames
-    cols: list[Array] = []
-    euler: dict[int, Array] = {}
-    groups: dict[str, list[int]] = {}
-    for j in order:
-        rot = "".join(c[0] for c in channels[j] if c in ROTATION_CHANNELS)
-        if rot:
-            groups.setdefault(rot, []).append(j)
-    for rot, js in groups.items():
-        # Partial rotation layouts: decompose with the missing axes last, keep the first angles.
-        full = rot + "".join(a for a in "XYZ" if a not in rot)
-        with warnings.catch_warnings():
-            # Gimbal lock: scipy zeroes the last angle, which still encodes the same rotation.
-            warnings.simplefilter("ignore", UserWarning)
-            angles = quat.to_euler(m.lrot[:, js], full)
-        for k, j in enumerate(js):
-            euler[j] = angles[:, k, : len(rot)]
-    for j in order:
-        r = 0
-        for c in channels[j]:
-            if c in POSITION_CHANNELS:
-                cols.append(m.lpos[:, j, _AXIS[c[0]]])
-            else:
-                cols.append(euler[j][:, r])
-                r += 1
-    data = np.stack(cols, axis=1) if cols else np.zeros((num_frames, 0))
+    # Columns in written order (depth-first), all frames at once.
+    data = pose_to_rows(channel_layout(channels, order), m.lrot, m.lpos)
     out.append("MOTION")
-    out.append(f"Frames: {num_frames}")
+    out.append(f"Frames: {m.num_frames}")
     out.append(f"Frame Time: {m.frame_time:.10g}")
     out.extend(format_rows(data, precision))
     return "\n".join(out) + "\n"

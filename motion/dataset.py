@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.bvh import BVHError, read_bvh_file
+from dmin.motion.bvh import BVHError, read_bvh
 from dmin.motion.clip import Motion
 
 Array = np.ndarray
@@ -278,7 +278,7 @@ def _load(task: tuple[str, bool]) -> tuple[str, Array | None, Array | None, Arra
     path, force = task
     stem = Path(path).stem
     try:
-        m = read_bvh_file(path)
+        m = read_bvh(path)
     except (BVHError, OSError) as exc:
         return stem, None, None, None, str(exc)
     same_rig = m.names == _REF["names"] and [int(p) for p in m.parents] == _REF["parents"]
@@ -301,7 +301,7 @@ def _reference(files: list[str]) -> tuple[Motion, int]:
     """The model's skeleton: the first file (in name order) that parses and names a split."""
     for k, path in enumerate(files):
         try:
-            m = read_bvh_file(path)
+            m = read_bvh(path)
         except (BVHError, OSError):
             continue
         if clip_key(Path(path).stem) is not None:

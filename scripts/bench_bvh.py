@@ -17,7 +17,7 @@ import statistics
 import time
 from pathlib import Path
 
-from dmin.motion.bvh import read_bvh, write_bvh
+from dmin.motion.bvh import parse_bvh, write_bvh
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path("/work/data/Bandai-Namco-Research-Motiondataset-2/data/dataset-2_walk_normal_001.bvh")
@@ -64,15 +64,15 @@ def main() -> None:
     args = ap.parse_args()
 
     text = args.clip.read_text()
-    m = read_bvh(text)
+    m = parse_bvh(text)
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}, {os.cpu_count()} CPUs")
-    med, best, cpu = bench(lambda: read_bvh(text), args.runs)
+    med, best, cpu = bench(lambda: parse_bvh(text), args.runs)
     print(f"read  {args.clip.name}: {m.num_frames} frames, {len(text) / 1e6:.2f} MB: "
           f"median {med:.2f} ms, best {best:.2f} ms, median CPU {cpu:.2f} ms")
 
     big = tiled(text, int(args.mb * 1e6))
-    mb = read_bvh(big)
-    med, best, cpu = bench(lambda: read_bvh(big), max(5, args.runs // 5))
+    mb = parse_bvh(big)
+    med, best, cpu = bench(lambda: parse_bvh(big), max(5, args.runs // 5))
     print(f"read  tiled: {mb.num_frames} frames, {len(big) / 1e6:.2f} MB: "
           f"median {med:.2f} ms, best {best:.2f} ms, median CPU {cpu:.2f} ms")
 

@@ -59,9 +59,9 @@ def synthetic_walk(frames: int) -> tuple[list[str], np.ndarray, np.ndarray, np.n
 
 def load(args: argparse.Namespace) -> tuple[str, list[str], np.ndarray, np.ndarray, np.ndarray]:
     if not args.synthetic and os.path.exists(args.bvh):
-        from dmin.motion.bvh import read_bvh_file
+        from dmin.motion.bvh import read_bvh
 
-        m = read_bvh_file(args.bvh)
+        m = read_bvh(args.bvh)
         return os.path.basename(args.bvh), m.names, m.parents, m.lrot, m.lpos
     names, parents, lrot, lpos = synthetic_walk(args.start + args.frames + 10)
     return "synthetic walk", names, parents, lrot, lpos

@@ -47,12 +47,12 @@ EXAMPLES = ROOT / "service" / "examples"
 
 
 def requests_mix() -> list[tuple[str, str, dict[str, Any]]]:
-    from dmin.motion.bvh import read_bvh
+    from dmin.motion.bvh import parse_bvh
     from dmin.motion.clipjson import motion_to_clip
 
     walk, wave = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
     body = {"before": {"bvh": walk}, "after": {"bvh": wave}, "frames": 30}
-    clips = {"before": motion_to_clip(read_bvh(walk)), "after": motion_to_clip(read_bvh(wave)), "frames": 15}
+    clips = {"before": motion_to_clip(parse_bvh(walk)), "after": motion_to_clip(parse_bvh(wave)), "frames": 15}
     return [
         ("interpolate-bvh", "/interpolate", {"json": body}),
         ("interpolate-clip", "/interpolate", {"json": clips}),

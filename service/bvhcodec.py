@@ -1,18 +1,17 @@
 """BVH in and out at request speed.
 
 Clients send the same skeleton in every request, and parsing its HIERARCHY is most of the cost
-of :func:`motion.bvh.read_bvh` on a short clip (~1-2 ms for a Bandai header). :class:`BVHCodec`
-keeps an LRU of the headers it has seen. A header it has not seen is read alone
-(:func:`motion.bvh.parse_hierarchy`, the reader's own code) and cached. Then only the MOTION block
-is read here, with the same channel mapping and the same :func:`motion.quat.from_euler` as
-``read_bvh``, so the frames are identical (tests check it bit for bit); every frame is parsed
-as numbers, but only the frames the request needs become quaternions (the transition reads 10
-frames on each side). Whenever the fast path meets anything unusual it hands the whole text to
-``read_bvh`` (so does a header that does not parse), so errors always come from the one reader.
+of :func:`motion.bvh.parse_bvh` on a short clip. :class:`BVHCodec` keeps an LRU of the headers
+it has seen. A header it has not seen is read alone (:func:`motion.bvh.parse_hierarchy`, the
+reader's own code) and cached. Then only the MOTION block is read here, with the reader's own
+block parser and channel layout (:func:`motion.bvh.load_values`, :func:`motion.bvh.rows_to_pose`),
+so the frames are identical (tests check it bit for bit); every frame is parsed as numbers, but
+only the frames the request needs become quaternions (the transition reads 10 frames on each
+side). Whenever the fast path meets anything unusual it hands the whole text to ``parse_bvh``
+(so does a header that does not parse), so errors always come from the one reader.
 
-Writing reuses the client's own header text verbatim and writes the frames with the column
-layout and number format of :func:`motion.bvh.write_bvh` (both through
-:func:`motion.bvh.format_rows`). Context frames written back (``include_context``) are the
+Writing reuses the client's own header text verbatim and writes the frames as
+:func:`motion.bvh.write_bvh` does (:func:`motion.bvh.pose_to_rows`, :func:`motion.bvh.format_rows`). Context frames written back (``include_context``) are the
 client's own lines, verbatim.
 """
 
@@ -25,26 +24,27 @@ from dataclasses import dataclass, replace
 from typing import cast
 
 import numpy as np
-from dmin.motion import quat
 from dmin.motion.bvh import (
     NUMBER,
     BVHError,
     BVHLimits,
+    ChannelLayout,
+    channel_layout,
     count,
     format_rows,
     load_values,
     parse_bvh,
     parse_hierarchy,
+    pose_to_rows,
+    rows_to_pose,
 )
-from dmin.motion.clip import POSITION_CHANNELS, Motion
-from orjson import loads as _loads
+from dmin.motion.clip import Motion
 
 Array = np.ndarray
 
 _MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
 # ASCII digits only, as motion.bvh reads the count (``\d`` takes any Unicode digit).
 _HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*([0-9]+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
-_AXIS = {"X": 0, "Y": 1, "Z": 2}
 
 
 # Which frames a request needs: None for all, ("last", k) or ("first", k) for k frames, and
@@ -54,15 +54,15 @@ Keep = tuple[str, int] | tuple[str, int, float]
 
 @dataclass(frozen=True)
 class Skeleton:
-    """A parsed hierarchy: a 0-frame Motion to copy, and the column maps of its channels."""
+    """A parsed hierarchy: a 0-frame Motion to copy, and where its channels sit in a frame row."""
 
     template: Motion
     header: str  # the text before the MOTION line, verbatim (line ends normalised)
-    num_channels: int
-    pos_src: Array
-    pos_dst: Array
-    rot_groups: tuple[tuple[str, Array, Array], ...]  # (order, joints, (k, len(order)) columns)
-    write_index: Array  # per column: its index in [lpos (F, 3 J) | Euler angles (F, 3 J)]
+    layout: ChannelLayout
+
+    @property
+    def num_channels(self) -> int:
+        return self.layout.num_channels
 
     def matches(self, m: Motion) -> bool:
         t = self.template
@@ -93,106 +93,21 @@ class ParsedBVH:
 
 
 def _skeleton(m: Motion, header: str) -> Skeleton:
-    pos_src, pos_dst = [], []
-    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
-    write = []  # per column: its index in [lpos (F, 3 J) | Euler angles (F, 3 J)]
-    col = 0
-    for j, chans in enumerate(m.channels):
-        order, rcols = "", []
-        for c in chans:
-            if c in POSITION_CHANNELS:
-                pos_src.append(col)
-                pos_dst.append(3 * j + _AXIS[c[0]])
-                write.append(3 * j + _AXIS[c[0]])
-            else:
-                write.append(3 * (len(m.names) + j) + len(order))
-                order += c[0]
-                rcols.append(col)
-            col += 1
-        if order:
-            js, cs = groups.setdefault(order, ([], []))
-            js.append(j)
-            cs.append(rcols)
     template = replace(m, lrot=m.lrot[:0].copy(), lpos=m.lpos[:0].copy())
-    return Skeleton(
-        template=template,
-        header=header,
-        num_channels=col,
-        pos_src=np.array(pos_src, dtype=np.int64),
-        pos_dst=np.array(pos_dst, dtype=np.int64),
-        rot_groups=tuple((o, np.array(js), np.array(cs)) for o, (js, cs) in groups.items()),
-        write_index=np.array(write, dtype=np.int64),
-    )
+    return Skeleton(template=template, header=header, layout=channel_layout(m.channels))
 
 
 def to_motions(skel: Skeleton, values: Array, frame_times: list[float]) -> list[Motion]:
     """(G, F, C) channel values of G clips of one skeleton -> G Motions, exactly as motion.bvh
-    builds each (every step is elementwise or per clip, so batching changes no bit). One numpy
-    pass for the whole group: ~10 numpy calls whatever G, where clip by clip costs ~0.3 ms each."""
+    builds each, in one numpy pass for the whole group."""
     t = skel.template
-    g, f, nj = values.shape[0], values.shape[1], len(t.names)
-    lpos = np.broadcast_to(t.offsets, (g, f, nj, 3)).copy()
-    if skel.pos_src.size:
-        lpos.reshape(g, f, nj * 3)[..., skel.pos_dst] = values[..., skel.pos_src]
-    lrot = quat.eye((g, f, nj))
-    for order, js, cols in skel.rot_groups:
-        lrot[:, :, js] = quat.from_euler(values[..., cols], order)
-    lrot = quat.unroll(lrot, axis=1)
+    lrot, lpos = rows_to_pose(skel.layout, t.offsets, values)
     return [
         replace(
             t, names=list(t.names), channels=list(t.channels), lrot=lrot[k], lpos=lpos[k], frame_time=ft
         )
         for k, ft in enumerate(frame_times)
     ]
-
-
-# A frame line in JSON's number grammar (a subset of the BVH reader's) with single spaces is a
-# JSON array once the spaces are commas: orjson then checks and converts every number of the
-# block faster than np.loadtxt (tested to the bit against it). Anything else (tabs, runs of
-# spaces, "+1", ".5", blank lines...) goes to np.loadtxt as before.
-_NUMERIC = b"0123456789.-+eE \n"
-
-
-# The block is converted in slices of about this many bytes: orjson makes a Python float (an
-# object and a list slot) of every number, several times the text's own size, so a whole
-# block at once was the peak of a large request's memory; a slice's worth is all it holds now.
-_SLICE_BYTES = 1 << 20
-
-
-def _json_rows(block: str, total: int, num_channels: int, start: int, stop: int) -> Array | None:
-    """Rows [start, stop) of the (total, num_channels) block as float64, or None when this
-    reader cannot vouch for the whole block (then np.loadtxt reads it)."""
-    try:
-        b = block.encode("ascii")
-    except UnicodeEncodeError:
-        return None
-    if b.translate(None, _NUMERIC):
-        return None  # a character no number has (tabs among them): np.loadtxt decides
-    b = b.strip()
-    if b" \n" in b:
-        b = b.replace(b" \n", b"\n")  # writers that end every line with a space
-    lines = b.split(b"\n")
-    del b
-    if len(lines) != total:
-        return None
-    step = max(1, _SLICE_BYTES * total // max(1, sum(map(len, lines))))
-    kept: list[list[float]] = []
-    for i in range(0, total, step):
-        part = lines[i : i + step]
-        try:
-            rows = _loads(b"[[" + b"],[".join(part).replace(b" ", b",") + b"]]")
-        except ValueError:
-            return None
-        if set(map(len, rows)) != {num_channels}:
-            return None
-        lo, hi = max(start, i), min(stop, i + len(part))
-        if lo < hi:
-            kept.extend(rows[lo - i : hi - i])
-    # JSON reads "-0" as the integer 0, BVH readers as -0.0: a kept frame with that token (rare:
-    # writers print floats) goes to np.loadtxt. Tokens are single-space separated here.
-    if b" -0 " in b" " + b" ".join(lines[start:stop]) + b" ":
-        return None
-    return np.array(kept, dtype=np.float64)
 
 
 @dataclass
@@ -279,12 +194,12 @@ class BVHCodec:
 
     def _learn(self, header: str, limits: BVHLimits) -> Skeleton | None:
         """A new header's skeleton, from the header alone: its frames then take the fast path
-        like a known header's (read_bvh converted every frame of the file, in calls that hold
-        the GIL for as long as the file is long). None when read_bvh should see the file."""
+        like a known header's (parse_bvh converts every frame of the file, in calls that hold
+        the GIL for as long as the file is long). None when parse_bvh should see the file."""
         try:
             m = parse_hierarchy(header, limits)
         except BVHError:
-            return None  # read_bvh reports it, with its line
+            return None  # parse_bvh reports it, with its line
         if not m.channels or not any(m.channels):
             return None
         skel = _skeleton(m, header)
@@ -298,8 +213,7 @@ class BVHCodec:
     def _slow(
         self, text: str, limits: BVHLimits, header: str | None, keep: Keep | None = None
     ) -> ParsedBVH:
-        # parse_bvh, never read_bvh: a one-line str is a *path* to read_bvh, and this text comes
-        # from a request (docs/security.md).
+        # Request text is content, never a path (docs/security.md).
         motion = parse_bvh(text, limits)  # raises BVHError naming the problem
         if header is None:
             m = _MOTION.search(text)
@@ -328,7 +242,7 @@ class BVHCodec:
         if total is None or not 0 < total <= limits.max_frames:
             return None
         # The reader's number grammar, not float()'s (which takes "0.033_3333" and "１"): any
-        # other spelling is read_bvh's to refuse, with its message.
+        # other spelling is parse_bvh's to refuse, with its message.
         if not NUMBER.match(h.group(2)):
             return None
         frame_time = float(h.group(2))
@@ -337,30 +251,20 @@ class BVHCodec:
         block = text[h.end() :].strip()
         start, stop = _span(total, keep, frame_time)
         # Every frame is read as numbers (a bad line anywhere is an error, even in frames the
-        # transition does not use); anything unusual is read_bvh's to judge and report.
-        rows = _json_rows(block, total, skel.num_channels, start, stop)
-        if rows is None:
-            values = load_values(block, total, skel.num_channels)
-            if values is None:
-                return None
-            rows = values[start:stop]
+        # transition does not use); anything unusual is parse_bvh's to judge and report.
+        values = load_values(block, total, skel.num_channels)
+        if values is None:
+            return None
+        rows = values[start:stop]
         # Only the frames the request needs become quaternions (in read_many).
         return _Pending(skel, rows, frame_time, total, start, block)
 
     # ------------------------------------------------------------------ writing
     def frame_lines(self, skel: Skeleton, lrot: Array, lpos: Array, precision: int = 6) -> list[str]:
         """Frame lines of ``skel``'s channel layout for lrot (F, J, 4), lpos (F, J, 3)."""
-        n = len(lrot)
-        if n == 0:
+        if len(lrot) == 0:
             return []
-        nj = lrot.shape[1]
-        euler = np.zeros((n, nj, 3))
-        for order, js, _ in skel.rot_groups:
-            # Partial layouts: decompose with the missing axes last (as write_bvh does).
-            full = order + "".join(a for a in "XYZ" if a not in order)
-            euler[:, js, : len(order)] = quat.to_euler(lrot[:, js], full)[..., : len(order)]
-        src = np.concatenate([np.asarray(lpos, dtype=np.float64).reshape(n, 3 * nj), euler.reshape(n, 3 * nj)], axis=1)
-        return format_rows(src[:, skel.write_index], precision)
+        return format_rows(pose_to_rows(skel.layout, lrot, lpos), precision)
 
     def write(self, skel: Skeleton, frame_time: float, lines: list[str]) -> str:
         head = skel.header.rstrip("\n")

@@ -225,10 +225,10 @@ def _keys(specs: list[str], before_text: str) -> list[dict] | None:
     channel layout (the service reads it as it reads BEFORE), else as rotations and positions."""
     if not specs:
         return None
-    from dmin.motion.bvh import BVHError, read_bvh
+    from dmin.motion.bvh import BVHError, parse_bvh
 
     try:
-        before = read_bvh(before_text)
+        before = parse_bvh(before_text)
     except BVHError:
         return None  # the pipeline reports the before clip itself
     index = {n: j for j, n in enumerate(before.names)}
@@ -237,7 +237,7 @@ def _keys(specs: list[str], before_text: str) -> list[dict] | None:
         frame, path, clip_frame = _parse_key(spec)
         text = _read(path)
         try:
-            m = read_bvh(text)
+            m = parse_bvh(text)
         except BVHError as exc:
             raise SystemExit(f"dmin: --key {spec!r}: {path}: {exc}") from None
         if not -m.num_frames <= clip_frame < m.num_frames:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion import quat
-from dmin.motion.bvh import read_bvh_file
+from dmin.motion.bvh import read_bvh
 from dmin.motion.canonical import canonicalize
 from dmin.motion.image import Layout
 from dmin.motion.kinematics import fk
@@ -20,7 +20,7 @@ FIX = Path(__file__).parent / "fixtures" / "bandai"
 
 @pytest.fixture(scope="module")
 def clips():
-    ms = [read_bvh_file(p) for p in sorted(FIX.glob("*.bvh"))]
+    ms = [read_bvh(p) for p in sorted(FIX.glob("*.bvh"))]
     m = ms[2]  # the 240-frame walk
     layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
     lrot = np.concatenate([x.lrot for x in ms]).astype(np.float32)

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from dmin.motion.bvh import read_bvh
+from dmin.motion.bvh import parse_bvh
 from dmin.motion.clipjson import motion_to_clip
 from dmin.service.app import create_app
 from dmin.service.settings import Settings
@@ -30,7 +30,7 @@ TOKEN = "s3cret-token"
 
 
 def _clip(text: str) -> dict[str, Any]:
-    return motion_to_clip(read_bvh(text))
+    return motion_to_clip(parse_bvh(text))
 
 
 WALK_CLIP = _clip(WALK)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from dmin.motion.bvh import read_bvh
+from dmin.motion.bvh import parse_bvh, read_bvh
 from dmin.service.bulk import (
     ManifestError,
     Outcome,
@@ -242,7 +242,7 @@ def _service_bvh(client: Any, a: Path, b: Path, frames: int, ik: bool) -> str:
 
 
 def _same_motion(a: str, b: str) -> None:
-    ma, mb = read_bvh(a), read_bvh(b)
+    ma, mb = parse_bvh(a), parse_bvh(b)
     assert ma.names == mb.names and ma.num_frames == mb.num_frames
     # CCD stops when its whole batch meets the tolerance, so a chunk of rows and one request agree to that.
     assert float(np.abs(np.abs(np.sum(ma.lrot * mb.lrot, axis=-1)) - 1.0).max()) < 1e-3

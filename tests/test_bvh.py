@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion import quat
-from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh, read_bvh, read_bvh_file, write_bvh
+from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh, read_bvh, write_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.kinematics import fk
 from hypothesis import HealthCheck, given, settings
@@ -61,14 +61,14 @@ def world(m: Motion) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def walk() -> Motion:
-    return read_bvh_file(WALK)
+    return read_bvh(WALK)
 
 
 # ----------------------------------------------------------------------------- reading
 
 
 def test_tiny_fk_hand_computed():
-    m = read_bvh(TINY)
+    m = parse_bvh(TINY)
     assert m.names == ["root", "mid", "tip"]
     assert m.parents.tolist() == [-1, 0, 1]
     assert m.frame_time == pytest.approx(0.0333333)
@@ -86,7 +86,7 @@ def test_position_channels_replace_offset():
                         "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n\t\tJOINT tip")
     text = text.replace("1 2 3 0 0 0 0 0 0 0 0 0", "1 2 3 0 0 0 0 7 0 0 0 0 0 0 0")
     text = text.replace("1 2 3 90 0 0 0 90 0 0 0 0", "1 2 3 0 0 0 0 7 0 0 0 0 0 0 0")
-    m = read_bvh(text)
+    m = parse_bvh(text)
     np.testing.assert_allclose(m.lpos[:, 1], [[0, 7, 0], [0, 7, 0]])  # not OFFSET + channels
     np.testing.assert_allclose(world(m)[0, 2], [1, 19, 3])
 
@@ -99,14 +99,14 @@ def test_partial_position_channels_keep_other_offset_axes():
                         "CHANNELS 4 Yposition Zrotation Xrotation Yrotation\n\t\tJOINT tip")
     text = text.replace("1 2 3 0 0 0 0 0 0 0 0 0", "1 2 3 0 0 0 8 0 0 0 0 0 0")
     text = text.replace("1 2 3 90 0 0 0 90 0 0 0 0", "1 2 3 0 0 0 9 0 0 0 0 0 0")
-    m = read_bvh(text)
+    m = parse_bvh(text)
     np.testing.assert_allclose(m.lpos[:, 1], [[4, 8, 0], [4, 9, 0]])
-    assert read_bvh(write_bvh(m)).channels == m.channels
+    assert parse_bvh(write_bvh(m)).channels == m.channels
 
 
 def test_number_spellings():
     for v in ["+.5", "-5.", "1E5", "1e+05", "+0", ".5e-3", "00012"]:
-        m = read_bvh(TINY.replace("1 2 3 90 0 0 0 90", f"1 2 3 {v} 0 0 0 90"))
+        m = parse_bvh(TINY.replace("1 2 3 90 0 0 0 90", f"1 2 3 {v} 0 0 0 90"))
         expected = quat.from_euler(np.array([float(v), 0.0, 0.0]), "ZXY")
         assert abs(abs(float(quat.dot(m.lrot[1, 0], expected))) - 1.0) < 1e-12
     for v in ["1_0", "0x10", "5e", "1,5", "--1"]:
@@ -114,7 +114,7 @@ def test_number_spellings():
 
 
 def test_formatting_variants_read_the_same():
-    ref = read_bvh(TINY)
+    ref = parse_bvh(TINY)
     variants = [
         TINY.replace("\n", "\r\n"),
         TINY.replace("\n", "\r"),
@@ -128,18 +128,18 @@ def test_formatting_variants_read_the_same():
         TINY.rstrip("\n"),
     ]
     for text in variants:
-        m = read_bvh(text)
+        m = parse_bvh(text)
         np.testing.assert_allclose(world(m), world(ref), atol=1e-9)
         assert m.names == ref.names
-    m = read_bvh(TINY.encode("utf-8"))
+    m = parse_bvh(TINY.encode("utf-8"))
     np.testing.assert_allclose(world(m), world(ref))
 
 
 def test_joint_names_with_spaces_and_unicode():
     text = TINY.replace("JOINT mid", "JOINT left arm").replace("JOINT tip", "JOINT 手")
-    m = read_bvh(text.encode("utf-8"))
+    m = parse_bvh(text.encode("utf-8"))
     assert m.names == ["root", "left arm", "手"]
-    assert read_bvh(write_bvh(m)).names == m.names
+    assert parse_bvh(write_bvh(m)).names == m.names
 
 
 NO_CHANNELS = """HIERARCHY
@@ -167,27 +167,29 @@ Frame Time: 0.1
 
 
 def test_joint_without_channels_and_without_end_site():
-    m = read_bvh(NO_CHANNELS)
+    m = parse_bvh(NO_CHANNELS)
     assert m.channels[2] == () and m.end_sites == {}
     np.testing.assert_allclose(m.lrot[:, 2], quat.eye((2,)))
     np.testing.assert_allclose(world(m)[1, 2], [-9, 2, 13], atol=1e-9)
-    m2 = read_bvh(write_bvh(m))
+    m2 = parse_bvh(write_bvh(m))
     assert m2.channels == m.channels
     np.testing.assert_allclose(world(m2), world(m), atol=1e-9)
 
 
 def test_read_sources(tmp_path, walk):
     text = WALK.read_text()
-    for src in (text, text.encode(), WALK, str(WALK)):
-        m = read_bvh(src)
+    for m in (parse_bvh(text), parse_bvh(text.encode()), read_bvh(WALK), read_bvh(str(WALK))):
         np.testing.assert_array_equal(m.lpos, walk.lpos)
     p = tmp_path / "x.bvh"
     p.write_text(TINY)
     assert read_bvh(p).num_frames == 2
-    with pytest.raises(BVHError):
-        read_bvh("no-such-file.bvh")
+    # Explicit: a path is always a path, content always content.
+    with pytest.raises(OSError):
+        read_bvh(TINY)
+    with pytest.raises(BVHError, match="HIERARCHY"):
+        parse_bvh(str(p))
     with pytest.raises(TypeError):
-        read_bvh(3)  # type: ignore[arg-type]
+        read_bvh(TINY.encode())  # type: ignore[arg-type]
 
 
 def test_bandai_layout(walk):
@@ -203,7 +205,7 @@ def test_bandai_layout(walk):
 
 @pytest.mark.parametrize("path", BANDAI, ids=lambda p: p.stem)
 def test_unit_and_unrolled(path):
-    m = read_bvh_file(path)
+    m = read_bvh(path)
     np.testing.assert_allclose(np.linalg.norm(m.lrot, axis=-1), 1.0, atol=1e-12)
     assert (quat.dot(m.lrot[1:], m.lrot[:-1]) >= 0.0).all()
 
@@ -214,10 +216,10 @@ def test_unit_and_unrolled(path):
 @pytest.mark.parametrize("path", BANDAI, ids=lambda p: p.stem)
 def test_round_trip_channels_and_world(path):
     text = path.read_text()
-    m = read_bvh(text)
+    m = parse_bvh(text)
     out = write_bvh(m)
     np.testing.assert_allclose(motion_values(out), motion_values(text), atol=1e-4)
-    m2 = read_bvh(out)
+    m2 = parse_bvh(out)
     assert m2.names == m.names and m2.channels == m.channels
     assert m2.parents.tolist() == m.parents.tolist()
     assert m2.frame_time == m.frame_time
@@ -242,7 +244,7 @@ def test_reencode_in_every_rotation_order(walk, order):
     m = _relayout(walk, lambda j: POS + rot)
     text = write_bvh(m)
     assert f"CHANNELS 6 Xposition Yposition Zposition {' '.join(rot)}" in text
-    m2 = read_bvh(text)
+    m2 = parse_bvh(text)
     np.testing.assert_allclose(world(m2), world(walk), atol=1e-3)
     # and the re-encoded channels survive another write exactly
     np.testing.assert_allclose(motion_values(write_bvh(m2)), motion_values(text), atol=1e-4)
@@ -250,7 +252,7 @@ def test_reencode_in_every_rotation_order(walk, order):
 
 def test_reencode_rotations_before_positions(walk):
     m = _relayout(walk, lambda j: ("Yrotation", "Xrotation", "Zrotation") + POS)
-    m2 = read_bvh(write_bvh(m))
+    m2 = parse_bvh(write_bvh(m))
     assert m2.channels[1] == ("Yrotation", "Xrotation", "Zrotation") + POS
     np.testing.assert_allclose(world(m2), world(walk), atol=1e-3)
 
@@ -267,14 +269,14 @@ def test_reencode_mixed_3_and_6_channels(walk):
     m = _relayout(walk, layout)
     text = write_bvh(m)
     assert "CHANNELS 3" in text and "CHANNELS 6" in text
-    m2 = read_bvh(text)
+    m2 = parse_bvh(text)
     assert [len(c) for c in m2.channels] == [len(layout(j)) for j in range(m.num_joints)]
     np.testing.assert_allclose(world(m2), world(walk), atol=1e-3)
 
 
 def test_default_layout_when_motion_has_no_channels(walk):
     m = Motion(walk.names, walk.parents, walk.offsets, walk.lrot, walk.lpos, walk.frame_time)
-    m2 = read_bvh(write_bvh(m))
+    m2 = parse_bvh(write_bvh(m))
     assert len(m2.channels[0]) == 6 and len(m2.channels[1]) == 6  # root, and Hips that moves
     np.testing.assert_allclose(world(m2), world(walk), atol=1e-3)
 
@@ -283,13 +285,13 @@ def test_default_layout_when_motion_has_no_channels(walk):
 @given(st.integers(0, 2**32 - 1), st.sampled_from(["".join(p) for p in itertools.permutations("XYZ")]))
 def test_writer_round_trips_arbitrary_rotations(seed, order):
     rng = np.random.default_rng(seed)
-    base = read_bvh(TINY)
+    base = parse_bvh(TINY)
     lrot = quat.unroll(quat.normalize(rng.normal(size=(5, 3, 4))))
     lpos = np.repeat(base.offsets[None], 5, axis=0)
     lpos[:, 0] = rng.uniform(-100, 100, size=(5, 3))
     rot = tuple(f"{a}rotation" for a in order)
     m = Motion(base.names, base.parents, base.offsets, lrot, lpos, 0.05, [POS + rot, rot, rot], base.end_sites)
-    m2 = read_bvh(write_bvh(m))
+    m2 = parse_bvh(write_bvh(m))
     np.testing.assert_allclose(np.abs(quat.dot(m2.lrot, m.lrot)), 1.0, atol=1e-9)
     np.testing.assert_allclose(world(m2), world(m), atol=1e-3)
 
@@ -299,7 +301,7 @@ def test_writer_reorders_non_dfs_joint_order():
     lrot = quat.from_euler(np.array([[[0, 0, 0], [90, 0, 0], [0, 45, 0], [0, 0, 30]]], float), "ZXY")
     offsets = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 2, 0]], float)
     m = Motion(["root", "a", "b", "a1"], np.array([-1, 0, 0, 1]), offsets, lrot, offsets[None].copy(), 0.1)
-    m2 = read_bvh(write_bvh(m))
+    m2 = parse_bvh(write_bvh(m))
     assert m2.names == ["root", "a", "a1", "b"]
     perm = [0, 1, 3, 2]
     np.testing.assert_allclose(world(m2), world(m)[:, perm], atol=1e-6)
@@ -310,7 +312,7 @@ def test_writer_reorders_non_dfs_joint_order():
 
 def _err(text, limits=None) -> BVHError:
     with pytest.raises(BVHError) as info:
-        read_bvh(text, limits)
+        parse_bvh(text, limits)
     assert isinstance(info.value, ValueError)
     return info.value
 
@@ -435,8 +437,8 @@ def test_header_numbers_in_unicode_digits_are_refused(field: str, data: st.DataO
 def test_header_numbers_in_ascii_read(field: str) -> None:
     """The control of the test above: each field as spelled reads, with leading zeros too."""
     _, _, number = HEADER_FIELDS[field]
-    ref = read_bvh(TINY)
-    m = read_bvh(with_field(field, "000" + number)[0])
+    ref = parse_bvh(TINY)
+    m = parse_bvh(with_field(field, "000" + number)[0])
     np.testing.assert_allclose(world(m), world(ref))
     assert m.frame_time == ref.frame_time
 
@@ -449,7 +451,7 @@ def test_header_counts_with_thousands_of_digits() -> None:
         assert words in e.message and e.line == line, e
         assert len(str(e)) < 200  # the count is not echoed in full
     # Leading zeros do not count towards the limit: it is still the number 2.
-    assert read_bvh(with_field("frames", "0" * 5000 + "2")[0]).num_frames == 2
+    assert parse_bvh(with_field("frames", "0" * 5000 + "2")[0]).num_frames == 2
     text, line = with_field("joint offset", "1" + "0" * 5000)
     assert "too large" in _err(text).message and _err(text).line == line
 
@@ -467,7 +469,7 @@ def test_long_joint_names_are_clipped_in_errors() -> None:
 
 def test_limits():
     assert "joints" in _err(TINY, BVHLimits(max_joints=2)).message
-    assert read_bvh(TINY, BVHLimits(max_joints=3)).num_joints == 3
+    assert parse_bvh(TINY, BVHLimits(max_joints=3)).num_joints == 3
     assert "frames" in _err(TINY, BVHLimits(max_frames=1)).message
     assert "bytes" in _err(TINY, BVHLimits(max_bytes=100)).message
     assert "bytes" in _err(TINY.encode(), BVHLimits(max_bytes=100)).message
@@ -478,7 +480,7 @@ def test_limits_on_a_file(tmp_path):
     p = tmp_path / "x.bvh"
     p.write_text(TINY)
     with pytest.raises(BVHError, match="bytes"):
-        read_bvh_file(p, BVHLimits(max_bytes=100))
+        read_bvh(p, BVHLimits(max_bytes=100))
 
 
 def test_deep_hierarchy_hits_joint_limit_not_recursion():
@@ -494,11 +496,11 @@ def test_invalid_utf8():
 
 
 def test_every_truncation_is_a_bvh_error_or_complete():
-    full = read_bvh(TINY)
+    full = parse_bvh(TINY)
     for cut in range(len(TINY)):
         text = TINY[:cut]
         try:
-            m = read_bvh(text)
+            m = parse_bvh(text)
         except BVHError:
             continue
         # Only cuts inside the last line's trailing part may still parse: the last value shortened.
@@ -535,7 +537,7 @@ def test_mutations_raise_only_bvh_error(data):
         else:
             text = text[:i] + ch + text[i + 1 :]
     try:
-        m = read_bvh(text)
+        m = parse_bvh(text)
     except BVHError as e:
         # the line-by-line diagnosis names the problem; the generic fallback is never needed
         assert e.message and "could not be parsed" not in e.message, e.message
@@ -645,26 +647,26 @@ def test_error_lines_and_messages_at_the_edges() -> None:
 
 def test_blank_lines_around_the_motion_header_are_skipped() -> None:
     text = TINY.replace("MOTION\n", "MOTION\n\n  \n").replace("Frames:\t2\n", "Frames:\t2\n\n")
-    np.testing.assert_array_equal(read_bvh(text).lpos, read_bvh(TINY).lpos)
+    np.testing.assert_array_equal(parse_bvh(text).lpos, parse_bvh(TINY).lpos)
 
 
 def test_size_limits_at_the_boundary(tmp_path: Path) -> None:
     n = len(TINY.encode())
-    assert read_bvh(TINY, BVHLimits(max_bytes=n)).num_frames == 2  # exactly the limit: read
+    assert parse_bvh(TINY, BVHLimits(max_bytes=n)).num_frames == 2  # exactly the limit: read
     assert "more than the limit" in _err(TINY, BVHLimits(max_bytes=n - 1)).message
     f = tmp_path / "tiny.bvh"
     f.write_bytes(TINY.rstrip("\n").encode())  # its last byte is its last value's
     n = f.stat().st_size
-    np.testing.assert_array_equal(read_bvh_file(f, BVHLimits(max_bytes=n)).lpos, read_bvh(TINY).lpos)
+    np.testing.assert_array_equal(read_bvh(f, BVHLimits(max_bytes=n)).lpos, parse_bvh(TINY).lpos)
     with pytest.raises(BVHError, match="more than the limit"):
-        read_bvh_file(f, BVHLimits(max_bytes=n - 1))
+        read_bvh(f, BVHLimits(max_bytes=n - 1))
 
 
 def test_parse_hierarchy_alone() -> None:
     from dmin.motion.bvh import parse_hierarchy
 
     m = parse_hierarchy(TINY.split("MOTION")[0])  # default limits
-    ref = read_bvh(TINY)
+    ref = parse_bvh(TINY)
     assert m.num_frames == 0 and m.names == ref.names and m.channels == ref.channels
     np.testing.assert_array_equal(m.offsets, ref.offsets)
     with pytest.raises(BVHError, match="NUL"):

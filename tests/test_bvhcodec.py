@@ -8,7 +8,7 @@ import itertools
 
 import numpy as np
 import pytest
-from dmin.motion.bvh import BVHLimits, read_bvh, write_bvh
+from dmin.motion.bvh import BVHLimits, parse_bvh, write_bvh
 from dmin.service.bvhcodec import BVHCodec
 from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import BVHClip, InterpolateRequest
@@ -60,7 +60,7 @@ def frames_for(channels: list[tuple[str, ...]], n: int, seed: int) -> np.ndarray
 @given(layouts(), st.integers(1, 30), st.integers(0, 2**16))
 def test_codec_reads_and_writes_any_layout(channels: list[tuple[str, ...]], n: int, seed: int) -> None:
     text = bvh_text(channels, frames_for(channels, n, seed))
-    ref = read_bvh(text)
+    ref = parse_bvh(text)
     codec = BVHCodec()
     for p in (codec.read(text, BVHLimits()), codec.read(text, BVHLimits())):  # new header, then cached
         assert p.motion.channels == ref.channels
@@ -72,7 +72,7 @@ def test_codec_reads_and_writes_any_layout(channels: list[tuple[str, ...]], n: i
     m = p.motion
     mine = codec.write(p.skeleton, m.frame_time, codec.frame_lines(p.skeleton, m.lrot, m.lpos))
     assert mine.split("MOTION", 1)[1] == write_bvh(m).split("MOTION", 1)[1]
-    back = read_bvh(mine)
+    back = parse_bvh(mine)
     np.testing.assert_allclose(back.lpos, ref.lpos, atol=1e-5)
     np.testing.assert_allclose(np.abs(np.sum(back.lrot * ref.lrot, axis=-1)), 1.0, atol=1e-9)
 
@@ -89,8 +89,8 @@ def test_slerp_bvh_output_in_every_rotation_order(order: str) -> None:
         before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=7, method="slerp", output="bvh", include_context=True
     )
     resp = Pipeline(None).interpolate(req)
-    out = read_bvh(resp.bvh)
-    a, b = read_bvh(before), read_bvh(after)
+    out = parse_bvh(resp.bvh)
+    a, b = parse_bvh(before), parse_bvh(after)
     assert out.channels == a.channels and out.num_frames == 12 + 7 + 12
     np.testing.assert_array_equal(out.lpos[:12], a.lpos)
     np.testing.assert_array_equal(out.lrot[-12:], b.lrot)

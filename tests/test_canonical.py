@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion import quat
-from dmin.motion.bvh import read_bvh_file
+from dmin.motion.bvh import read_bvh
 from dmin.motion.canonical import UP, apply, canonicalize, reference
 from dmin.motion.kinematics import fk
 
@@ -84,7 +84,7 @@ def test_batched_equals_single():
 def test_bandai_walk_goes_plus_x(path):
     # The convention check on real data: forward = cross(left, up) with left = UpperLeg_L -
     # UpperLeg_R must be the way the character walks, so after canonicalisation the hips move +X.
-    m = read_bvh_file(path)
+    m = read_bvh(path)
     root, hips = roles(m)
     for frame in range(15, m.num_frames - 15, 10):
         lrot_c, lpos_c, _ = canonicalize(m.lrot, m.lpos, m.parents, frame, root, hips)
@@ -97,7 +97,7 @@ def test_bandai_walk_goes_plus_x(path):
 
 def test_bandai_turn_left_turns_towards_minus_z():
     # Facing +X with +Y up, the character's left is -Z: a left turn bends the path to -Z.
-    m = read_bvh_file(TURN)
+    m = read_bvh(TURN)
     root, hips = roles(m)
     lrot_c, lpos_c, _ = canonicalize(m.lrot, m.lpos, m.parents, 20, root, hips)
     g = fk(lrot_c, lpos_c, m.parents)[1]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion import quat
-from dmin.motion.bvh import BVHLimits, read_bvh, read_bvh_file, write_bvh
+from dmin.motion.bvh import BVHLimits, parse_bvh, read_bvh, write_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.clipjson import ClipError, clip_to_motion, motion_to_clip
 from dmin.motion.kinematics import fk
@@ -54,18 +54,18 @@ def small_clip() -> dict:
 
 @pytest.fixture(scope="module")
 def walk() -> Motion:
-    return read_bvh_file(WALK)
+    return read_bvh(WALK)
 
 
 @pytest.mark.parametrize("path", BANDAI, ids=lambda p: p.stem)
 def test_bvh_clip_bvh_is_lossless(path):
     text = path.read_text()
-    m = read_bvh(text)
+    m = parse_bvh(text)
     clip = json.loads(json.dumps(motion_to_clip(m)))
     m2 = clip_to_motion(clip)
     out = write_bvh(m2)
     np.testing.assert_allclose(motion_values(out), motion_values(text), atol=1e-4)
-    m3 = read_bvh(out)
+    m3 = parse_bvh(out)
     assert m3.names == m.names and m3.channels == m.channels and m3.frame_time == m.frame_time
     assert sorted(m3.end_sites) == sorted(m.end_sites)
     np.testing.assert_allclose(world(m3), world(m), atol=1e-3)
@@ -104,7 +104,7 @@ def test_hand_written_clip():
     assert m.channels[0][:3] == ("Xposition", "Yposition", "Zposition") and len(m.channels[1]) == 3
     np.testing.assert_allclose(world(m)[1], [[1, 2, 3], [-9, 2, 3], [-9, 2, 13]], atol=1e-9)
     np.testing.assert_allclose(m.end_sites[2], [0, 5, 0])
-    m2 = read_bvh(write_bvh(m))
+    m2 = parse_bvh(write_bvh(m))
     np.testing.assert_allclose(world(m2), world(m), atol=1e-6)
 
 

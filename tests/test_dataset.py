@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion import quat
-from dmin.motion.bvh import read_bvh_file
+from dmin.motion.bvh import read_bvh
 from dmin.motion.dataset import (
     HELDOUT,
     TEST,
@@ -103,7 +103,7 @@ def test_prepare_and_load(src, tmp_path, caplog, workers):
     assert c.clips_in(TEST).tolist() == [i]
 
     for k, p in enumerate(BANDAI):
-        m = read_bvh_file(p)
+        m = read_bvh(p)
         lrot, lpos = c.clip(k)
         assert len(lrot) == m.num_frames
         np.testing.assert_allclose(lrot, m.lrot, atol=1e-6)
@@ -190,7 +190,7 @@ def fake_rig(monkeypatch):
     import sys
     import types
 
-    walk = read_bvh_file(FIXTURES / "dataset-2_walk_normal_010.bvh")
+    walk = read_bvh(FIXTURES / "dataset-2_walk_normal_010.bvh")
     calls = []
 
     class RigError(ValueError):
@@ -236,7 +236,7 @@ def test_prepare_several_sources(tmp_path, fake_rig):
     assert c.sources == ["bandai", "idle", "cmu"] and "indian_04" in c.skipped
     # The Bandai clips went in unchanged, with every joint.
     for k, p in enumerate(BANDAI):
-        np.testing.assert_array_equal(c.clip(k)[0], read_bvh_file(p).lrot.astype(np.float32))
+        np.testing.assert_array_equal(c.clip(k)[0], read_bvh(p).lrot.astype(np.float32))
     toes = [c.names.index("Toes_L"), c.names.index("Toes_R")]
     for i in range(c.num_clips):
         assert c.present[i, toes].any() == (c.source[i] == "bandai")

@@ -14,7 +14,7 @@ ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
 from dmin.export.onnx import export_ain, export_generator  # noqa: E402
-from dmin.motion.bvh import read_bvh_file  # noqa: E402
+from dmin.motion.bvh import read_bvh  # noqa: E402
 from dmin.motion.image import Layout, place  # noqa: E402
 from dmin.training.model import AIN, AINConfig, Generator, GeneratorConfig  # noqa: E402
 
@@ -23,7 +23,7 @@ FIX = Path(__file__).parent / "fixtures" / "bandai"
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    m = read_bvh_file(FIX / "dataset-2_walk_normal_010.bvh")
+    m = read_bvh(FIX / "dataset-2_walk_normal_010.bvh")
     layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
     torch.manual_seed(0)
     g = Generator(GeneratorConfig(width=layout.width, channels=16, max_channels=24, adain_channels=8))

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from dmin.motion.bvh import BVHError, BVHLimits, read_bvh
+from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh
 from dmin.motion.clipjson import ClipError, clip_to_motion, motion_to_clip
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -47,7 +47,7 @@ def _real_texts() -> list[str]:
 
 
 REAL = _real_texts()
-REAL_CLIPS = [motion_to_clip(read_bvh(t)) for t in REAL[:2]]
+REAL_CLIPS = [motion_to_clip(parse_bvh(t)) for t in REAL[:2]]
 
 HUGE = ["1e308", "1e309", "-1e999", "9" * 400, "nan", "inf", "-0", "0x10", "1_000", "１２"]
 KEYWORDS = [
@@ -169,7 +169,7 @@ def _deep(n: int) -> Any:
 def check_bvh(text: str | bytes) -> None:
     t0 = time.perf_counter()
     try:
-        m = read_bvh(text, limits=LIMITS) if isinstance(text, str) else read_bvh(text)
+        m = parse_bvh(text, limits=LIMITS) if isinstance(text, str) else parse_bvh(text)
     except BVHError as e:
         assert e.message
     else:
@@ -215,7 +215,7 @@ _FAST = settings(
 def test_real_texts_parse() -> None:
     assert REAL and REAL_CLIPS
     for t in REAL:
-        assert read_bvh(t).num_frames == 12
+        assert parse_bvh(t).num_frames == 12
 
 
 @_FAST
@@ -293,7 +293,7 @@ def test_codec_frames_read_like_read_bvh(text: str, keep: Any) -> None:
     codec.read(REAL[1], LIMITS)
     codec.read(REAL[2], LIMITS)
     try:
-        ref = read_bvh(text)
+        ref = parse_bvh(text)
     except BVHError as exc:
         with pytest.raises(BVHError) as got:
             codec.read(text, LIMITS, keep)
@@ -333,7 +333,7 @@ def _codec_agrees(text: str) -> None:
     codec = BVHCodec()
     codec.read(REAL[0], LIMITS)  # cache the header: the fast path
     try:
-        ref = read_bvh(text)
+        ref = parse_bvh(text)
     except BVHError as exc:
         with pytest.raises(BVHError) as got:
             codec.read(text, LIMITS)
@@ -352,7 +352,7 @@ def test_codec_header_numbers_in_unicode_digits(field: str, odd: str, data: st.D
     replace = data.draw(st.booleans()) and at < len(number)
     text = _respelled(field, number[:at] + odd + number[at + replace :])
     with pytest.raises(BVHError):
-        read_bvh(text)
+        parse_bvh(text)
     _codec_agrees(text)
 
 
@@ -371,9 +371,9 @@ def test_codec_header_numbers_in_unicode_digits(field: str, odd: str, data: st.D
 def test_codec_header_numbers(field: str, spelled: str, ok: bool) -> None:
     text = _respelled(field, spelled)
     if ok:
-        read_bvh(text)
+        parse_bvh(text)
     else:
         with pytest.raises(BVHError) as info:
-            read_bvh(text)
+            parse_bvh(text)
         assert len(str(info.value)) < 200  # the number is not echoed in full
     _codec_agrees(text)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dmin.motion.bvh import read_bvh_file
+from dmin.motion.bvh import read_bvh
 from dmin.motion.image import Layout, LayoutError, decode, encode, make_window, place, read_transition
 from dmin.motion.kinematics import fk
 
@@ -15,7 +15,7 @@ FIX = Path(__file__).parent / "fixtures" / "bandai"
 
 @pytest.fixture(scope="module")
 def walk():
-    m = read_bvh_file(FIX / "dataset-2_walk_normal_010.bvh")
+    m = read_bvh(FIX / "dataset-2_walk_normal_010.bvh")
     return m, Layout.from_skeleton(m.names, m.parents, m.offsets)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.bvh import read_bvh
+from dmin.motion.bvh import parse_bvh
 from dmin.motion.kinematics import children_of, fk, fk_rot, ik_rot
 
 PARENTS = np.array([-1, 0, 1])
@@ -51,7 +51,7 @@ def test_fk_hand_computed_quaternions():
 
 
 def test_fk_from_bvh_hand_computed():
-    m = read_bvh(TINY)
+    m = parse_bvh(TINY)
     g = fk(m.lrot, m.lpos, m.parents)[1]
     np.testing.assert_allclose(g[0], [[1, 2, 3], [1, 12, 3], [1, 22, 3]], atol=1e-9)
     np.testing.assert_allclose(g[1], [[1, 2, 3], [-9, 2, 3], [-9, 2, 13]], atol=1e-9)

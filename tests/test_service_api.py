@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dmin.motion.bvh import read_bvh
+from dmin.motion.bvh import parse_bvh
 from dmin.motion.clipjson import clip_to_motion, motion_to_clip
 from dmin.service.app import create_app
 from dmin.service.settings import Settings
@@ -158,10 +158,10 @@ def test_interpolate_json(client: TestClient) -> None:
 
 def test_interpolate_bvh_out_and_context(client: TestClient) -> None:
     d = client.post("/interpolate", json={**BODY, "output": "bvh", "frames": 12}).json()
-    out = read_bvh(d["bvh"])
-    assert out.num_frames == 12 and out.names == read_bvh(WALK).names
+    out = parse_bvh(d["bvh"])
+    assert out.num_frames == 12 and out.names == parse_bvh(WALK).names
     d = client.post("/interpolate", json={**BODY, "output": "bvh", "include_context": True}).json()
-    out, a, b = read_bvh(d["bvh"]), read_bvh(WALK), read_bvh(WAVE)
+    out, a, b = parse_bvh(d["bvh"]), parse_bvh(WALK), parse_bvh(WAVE)
     assert out.num_frames == a.num_frames + 30 + b.num_frames
     np.testing.assert_allclose(out.lpos[: a.num_frames], a.lpos, atol=1e-4)
     np.testing.assert_allclose(out.lpos[-b.num_frames :], b.lpos, atol=1e-4)
@@ -178,7 +178,7 @@ def test_interpolate_ain_and_slerp(client: TestClient) -> None:
 
 
 def test_interpolate_clip_form(client: TestClient) -> None:
-    before, after = motion_to_clip(read_bvh(WALK)), motion_to_clip(read_bvh(WAVE))
+    before, after = motion_to_clip(parse_bvh(WALK)), motion_to_clip(parse_bvh(WAVE))
     d = client.post(
         "/interpolate", json={"before": before, "after": after, "frames": 10, "output": "bvh"}
     ).json()
@@ -187,7 +187,7 @@ def test_interpolate_clip_form(client: TestClient) -> None:
     # The transition plus the clip's skeleton and fps is itself a clip.
     m = clip_to_motion({"skeleton": before["skeleton"], "fps": d["fps"], **d["transition"]})
     assert m.num_frames == 10
-    np.testing.assert_allclose(m.lpos, read_bvh(d["bvh"]).lpos, atol=1e-4)
+    np.testing.assert_allclose(m.lpos, parse_bvh(d["bvh"]).lpos, atol=1e-4)
     bad = {**before, "rotations": before["rotations"][:-1]}
     e = _error(client.post("/interpolate", json={"before": bad, "after": after}), 422, "invalid_clip")
     assert "root_positions" in e["message"] or "rotations" in e["message"]
@@ -198,7 +198,7 @@ def test_interpolate_multipart(client: TestClient) -> None:
     r = client.post("/interpolate", files=files, data={"frames": "15", "output": "bvh", "ik": "false"})
     assert r.status_code == 200, r.text
     d = r.json()
-    assert d["frames"] == 15 and d["ik_applied"] is False and read_bvh(d["bvh"]).num_frames == 15
+    assert d["frames"] == 15 and d["ik_applied"] is False and parse_bvh(d["bvh"]).num_frames == 15
     r = client.post("/interpolate", files=files, data={"frames": "", "method": "dmin"})
     assert r.json()["frames_source"] == "ain"
     e = _error(client.post("/interpolate", files={"before": ("a.bvh", WALK)}), 422, "validation_error")
@@ -299,7 +299,7 @@ def test_batch(client: TestClient) -> None:
     assert r.status_code == 200, r.text
     res = r.json()["results"]
     assert len(res) == 4
-    assert res[0]["frames"] == 30 and res[1]["frames"] == 10 and read_bvh(res[1]["bvh"]).num_frames == 10
+    assert res[0]["frames"] == 30 and res[1]["frames"] == 10 and parse_bvh(res[1]["bvh"]).num_frames == 10
     assert res[2]["error"]["code"] == "invalid_bvh" and res[3]["error"]["code"] == "validation_error"
     _error(client.post("/interpolate/batch", json={"items": []}), 422, "validation_error")
     _error(client.post("/interpolate/batch", json=[BODY]), 422, "validation_error")
@@ -499,7 +499,7 @@ def test_large_bodies_are_parsed_off_the_event_loop(client: TestClient, monkeypa
     monkeypatch.setattr(body, "run_cpu", spy)
     from dmin.motion.bvh import write_bvh
 
-    short = write_bvh(read_bvh(WALK).slice(0, 3))
+    short = write_bvh(parse_bvh(WALK).slice(0, 3))
     small = {"before": {"bvh": short}, "after": {"bvh": short}, "frames": 5}
     assert len(json.dumps(small)) < body.OFF_LOOP_FROM
     assert client.post("/interpolate", json=small).status_code == 200

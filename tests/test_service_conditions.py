@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dmin.motion.bvh import read_bvh, write_bvh
+from dmin.motion.bvh import parse_bvh, write_bvh
 from dmin.motion.fk_levels import joint_positions
 from dmin.motion.interp import interp
 from dmin.motion.resample import resample
@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation, Slerp
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "service" / "examples"
 WALK_TEXT, WAVE_TEXT = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
-WALK, WAVE = read_bvh(WALK_TEXT), read_bvh(WAVE_TEXT)
+WALK, WAVE = parse_bvh(WALK_TEXT), parse_bvh(WAVE_TEXT)
 CMU = ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh"
 
 
@@ -112,7 +112,7 @@ def test_a_foreign_rig_at_its_own_rate_passes_through_its_keys(keyed: Pipeline) 
     """The CMU rig at 120 fps: the key is pinned in the client's skeleton, and the joints the
     model does not drive go through it too."""
     text = CMU.read_text()
-    m = read_bvh(text)
+    m = parse_bvh(text)
     half = m.num_frames // 2
     before, after = m.slice(0, half - 40), m.slice(half + 40, m.num_frames)
     req = _req(

@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from dmin.motion.bvh import read_bvh
+from dmin.motion.bvh import parse_bvh
 from dmin.motion.clipjson import motion_to_clip
 from dmin.service.localserver import local_server, rss_mb
 
@@ -60,7 +60,7 @@ def test_starts_fast_and_small(server: dict) -> None:
 
 def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
-    a, b = read_bvh(before), read_bvh(after)
+    a, b = parse_bvh(before), parse_bvh(after)
     r = httpx.post(
         server["base"] + "/interpolate",
         json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": 30, "output": "bvh"},
@@ -71,7 +71,7 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     rot = _check_transition(d, 30)
     # The keys are not repeated: the transition's first and last frames are new poses.
     assert _same_rotation(rot[0], a.lrot[-1]) > 1e-6 and _same_rotation(rot[-1], b.lrot[0]) > 1e-6
-    out = read_bvh(d["bvh"])
+    out = parse_bvh(d["bvh"])
     assert out.num_frames == 30 and out.names == a.names and out.channels == a.channels
     assert out.frame_time == pytest.approx(a.frame_time)
     assert _same_rotation(out.lrot, rot) < 1e-6
@@ -90,7 +90,7 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
         timeout=30,
     )
     assert r.status_code == 200, r.text
-    back = read_bvh(r.json()["bvh"])
+    back = parse_bvh(r.json()["bvh"])
     assert back.names == a.names and back.channels == a.channels
     assert back.num_frames == 30 + 5 + b.num_frames
     np.testing.assert_allclose(back.lpos[:30], out.lpos, atol=1e-6)
@@ -106,7 +106,7 @@ def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
     from scipy.spatial.transform import Rotation, Slerp
 
     before, after = pair
-    a, b = read_bvh(before), read_bvh(after)
+    a, b = parse_bvh(before), parse_bvh(after)
     n = 9
     d = httpx.post(
         server["base"] + "/interpolate",
@@ -126,7 +126,7 @@ def test_slerp_seams_are_exact(server: dict, pair: tuple[str, str]) -> None:
 
 def test_include_context_reproduces_the_inputs(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
-    a, b = read_bvh(before), read_bvh(after)
+    a, b = parse_bvh(before), parse_bvh(after)
     d = httpx.post(
         server["base"] + "/interpolate",
         json={
@@ -138,7 +138,7 @@ def test_include_context_reproduces_the_inputs(server: dict, pair: tuple[str, st
         },
         timeout=30,
     ).json()
-    out = read_bvh(d["bvh"])
+    out = parse_bvh(d["bvh"])
     na, nb = a.num_frames, b.num_frames
     assert out.num_frames == na + 20 + nb
     np.testing.assert_allclose(out.lpos[:na], a.lpos, atol=1e-4)
@@ -159,12 +159,12 @@ def test_multipart_like_curl(server: dict, pair: tuple[str, str]) -> None:
     assert r.status_code == 200, r.text
     d = r.json()
     _check_transition(d, 25)
-    assert read_bvh(d["bvh"]).num_frames == 25
+    assert parse_bvh(d["bvh"]).num_frames == 25
 
 
 def test_json_clip_form(server: dict, pair: tuple[str, str]) -> None:
     before, after = pair
-    a, b = read_bvh(before), read_bvh(after)
+    a, b = parse_bvh(before), parse_bvh(after)
     d = httpx.post(
         server["base"] + "/interpolate",
         json={"before": motion_to_clip(a), "after": motion_to_clip(b), "frames": 30},

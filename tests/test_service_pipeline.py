@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion import quat
-from dmin.motion.bvh import BVHError, BVHLimits, read_bvh, write_bvh
+from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh, write_bvh
 from dmin.motion.clipjson import motion_to_clip
 from dmin.motion.image import Layout, context_image, make_window, read_transition
 from dmin.service.body import _WALK_BUDGET, _WALK_FROM, _depth_of, json_depth, load_json
-from dmin.service.bvhcodec import BVHCodec, _json_rows
+from dmin.service.bvhcodec import BVHCodec
 from dmin.service.clips import ClipLimits, check_pair, match_skeleton
 from dmin.service.engine import Engine
 from dmin.service.errors import APIError
@@ -44,7 +44,7 @@ def _same_rotation(a: np.ndarray, b: np.ndarray) -> float:
 @pytest.mark.parametrize("path", FIXTURE_BVHS, ids=lambda p: Path(p).name)
 def test_codec_reads_like_read_bvh(path: str) -> None:
     text = Path(path).read_text()
-    ref = read_bvh(text)
+    ref = parse_bvh(text)
     codec = BVHCodec()
     first = codec.read(text, BVHLimits())  # header not cached yet: read_bvh itself
     fast = codec.read(text, BVHLimits())  # cached header: the codec's own frame reader
@@ -70,7 +70,7 @@ def test_codec_writes_like_write_bvh(path: str) -> None:
     mine = codec.write(p.skeleton, m.frame_time, codec.frame_lines(p.skeleton, m.lrot, m.lpos))
     theirs = write_bvh(m)
     assert mine.split("MOTION", 1)[1] == theirs.split("MOTION", 1)[1]
-    back = read_bvh(mine)
+    back = parse_bvh(mine)
     np.testing.assert_allclose(back.lpos, m.lpos, atol=1e-5)
     assert _same_rotation(back.lrot, m.lrot) < 1e-9
 
@@ -89,7 +89,7 @@ def test_codec_bad_frames_go_to_read_bvh(mutate, line) -> None:  # noqa: ANN001
     codec.read(WALK, BVHLimits())  # cache the header
     bad = mutate(WALK)
     try:
-        expected = read_bvh(bad)
+        expected = parse_bvh(bad)
     except BVHError as exc:
         with pytest.raises(BVHError) as got:
             codec.read(bad, BVHLimits(), ("last", 10))
@@ -109,68 +109,8 @@ def test_codec_garbage_in_an_unread_frame_is_an_error() -> None:
         codec.read("\n".join(lines), BVHLimits(), ("last", 10))
 
 
-def _loadtxt_rows(block: str) -> np.ndarray:
-    """The reference: np.loadtxt as motion.bvh calls it."""
-    import io
-
-    return np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
-
-
 def _bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)  # -0.0 != 0.0 here
-
-
-def test_json_rows_equal_loadtxt_to_the_bit() -> None:
-    rng = np.random.default_rng(7)
-    v = rng.standard_normal((40, 12)) * 10.0 ** rng.integers(-8, 9, (40, 12))
-    v[0, :4] = [0.0, -0.0, 1e300, -5e-324]
-    fmts = ["%.6f", "%r", "%.17g", "%e", "%.3E", "%d"]
-    for k, fmt in enumerate(fmts):
-        lines = []
-        for r, row in enumerate(v):
-            vals = [(fmt % x) if fmt != "%r" else repr(float(x)) for x in row]
-            if fmt == "%d":
-                vals = [str(int(x)) if abs(x) < 1e18 and int(x) != 0 else "1" for x in row]
-            vals = ["0.0" if x in ("0", "-0") else x for x in vals]  # integer zeros: tested below
-            lines.append(" ".join(vals) + (" " if (r + k) % 2 else ""))  # trailing spaces too
-        block = "\n".join(lines)
-        ref = _loadtxt_rows(block)
-        assert ref is not None
-        got = _json_rows(block, 40, 12, 0, 40)
-        assert got is not None, fmt
-        np.testing.assert_array_equal(_bits(got), _bits(ref))
-        np.testing.assert_array_equal(_bits(_json_rows(block, 40, 12, 30, 40)), _bits(ref[30:]))  # type: ignore[arg-type]
-
-
-@pytest.mark.parametrize(
-    "block",
-    [
-        "1.0\t2.0\n3.0 4.0",  # tab
-        "1.0  2.0\n3.0 4.0",  # two spaces
-        "+1.0 2.0\n3.0 4.0",  # numbers JSON does not have, but BVH readers do
-        ".5 2.0\n3.0 4.0",
-        "5. 2.0\n3.0 4.0",
-        "01 2.0\n3.0 4.0",
-        "-0 2.0\n3.0 4.0",  # JSON's -0 is the integer 0
-        "1.0 2.0\n\n3.0 4.0",  # a blank line
-        "1.0 2.0\n3.0 4.0 5.0",  # a long line
-        "1.0 nan\n3.0 4.0",
-        "1.0 1e999\n3.0 4.0",
-        "1.0 2.0\n3.0 4,0",
-        "1.0 \u00b2\n3.0 4.0",
-        "1.0 2.0 3.0 4.0",
-        "[1.0, 2.0]\n3.0 4.0",
-    ],
-)
-def test_json_rows_hands_anything_else_to_loadtxt(block: str) -> None:
-    assert _json_rows(block, 2, 2, 0, 2) is None
-
-
-def test_json_rows_integers_and_exponents() -> None:
-    block = "1e-0 -2\n3E+2 -0.0\n12345678901234567890123 -18446744073709551617\n-0 7"
-    ref = _loadtxt_rows(block)
-    np.testing.assert_array_equal(_bits(_json_rows(block, 4, 2, 0, 3)), _bits(ref[:3]))  # type: ignore[arg-type,index]
-    assert _json_rows(block, 4, 2, 2, 4) is None  # the integer -0 is kept: loadtxt keeps its sign
 
 
 def test_read_many_equals_read_one_by_one() -> None:
@@ -199,7 +139,7 @@ def test_read_many_equals_read_one_by_one() -> None:
 
 
 def test_context_images_equal_make_window() -> None:
-    a, b = read_bvh(WALK), read_bvh(WAVE)
+    a, b = parse_bvh(WALK), parse_bvh(WAVE)
     lay = Layout.from_skeleton(a.names, a.parents, a.offsets)
     w = make_window(a.lrot, a.lpos, b.lrot, b.lpos, 30, lay)
     r = np.concatenate([a.lrot[-10:], b.lrot[:10]])[None]
@@ -218,7 +158,7 @@ def test_context_images_equal_make_window() -> None:
 
 def test_pipeline_equals_make_window_and_read_transition(pipeline: Pipeline, engine: Engine) -> None:
     """Without IK, the batched pipeline gives what the motion core's per-window functions give."""
-    a, b = read_bvh(WALK), read_bvh(WAVE)
+    a, b = parse_bvh(WALK), parse_bvh(WAVE)
     lay = engine.layout
     for n in (1, 7, 30, lay.max_gap):
         w = make_window(a.lrot, a.lpos, b.lrot, b.lpos, n, lay)
@@ -394,7 +334,7 @@ def test_short_clips_are_padded(pipeline: Pipeline) -> None:
     before clip, the last of a short after clip. The same clips padded by hand (long enough to
     need nothing) give the same transition and the same AIN answer; padding with the other edge
     does not (the AIN reads every context frame; the generator leans on the keys)."""
-    walk, wave = read_bvh(WALK), read_bvh(WAVE)
+    walk, wave = parse_bvh(WALK), parse_bvh(WAVE)
     c = pipeline.context
     # Frames far apart, so that the two edges differ.
     before = walk.with_frames(walk.lrot[[5, 15, 25]], walk.lpos[[5, 15, 25]])
@@ -444,13 +384,13 @@ def test_joint_map_renames(pipeline: Pipeline) -> None:
         pipeline.interpolate(_req(joint_map={"nope": "Hips"}))
     assert pipeline.engine is not None
     with pytest.raises(APIError) as e:  # two clip joints onto one name: that name, only it
-        match_skeleton(read_bvh(WALK), pipeline.engine.layout, {"Spine": "Hips"})
+        match_skeleton(parse_bvh(WALK), pipeline.engine.layout, {"Spine": "Hips"})
     assert (e.value.status, e.value.code) == (422, "invalid_joint_map") and e.value.details == {"duplicates": ["Hips"]}
 
 
 def test_scaled_skeleton_gives_a_scaled_transition(pipeline: Pipeline) -> None:
     """A character twice the size: the root path scales, the rotations stay (uniform scale)."""
-    a, b = read_bvh(WALK), read_bvh(WAVE)
+    a, b = parse_bvh(WALK), parse_bvh(WAVE)
 
     def big(m):  # noqa: ANN001, ANN202
         m2 = m.with_frames(m.lrot, m.lpos * 2.0)
@@ -476,7 +416,7 @@ def test_leg_scale_measures_thigh_and_shin(pipeline: Pipeline, engine: Engine) -
     from dmin.service.pipeline import _Item
 
     lay = engine.layout
-    m = read_bvh(WALK)
+    m = parse_bvh(WALK)
     knees, feet = [c[1] for c in lay.legs], [c[2] for c in lay.legs]
     lpos, offsets = m.lpos.copy(), m.offsets.copy()
     lpos[:, knees] *= 0.6  # the thigh: the knee's offset from the hip
@@ -540,12 +480,12 @@ Frame Time: 0.04
     traj = np.asarray(resp.transition.trajectory)
     np.testing.assert_allclose(traj[:, 0], [15, 20, 25], atol=1e-9)  # LERP between 10 and 30
     assert resp.fps == 25 and not resp.ik_applied
-    out = read_bvh(resp.bvh)
+    out = parse_bvh(resp.bvh)
     assert out.num_frames == 7 and out.frame_time == pytest.approx(0.04)
 
 
 def test_pair_checks() -> None:
-    a = read_bvh(WALK)
+    a = parse_bvh(WALK)
     b = a.with_frames(a.lrot, a.lpos)
     b.frame_time = 1 / 60
     with pytest.raises(APIError) as e:
@@ -571,7 +511,7 @@ def test_pair_checks() -> None:
 
 
 def test_hierarchy_mismatch(engine: Engine) -> None:
-    a = read_bvh(WALK)
+    a = parse_bvh(WALK)
     parents = a.parents.copy()
     parents[a.names.index("Head")] = a.names.index("Chest")
     a.parents = parents
@@ -598,9 +538,9 @@ def test_limits(engine: Engine) -> None:
     with pytest.raises(APIError) as e:
         p.interpolate(_req())
     assert e.value.code == "invalid_bvh" and "more than the limit of 20" in e.value.message
-    n = max(read_bvh(WALK).num_frames, read_bvh(WAVE).num_frames)
+    n = max(parse_bvh(WALK).num_frames, parse_bvh(WAVE).num_frames)
     assert Pipeline(engine, ClipLimits(max_frames=n)).interpolate(_req()).frames == 30  # at the limit
-    clip = motion_to_clip(read_bvh(WALK))
+    clip = motion_to_clip(parse_bvh(WALK))
     with pytest.raises(APIError) as e:  # the JSON form, counted by the same check
         Pipeline(engine, ClipLimits(max_frames=len(clip["rotations"]) - 1)).interpolate(_req(before=clip))
     assert e.value.code in ("too_many_frames", "invalid_clip")
@@ -693,7 +633,7 @@ def _children_reversed(text: str) -> tuple[str, list[int]]:
     the same hierarchy. Returns the BVH and, per new joint, its old index."""
     from dataclasses import replace
 
-    m = read_bvh(text)
+    m = parse_bvh(text)
     kids = {j: [k for k in range(m.num_joints) if m.parents[k] == j] for j in range(m.num_joints)}
     order: list[int] = []
 
@@ -733,18 +673,8 @@ def test_other_joint_order_gives_the_same_transition(pipeline: Pipeline, method:
         assert got.frames == ref.frames and got.joints == [ref.joints[o] for o in order]
         want = np.asarray(ref.transition.rotations)[:, order]
         assert _same_rotation(np.asarray(got.transition.rotations), want) < 1e-5
-        back = read_bvh(got.bvh)
-        assert _same_rotation(back.lrot, read_bvh(ref.bvh).lrot[:, order]) < 1e-6
-
-
-@pytest.mark.parametrize("path", FIXTURE_BVHS, ids=lambda p: Path(p).name)
-def test_real_files_take_the_json_reader(path: str) -> None:
-    text = Path(path).read_text().replace("\r\n", "\n")
-    block = text.split("Frame Time:", 1)[1].split("\n", 1)[1].strip()
-    m = read_bvh(text)
-    rows = _json_rows(block, m.num_frames, sum(len(c) for c in m.channels), 0, m.num_frames)
-    assert rows is not None
-    np.testing.assert_array_equal(_bits(rows), _bits(_loadtxt_rows(block)))  # type: ignore[arg-type]
+        back = parse_bvh(got.bvh)
+        assert _same_rotation(back.lrot, parse_bvh(ref.bvh).lrot[:, order]) < 1e-6
 
 
 # ---------------------------------------------------------------- IK in any unit
@@ -753,7 +683,7 @@ def test_real_files_take_the_json_reader(path: str) -> None:
 def _scaled_bvh(path: Path, s: float) -> str:
     from dataclasses import replace
 
-    m = read_bvh(path.read_text())
+    m = parse_bvh(path.read_text())
     return write_bvh(replace(m, offsets=m.offsets * s, lpos=m.lpos * s, end_sites={k: v * s for k, v in m.end_sites.items()}))
 
 
@@ -788,7 +718,7 @@ def test_ik_results_are_the_same_in_any_unit(pipeline: Pipeline, pair: tuple[str
     before, after = bandai / pair[0], bandai / pair[1]
     if not before.is_file():
         pytest.skip("no Bandai fixtures")
-    ref_m = read_bvh(before.read_text())
+    ref_m = parse_bvh(before.read_text())
 
     def run(scale: float) -> object:
         req = InterpolateRequest(
@@ -813,7 +743,7 @@ def test_ik_results_are_the_same_in_any_unit(pipeline: Pipeline, pair: tuple[str
 def test_far_and_huge_coordinates_are_422(pipeline: Pipeline) -> None:
     """Coordinates no capture has (1e20, +-1.7e308) and an after clip 1 km away: 422s naming the
     number and the limit, never a 500 or a 200 with nulls; the interpolation takes 1 km."""
-    a, b = read_bvh(WALK), read_bvh(WAVE)
+    a, b = parse_bvh(WALK), parse_bvh(WAVE)
 
     def moved(m, dx: float, frame: int | None = None):  # noqa: ANN001, ANN202
         lpos = m.lpos.copy()
@@ -841,8 +771,8 @@ def test_far_and_huge_coordinates_are_422(pipeline: Pipeline) -> None:
 
 def test_sibling_order_mismatch_names_the_joint(pipeline: Pipeline) -> None:
     """The same hierarchy with siblings in another order: the 422 names where they differ."""
-    a = read_bvh(WALK)
-    b = read_bvh(WAVE)
+    a = parse_bvh(WALK)
+    b = parse_bvh(WAVE)
     text = write_bvh(b)
     # Swap the two legs' subtrees (siblings under Hips) in the after clip's file.
     i_l, i_r = text.index("JOINT UpperLeg_L"), text.index("JOINT UpperLeg_R")
@@ -866,7 +796,7 @@ def test_sibling_order_mismatch_names_the_joint(pipeline: Pipeline) -> None:
 
 
 def _frames_of(text: str) -> int:
-    return read_bvh(text).num_frames
+    return parse_bvh(text).num_frames
 
 
 def _budgeted(engine: Engine, **kw: int) -> Pipeline:
@@ -876,7 +806,7 @@ def _budgeted(engine: Engine, **kw: int) -> Pipeline:
 
 
 def test_a_transition_over_its_work_budget_is_422(engine: Engine) -> None:
-    joints = len(read_bvh(WALK).names)
+    joints = len(parse_bvh(WALK).names)
     read = joints * (_frames_of(WALK) + _frames_of(WAVE))
     cost = read + joints * 30  # both clips read, 30 frames written
     assert not isinstance(_budgeted(engine, max_work=cost).interpolate_batch([_req(frames=30)])[0], Exception)
@@ -894,7 +824,7 @@ def test_a_transition_over_its_work_budget_is_422(engine: Engine) -> None:
 
 
 def test_a_batch_is_charged_in_order_and_a_repeated_clip_once(engine: Engine) -> None:
-    joints = len(read_bvh(WALK).names)
+    joints = len(parse_bvh(WALK).names)
     read = joints * (_frames_of(WALK) + _frames_of(WAVE))
     first = read + joints * 30
     # The second item sends the same texts in the same roles: only its 30 frames cost more.
@@ -923,14 +853,14 @@ def test_a_batch_is_charged_in_order_and_a_repeated_clip_once(engine: Engine) ->
 def test_include_context_echoes_the_clips_without_converting_them(pipeline: Pipeline) -> None:
     """The echoed clips are the client's own lines; an after clip whose header is spelled
     otherwise is read whole again and written in the before clip's layout."""
-    b, a = read_bvh(WALK), read_bvh(WAVE)
+    b, a = parse_bvh(WALK), parse_bvh(WAVE)
     out = pipeline.interpolate(_req(frames=12, output="bvh", include_context=True))
-    back = read_bvh(out.bvh)
+    back = parse_bvh(out.bvh)
     assert back.num_frames == b.num_frames + 12 + a.num_frames
     assert out.bvh.split("\n")[-a.num_frames - 1 : -1] == WAVE.strip().split("\n")[-a.num_frames :]
     other = WAVE.replace("HIERARCHY", "HIERARCHY ", 1)  # same skeleton, another header text
     odd = pipeline.interpolate(_req(frames=12, output="bvh", include_context=True, after=BVHClip(bvh=other)))
-    m = read_bvh(odd.bvh)
+    m = parse_bvh(odd.bvh)
     assert m.num_frames == back.num_frames
     np.testing.assert_allclose(m.lpos[-a.num_frames :], a.lpos, atol=1e-5)
     assert _same_rotation(m.lrot[-a.num_frames :], a.lrot) < 1e-9

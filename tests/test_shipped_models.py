@@ -11,7 +11,7 @@ import pytest
 
 ort = pytest.importorskip("onnxruntime")
 
-from dmin.motion.bvh import read_bvh_file  # noqa: E402
+from dmin.motion.bvh import read_bvh  # noqa: E402
 from dmin.motion.image import Layout, make_window, read_transition  # noqa: E402
 from dmin.motion.interp import interp  # noqa: E402
 from dmin.motion.kinematics import fk  # noqa: E402
@@ -38,7 +38,7 @@ def test_metadata(generator):
 
 @pytest.mark.parametrize("start, n", [(0, 30), (60, 15), (120, 45)])
 def test_beats_interpolation_on_a_test_clip(generator, start, n):
-    m = read_bvh_file(CLIP)
+    m = read_bvh(CLIP)
     layout = Layout.from_json(generator.get_modelmeta().custom_metadata_map["dmin.layout"])
     a, b = start + 10, start + 10 + n
     w = make_window(m.lrot[start:a], m.lpos[start:a], m.lrot[b : b + 10], m.lpos[b : b + 10], n, layout)

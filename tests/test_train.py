@@ -311,12 +311,12 @@ def test_init_from_an_older_export_starts_as_that_model(tmp_path):
     """--init: a two-channel export's weights in a three-channel generator (the new channel's
     input weights zero) give the same output; a checkpoint of other widths is refused."""
     from dmin.export.onnx import export_generator
-    from dmin.motion.bvh import read_bvh_file
+    from dmin.motion.bvh import read_bvh
     from dmin.motion.image import place
     from dmin.training.model import Generator
     from dmin.training.train import init_generator
 
-    m = read_bvh_file(Path(__file__).resolve().parent.parent / "service" / "examples" / "walk.bvh")
+    m = read_bvh(Path(__file__).resolve().parent.parent / "service" / "examples" / "walk.bvh")
     layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
     torch.manual_seed(0)
     old = Generator(GeneratorConfig(**{**vars(TINY), "mask_channels": 2})).eval()
