@@ -59,7 +59,7 @@ lint: $(VENV)/.dev
 
 # Speed of the running service (loopback only); see docs/benchmarks.md "Service speed".
 bench: $(VENV)/.dev
-	$(BIN)/python scripts/bench_service.py
+	$(BIN)/python -m scripts.bench_service
 
 wheel: | $(BIN)/python
 	$(BIN)/pip wheel --no-deps --wheel-dir dist .

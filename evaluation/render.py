@@ -98,22 +98,23 @@ def render_data(clip: Path, start: int | None, gap: int, model: Path | None = No
     if start < 1 or start + gap >= f:
         raise ValueError(f"a gap of {gap} from frame {start} leaves no frame before or after it in a clip of {f} frames")
     gen, ain = _models(model)
-    pipeline = Pipeline(Engine(gen, ain), ClipLimits(max_frames=max(f, 2)))
-    before, after = motion_to_clip(m.slice(0, start)), motion_to_clip(m.slice(start + gap, f))
-    lo, hi = max(0, start - context), min(f, start + gap + context)
-    truth = fk(m.lrot[lo:hi], m.lpos[lo:hi], m.parents)[1]
-    positions = {"truth": truth}
-    ik_applied = False
-    for method in ("interp", "dmin"):
-        req = InterpolateRequest(before=before, after=after, frames=gap, method="slerp" if method == "interp" else "dmin",
-                                 ik=ik)
-        resp = pipeline.interpolate(req)
-        ik_applied |= bool(resp.ik_applied)
-        lrot, lpos = _transition(resp, m)
-        # The context frames are the clip's own; only the gap differs between the three.
-        full_r = np.concatenate([m.lrot[lo:start], lrot, m.lrot[start + gap : hi]])
-        full_p = np.concatenate([m.lpos[lo:start], lpos, m.lpos[start + gap : hi]])
-        positions[method] = fk(full_r, full_p, m.parents)[1]
+    with Engine(gen, ain) as engine:
+        pipeline = Pipeline(engine, ClipLimits(max_frames=max(f, 2)))
+        before, after = motion_to_clip(m.slice(0, start)), motion_to_clip(m.slice(start + gap, f))
+        lo, hi = max(0, start - context), min(f, start + gap + context)
+        truth = fk(m.lrot[lo:hi], m.lpos[lo:hi], m.parents)[1]
+        positions = {"truth": truth}
+        ik_applied = False
+        for method in ("interp", "dmin"):
+            req = InterpolateRequest(before=before, after=after, frames=gap, method="slerp" if method == "interp" else "dmin",
+                                     ik=ik)
+            resp = pipeline.interpolate(req)
+            ik_applied |= bool(resp.ik_applied)
+            lrot, lpos = _transition(resp, m)
+            # The context frames are the clip's own; only the gap differs between the three.
+            full_r = np.concatenate([m.lrot[lo:start], lrot, m.lrot[start + gap : hi]])
+            full_p = np.concatenate([m.lpos[lo:start], lpos, m.lpos[start + gap : hi]])
+            positions[method] = fk(full_r, full_p, m.parents)[1]
     return RenderData(list(m.names), np.asarray(m.parents), positions, (start - lo, start - lo + gap), lo,
                       m.frame_time, ik_applied)
 

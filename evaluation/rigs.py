@@ -176,14 +176,15 @@ def run(args: argparse.Namespace) -> int:
     s = Settings()
     gen = Path(args.generator or s.generator_path)
     ain = Path(args.ain or s.ain_path)
-    pipeline = Pipeline(Engine(gen, ain), inplace=not getattr(args, "no_gate", False))
     folder = Path(args.rig)
     splits = {"test": dataset.TEST, "validation": dataset.VALIDATION, "train": dataset.TRAIN}
     files = sorted(folder.glob("*.bvh")) if args.split == "all" else test_files(folder, splits[args.split])
     if args.max_clips:
         files = files[: args.max_clips]
     gaps = tuple(float(g) for g in args.gaps_seconds.split(","))
-    results = evaluate_folder(pipeline, files, gaps, ik=not args.no_ik)
+    with Engine(gen, ain) as engine:
+        pipeline = Pipeline(engine, inplace=not getattr(args, "no_gate", False))
+        results = evaluate_folder(pipeline, files, gaps, ik=not args.no_ik)
     text = markdown(results)
     log.info("%s (%d clips)\n%s", folder, len(files), text)
     if args.out:

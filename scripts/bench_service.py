@@ -12,6 +12,8 @@ DMIN_AIN_PATH), then measures, with bounded loops that stop by themselves:
    differs in one number, so that nothing is shared);
 4. start-to-ready time and the server's RSS after the runs (every process with --workers).
 
+Run from the repository root: ``python -m scripts.bench_service [--out results.json]``.
+
 Prints a Markdown table and writes the numbers as JSON (--out). Only 127.0.0.1 is contacted.
 """
 
@@ -29,7 +31,8 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-from dmin.service.localserver import descendants, free_port, rss_mb, start, stop, wait_ready
+
+from tests.localserver import descendants, free_port, rss_mb, start, stop, wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -51,21 +54,21 @@ def generator_bench(gen: Path, ain: Path, runs: int, threads: int) -> dict:
     from dmin.motion.image import make_window
     from dmin.service.engine import Engine
 
-    e = Engine(gen, ain, intra_threads=threads)
-    e.warm_up()
     a, b = read_bvh(EXAMPLES / "walk.bvh"), read_bvh(EXAMPLES / "wave.bvh")
     out: dict[str, dict] = {}
-    for n in (5, 15, 30, 60, 90):
-        w = make_window(a.lrot, a.lpos, b.lrot, b.lpos, n, e.layout)
-        for batch in (1, 32):
-            canvas, mask = np.repeat(w.canvas[None], batch, 0), np.repeat(w.mask[None], batch, 0)
-            e.generate(canvas, mask)
-            ts = []
-            for _ in range(runs if batch == 1 else max(5, runs // 10)):
-                t = time.perf_counter()
+    with Engine(gen, ain, intra_threads=threads) as e:
+        e.warm_up()
+        for n in (5, 15, 30, 60, 90):
+            w = make_window(a.lrot, a.lpos, b.lrot, b.lpos, n, e.layout)
+            for batch in (1, 32):
+                canvas, mask = np.repeat(w.canvas[None], batch, 0), np.repeat(w.mask[None], batch, 0)
                 e.generate(canvas, mask)
-                ts.append(1000 * (time.perf_counter() - t))
-            out[f"gap{n}_batch{batch}"] = pct(ts)
+                ts = []
+                for _ in range(runs if batch == 1 else max(5, runs // 10)):
+                    t = time.perf_counter()
+                    e.generate(canvas, mask)
+                    ts.append(1000 * (time.perf_counter() - t))
+                out[f"gap{n}_batch{batch}"] = pct(ts)
     return out
 
 
@@ -77,7 +80,8 @@ def pipeline_cpu(gen: Path, ain: Path, runs: int) -> dict:
     from dmin.service.pipeline import Pipeline
     from dmin.service.schemas import BVHClip, InterpolateRequest
 
-    p = Pipeline(Engine(gen, ain))
+    engine = Engine(gen, ain)
+    p = Pipeline(engine)
     before, after = (EXAMPLES / "walk.bvh").read_text(), (EXAMPLES / "wave.bvh").read_text()
     req = InterpolateRequest(
         before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=30, ik=True, output="bvh"
@@ -92,6 +96,7 @@ def pipeline_cpu(gen: Path, ain: Path, runs: int) -> dict:
             p.interpolate_batch(reqs)
             ts.append(1000 * (time.thread_time() - t))
         out[f"batch{batch}"] = pct(ts)
+    engine.close()
     return out
 
 

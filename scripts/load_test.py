@@ -1,7 +1,7 @@
 """Load test: the real server over loopback, mixed routes, fixed concurrency, fixed duration.
 
-    python scripts/load_test.py                       # 60 s at concurrency 32
-    python scripts/load_test.py --seconds 20 --concurrency 8 --out load.json
+    python -m scripts.load_test                       # 60 s at concurrency 32
+    python -m scripts.load_test --seconds 20 --concurrency 8 --out load.json
 
 Starts ``dmin serve`` on a free 127.0.0.1 port (the bundled model, or DMIN_GENERATOR_PATH /
 DMIN_AIN_PATH) and runs ``--concurrency`` client threads, each with a keep-alive connection,
@@ -21,7 +21,7 @@ client asks ``/health`` every 10 ms on its own connection. It prints the /health
 during the load (target: p99 <= 50 ms) and the RSS every half second for 10 s after the last
 heavy request (target: back within 20% of the warm RSS by then):
 
-    python scripts/load_test.py --heavy --seconds 30 --concurrency 8 --out heavy.json
+    python -m scripts.load_test --heavy --seconds 30 --concurrency 8 --out heavy.json
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ from typing import Any
 
 import httpx
 import numpy as np
-from dmin.service.localserver import free_port, rss_mb, start, stop, wait_ready
+
+from tests.localserver import free_port, rss_mb, start, stop, wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -60,10 +60,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         else:
             assert state.engine is not None
             state.engine._warm.set()
-        yield
-        await state.batcher.stop()
-        state.engine = None
-        state.pipeline = None
+        try:
+            yield
+        finally:
+            await state.batcher.stop()
+            state.close()
 
     app = FastAPI(
         title="DMIN-serve",

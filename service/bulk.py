@@ -286,6 +286,17 @@ class Worker:
         state.engine.warm_up()
         self.engine, self.pipeline = state.engine, state.pipeline
 
+    def close(self) -> None:
+        """Shut the engine's thread pools down (a worker process's own Worker lives as long as
+        the process)."""
+        self.engine.close()
+
+    def __enter__(self) -> Worker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def run(self, tasks: list[Task]) -> list[Outcome]:
         """One outcome per task, in order. The valid ones run as one ``interpolate_batch`` call
         (clips sent by several tasks are parsed once, as in ``POST /interpolate/batch``)."""

@@ -98,9 +98,9 @@ def local_backend(settings: Settings, workers: int) -> Backend:
 
     def run(chunks: Iterable[list[Task]]) -> Iterator[list[Outcome]]:
         if workers <= 1:
-            w = Worker(settings)
-            for c in chunks:
-                yield w.run(c)
+            with Worker(settings) as w:
+                for c in chunks:
+                    yield w.run(c)
             return
         import multiprocessing
 

@@ -8,13 +8,19 @@ imported inside the command functions (``dmin --help`` stays fast).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import re
 import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dmin.service.pipeline import Pipeline
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +150,9 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pipeline(args: argparse.Namespace, need_model: bool):
+@contextlib.contextmanager
+def _pipeline(args: argparse.Namespace, need_model: bool) -> Iterator[Pipeline]:
+    """The pipeline of one command; its engine is closed when the command is done."""
     from dmin.service.clips import ClipLimits
     from dmin.service.engine import Engine, ModelLoadError
     from dmin.service.pipeline import Pipeline
@@ -156,7 +164,11 @@ def _pipeline(args: argparse.Namespace, need_model: bool):
             engine = Engine(s.generator_path, s.ain_path, s.ort_intra_op_threads, s.ort_inter_op_threads)
         except ModelLoadError as exc:
             raise SystemExit(f"dmin: {exc}") from None
-    return Pipeline(engine, ClipLimits(s.max_frames, s.max_joints, s.max_body_bytes), s.max_gap, inplace=s.inplace_gate)
+    try:
+        yield Pipeline(engine, ClipLimits(s.max_frames, s.max_joints, s.max_body_bytes), s.max_gap, inplace=s.inplace_gate)
+    finally:
+        if engine is not None:
+            engine.close()
 
 
 def _read(path: Path) -> str:
@@ -301,48 +313,48 @@ def _interpolate(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     # slerp with an explicit length needs no model at all.
-    pipeline = _pipeline(args, need_model=not (args.method == "slerp" and args.frames is not None))
-    before_text = _read(args.before)
-    try:
-        req = InterpolateRequest(
-            before=BVHClip(bvh=before_text),
-            after=BVHClip(bvh=_read(args.after)),
-            frames=args.frames,
-            method=args.method,
-            ik=args.ik,
-            output="bvh",
-            include_context=args.include_context,
-            joint_map=_joint_map(args.joint_map),
-            keys=_keys(args.keys, before_text),
-            root_path=_root_path(args.root_path),
+    with _pipeline(args, need_model=not (args.method == "slerp" and args.frames is not None)) as pipeline:
+        before_text = _read(args.before)
+        try:
+            req = InterpolateRequest(
+                before=BVHClip(bvh=before_text),
+                after=BVHClip(bvh=_read(args.after)),
+                frames=args.frames,
+                method=args.method,
+                ik=args.ik,
+                output="bvh",
+                include_context=args.include_context,
+                joint_map=_joint_map(args.joint_map),
+                keys=_keys(args.keys, before_text),
+                root_path=_root_path(args.root_path),
+            )
+        except ValidationError as exc:
+            sys.stderr.write(f"dmin: {_validation_message(exc)}\n")
+            return 2
+        try:
+            resp = pipeline.interpolate(req)
+        except APIError as exc:
+            return _fail(exc)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(resp.bvh or "")
+        t = resp.timing_ms
+        sys.stdout.write(
+            f"{args.out}: {resp.frames} transition frames ({resp.frames_source}, {resp.method}"
+            f"{', IK' if resp.ik_applied else ''}) in {t['total']:.1f} ms\n"
         )
-    except ValidationError as exc:
-        sys.stderr.write(f"dmin: {_validation_message(exc)}\n")
-        return 2
-    try:
-        resp = pipeline.interpolate(req)
-    except APIError as exc:
-        return _fail(exc)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(resp.bvh or "")
-    t = resp.timing_ms
-    sys.stdout.write(
-        f"{args.out}: {resp.frames} transition frames ({resp.frames_source}, {resp.method}"
-        f"{', IK' if resp.ik_applied else ''}) in {t.total:.1f} ms\n"
-    )
-    return 0
+        return 0
 
 
 def _predict_length(args: argparse.Namespace) -> int:
     from dmin.service.errors import APIError
     from dmin.service.schemas import BVHClip
 
-    pipeline = _pipeline(args, need_model=True)
-    try:
-        r = pipeline.predict_length(
-            BVHClip(bvh=_read(args.before)), BVHClip(bvh=_read(args.after)), _joint_map(args.joint_map)
-        )
-    except APIError as exc:
-        return _fail(exc)
-    sys.stdout.write(json.dumps(r.model_dump()) + "\n")
-    return 0
+    with _pipeline(args, need_model=True) as pipeline:
+        try:
+            r = pipeline.predict_length(
+                BVHClip(bvh=_read(args.before)), BVHClip(bvh=_read(args.after)), _joint_map(args.joint_map)
+            )
+        except APIError as exc:
+            return _fail(exc)
+        sys.stdout.write(json.dumps(r.model_dump()) + "\n")
+        return 0

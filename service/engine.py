@@ -2,7 +2,8 @@
 
 Sessions are created once (in the app's lifespan, or once per CLI call) and shared by every
 request: ``InferenceSession.run`` is thread-safe and releases the GIL, so requests run it from
-the threadpool concurrently.
+the threadpool concurrently. An Engine owns thread pools (``batch_threads`` > 1): whoever
+creates one closes it, with :meth:`Engine.close` or ``with Engine(...) as engine:``.
 """
 
 from __future__ import annotations
@@ -119,11 +120,12 @@ class Engine:
         self.ain_path = Path(self.ain_path)
         self._gen = _session(self.generator_path, self.intra_threads, self.inter_threads)
         self._split = self.batch_threads or (os.cpu_count() or 1)
-        self._pool = ThreadPoolExecutor(self._split, thread_name_prefix="dmin-batch") if self._split > 1 else None
+        self._pool: ThreadPoolExecutor | None = None
         # One thread for forward passes that overlap the caller's own work (:meth:`submit`).
-        self._background = (
-            ThreadPoolExecutor(1, thread_name_prefix="dmin-forward") if self._split > 1 else None
-        )
+        self._background: ThreadPoolExecutor | None = None
+        if self._split > 1:
+            self._pool = ThreadPoolExecutor(self._split, thread_name_prefix="dmin-batch")
+            self._background = ThreadPoolExecutor(1, thread_name_prefix="dmin-forward")
         self._ain = _session(self.ain_path, self.intra_threads, self.inter_threads)
         gmeta, ameta = _meta(self._gen), _meta(self._ain)
         if "dmin.layout" not in gmeta:
@@ -167,6 +169,21 @@ class Engine:
             self.fps,
         )
 
+    def close(self) -> None:
+        """Shut the thread pools down, after the forward passes they are running. Idempotent; a
+        closed engine still runs whole (unsplit) forward passes, e.g. a warm-up that outlives
+        the server's shutdown."""
+        pools = [p for p in (self._pool, self._background) if p is not None]
+        self._pool = self._background = None
+        for p in pools:
+            p.shutdown(wait=True)
+
+    def __enter__(self) -> Engine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     @property
     def max_gap(self) -> int:
         return int(self.layout.max_gap)
@@ -182,9 +199,10 @@ class Engine:
         t0 = time.perf_counter()
         canvas = np.ascontiguousarray(canvas, dtype=np.float32)
         mask = np.ascontiguousarray(mask[..., : self.mask_channels], dtype=np.float32)
-        if split and self._pool is not None and len(canvas) >= SPLIT_BATCH:
+        pool = self._pool
+        if split and pool is not None and len(canvas) >= SPLIT_BATCH:
             parts = np.array_split(np.arange(len(canvas)), self._split)
-            runs = [self._pool.submit(self._run_generator, canvas[p], mask[p]) for p in parts]
+            runs = [pool.submit(self._run_generator, canvas[p], mask[p]) for p in parts]
             out = np.concatenate([r.result() for r in runs])
         else:
             out = self._run_generator(canvas, mask)
@@ -200,14 +218,15 @@ class Engine:
     def submit(self, canvas: Array, mask: Array) -> Future[tuple[Array, float]]:
         """:meth:`generate` in a background thread -> (output, seconds it took). onnxruntime
         releases the GIL, so the caller's Python work runs meanwhile on another core."""
-        assert self._background is not None, "submit needs batch_threads != 1"
+        background = self._background
+        assert background is not None, "submit needs batch_threads != 1 and an open engine"
 
         def run() -> tuple[Array, float]:
             t = time.perf_counter()
             out = self.generate(canvas, mask)
             return out, time.perf_counter() - t
 
-        return self._background.submit(run)
+        return background.submit(run)
 
     def _run_generator(self, canvas: Array, mask: Array) -> Array:
         return self._gen.run([self._gen_out], {self._gen_in[0]: canvas, self._gen_in[1]: mask})[0]

@@ -61,6 +61,13 @@ class ServiceState:
             on_batch=m.micro_batch.observe,
         )
 
+    def close(self) -> None:
+        """Release what :meth:`load` created (the engine's thread pools)."""
+        if self.engine is not None:
+            self.engine.close()
+        self.engine = None
+        self.pipeline = None
+
     def warm_up(self) -> None:
         assert self.engine is not None
         try:

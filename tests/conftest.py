@@ -9,6 +9,7 @@ hold the last context frame) and a linear AIN. Both are only for plumbing tests.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ def bandai_dir() -> Path:
 
 @pytest.fixture
 def free_port() -> int:
-    from dmin.service.localserver import free_port as pick
+    from localserver import free_port as pick
 
     return pick()
 
@@ -117,11 +118,11 @@ def two_channel_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Pa
 
 
 @pytest.fixture(scope="module")
-def engine(onnx_pair: tuple[Path, Path]) -> Engine:
+def engine(onnx_pair: tuple[Path, Path]) -> Iterator[Engine]:
     """The onnxruntime pair of ``onnx_pair``, warmed up, for the modules that run the pipeline."""
-    e = Engine(*onnx_pair)
-    e.warm_up()
-    return e
+    with Engine(*onnx_pair) as e:
+        e.warm_up()
+        yield e
 
 
 @pytest.fixture

@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 from dmin.service.app import create_app
 from dmin.service.engine import ModelLoadError
-from dmin.service.localserver import descendants, start, wait_ready
 from dmin.service.settings import Settings
 from fastapi.testclient import TestClient
+from localserver import descendants, start, wait_ready
 
 ROOT = Path(__file__).resolve().parent.parent
 WALK = (ROOT / "service" / "examples" / "walk.bvh").read_text()

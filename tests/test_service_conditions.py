@@ -3,6 +3,7 @@ through every key, follows the path, and bad keys or points are 422s naming them
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -45,11 +46,11 @@ def _rot_err_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @pytest.fixture(scope="module")
-def keyed(onnx_pair: tuple[Path, Path]) -> Pipeline:
-    e = Engine(*onnx_pair)
-    if e.mask_channels < 3:
-        pytest.skip("the test model takes no keys")
-    return Pipeline(e)
+def keyed(onnx_pair: tuple[Path, Path]) -> Iterator[Pipeline]:
+    with Engine(*onnx_pair) as e:
+        if e.mask_channels < 3:
+            pytest.skip("the test model takes no keys")
+        yield Pipeline(e)
 
 
 @pytest.mark.parametrize("method", ["dmin", "slerp"])
@@ -177,10 +178,12 @@ def test_bad_keys_and_points_are_named(keyed: Pipeline, extra: dict, code: str |
     assert named in err.value.message
 
 
-def test_a_model_without_keys_refuses_them(two_channel_pair: tuple[Path, Path]) -> None:
+def test_a_model_without_keys_refuses_them(two_channel_pair: tuple[Path, Path], request: pytest.FixtureRequest) -> None:
     """An export from before keys (a two-channel mask): 422 keys_unsupported for dmin; slerp
     still goes through the keys."""
-    p = Pipeline(Engine(*two_channel_pair))
+    e = Engine(*two_channel_pair)
+    request.addfinalizer(e.close)
+    p = Pipeline(e)
     assert p.engine is not None and p.engine.mask_channels == 2
     k = [{"frame": 5, "bvh": _line(WALK_TEXT, 20)}]
     with pytest.raises(APIError) as err:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from dmin.motion.bvh import parse_bvh
 from dmin.motion.clipjson import motion_to_clip
-from dmin.service.localserver import local_server, rss_mb
+from localserver import local_server, rss_mb
 
 ROOT = Path(__file__).resolve().parent.parent
 BEFORE = "dataset-2_walk_normal_010.bvh"

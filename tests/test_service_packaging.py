@@ -15,7 +15,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from dmin.service.localserver import free_port
+from localserver import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKERFILE = (ROOT / "Dockerfile").read_text()

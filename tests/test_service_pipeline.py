@@ -203,10 +203,11 @@ def ik_angle_bound(engine: Engine) -> float:
     return float(np.degrees(2 * ik_tolerance(engine) / shortest))
 
 
-def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
+def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path], request: pytest.FixtureRequest) -> None:
     from dmin.service.engine import SPLIT_BATCH
 
     e = Engine(*onnx_pair, batch_threads=3)
+    request.addfinalizer(e.close)
     e.warm_up()
     sizes: list[int] = []
     real = e._run_generator
@@ -223,10 +224,11 @@ def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
         np.testing.assert_array_equal(np.asarray(a.transition.rotations), np.asarray(b.transition.rotations))
 
 
-def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None:
+def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path], request: pytest.FixtureRequest) -> None:
     from dmin.service.pipeline import PIPELINE_MIN
 
     e = Engine(*onnx_pair, batch_threads=2)
+    request.addfinalizer(e.close)
     e.warm_up()
     assert e.can_overlap
     chunks: list[int] = []
@@ -268,7 +270,7 @@ def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path]) -> None
         else:
             np.testing.assert_array_equal(ra, rb)
             assert a.bvh == b.bvh
-        assert b.timing_ms.generator is not None or r.method == "slerp"
+        assert "generator" in b.timing_ms or r.method == "slerp"
 
 
 def test_a_failing_result_hook_changes_no_result(pipeline: Pipeline) -> None:
@@ -316,9 +318,7 @@ def test_unit_quaternions_and_seams(pipeline: Pipeline) -> None:
     np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
     assert resp.frames == 20 and resp.ik_applied and resp.trajectory_joint == "Hips"
     assert set(resp.transition.joint_positions) == {"Hips"}
-    assert {"parse", "prepare", "generator", "decode", "ik", "output", "total"} <= set(
-        resp.timing_ms.model_dump()
-    )
+    assert {"parse", "prepare", "generator", "decode", "ik", "output", "total"} <= set(resp.timing_ms)
 
 
 def test_ain_chooses_a_class(pipeline: Pipeline, engine: Engine) -> None:
@@ -413,7 +413,8 @@ def test_leg_scale_measures_thigh_and_shin(pipeline: Pipeline, engine: Engine) -
     bone vectors), not by either bone."""
     import time
 
-    from dmin.service.pipeline import _Item
+    from dmin.service.intake import Submitted
+    from dmin.service.runner import Job
 
     lay = engine.layout
     m = parse_bvh(WALK)
@@ -428,12 +429,11 @@ def test_leg_scale_measures_thigh_and_shin(pipeline: Pipeline, engine: Engine) -
     bone = lambda p, js: np.linalg.norm(p[js], axis=-1)  # noqa: E731
     clip_leg = float(np.mean(bone(lpos[-1], knees) + bone(lpos[-1], feet)))
     model_leg = float(np.mean(bone(np.asarray(lay.offsets), knees) + bone(np.asarray(lay.offsets), feet)))
-    it = _Item(_req(before=BVHClip(bvh=write_bvh(odd)), after=BVHClip(bvh=write_bvh(odd))), time.perf_counter())
-    pipeline._parse_all([it], None)
-    pipeline._prepare([it])
-    assert it.error is None and it.match is not None
-    assert it.match.scale == pytest.approx(model_leg / clip_leg, rel=1e-9)
-    assert abs(it.match.scale - 1.0) > 0.05  # the proportions changed the leg's length
+    job = Job(0, time.perf_counter())
+    (fit,) = pipeline.fit([Submitted(job, _req(before=BVHClip(bvh=write_bvh(odd)), after=BVHClip(bvh=write_bvh(odd))))])
+    assert job.error is None
+    assert fit.match.scale == pytest.approx(model_leg / clip_leg, rel=1e-9)
+    assert abs(fit.match.scale - 1.0) > 0.05  # the proportions changed the leg's length
 
 
 def test_slerp_on_any_skeleton(pipeline: Pipeline) -> None:

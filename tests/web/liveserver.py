@@ -8,7 +8,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
-from dmin.service.localserver import local_server
+from localserver import local_server
 
 
 @contextlib.contextmanager

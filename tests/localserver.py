@@ -1,5 +1,8 @@
 """``dmin serve`` as a subprocess on a free loopback port: the one way the end-to-end tests, the
 client tests and the benchmark scripts start the real server, wait for ``/ready`` and stop it.
+A test harness, not part of the installed package: tests import it as ``localserver`` (tests/ is
+on sys.path), the scripts as ``tests.localserver`` (run from the repository root with
+``python -m scripts.NAME``).
 
     with local_server({**os.environ, "DMIN_GENERATOR_PATH": ...}, log_path) as srv:
         httpx.get(srv.base + "/model")
