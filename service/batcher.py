@@ -18,7 +18,8 @@ from typing import Any
 
 from dmin.service.offload import run_cpu
 from dmin.service.pipeline import Pipeline
-from dmin.service.schemas import InterpolateRequest, InterpolateResponse
+from dmin.service.respond import Answer
+from dmin.service.schemas import InterpolateRequest
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +60,7 @@ class Batcher:
                 pass
         self._tasks = []
 
-    async def submit(self, req: InterpolateRequest) -> InterpolateResponse | Exception:
+    async def submit(self, req: InterpolateRequest) -> Answer | Exception:
         """The response, or the item's exception (APIError / InternalError) as a value."""
         if self._queue is None:  # not started (e.g. a bare pipeline in tests): run directly
             return (await run_cpu(self.pipeline.interpolate_batch, [req]))[0]

@@ -46,7 +46,7 @@ def run_benchmark(
             t0 = time.perf_counter()
             resp = pipeline.interpolate(req)
             wall = 1000.0 * (time.perf_counter() - t0)
-            for k, v in resp.timing_ms.model_dump().items():
+            for k, v in resp.timing_ms.items():
                 per_stage.setdefault(k, []).append(float(v))
             per_stage.setdefault("pipeline", []).append(wall)
             # Let other threads (live requests) in between runs.

@@ -1,8 +1,9 @@
-"""Fast JSON responses: the transition arrays go to JSON straight from numpy.
+"""JSON bytes for the responses: numpy arrays and dataclasses go to JSON straight from orjson.
 
-orjson (a dependency) serialises numpy arrays natively, ~10x faster than ``tolist()`` plus
-pydantic; without it the standard library is used. The routes still declare their pydantic
-``response_model`` (OpenAPI stays exact) and return these bytes directly.
+orjson serialises C-contiguous numpy arrays and dataclasses natively, an order of magnitude faster
+than ``tolist()`` plus pydantic. A :class:`service.respond.Answer` is written as it is, so its
+fields are listed once, in the dataclass; the routes still declare the pydantic
+``response_model`` (the OpenAPI schema) and return these bytes directly.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from fastapi.responses import Response
 
 
 def _default(o: Any) -> Any:
+    # What orjson leaves to us: arrays that are not C-contiguous or of a dtype it does not know.
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):
@@ -31,25 +33,3 @@ class JSONBytes(Response):
 
     def render(self, content: Any) -> bytes:
         return content if isinstance(content, bytes) else dumps(content)
-
-
-def interpolate_payload(resp: Any) -> dict[str, Any]:
-    """An InterpolateResponse built by the pipeline (arrays inside) -> plain JSON-ready dict."""
-    t = resp.transition
-    return {
-        "frames": resp.frames,
-        "frames_source": resp.frames_source,
-        "method": resp.method,
-        "fps": resp.fps,
-        "joints": resp.joints,
-        "trajectory_joint": resp.trajectory_joint,
-        "ik_applied": resp.ik_applied,
-        "transition": {
-            "root_positions": np.ascontiguousarray(t.root_positions),
-            "rotations": np.ascontiguousarray(t.rotations),
-            "joint_positions": {k: np.ascontiguousarray(v) for k, v in t.joint_positions.items()},
-            "trajectory": np.ascontiguousarray(t.trajectory),
-        },
-        "bvh": resp.bvh,
-        "timing_ms": resp.timing_ms.model_dump(),
-    }

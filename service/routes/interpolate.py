@@ -18,9 +18,10 @@ from dmin.service.body import (
 )
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
 from dmin.service.errors import APIError, ErrorResponse, request_id_of
-from dmin.service.jsonio import JSONBytes, dumps, interpolate_payload
+from dmin.service.jsonio import JSONBytes, dumps
 from dmin.service.offload import run_cpu
-from dmin.service.pipeline import InternalError
+from dmin.service.respond import Answer
+from dmin.service.runner import InternalError
 from dmin.service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
 from fastapi import APIRouter, Request, Response
 
@@ -48,7 +49,7 @@ _FORM_SCHEMA = {
 }
 
 
-def _count(state: Any, resp: InterpolateResponse) -> None:
+def _count(state: Any, resp: Answer) -> None:
     state.metrics.transitions.labels(resp.method, resp.frames_source).inc()
 
 
@@ -93,12 +94,12 @@ async def interpolate(
         raise out
     _count(state, out)
     if not _large(out):
-        return JSONBytes(interpolate_payload(out))
+        return JSONBytes(dumps(out))
     # A large response is serialised off the event loop, as its request was parsed.
-    return JSONBytes(await run_cpu(lambda: dumps(interpolate_payload(out))))
+    return JSONBytes(await run_cpu(dumps, out))
 
 
-def _large(out: InterpolateResponse) -> bool:
+def _large(out: Answer) -> bool:
     """Whether a response's JSON is about body.OFF_LOOP_FROM bytes or more (a rotation's four
     numbers are some 40 bytes of it)."""
     return 40 * np.size(out.transition.rotations) // 4 >= OFF_LOOP_FROM or len(out.bvh or "") >= OFF_LOOP_FROM
@@ -166,9 +167,9 @@ async def interpolate_batch(
     # the next chunk's forward pass runs (Pipeline.interpolate_batch's on_result).
     encoded: dict[int, bytes] = {}
 
-    def ready(k: int, o: InterpolateResponse | Exception) -> None:
+    def ready(k: int, o: Answer | Exception) -> None:
         if not isinstance(o, Exception):
-            encoded[k] = dumps(interpolate_payload(o))
+            encoded[k] = dumps(o)
 
     def run() -> tuple[list[Any], float]:
         import time
@@ -200,7 +201,7 @@ async def interpolate_batch(
             results.append(dumps(o.content(rid)))
         else:
             _count(state, o)
-            results.append(encoded[k] if k in encoded else dumps(interpolate_payload(o)))
+            results.append(encoded[k] if k in encoded else dumps(o))
     timing = dumps(Timing(total=round(total, 3)).model_dump())
     # Joins, not +: the body is megabytes, and each + would copy it again.
     return JSONBytes(b"".join((b'{"results":[', b",".join(results), b'],"timing_ms":', timing, b"}")))

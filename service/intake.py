@@ -1,0 +1,200 @@
+"""Request clips -> checked clips: parsing (with a memo for batch bodies), the pair and frame-rate
+checks, the gap limit, the work budget and the inner keys or root path."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from dmin.motion.bvh import BVHError
+from dmin.motion.clip import Motion
+from dmin.service import conditions, rigs
+from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
+from dmin.service.clips import BatchLedger, ClipLimits, bvh_error, check_pair, parse_clip, too_much_work
+from dmin.service.errors import APIError
+from dmin.service.runner import Job
+from dmin.service.schemas import BVHClip, InterpolateRequest
+
+_ROLES = ("before", "after")
+
+ClipKey = tuple  # (role, keep, text) in a batch body, else (item, role)
+
+
+@dataclass
+class Clip:
+    """A parsed request clip: ``motion`` holds frames [start, start + F) of ``total``."""
+
+    motion: Motion
+    total: int
+    start: int = 0
+    bvh: ParsedBVH | None = None
+
+
+@dataclass(eq=False)
+class Submitted:
+    job: Job
+    req: InterpolateRequest
+
+
+@dataclass(eq=False)
+class Parsed:
+    """A request whose clips are read and checked; ``cond`` its inner keys and root path (in
+    the before clip's skeleton), None without."""
+
+    job: Job
+    req: InterpolateRequest
+    before: Clip
+    after: Clip
+    cond: conditions.Conditions | None
+
+    @property
+    def needs_window(self) -> bool:
+        """Whether the model reads this transition's context (to generate it, or to choose its
+        length)."""
+        return self.req.method == "dmin" or self.req.frames is None
+
+
+class Intake:
+    """Parses the clips of many requests at once (see :meth:`parse`)."""
+
+    def __init__(self, codec: BVHCodec, limits: ClipLimits, context: int, model_fps: float, max_gap: int) -> None:
+        self.codec = codec
+        self.limits = limits
+        self.context = context
+        self.model_fps = model_fps
+        self.max_gap = max_gap
+
+    def keeps(self) -> tuple[Keep, Keep]:
+        # Only the frames the model reads are converted, whatever the output: the clips that
+        # include_context repeats are the client's own frame lines (service.respond), and
+        # converting every frame of two long clips would cost several times the whole request.
+        # The context's span in seconds, at any frame rate.
+        return ("last", self.context, self.model_fps), ("first", self.context, self.model_fps)
+
+    def parse(
+        self,
+        items: list[Submitted],
+        memo: dict[ClipKey, Clip | APIError] | None,
+        ledger: BatchLedger | None = None,
+    ) -> list[Parsed | Exception]:
+        """Every item's clips. The BVH texts of all items go through one
+        :meth:`BVHCodec.read_many` (clips of one skeleton become quaternions together). With a
+        ``memo`` (the items of one batch body), items that send the same clip text in the same
+        role parse it once. With a ``ledger`` (the batch body's budget), each item is charged
+        in order, its clip texts only the first time the batch reads them."""
+        store: dict[ClipKey, Clip | APIError] = memo if memo is not None else {}
+        jobs: list[tuple[str, Keep | None]] = []  # (BVH text, keep) to read
+        todo: dict[ClipKey, tuple[int, str]] = {}  # clip key -> (index in jobs, role)
+        wanted: list[list[ClipKey | None]] = []  # per item: keys of before, after
+        for it in items:
+            keys: list[ClipKey | None] = []
+            for clip, which, keep in zip((it.req.before, it.req.after), _ROLES, self.keeps(), strict=True):
+                if not isinstance(clip, BVHClip) or not clip.bvh or clip.bvh.isspace():
+                    keys.append(None)  # the JSON clip form, or an empty text (reported by _one)
+                    continue
+                key = (which, keep, clip.bvh) if memo is not None else (id(it), which)
+                if key not in store and key not in todo:
+                    todo[key] = (len(jobs), which)
+                    jobs.append((clip.bvh, keep))
+                keys.append(key)
+            wanted.append(keys)
+        read = self.codec.read_many(jobs, self.limits.bvh()) if jobs else []
+        # One Clip (or error) per text, shared by the items that sent it: read-only from here on
+        # (items copy what they change).
+        for key, (j, which) in todo.items():
+            store[key] = self._clip(read[j], which)
+        out: list[Parsed | Exception] = []
+        for it, keys in zip(items, wanted, strict=True):
+            try:
+                p = self._one(it, [None if k is None else store[k] for k in keys])
+                if ledger is not None:
+                    self._charge(p, keys, ledger)
+                out.append(p)
+            except Exception as exc:  # reported per item
+                out.append(exc)
+        return out
+
+    def whole(self, clip: Clip, sent: Any) -> Motion:
+        """Every frame of a clip that was parsed for its context window only (:meth:`keeps`):
+        read again in full, for the rare output that repeats a clip in another skeleton's
+        layout."""
+        if clip.start == 0 and clip.motion.num_frames == clip.total:
+            return clip.motion
+        assert isinstance(sent, BVHClip)  # the JSON clip form is always read whole
+        return self.codec.read(sent.bvh, self.limits.bvh(), None).motion
+
+    def _clip(self, r: ParsedBVH | BVHError, which: str) -> Clip | APIError:
+        try:
+            if isinstance(r, BVHError):
+                raise bvh_error(which, r)
+            parse_clip(r.motion, which, self.limits)  # the shared size checks
+            return Clip(r.motion, r.total, r.start, r)
+        except APIError as exc:
+            return exc
+
+    def _one(self, it: Submitted, parsed: Sequence[Clip | APIError | None]) -> Parsed:
+        req = it.req
+        clips: list[Clip] = []
+        for clip, which, got in zip((req.before, req.after), _ROLES, parsed, strict=True):
+            if isinstance(got, APIError):
+                raise got
+            if got is not None:
+                clips.append(got)
+            elif isinstance(clip, BVHClip):
+                raise APIError(422, "invalid_bvh", f"{which}: the BVH text is empty", {"clip": which})
+            else:
+                m = parse_clip(clip, which, self.limits)
+                clips.append(Clip(m, m.num_frames))
+        before, after = clips
+        check_pair(before.motion, after.motion)
+        fps = before.motion.fps
+        if (req.method == "dmin" or req.frames is None) and not rigs.same_rate(fps, self.model_fps):
+            rigs.check_fps(fps)  # the model's resampling covers this range
+        if req.frames is not None:
+            limit = rigs.max_frames(self.max_gap, fps, self.model_fps)
+            if req.frames > limit:
+                raise APIError(
+                    422,
+                    "gap_too_long",
+                    f"frames={req.frames} at {fps:.4g} fps is more than the maximum gap of "
+                    f"{limit} frames ({self.max_gap / self.model_fps:.4g} s)",
+                    {"frames": req.frames, "max": limit, "max_seconds": self.max_gap / self.model_fps},
+                )
+        self._check_work(req, before, after)
+        bvh = before.bvh
+        cond = conditions.read(req, before.motion, bvh.skeleton if bvh is not None else None, req.frames)
+        return Parsed(it.job, req, before, after, cond)
+
+    # ------------------------------------------------------------------ work budget
+    def _cost(self, req: InterpolateRequest, b: Clip, a: Clip) -> tuple[int, int, int]:
+        """(joint-frames read, written, generated) of a parsed item: every frame of both clips
+        is read; the transition is written (at most the longest gap when the AIN chooses), and
+        the clips again with include_context in BVH."""
+        joints = b.motion.num_joints
+        n = req.frames if req.frames is not None else rigs.max_frames(self.max_gap, b.motion.fps, self.model_fps)
+        read = joints * (b.total + a.total)
+        generated = joints * n
+        echoed = read if req.output == "bvh" and req.include_context else 0
+        return read, generated + echoed, generated
+
+    def _check_work(self, req: InterpolateRequest, b: Clip, a: Clip) -> None:
+        budget = self.limits.work
+        if budget is None:
+            return
+        read, written, generated = self._cost(req, b, a)
+        if read + written > budget.max_work:
+            raise too_much_work("this transition", read + written, budget.max_work, "DMIN_MAX_WORK")
+        if generated > budget.max_output:
+            raise too_much_work("this transition's output", generated, budget.max_output, "DMIN_MAX_OUTPUT")
+
+    def _charge(self, p: Parsed, keys: list[ClipKey | None], ledger: BatchLedger) -> None:
+        """Charge an item to its batch: a clip text the batch has read already costs nothing
+        more to read (the memo parsed it once)."""
+        read, written, generated = self._cost(p.req, p.before, p.after)
+        joints = p.before.motion.num_joints
+        for key, clip in zip(keys, (p.before, p.after), strict=True):
+            if key is not None and key in ledger.read:
+                read -= joints * clip.total
+        ledger.charge(read + written, generated)
+        ledger.read.update(k for k in keys if k is not None)
