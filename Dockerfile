@@ -8,8 +8,6 @@ COPY dmin ./dmin
 COPY motion ./motion
 COPY ik ./ik
 COPY evaluation ./evaluation
-COPY training ./training
-COPY export ./export
 COPY service ./service
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 

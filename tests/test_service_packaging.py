@@ -4,6 +4,7 @@ venv (no system site-packages), then its CMD on loopback and its HEALTHCHECK."""
 
 from __future__ import annotations
 
+import ast
 import os
 import re
 import shlex
@@ -32,6 +33,72 @@ def _instructions() -> list[tuple[str, str]]:
             op, _, rest = line.partition(" ")
             out.append((op.upper(), rest.strip()))
     return out
+
+
+def _imports_torch(source: str) -> bool:
+    """Whether a module imports torch at its top level (a torch-only module)."""
+    tree = ast.parse(source)
+    for node in tree.body:
+        if isinstance(node, ast.Import) and any(a.name.split(".")[0] == "torch" for a in node.names):
+            return True
+        if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "torch":
+            return True
+    return False
+
+
+def test_the_train_distribution_holds_the_torch_code(tmp_path: Path) -> None:
+    """train/ builds dmin-train: dmin.training and dmin.export only (no dmin/__init__.py, which
+    is dmin-serve's), every torch-importing module of the repository among them."""
+    out = tmp_path / "wheels"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "--wheel-dir", str(out), str(ROOT / "train")],
+        check=True, timeout=600,
+    )
+    (whl,) = out.glob("dmin_train-*.whl")
+    names = zipfile.ZipFile(whl).namelist()
+    mods = {n for n in names if n.endswith(".py")}
+    assert mods == {f"dmin/training/{p.name}" for p in (ROOT / "training").glob("*.py")} | {
+        f"dmin/export/{p.name}" for p in (ROOT / "export").glob("*.py")
+    }
+    torch_code = {
+        str(p.relative_to(ROOT))
+        for top in ("dmin", "motion", "ik", "service", "evaluation")
+        for p in (ROOT / top).rglob("*.py")
+        if _imports_torch(p.read_text())
+    }
+    assert not torch_code, torch_code
+
+
+def test_dmin_train_without_the_train_install_says_how(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from dmin import cli
+
+    real = cli.importlib.import_module
+
+    def service_only(name: str) -> object:
+        if name in ("dmin.training.cli", "dmin.export.cli"):
+            package = name.rpartition(".")[0]
+            raise ModuleNotFoundError(f"No module named {package!r}", name=package)
+        return real(name)
+
+    monkeypatch.setattr(cli.importlib, "import_module", service_only)
+    assert cli.main(["train", "generator", "--cache", "x"]) == 2
+    assert "pip install -e '.[train]' -e ./train" in capsys.readouterr().err
+    assert cli.main(["export", "--random", "x.bvh"]) == 2
+
+
+def test_a_broken_import_is_not_hidden(monkeypatch: pytest.MonkeyPatch) -> None:
+    from dmin import cli
+
+    real = cli.importlib.import_module
+
+    def broken(name: str) -> object:
+        if name == "dmin.training.cli":
+            raise ModuleNotFoundError("No module named 'numpyy'", name="numpyy")
+        return real(name)
+
+    monkeypatch.setattr(cli.importlib, "import_module", broken)
+    with pytest.raises(ModuleNotFoundError, match="numpyy"):
+        cli.build_parser()
 
 
 def test_dockerfile_shape() -> None:
@@ -81,6 +148,11 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
     # One import namespace: nothing but dmin/ (and the dist-info) at the wheel's top level.
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert tops == {"dmin"}, tops
+    # No torch code in the service's wheel (training and export are dmin-train), nor test harness.
+    with zipfile.ZipFile(whl[0]) as z:
+        torch_modules = [n for n in names if n.endswith(".py") and _imports_torch(z.read(n).decode())]
+    assert not torch_modules, torch_modules
+    assert not [n for n in names if n.startswith(("dmin/training/", "dmin/export/")) or "localserver" in n]
 
     # The final stage's install line, in a fresh venv.
     venv = tmp_path / "venv"
@@ -94,6 +166,15 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
             subprocess.run(cmd, shell=True, check=True, timeout=1200)
     probe = subprocess.run([str(vpy), "-c", "import torch"], capture_output=True)
     assert probe.returncode != 0, "the base install must not bring torch"
+    imports = subprocess.run(
+        [str(vpy), "-c", "import dmin.service.app, dmin.evaluation.cli, dmin.cli; dmin.cli.build_parser()"],
+        cwd=tmp_path, capture_output=True, text=True,
+    )
+    assert imports.returncode == 0, imports.stderr
+    train = subprocess.run(
+        [str(vbin / "dmin"), "train", "--help"], cwd=tmp_path, capture_output=True, text=True
+    )
+    assert train.returncode == 2 and "pip install -e '.[train]' -e ./train" in train.stderr, train.stderr
 
     # CMD, bound to loopback instead of 0.0.0.0 (tests talk to 127.0.0.1 only).
     port = free_port()
