@@ -30,10 +30,6 @@ Array = np.ndarray
 # gap, C after, canonicalised at frame C - 1) -> predicted class indices (B,).
 Predictor = Callable[[Array, Array], Array]
 
-DEFAULT_CLASSES = (5, 25, 45, 65, 85)
-"""The AIN's gap classes (frames) when a model does not say (``dmin.classes``)."""
-
-
 @dataclass
 class AinSet:
     """Context frames of every AIN test window: lrot (N, 2C, J, 4), lpos (N, 2C, J, 3), label

@@ -27,6 +27,7 @@ import numpy as np
 from dmin.evaluation import metrics
 from dmin.motion import quat
 from dmin.motion.canonical import canonicalize
+from dmin.motion.image import CONTEXT
 from dmin.motion.kinematics import fk
 from tqdm import tqdm
 
@@ -37,7 +38,6 @@ log = logging.getLogger(__name__)
 
 WINDOW = 65
 STRIDE = 40
-CONTEXT = 10
 GAPS = (5, 15, 30, 45)
 TRAIN, VALIDATION, TEST, HELDOUT = 0, 1, 2, 3
 GROUND_TRUTH = "ground truth"

@@ -218,9 +218,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.ain or args.ain_baseline:
         from dmin.evaluation import models
+        from dmin.motion.image import AIN_CLASSES
 
         predictors: dict[str, ain_eval.Predictor] = {}
-        classes = list(ain_eval.DEFAULT_CLASSES)
+        classes = list(AIN_CLASSES)
         if args.ain:
             ain_sess = sessions["ain"]
             classes = models.ain_classes(ain_sess)

@@ -148,7 +148,7 @@ def ain_classes(session: Any) -> list[int]:
     meta = read_metadata(session)
     if "dmin.classes" in meta:
         return [int(c) for c in json.loads(meta["dmin.classes"])]
-    from dmin.evaluation.ain import DEFAULT_CLASSES
+    from dmin.motion.image import AIN_CLASSES
 
-    log.warning("the AIN has no dmin.classes metadata; assuming %s", list(DEFAULT_CLASSES))
-    return list(DEFAULT_CLASSES)
+    log.warning("the AIN has no dmin.classes metadata; assuming %s", list(AIN_CLASSES))
+    return list(AIN_CLASSES)

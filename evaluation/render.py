@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from dmin.motion.image import CONTEXT
 
 log = logging.getLogger(__name__)
 
@@ -24,7 +25,7 @@ Array = np.ndarray
 
 COLORS = {"context": "#8a94a6", "truth": "#3b82f6", "interp": "#22a06b", "dmin": "#ff7a1a", "ghost": "#3b82f6"}
 TITLES = {"truth": "Ground truth", "interp": "Interp (SLERP)", "dmin": "DMIN"}
-SHOWN_CONTEXT = 10
+SHOWN_CONTEXT = CONTEXT  # what the model sees
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="generator ONNX (default: the service's, DMIN_GENERATOR_PATH or the bundled one); "
                         "the AIN is the dmin-ain.onnx beside it, else the service's")
     p.add_argument("--no-ik", dest="ik", action="store_false", help="DMIN without the CCD leg fix")
-    p.add_argument("--context", type=int, default=SHOWN_CONTEXT, help="context frames shown on each side (default 10)")
+    p.add_argument("--context", type=int, default=SHOWN_CONTEXT, help=f"context frames shown on each side (default {SHOWN_CONTEXT})")
     p.add_argument("--fps", type=float, default=None, help="GIF frame rate (default: the clip's)")
     p.add_argument("--size", type=float, nargs=2, default=(9.0, 3.6), metavar=("W", "H"), help="inches at 100 dpi")
     p.set_defaults(func=_render_cmd)

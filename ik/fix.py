@@ -36,6 +36,7 @@ import numpy as np
 from dmin.ik.ccd import _bases, _local_matrices, ccd
 from dmin.ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, LEG_LENGTH, TOE_HEIGHT, contacts
 from dmin.motion import rotmat
+from dmin.motion.skeleton import leg_length
 
 Array = np.ndarray
 
@@ -124,16 +125,6 @@ def joint_positions(lrot: Array, lpos: Array, parents: Array | Sequence[int], jo
     return p + rotmat.apply(g, lpos[..., joints, :])
 
 
-def leg_length(lpos: Array, legs: LegChains | Sequence[Sequence[int]]) -> Array:
-    """Mean hip -> knee -> foot length (thigh plus shin bone) of the legs over the frames,
-    (..., F, J, 3) local positions -> (...,): the size the IK's default lengths follow."""
-    legs = LegChains.coerce(legs)
-    lpos = np.asarray(lpos, dtype=np.float64)
-    bones = lpos[..., [j for c in legs.chains for j in c[1:3]], :]  # knees' and feet's offsets
-    per_leg = np.sqrt(np.sum(bones * bones, axis=-1)).reshape(bones.shape[:-2] + (len(legs.chains), 2)).sum(-1)
-    return per_leg.mean(axis=(-2, -1))
-
-
 def fix_legs(
     lrot: Array,
     lpos: Array,
@@ -166,8 +157,8 @@ def fix_legs(
         the gap, or None. :func:`joint_positions` computes them from context frames.
     foot_height, toe_height, speed, up: contact thresholds (:mod:`ik.contacts`), in lpos units;
         None (the default): the Bandai value scaled by the skeleton's leg length over Bandai's
-        (:func:`leg_length`, per batch entry), so that a clip in metres, inches or centimetres
-        gets the same contacts and the same solve.
+        (:func:`dmin.motion.skeleton.leg_length`, mean over the frames, per batch entry), so
+        that a clip in metres, inches or centimetres gets the same contacts and the same solve.
     blend: frames of easing at the ends of a planted run.
     iterations, tolerance: for :func:`ik.ccd.ccd` (tolerance in lpos units; None:
         :data:`TOLERANCE` scaled like the thresholds).
@@ -208,7 +199,8 @@ def fix_legs(
     kb, ka = p_before.shape[-2], p_after.shape[-2]
     seq = np.concatenate([p_before, p_pred, p_after], axis=-2)
     # The skeleton's size per batch entry, (...,): Bandai's lengths times it are this clip's.
-    size = np.broadcast_to(leg_length(np.broadcast_to(lpos, lrot.shape[:-1] + (3,)), legs) / LEG_LENGTH, batch)
+    bones = np.broadcast_to(lpos, lrot.shape[:-1] + (3,))[..., np.asarray(legs.chains)[:, 1:3], :]  # (..., n, L, 2, 3)
+    size = np.broadcast_to(leg_length(bones).mean(axis=-1) / LEG_LENGTH, batch)
 
     def length(given: float | None, bandai: float) -> Array:
         # (..., 1, 1, 1): broadcasts against the (..., L, 2, frames) contact sequences

@@ -16,6 +16,8 @@ Array = np.ndarray
 
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
+FPS_RTOL = 1e-3
+"""Relative tolerance for "the same frame rate": frame times are written with few digits."""
 
 
 @dataclass

@@ -13,8 +13,11 @@ known rows (column 1: the real context rows, and inner keys: known poses inside 
 :func:`add_keys`) and the gap rows whose root position is given (column 2: a root path,
 :func:`add_root_path`). A model trained before inner keys and root paths reads columns 0-1.
 
-Everything here is numpy: training, the benchmark and the service build their inputs with the
-same functions, so the network never sees a layout it was not trained on.
+Everything here is numpy. :func:`make_window` is the plain construction (canonicalise, then
+encode), which the benchmark uses; the service's batches and the training sampler build the same
+rows in :mod:`dmin.motion.fast_image` from joint positions computed once (tested against
+:func:`make_window`), and every window goes through :func:`place`, so the network never sees a
+layout it was not trained on.
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ Array = np.ndarray
 
 CANVAS = 112
 MASK_CHANNELS = 3  # gap rows, known rows, rows with a given root position
-CONTEXT = 10
+CONTEXT = 10  # frames on each side of the gap
 MAX_GAP = 90
+AIN_CLASSES = (5, 25, 45, 65, 85)  # the transition lengths (frames) the AIN chooses between
 
 # Joint-name candidates for the roles the layout needs, Bandai names first.
 _ROLE_NAMES = {
@@ -119,6 +123,11 @@ class Layout:
     @property
     def leg_joints(self) -> list[int]:
         return [*self.legs[0], *self.legs[1]]
+
+    @property
+    def image_joints(self) -> list[int]:
+        """The joints whose world positions are image columns: the root, then the leg joints."""
+        return [self.root, *self.leg_joints]
 
     @property
     def feet(self) -> list[int]:
@@ -275,5 +284,5 @@ def read_transition(window: Window, out_canvas: Array, layout: Layout) -> tuple[
     lrot, lpos, legs = decode(out_canvas[s:e], layout, window.ref_lpos)
     inv = window.xf.inverse()
     lrot, lpos = apply(lrot, lpos, inv)
-    legs = quat.mul_vec(inv.rot, legs) + inv.pos
+    legs = inv.move(legs)
     return quat.unroll(lrot, axis=0), lpos, legs

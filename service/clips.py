@@ -11,8 +11,9 @@ from typing import Any
 
 import numpy as np
 from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh
-from dmin.motion.clip import POSITION_CHANNELS, Motion
+from dmin.motion.clip import FPS_RTOL, POSITION_CHANNELS, Motion
 from dmin.motion.image import Layout
+from dmin.motion.skeleton import leg_length
 from dmin.service.errors import APIError
 from dmin.service.schemas import BVHClip
 
@@ -21,8 +22,7 @@ Array = np.ndarray
 # Coordinates beyond this (in any unit: 10,000 km in centimetres) are no motion capture, and
 # their sums overflow in the interpolation.
 MAX_COORDINATE = 1e9
-# Relative tolerance for "the same frame rate" and "the same skeleton".
-FPS_RTOL = 1e-3
+# Tolerance for "the same skeleton" (the frame rate's is motion.clip.FPS_RTOL).
 _OFFSET_ATOL = 1e-3
 
 
@@ -289,17 +289,12 @@ def _match_order(m: Motion, layout: Layout, joint_map: dict[str, str] | None) ->
     return order
 
 
-def _leg_length(offsets: Array, legs: tuple[tuple[int, ...], ...]) -> float:
-    """Mean length of the legs: hip -> knee -> foot (toes are too short to matter)."""
-    bones = offsets[[j for chain in legs for j in chain[1:3]]]
-    return float(np.sqrt((bones * bones).sum(-1)).sum()) / len(legs)
-
-
 def leg_scale(m: Motion, order: Array, layout: Layout) -> float:
     # Bone vectors as the clip animates them: position channels (Bandai has them on every
     # joint) replace the OFFSETs, so the last frame's local positions are the real lengths.
-    clip_len = _leg_length(np.asarray(m.lpos[-1])[order], layout.legs)
-    model_len = _leg_length(np.asarray(layout.offsets), layout.legs)
+    knees_feet = np.asarray(layout.legs)[:, 1:3]  # (L, 2): each leg's thigh and shin end
+    clip_len = float(leg_length(np.asarray(m.lpos[-1])[order][knees_feet]))
+    model_len = float(leg_length(np.asarray(layout.offsets)[knees_feet]))
     if clip_len < 1e-6 or model_len < 1e-6:
         raise APIError(
             422, "degenerate_skeleton", "the legs have zero length; cannot scale the clip to the model"

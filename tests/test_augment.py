@@ -13,7 +13,7 @@ from dmin.motion.canonical import canonicalize
 from dmin.motion.image import Layout
 from dmin.motion.kinematics import fk
 from dmin.training.augment import Mirror, mirror_pairs, resample, span, speed_window
-from dmin.training.data import Augment, WindowSampler, column_mask, cut_window, fast_window
+from dmin.training.data import Augment, WindowSampler, column_mask, cut_window
 
 FIX = Path(__file__).parent / "fixtures" / "bandai"
 
@@ -28,6 +28,11 @@ def clips():
     lens = np.array([x.num_frames for x in ms])
     starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
     return layout, lrot, lpos, starts, lens, ms
+
+
+def _window(lrot, lpos, n, layout, yaw=0.0):
+    """The training window of gap n over all the frames given."""
+    return cut_window(lrot, lpos, fk(lrot, lpos, layout.parents)[1], 0, n, layout, yaw)
 
 
 def _same_rotation(a, b, atol=1e-6):
@@ -75,8 +80,8 @@ def test_mirror_commutes_with_canonicalisation(clips):
     n, c = 17, layout.context
     w = slice(30, 30 + 2 * c + n)
     q, p, _ = mi.apply(m.lrot[w], m.lpos[w])
-    img = cut_window(m.lrot[w], m.lpos[w], 0, n, layout)[1]
-    img_m = cut_window(q, p, 0, n, layout)[1]
+    img = _window(m.lrot[w], m.lpos[w], n, layout)[1]
+    img_m = _window(q, p, n, layout)[1]
     J = layout.num_joints
     legs = img[:, 4 * J + 3 :].reshape(len(img), 8, 3)
     legs_m = img_m[:, 4 * J + 3 :].reshape(len(img), 8, 3)
@@ -115,13 +120,12 @@ def test_root_yaw_before_canonicalisation_changes_nothing(clips):
     lr2, lp2 = lr.copy(), lp.copy()
     lr2[:, 0] = quat.mul(rot, lr2[:, 0])
     lp2[:, 0] = quat.mul_vec(rot, lp2[:, 0])
-    a = cut_window(lr, lp, 0, 15, layout)[1]
-    b = cut_window(lr2, lp2, 0, 15, layout)[1]
+    a = _window(lr, lp, 15, layout)[1]
+    b = _window(lr2, lp2, 15, layout)[1]
     np.testing.assert_allclose(a, b, atol=1e-3)
     # The jitter: positions turn about the up axis by the angle, heights stay.
-    g = fk(lr, lp, layout.parents)[1]
-    c0 = fast_window(lr, lp, g, 0, 15, layout)[1]
-    c1 = fast_window(lr, lp, g, 0, 15, layout, yaw=0.1)[1]
+    c0 = _window(lr, lp, 15, layout)[1]
+    c1 = _window(lr, lp, 15, layout, yaw=0.1)[1]
     J = layout.num_joints
     np.testing.assert_allclose(c1[:, 4 * J + 4 :: 3], c0[:, 4 * J + 4 :: 3], atol=1e-4)
     assert np.abs(c1[:, 4 * J + 3 :] - c0[:, 4 * J + 3 :]).max() > 1.0

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dmin.motion.bvh import read_bvh
+from dmin.motion.canonical import Rigid
 from dmin.motion.image import Layout, LayoutError, decode, encode, make_window, place, read_transition
 from dmin.motion.kinematics import fk
 
@@ -94,3 +95,68 @@ def test_window_with_ground_truth_reproduces_clip(walk):
     _, g = fk(r, p, m.parents)
     assert np.abs(g - g_true).max() < 1e-2
     assert np.abs(legs - g_true[:, layout.leg_joints]).max() < 1e-2
+
+
+# ------------------------------------------------- motion.fast_image against the plain version
+
+
+def _flip_signs(q, seed):
+    """The same rotations with random signs (a clip that was never unrolled)."""
+    s = np.random.default_rng(seed).choice([-1.0, 1.0], size=q.shape[:-1])
+    return q * s[..., None]
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_fast_rows_equal_make_window(walk, flip):
+    """canonical_rows of the context frames (batched, as the service builds them) are
+    make_window's context rows; key_rows in that frame are the rows it writes for those poses."""
+    from dmin.motion.fast_image import canonical_rows, key_rows
+    from dmin.motion.image import context_image
+
+    m, layout = walk
+    c = layout.context
+    lrot = _flip_signs(m.lrot, 1) if flip else m.lrot
+    wins, rs, ps = [], [], []
+    for a, n in ((0, 30), (50, 1), (100, 90), (37, 12)):
+        b = a + c + n
+        wins.append(make_window(lrot[a : a + c], m.lpos[a : a + c], lrot[b : b + c], m.lpos[b : b + c], n, layout))
+        rs.append(np.concatenate([lrot[a : a + c], lrot[b : b + c]]))
+        ps.append(np.concatenate([m.lpos[a : a + c], m.lpos[b : b + c]]))
+    r, p = np.stack(rs), np.stack(ps)
+    g = fk(r, p, layout.parents)[1][:, :, layout.image_joints]
+    rows, xf = canonical_rows(r, g, layout, c - 1)
+    for k, w in enumerate(wins):
+        np.testing.assert_allclose(rows[k], context_image(w, layout), atol=1e-5)
+        np.testing.assert_allclose(xf.rot[k], w.xf.rot, atol=1e-12)
+        np.testing.assert_allclose(xf.pos[k], w.xf.pos, atol=1e-9)
+        one = canonical_rows(r[k], g[k], layout, c - 1)[0]
+        np.testing.assert_array_equal(one, rows[k])
+        # The first after-context frame as a key: the row make_window wrote for it.
+        ref = w.canvas[w.gap[0] - 1, : 4 * layout.num_joints].reshape(-1, 4).astype(np.float64)
+        key = key_rows(r[k, c : c + 1], g[k, c : c + 1], Rigid(w.xf.rot, w.xf.pos), ref)
+        np.testing.assert_allclose(key[0], w.canvas[w.gap[1]], atol=1e-5)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_training_window_is_make_window_and_the_true_gap(walk, flip):
+    """training.data.cut_window: the canvas, mask and reference positions of make_window; the
+    target's gap rows the real frames encoded in that window's frame, their signs continuing
+    from the last frame before the gap."""
+    from dmin.motion.canonical import apply
+    from dmin.training.data import cut_window
+
+    m, layout = walk
+    c = layout.context
+    lrot = _flip_signs(m.lrot, 2) if flip else m.lrot
+    gpos = fk(lrot, m.lpos, layout.parents)[1]
+    for a, n in ((0, 30), (50, 1), (100, 90), (37, 12)):
+        b = a + c + n
+        w = make_window(lrot[a : a + c], m.lpos[a : a + c], lrot[b : b + c], m.lpos[b : b + c], n, layout)
+        canvas, target, mask, ref_lpos = cut_window(lrot, m.lpos, gpos, a, n, layout)
+        np.testing.assert_allclose(canvas, w.canvas, atol=1e-5)
+        np.testing.assert_array_equal(mask, w.mask)
+        np.testing.assert_allclose(ref_lpos, w.ref_lpos, atol=1e-9)
+        lr, lp = apply(lrot[a:b], m.lpos[a:b], w.xf)
+        s, e = w.gap
+        np.testing.assert_allclose(target[s:e], encode(lr, lp, layout, ref=c - 1)[c:], atol=1e-5)
+        np.testing.assert_array_equal(np.delete(target, np.s_[s:e], 0), np.delete(canvas, np.s_[s:e], 0))

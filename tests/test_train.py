@@ -134,20 +134,25 @@ def test_tiny_train_export_serve(cache, tmp_path):
         np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
 
 
-def test_fast_window_equals_cut_window(cache):
-    """The training sampler's FK-free window is the service's canonical window."""
+def test_sampler_window_is_the_services(cache):
+    """The sampler's window, from the float32 cache and its world positions computed once, has
+    the context rows make_window builds for the service (tests/test_image.py: the plain version)."""
     from dmin.motion.dataset import load_cache
-    from dmin.motion.image import Layout
-    from dmin.training.data import WindowSampler, cut_window, fast_window
+    from dmin.motion.image import Layout, make_window
+    from dmin.training.data import WindowSampler, cut_window
 
     c = load_cache(cache)
     layout = Layout.from_skeleton(c.names, c.parents, c.offsets)
     sampler = WindowSampler(c.lrot, c.lpos, c.clip_start, c.clip_len, layout, seed=3)
+    k = layout.context
     for n in (1, 17, sampler.max_gap):
         s, need = sampler.draw(n)
         lr, lp = c.lrot[s : s + need].astype(float), c.lpos[s : s + need].astype(float)
-        for a, b in zip(cut_window(lr, lp, 0, n, layout), fast_window(c.lrot, c.lpos, sampler.gpos, s, n, layout), strict=True):
-            np.testing.assert_allclose(a, b, atol=1e-3)
+        w = make_window(lr[:k], lp[:k], lr[k + n :], lp[k + n :], n, layout)
+        canvas, _, mask, ref_lpos = cut_window(c.lrot, c.lpos, sampler.gpos, s, n, layout)
+        np.testing.assert_allclose(canvas, w.canvas, atol=1e-3)
+        np.testing.assert_array_equal(mask, w.mask)
+        np.testing.assert_allclose(ref_lpos, w.ref_lpos, atol=1e-3)
 
 
 @pytest.fixture(scope="module")

@@ -1,11 +1,11 @@
-"""Training windows cut from the dataset cache, built with the same numpy code as the service.
+"""Training windows cut from the dataset cache, built by the service's window builder.
 
 A window is ``context`` frames, a gap of n frames and ``context`` frames, canonicalised at the
-last frame before the gap (:func:`motion.image.make_window`). The sampler draws clips in
-proportion to the number of windows they hold, so long takes are not under-sampled; with source
-weights, it first draws a source with its given probability, then a clip of that source in
-proportion to its windows. Each window carries its clip's ``present`` mask (which joints are
-real, :mod:`motion.dataset`), so that the losses can skip the joints a rig mapping invented.
+last frame before the gap (:func:`cut_window`). The sampler draws clips in proportion to the
+number of windows they hold, so long takes are not under-sampled; with source weights, it first
+draws a source with its given probability, then a clip of that source in proportion to its
+windows. Each window carries its clip's ``present`` mask (which joints are real,
+:mod:`motion.dataset`), so that the losses can skip the joints a rig mapping invented.
 Augmentations (:mod:`training.augment`, each off by default) act on a window's raw frames.
 """
 
@@ -14,9 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from dmin.motion import quat
-from dmin.motion.canonical import canonicalize
-from dmin.motion.image import Layout, add_keys, add_root_path, encode, place
+from dmin.motion.canonical import apply
+from dmin.motion.fast_image import canonical_rows
+from dmin.motion.image import Layout, add_keys, add_root_path, place
 from dmin.motion.kinematics import fk
 from dmin.training.augment import Mirror, span, speed_window
 
@@ -116,53 +116,28 @@ def gap_lengths(rng: np.random.Generator, size: int, max_gap: int, short: int = 
     return np.where(rng.random(size) < p_short, n_short, n_long)
 
 
-def cut_window(lrot: Array, lpos: Array, start: int, n: int, layout: Layout) -> tuple[Array, Array, Array, Array]:
-    """Frames [start, start + 2C + n) of a clip -> (motion canvas, target canvas, mask, ref_lpos)."""
-    c = layout.context
-    stop = start + 2 * c + n
-    lr, lp, _ = canonicalize(lrot[start:stop], lpos[start:stop], np.asarray(layout.parents), c - 1, layout.root, layout.hips)
-    img = encode(lr, lp, layout, ref=c - 1)
-    canvas, mask, (s, e) = place(img[:c], img[c + n :], n, layout.canvas)
-    target = canvas.copy()
-    target[s:e] = img[c : c + n]
-    return canvas, target, mask, lp[c - 1]
-
-
-def fast_window(
+def cut_window(
     lrot: Array, lpos: Array, gpos: Array, start: int, n: int, layout: Layout, yaw: float = 0.0
 ) -> tuple[Array, Array, Array, Array]:
-    """:func:`cut_window` without per-window FK, for the training loop.
+    """Frames [start, start + 2C + n) -> (motion canvas (T, D), target canvas (T, D), mask
+    (T, 3), ref_lpos (J, 3)).
 
-    Canonicalising only moves joint 0 rigidly, so the image of a window is the clip's
-    precomputed world positions (gpos (N, J, 3)) and local rotations under one rotation about
-    the up axis. Must equal cut_window (tested). ``yaw`` (radians) turns the canonical window
-    about the up axis (the heading-jitter augmentation).
+    lrot (N, J, 4), lpos (N, J, 3), gpos (N, J, 3): local rotations, local and world positions
+    of all frames (the sampler's FK, done once). The canvas is the service's
+    (:func:`dmin.motion.fast_image.canonical_rows`, equal to
+    :func:`dmin.motion.image.make_window`); the target's gap rows are the real frames in that
+    window's frame. ``yaw`` (radians) turns the canonical window about the up axis (the
+    heading-jitter augmentation).
     """
     c = layout.context
     stop = start + 2 * c + n
-    r = start + c - 1
-    g_ref = gpos[r].astype(np.float64)
-    left = g_ref[layout.hips[0]] - g_ref[layout.hips[1]]
-    fwd = np.array([-left[2], 0.0, left[0]])  # cross(left, up) on the ground plane
-    rot = quat.from_angle_axis(np.arctan2(fwd[2], fwd[0]) + yaw, np.array([0.0, 1.0, 0.0]))
-    ground = g_ref[layout.root].copy()
-    ground[1] = 0.0
-    q = lrot[start:stop].astype(np.float64)
-    q[:, 0] = quat.mul(rot, q[:, 0])
-    q = q * np.where(q[c - 1 : c, :, :1] < 0.0, -1.0, 1.0)
-    # make_window unrolls the after-context straight from the last frame before the gap (the
-    # gap frames are unknown there); do the same so that training sees the service's signs.
-    flip = np.sum(q[c + n] * q[c - 1], axis=-1) < 0.0
-    q[c + n :, flip] *= -1.0
-    cols = [layout.root, *layout.leg_joints]
-    pos = quat.mul_vec(rot, gpos[start:stop][:, cols].astype(np.float64) - ground)
-    L = stop - start
-    img = np.concatenate([q.reshape(L, -1), pos.reshape(L, -1)], axis=-1).astype(np.float32)
+    g = gpos[start:stop][:, layout.image_joints].astype(np.float64)
+    img, xf = canonical_rows(lrot[start:stop], g, layout, c - 1, gap=(c, c + n), yaw=yaw)
     canvas, mask, (s, e) = place(img[:c], img[c + n :], n, layout.canvas)
     target = canvas.copy()
     target[s:e] = img[c : c + n]
-    ref_lpos = lpos[r].astype(np.float64).copy()
-    ref_lpos[0] = quat.mul_vec(rot, ref_lpos[0] - ground)
+    r = start + c - 1
+    ref_lpos = apply(lrot[r : r + 1], lpos[r : r + 1].astype(np.float64), xf)[1][0]
     return canvas, target, mask, ref_lpos
 
 
@@ -270,7 +245,7 @@ class WindowSampler:
         lrot, lpos, gpos, start, present = self.frames(n)
         aug = self.augment
         yaw = float(np.deg2rad(self.rng.uniform(-aug.yaw_deg, aug.yaw_deg))) if aug.yaw_deg > 0 else 0.0
-        return (*fast_window(lrot, lpos, gpos, start, n, self.layout, yaw), present)
+        return (*cut_window(lrot, lpos, gpos, start, n, self.layout, yaw), present)
 
     def sample(self, batch: int, gaps: Array | None = None, plain: bool = False) -> Batch:
         """``batch`` windows (gaps drawn unless given), conditioned (:class:`Conditioning`)

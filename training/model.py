@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
+from dmin.motion.image import AIN_CLASSES, CONTEXT
 from torch import Tensor, nn
 
 
@@ -48,9 +49,9 @@ class GeneratorConfig:
 @dataclass
 class AINConfig:
     width: int = 115
-    context: int = 20  # rows: 10 before + 10 after
+    context: int = 2 * CONTEXT  # rows: the context before the gap, then after it
     channels: int = 64
-    classes: tuple[int, ...] = (5, 25, 45, 65, 85)
+    classes: tuple[int, ...] = AIN_CLASSES
 
 
 def _act(swish: bool) -> nn.Module:
