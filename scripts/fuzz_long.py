@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         try:
             test()
-        except Exception as exc:  # noqa: BLE001 - reported, the run fails
+        except Exception as exc:
             sys.stdout.write(f"FAIL {name}: {exc!r}\n")
             failed = True
         dt = time.perf_counter() - t0

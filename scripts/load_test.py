@@ -140,7 +140,7 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
                     r = c.post(path, content=content, headers=headers)
                     good = r.status_code == 200 and b'"error"' not in r.content
                     why = f"{name}: {r.status_code} {r.text[:200]}"
-                except Exception as exc:  # noqa: BLE001 - counted as an error
+                except Exception as exc:
                     good, why = False, f"{name}: {exc!r}"
                 with lock:
                     (lat[name].append(time.perf_counter() - t0) if good else errors.append(why))
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
                         r = c.post(path, **kw) if kw else c.get(path)
                         good = ok(name, r)
                         why = f"{name}: {r.status_code} {r.text[:200]}"
-                    except Exception as exc:  # noqa: BLE001 - counted as an error
+                    except Exception as exc:
                         good, why = False, f"{name}: {exc!r}"
                     dt = time.perf_counter() - t0
                     if phase["measure"]:

@@ -39,7 +39,7 @@ FEET_HANDS = ("Foot_L", "Toes_L", "Foot_R", "Toes_R", "Hand_L", "Hand_R")
 TOL_CM = 0.01
 
 
-def _load(name: str):  # noqa: ANN202 - a module loaded by path, without the bpy package __init__
+def _load(name: str):
     spec = importlib.util.spec_from_file_location(f"dmin_blender_{name}", ADDON / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -66,7 +66,7 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, *args: object) -> None:
         pass
 
-    def do_POST(self) -> None:  # noqa: N802 - http.server's spelling
+    def do_POST(self) -> None:
         body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
         if self.headers.get("Authorization") != "Bearer s3cret":
             self._send(401, {"error": {"code": "unauthorized", "message": "missing or wrong bearer token",
@@ -74,7 +74,7 @@ class _Handler(BaseHTTPRequestHandler):
         else:
             self._send(200, {"echo": body})
 
-    def do_GET(self) -> None:  # noqa: N802
+    def do_GET(self) -> None:
         self._send(502, b"<html>bad gateway</html>")
 
     def _send(self, status: int, obj: object) -> None:
@@ -113,7 +113,7 @@ class _FakeService(BaseHTTPRequestHandler):
     def log_message(self, *args: object) -> None:
         pass
 
-    def do_POST(self) -> None:  # noqa: N802 - http.server's spelling
+    def do_POST(self) -> None:
         body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
         self.server.seen.append((self.path, self.headers.get("Authorization"), body))  # type: ignore[attr-defined]
         status, obj = self.server.answers[self.path]  # type: ignore[attr-defined]
@@ -219,7 +219,7 @@ def blender_python() -> str:
 
 
 @pytest.fixture(scope="module")
-def service(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+def service(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory):
     log = tmp_path_factory.mktemp("blender-server") / "server.log"
     with live_server(onnx_pair[0], onnx_pair[1], log, token="t0ken") as base:
         yield base

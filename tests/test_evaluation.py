@@ -272,7 +272,7 @@ def test_methods_cannot_see_the_gap() -> None:
     w = benchmark.extract_windows(cache, benchmark.TEST, ROLES)
     seen = {}
 
-    def peek(lrot, lpos, gap):  # noqa: ANN001, ANN202
+    def peek(lrot, lpos, gap):
         seen["gap"] = lrot[:, gap].copy()
         return lrot[:, gap], lpos[:, gap]  # "copy the ground truth": must score like a hold
 
@@ -283,7 +283,7 @@ def test_methods_cannot_see_the_gap() -> None:
     assert res.metrics["peek"]["L2Q"] == pytest.approx(res.metrics["zero-velocity"]["L2Q"])
 
 
-def test_train_stats_and_cache(tmp_path) -> None:  # noqa: ANN001
+def test_train_stats_and_cache(tmp_path) -> None:
     cache = fake_cache([65, 105, 70], [0, 0, 2])
     st = benchmark.compute_train_stats(cache, ROLES, batch_size=2, progress=False, fingerprint="x")
     assert st.n_windows == 3
@@ -413,7 +413,7 @@ def _bandai_like_cache(n_clips: int = 6) -> SimpleNamespace:
     )
 
 
-def _args(**kw) -> argparse.Namespace:  # noqa: ANN003
+def _args(**kw) -> argparse.Namespace:
     base = dict(
         cache=None,
         gaps="5,15",
@@ -433,7 +433,7 @@ def _args(**kw) -> argparse.Namespace:  # noqa: ANN003
     return argparse.Namespace(**base)
 
 
-def test_cli_baselines(tmp_path, monkeypatch, capsys) -> None:  # noqa: ANN001
+def test_cli_baselines(tmp_path, monkeypatch, capsys) -> None:
     from dmin.evaluation import cli
 
     cache = _bandai_like_cache()
@@ -456,7 +456,7 @@ def test_cli_baselines(tmp_path, monkeypatch, capsys) -> None:  # noqa: ANN001
     assert "test windows:" in capsys.readouterr().out
 
 
-def test_cli_ain_baseline_only(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+def test_cli_ain_baseline_only(tmp_path, monkeypatch) -> None:
     from dmin.evaluation import cli
 
     cache = _bandai_like_cache()
@@ -468,7 +468,7 @@ def test_cli_ain_baseline_only(tmp_path, monkeypatch) -> None:  # noqa: ANN001
     assert set(rep["ain"]["results"]) == {"distance/speed heuristic"}
 
 
-def test_cli_requires_cache(monkeypatch) -> None:  # noqa: ANN001
+def test_cli_requires_cache(monkeypatch) -> None:
     from dmin.evaluation import cli
 
     monkeypatch.delenv("DMIN_CACHE", raising=False)
@@ -477,7 +477,7 @@ def test_cli_requires_cache(monkeypatch) -> None:  # noqa: ANN001
 
 def _identity_onnx(
     path, layout, inputs: list[str], output: str, meta: dict[str, str], classes: int = 0
-) -> None:  # noqa: ANN001
+) -> None:
     """A stand-in model: the generator returns its input; the AIN returns a constant."""
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper
@@ -512,7 +512,7 @@ def _identity_onnx(
     onnx.save(model, str(path))
 
 
-def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:
     pytest.importorskip("onnxruntime")
     image = pytest.importorskip("dmin.motion.image")
     from dmin.evaluation import cli
@@ -541,7 +541,7 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:  # noqa: ANN
     import dmin.ik
     import dmin.ik.fix as real_fix
 
-    def fix_legs(lrot, lpos, parents, legs, targets, before, after):  # noqa: ANN001, ANN202
+    def fix_legs(lrot, lpos, parents, legs, targets, before, after):
         calls.append((lrot.shape, targets.shape, legs.chains, before.shape, after.shape))
         return lrot, {}
 
@@ -629,7 +629,7 @@ def test_ratio_table() -> None:
     assert "| foot_skate | **1.500** |" in md and "| L2P | 0.250 |" in md
 
 
-def test_cli_reports_every_group(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+def test_cli_reports_every_group(tmp_path, monkeypatch) -> None:
     pytest.importorskip("onnxruntime")
     image = pytest.importorskip("dmin.motion.image")
     from dmin.evaluation import cli

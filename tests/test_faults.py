@@ -223,7 +223,7 @@ def test_sigterm_under_load_drops_nothing(
                     status, payload = _read_response(sock)
                     ok = status == 200 and all("error" not in x for x in json.loads(payload)["results"])
                     results[i] = ok or status
-            except Exception as exc:  # noqa: BLE001 - recorded, asserted below
+            except Exception as exc:
                 results[i] = repr(exc)
             finally:
                 continued[i].set()

@@ -32,7 +32,7 @@ def test_render_data(onnx_pair: tuple[Path, Path]) -> None:
     assert np.abs(d.positions["interp"][6:18] - d.positions["dmin"][6:18]).max() > 1e-3
 
 
-def _counts(frame) -> tuple[int, int, int]:  # noqa: ANN001 - a PIL image
+def _counts(frame) -> tuple[int, int, int]:
     a = np.asarray(frame.convert("RGB")).astype(int)
     r, g, b = a[..., 0], a[..., 1], a[..., 2]
     orange = int(((r > 200) & (g > 90) & (g < 160) & (b < 80)).sum())

@@ -79,7 +79,7 @@ def model_names(client: TestClient) -> list[str]:
     return client.get("/model").json()["layout"]["names"]
 
 
-def _error(r, status: int, code: str) -> dict:  # noqa: ANN001
+def _error(r, status: int, code: str) -> dict:
     assert r.status_code == status, r.text
     body = r.json()
     assert set(body) == {"error"} and {"code", "message", "details", "request_id"} <= set(body["error"])

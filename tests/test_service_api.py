@@ -36,7 +36,7 @@ def client(onnx_pair: tuple[Path, Path]) -> Iterator[TestClient]:
         yield c
 
 
-def _error(r, status: int, code: str | None = None) -> dict:  # noqa: ANN001
+def _error(r, status: int, code: str | None = None) -> dict:
     assert r.status_code == status, r.text
     body = r.json()
     assert set(body) == {"error"} and {"code", "message", "details", "request_id"} <= set(body["error"])
@@ -349,7 +349,7 @@ def test_fault_is_500_with_request_id_and_server_survives(
 ) -> None:
     pipeline = client.app.state.dmin.pipeline
 
-    def boom(items):  # noqa: ANN001, ANN202
+    def boom(items):
         raise RuntimeError("simulated fault")
 
     monkeypatch.setattr(pipeline, "_run_generator", boom)
@@ -492,7 +492,7 @@ def test_large_bodies_are_parsed_off_the_event_loop(client: TestClient, monkeypa
     seen: list[str] = []
     real = body.run_cpu
 
-    async def spy(fn, *args, **kw):  # noqa: ANN001, ANN002, ANN003, ANN202
+    async def spy(fn, *args, **kw):
         seen.append(getattr(fn, "__name__", "?"))
         return await real(fn, *args, **kw)
 

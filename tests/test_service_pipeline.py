@@ -84,7 +84,7 @@ def test_codec_writes_like_write_bvh(path: str) -> None:
         (lambda t: t.replace("\n", "\n\n").replace("HIERARCHY\n\n", "HIERARCHY\n"), None),
     ],
 )
-def test_codec_bad_frames_go_to_read_bvh(mutate, line) -> None:  # noqa: ANN001
+def test_codec_bad_frames_go_to_read_bvh(mutate, line) -> None:
     codec = BVHCodec()
     codec.read(WALK, BVHLimits())  # cache the header
     bad = mutate(WALK)
@@ -392,7 +392,7 @@ def test_scaled_skeleton_gives_a_scaled_transition(pipeline: Pipeline) -> None:
     """A character twice the size: the root path scales, the rotations stay (uniform scale)."""
     a, b = parse_bvh(WALK), parse_bvh(WAVE)
 
-    def big(m):  # noqa: ANN001, ANN202
+    def big(m):
         m2 = m.with_frames(m.lrot, m.lpos * 2.0)
         m2.offsets = m.offsets * 2.0
         return BVHClip(bvh=write_bvh(m2))
@@ -745,7 +745,7 @@ def test_far_and_huge_coordinates_are_422(pipeline: Pipeline) -> None:
     number and the limit, never a 500 or a 200 with nulls; the interpolation takes 1 km."""
     a, b = parse_bvh(WALK), parse_bvh(WAVE)
 
-    def moved(m, dx: float, frame: int | None = None):  # noqa: ANN001, ANN202
+    def moved(m, dx: float, frame: int | None = None):
         lpos = m.lpos.copy()
         j = m.names.index("Hips")
         if frame is None:

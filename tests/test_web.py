@@ -94,7 +94,7 @@ def test_page_bvh_code_matches_the_motion_core(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def client(onnx_pair: tuple[Path, Path]):  # noqa: ANN201
+def client(onnx_pair: tuple[Path, Path]):
     settings = Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], api_token="tok", warmup=False)
     with TestClient(create_app(settings), raise_server_exceptions=False) as c:
         yield c

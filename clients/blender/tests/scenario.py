@@ -73,8 +73,8 @@ class FakeLayout:
         self.drawn.append(f"label:{text}")
 
 
-def draw_panel(ui) -> list[str]:  # noqa: ANN001 - the add-on's ui module
-    DMIN_PT_panel = ui.DMIN_PT_panel  # noqa: N806 - a class
+def draw_panel(ui) -> list[str]:
+    DMIN_PT_panel = ui.DMIN_PT_panel
     assert DMIN_PT_panel.poll(bpy.context)
     drawn: list[str] = []
     # A Panel cannot be instantiated outside Blender's UI: call its draw on a stand-in.
@@ -216,7 +216,7 @@ def main() -> int:
     calls = []
     real = client.request
 
-    def recording(method, base_url, path, body=None, token=None, timeout=120.0):  # noqa: ANN001, ANN202
+    def recording(method, base_url, path, body=None, token=None, timeout=120.0):
         answer = real(method, base_url, path, body, token, timeout)
         calls.append({"method": method, "path": path, "body": body, "answer": answer})
         return answer
