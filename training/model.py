@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
-from dmin.motion.image import AIN_CLASSES, CONTEXT
+from dmin.motion.image import AIN_CLASSES, CANVAS, CONTEXT
 from torch import Tensor, nn
 
 
@@ -28,7 +28,7 @@ from torch import Tensor, nn
 class GeneratorConfig:
     width: int = 115  # D, image columns
     num_joints: int = 22
-    canvas: int = 112
+    canvas: int = CANVAS
     # The shipped 1.1.0 widths (32/64/96/96/96): sized for the service's batch-1 forward-pass
     # target on one CPU core (docs/benchmarks.md, "Service speed").
     channels: int = 32  # hourglass width at full resolution
