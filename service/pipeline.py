@@ -271,23 +271,15 @@ class Pipeline:
     ) -> None:
         """Everything after the generator, up to each item's answer (or error), into
         ``results`` at the item's index."""
-        made = stage("decode", sized, lambda todo: self._make(todo, generated))
-        decoded = [m for m in made if isinstance(m, Decoded)]
+        made: list[Made] = stage("decode", [s for s in sized if not _generates(s)], each(self._slerp))
+        decoded = stage("decode", [s for s in sized if _generates(s)], lambda todo: self._decode(todo, generated))
+        stage("decode", [d for d in decoded if d.sized.parsed.cond is not None and d.sized.parsed.cond.has_path], each(self._follow_path))
         if self.inplace:
             stage("decode", decoded, self._gate)
         stage("ik", [d for d in decoded if d.sized.parsed.req.ik], self._ik)
         stage("output", decoded, each(self._to_clip))
-        answers = {
-            job.index: a
-            for job, a in stage(
-                "output",
-                made,
-                lambda todo: [
-                    a if isinstance(a, Exception) else (m.job, a)
-                    for m, a in zip(todo, self.respond.answers(todo, self._root), strict=True)
-                ],
-            )
-        }
+        done = sorted([*made, *decoded], key=lambda m: m.job.index)
+        answers = dict(stage("output", done, self._answers))
         for it in items:
             job = it.job
             out: Result
@@ -306,30 +298,27 @@ class Pipeline:
                 except Exception:  # the caller's hook; the result stands
                     log.exception("on_result failed for item %d", job.index)
 
+    def _answers(self, items: list[Made]) -> list[tuple[int, Answer] | Exception]:
+        """(job index, answer) of each item (service.respond)."""
+        got = self.respond.answers(items, self._root)
+        return [a if isinstance(a, Exception) else (m.job.index, a) for m, a in zip(items, got, strict=True)]
+
     # ------------------------------------------------------------------ decode, IK
-    def _make(self, items: list[Sized], generated: Generated) -> list[Made | Exception]:
-        """Each item's transition frames: the Interp baseline, or the generator's output decoded
-        (one pass per gap length)."""
-        got: dict[int, Made | Exception] = {}
-        for s in items:
-            if not _generates(s):
-                got[id(s)] = each(self._slerp)([s])[0]
-        dmin = [s for s in items if _generates(s)]
-        for group in group_by(dmin, lambda s: s.n).values():
+    def _decode(self, items: list[Sized], generated: Generated) -> list[Decoded | Exception]:
+        """The generator's outputs as transitions, one pass per gap length."""
+        assert self.engine is not None  # generated items need an engine
+        got: dict[int, Decoded | Exception] = {}
+        for group in group_by(items, lambda s: s.n).values():
             try:
-                assert self.engine is not None  # generated items need an engine
                 fits = [s.model for s in group]
                 imgs = np.stack([o[a:b] for o, (a, b) in (generated[id(s)] for s in group)])
                 xf = Rigid(np.stack([f.window.xf.rot for f in fits]), np.stack([f.window.xf.pos for f in fits]))
-                lrot, lpos, legs = decode_batch(
-                    imgs, self.engine.layout, np.stack([f.window.ref_lpos for f in fits]), xf, np.array([f.match.scale for f in fits])
-                )
+                ref = np.stack([f.window.ref_lpos for f in fits])
+                lrot, lpos, legs = decode_batch(imgs, self.engine.layout, ref, xf, np.array([f.match.scale for f in fits]))
             except Exception as exc:  # fails this group only
                 got.update((id(s), exc) for s in group)
                 continue
-            for k, s in enumerate(group):
-                d = Decoded(s, lrot[k], lpos[k], legs=legs[k])
-                got[id(s)] = each(self._follow_path)([d])[0] if s.parsed.cond is not None and s.parsed.cond.has_path else d
+            got.update((id(s), Decoded(s, lrot[k], lpos[k], legs=legs[k])) for k, s in enumerate(group))
         return [got[id(s)] for s in items]
 
     def _slerp(self, s: Sized) -> Made:
