@@ -35,6 +35,7 @@ from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
 from dmin.motion.interp import interpolate_keys
 from dmin.motion.kinematics import ancestors, subset_parents, with_ancestors
+from dmin.motion.skeleton import leg_length
 
 Array = np.ndarray
 
@@ -301,12 +302,9 @@ def _model_rig(names: tuple[str, ...], parents: tuple[int, ...], offsets: tuple,
 
 
 def _leg_length(pos: dict[str, Array]) -> float:
-    """Mean over the two legs of |knee - hip| + |ankle - knee|; pos: role -> (..., 3)."""
-    total = 0.0
-    for s in SIDES:
-        a, b, c = pos[f"upper_leg_{s}"], pos[f"lower_leg_{s}"], pos[f"foot_{s}"]
-        total += float(np.linalg.norm(b - a) + np.linalg.norm(c - b))
-    return total / 2.0
+    """:func:`motion.skeleton.leg_length` of world positions; pos: role -> (3,)."""
+    joints = np.array([[pos[f"{r}_{s}"] for r in ("upper_leg", "lower_leg", "foot")] for s in SIDES])  # (2, 3, 3)
+    return float(leg_length(np.diff(joints, axis=1)))
 
 
 # --------------------------------------------------------------------------- mapping
