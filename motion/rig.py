@@ -30,7 +30,7 @@ from functools import lru_cache
 
 import numpy as np
 from dmin.motion import quat, rotmat
-from dmin.motion.clip import Motion
+from dmin.motion.clip import FPS_RTOL, Motion
 from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
 from dmin.motion.interp import interpolate_keys
@@ -630,7 +630,7 @@ def retarget_clip(m: Motion, layout: Layout, fps: float = 30.0, joint_map: dict[
     model = model_rig(layout.names, layout.parents, layout.offsets, layout.root)
     rig = map_rig(list(m.names), m.parents, model, joint_map)
     lrot, lpos = m.lrot, m.lpos
-    if abs(m.fps - fps) > 1e-3 * fps:
+    if abs(m.fps - fps) > FPS_RTOL * fps:
         at = np.arange(0.0, m.num_frames - 1 + 1e-9, m.fps / fps)
         lrot, lpos = resample(lrot, lpos, at)
     pos_ok = np.array([m.has_positions(j) for j in range(m.num_joints)])

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.clip import Motion
+from dmin.motion.clip import FPS_RTOL, Motion
 from dmin.motion.image import Layout
 from dmin.motion.kinematics import ancestors
 from dmin.motion.resample import frame_count, resample
@@ -29,7 +29,7 @@ from dmin.motion.rig import (
     model_rig,
     same_rest_pose,
 )
-from dmin.service.clips import FPS_RTOL, Match, leg_scale, match_skeleton
+from dmin.service.clips import Match, leg_scale, match_skeleton
 from dmin.service.conditions import Conditions, through_keys
 from dmin.service.errors import APIError
 
