@@ -97,7 +97,6 @@ def parse_clip(clip: BVHClip | dict[str, Any] | Motion, which: str, limits: Clip
         m = clip
     elif isinstance(clip, BVHClip):
         try:
-            # parse_bvh: request text is never taken for a path (read_bvh would).
             m = parse_bvh(clip.bvh, limits.bvh()) if clip.bvh.strip() else _empty(which)
         except BVHError as exc:
             raise bvh_error(which, exc) from None

@@ -19,13 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from dmin.motion.image import MASK_CHANNELS, Layout
+from dmin.motion.image import AIN_CLASSES, MASK_CHANNELS, Layout
 
 log = logging.getLogger(__name__)
 
 Array = np.ndarray
 
-DEFAULT_CLASSES = [5, 25, 45, 65, 85]
 DEFAULT_FPS = 30.0
 SPLIT_BATCH = 8  # explicit batches from this size are split across threads
 
@@ -135,7 +134,7 @@ class Engine:
             ain_layout = Layout.from_json(ameta["dmin.layout"])
             if ain_layout.names != self.layout.names or ain_layout.parents != self.layout.parents:
                 raise ModelLoadError("the AIN and the generator were exported for different skeletons")
-        classes = _json_meta(ameta, "dmin.classes") or DEFAULT_CLASSES
+        classes = _json_meta(ameta, "dmin.classes") or list(AIN_CLASSES)
         self.classes = [int(c) for c in classes]
         config = _json_meta(gmeta, "dmin.config")
         layout_d = _json_meta(gmeta, "dmin.layout")

@@ -24,6 +24,7 @@ from typing import Any, TypeAlias
 
 import numpy as np
 from dmin.motion.canonical import Rigid
+from dmin.motion.image import CONTEXT, MAX_GAP
 from dmin.service import conditions, inplace, rigs
 from dmin.service.bvhcodec import BVHCodec
 from dmin.service.clips import BatchLedger, ClipLimits
@@ -51,7 +52,6 @@ log = logging.getLogger(__name__)
 Array = np.ndarray
 Result: TypeAlias = Answer | APIError | InternalError
 
-_DEFAULT_CONTEXT = 10
 # Explicit batches of PIPELINE_MIN items or more run as a pipeline of chunks (Pipeline._chunks):
 # a small first chunk, so that the first forward pass starts early, then chunks of about
 # PIPELINE_CHUNK. Every chunk pays the numpy calls' fixed cost, so a few chunks beat both one
@@ -85,11 +85,11 @@ class Pipeline:
     ) -> None:
         self.engine = engine
         self.limits = limits or ClipLimits()
-        model_max = engine.max_gap if engine is not None else 90
+        model_max = engine.max_gap if engine is not None else MAX_GAP
         self.max_gap = min(max_gap or model_max, model_max)
         self.on_stage = on_stage  # callable(stage, seconds) for the metrics
         self.codec = codec or BVHCodec()
-        self.context = engine.layout.context if engine is not None else _DEFAULT_CONTEXT
+        self.context = engine.layout.context if engine is not None else CONTEXT
         self.model_fps = engine.fps if engine is not None else rigs.DEFAULT_FPS
         self.inplace = inplace  # service.inplace: standing pairs keep their legs still
         self.intake = Intake(self.codec, self.limits, self.context, self.model_fps, self.max_gap)
