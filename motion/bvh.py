@@ -412,15 +412,31 @@ def _channel_list(toks: _Tokens, line: int, joint: str) -> tuple[str, ...]:
     return tuple(names)
 
 
+# Blocks longer than this are read in slices cut at line ends: np.loadtxt holds the GIL for as
+# long as its input is long, and a server's event loop would wait that long behind one request.
+_SLICE_CHARS = 1 << 18
+
+
 def load_values(block: str, num_frames: int, num_channels: int) -> Array | None:
     """The (F, C) numbers of a motion block (``np.loadtxt``, C speed), or None when the block is
     not exactly that many finite numbers; :func:`parse_bvh` then says what is wrong."""
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "input contained no data": the shape check says it
-            values = np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
-    except ValueError:
-        return None
+    parts: list[Array] = []
+    pos, n = 0, len(block)
+    while pos < n:
+        end = block.find("\n", pos + _SLICE_CHARS)
+        end = n if end < 0 else end
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # "input contained no data": the shape check says it
+                part = np.loadtxt(io.StringIO(block[pos:end]), dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:
+            return None
+        if part.size:  # a slice of blank lines reads as (0, 0)
+            if part.shape[1] != num_channels:
+                return None
+            parts.append(part)
+        pos = end + 1
+    values = np.concatenate(parts) if parts else np.zeros((0, num_channels))
     if values.shape != (num_frames, num_channels) or not np.isfinite(values).all():
         return None
     return values

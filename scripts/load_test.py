@@ -145,16 +145,6 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
                 with lock:
                     (lat[name].append(time.perf_counter() - t0) if good else errors.append(why))
 
-    def probe() -> None:
-        with httpx.Client(base_url=base, timeout=30) as c:
-            while not stop_at["probe"]:
-                t0 = time.perf_counter()
-                r = c.get("/health")
-                dt = time.perf_counter() - t0
-                if r.status_code == 200:
-                    health.append(dt)
-                time.sleep(max(0.0, 0.01 - dt))
-
     warm = [threading.Thread(target=light, args=(i,), daemon=True) for i in range(2)]
     for t in warm:
         t.start()
@@ -165,8 +155,11 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     time.sleep(1.0)
     rss_warm = rss_mb(pid)
 
-    prober = threading.Thread(target=probe, daemon=True)
-    prober.start()
+    # The probe runs in its own process: in this one it would wait for the GIL behind the
+    # clients' threads, and its numbers would be the client's, not the server's.
+    prober = subprocess.Popen(
+        [sys.executable, __file__, "--probe", base, "--seconds", str(args.seconds)], stdout=subprocess.PIPE
+    )
     threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(args.concurrency)]
     t0 = time.perf_counter()
     for t in threads:
@@ -178,8 +171,8 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     stop_at["heavy"] = True
     for t in threads:
         t.join(130)
-    stop_at["probe"] = True
-    prober.join(30)
+    out, _ = prober.communicate(timeout=60)
+    health.extend(json.loads(out))
     # After the last heavy response: the RSS every half second for 10 s.
     after = []
     t1 = time.perf_counter()
@@ -203,6 +196,21 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     }
 
 
+def probe(base: str, seconds: float) -> list[float]:
+    """GET /health every 10 ms for ``seconds``: the latencies (s) of the 200s."""
+    health: list[float] = []
+    end = time.perf_counter() + seconds
+    with httpx.Client(base_url=base, timeout=30) as c:
+        while time.perf_counter() < end:
+            t0 = time.perf_counter()
+            r = c.get("/health")
+            dt = time.perf_counter() - t0
+            if r.status_code == 200:
+                health.append(dt)
+            time.sleep(max(0.0, 0.01 - dt))
+    return health
+
+
 def ok(name: str, r: httpx.Response) -> bool:
     if r.status_code != 200:
         return False
@@ -221,7 +229,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=float, default=5.0, help="seconds of load before the start RSS")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--heavy", action="store_true", help="the heaviest accepted requests, /health and RSS (above)")
+    ap.add_argument("--probe", metavar="URL", help=argparse.SUPPRESS)  # --heavy's /health prober process
     args = ap.parse_args(argv)
+    if args.probe:
+        sys.stdout.write(json.dumps(probe(args.probe, args.seconds)))
+        return 0
 
     port = free_port()
     base = f"http://127.0.0.1:{port}"

@@ -8,6 +8,7 @@ connections; the warm-up inference then runs in a background thread, and ``GET /
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -46,6 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     if settings.malloc_arenas:
         limit_malloc_arenas(settings.malloc_arenas)
+    sys.setswitchinterval(settings.gil_switch_ms / 1000.0)
     state = ServiceState(settings)
 
     @asynccontextmanager

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 from dmin.service.errors import APIError, from_validation_error
-from dmin.service.offload import run_cpu
+from dmin.service.offload import HEAVY_FROM, run_cpu
 from fastapi import Request
 from orjson import loads as _loads
 from pydantic import BaseModel, ValidationError
@@ -50,7 +50,10 @@ def json_depth(body: bytes) -> int:
     and a bracket counts when an even number of quotes precede it."""
     if b"\\" in body and _hides_quotes(body):
         body = body.replace(b"\\\\", b"__").replace(b'\\"', b"__")
-    a = np.frombuffer(body.translate(None, _DROP), dtype=np.uint8)
+    # In slices: one translate of a whole large body would hold the GIL for its length.
+    step = 1 << 18
+    kept = b"".join(body[i : i + step].translate(None, _DROP) for i in range(0, len(body), step))
+    a = np.frombuffer(kept, dtype=np.uint8)
     if a.size == 0:
         return 0
     quote = a == 34
@@ -146,7 +149,7 @@ async def parse_body(request: Request, model: type[M], depth_limit: int) -> M:
     body = await request.body()
     if len(body) < OFF_LOOP_FROM:
         return parse_model(body, model, depth_limit)
-    return await run_cpu(parse_model, body, model, depth_limit)
+    return await run_cpu(parse_model, body, model, depth_limit, heavy=len(body) >= HEAVY_FROM)
 
 
 async def load_body(request: Request, depth_limit: int) -> Any:
@@ -154,7 +157,7 @@ async def load_body(request: Request, depth_limit: int) -> Any:
     body = await request.body()
     if len(body) < OFF_LOOP_FROM:
         return load_json(body, depth_limit)
-    return await run_cpu(load_json, body, depth_limit)
+    return await run_cpu(load_json, body, depth_limit, heavy=len(body) >= HEAVY_FROM)
 
 
 def validate(obj: Any, model: type[M], loc: tuple[str, ...] = ("body",)) -> M:
@@ -256,7 +259,7 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
                     if not isinstance(raw, bytes)
                     else raw.decode("utf-8-sig")
                     if len(raw) < OFF_LOOP_FROM
-                    else await run_cpu(raw.decode, "utf-8-sig")
+                    else await run_cpu(raw.decode, "utf-8-sig", heavy=len(raw) >= HEAVY_FROM)
                 )
             except UnicodeDecodeError:
                 raise APIError(

@@ -8,6 +8,7 @@ fields are listed once, in the dataclass; the routes still declare the pydantic
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,34 @@ def _default(o: Any) -> Any:
 
 def dumps(obj: Any) -> bytes:
     return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY, default=_default)
+
+
+# Strings and arrays from this size are encoded in slices by dumps_sliced.
+_SLICE = 1 << 18
+
+
+def _sliced(v: Any) -> Any:
+    """``v`` with each large str or ndarray in it replaced by an orjson.Fragment encoded slice by
+    slice (dataclasses and dicts are walked; everything else is left to orjson)."""
+    if isinstance(v, str) and len(v) > _SLICE:
+        parts = (orjson.dumps(v[i : i + _SLICE])[1:-1] for i in range(0, len(v), _SLICE))
+        return orjson.Fragment(b'"' + b"".join(parts) + b'"')
+    if isinstance(v, np.ndarray) and v.ndim >= 2 and v.size > _SLICE // 8 and v.flags.c_contiguous:
+        step = max(1, (_SLICE // 8) // max(1, v[0].size))
+        parts = (dumps(v[i : i + step])[1:-1] for i in range(0, len(v), step))
+        return orjson.Fragment(b"[" + b",".join(parts) + b"]")
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _sliced(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, dict):
+        return {k: _sliced(x) for k, x in v.items()}
+    return v
+
+
+def dumps_sliced(obj: Any) -> bytes:
+    """:func:`dumps`, the same bytes, for large responses: one orjson call holds the GIL for as
+    long as its input is large, and the event loop (``/health``) would wait behind it; slices
+    let it in between."""
+    return dumps(_sliced(obj))
 
 
 class JSONBytes(Response):

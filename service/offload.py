@@ -28,10 +28,25 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-async def run_cpu(fn: Callable[..., T], *args: Any) -> T:
-    """``fn(*args)`` in a worker thread, one of at most as many as there are cores."""
+_heavy: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, anyio.Lock] = weakref.WeakKeyDictionary()
+
+# Requests with bodies from this size run their CPU work one at a time (``heavy=True``).
+HEAVY_FROM = 1 << 20
+
+
+async def run_cpu(fn: Callable[..., T], *args: Any, heavy: bool = False) -> T:
+    """``fn(*args)`` in a worker thread, one of at most as many as there are cores. ``heavy``
+    work (a large request's) also waits for the one heavy lane: however many large requests
+    arrive, they hold one thread, and the event loop competes for the GIL with one of them."""
     loop = asyncio.get_running_loop()
     limiter = _limiters.get(loop)
     if limiter is None:
         limiter = _limiters[loop] = anyio.CapacityLimiter(max(1, _cores()))
-    return await anyio.to_thread.run_sync(functools.partial(fn, *args), limiter=limiter)
+    call = functools.partial(fn, *args)
+    if not heavy:
+        return await anyio.to_thread.run_sync(call, limiter=limiter)
+    lane = _heavy.get(loop)
+    if lane is None:
+        lane = _heavy[loop] = anyio.Lock()
+    async with lane:
+        return await anyio.to_thread.run_sync(call, limiter=limiter)

@@ -80,6 +80,12 @@ class Settings(BaseSettings):
     malloc_arenas: int = Field(
         2, ge=0, le=64, description="glibc malloc arenas (M_ARENA_MAX) of the server process; 0: glibc's default"
     )
+    # A worker thread holding the GIL keeps it for up to this long before the event loop gets
+    # a turn: Python's 5 ms default, paid several times per request, is what /health waits
+    # behind while large requests run (docs/security.md, the event-loop guarantee).
+    gil_switch_ms: float = Field(
+        1.0, gt=0, le=100, description="the interpreter's thread switch interval (sys.setswitchinterval), in ms"
+    )
     # Python work (parsing, IK, JSON) holds the GIL, so one process tops out near one core's
     # worth of requests; each worker is a process with its own sessions and its own memory
     # (docs/benchmarks.md, "Service speed").

@@ -671,3 +671,43 @@ def test_parse_hierarchy_alone() -> None:
     np.testing.assert_array_equal(m.offsets, ref.offsets)
     with pytest.raises(BVHError, match="NUL"):
         parse_hierarchy(TINY.split("MOTION")[0].replace("mid", "m\x00id"))
+
+
+@pytest.mark.parametrize("slice_", [1, 5, 17, 1 << 18])
+def test_load_values_in_slices_reads_as_one_call(monkeypatch: pytest.MonkeyPatch, slice_: int) -> None:
+    """Long motion blocks are read in slices cut at line ends (the GIL is let go between them):
+    every block reads as one np.loadtxt call of the whole block does, refusals included."""
+    import io
+    import warnings
+
+    import dmin.motion.bvh as bvh_mod
+
+    def whole(block: str, f: int, c: int) -> np.ndarray | None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                v = np.loadtxt(io.StringIO(block), dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:
+            return None
+        return v if v.shape == (f, c) and np.isfinite(v).all() else None
+
+    monkeypatch.setattr(bvh_mod, "_SLICE_CHARS", slice_)
+    cases = [
+        ("1 2 3\n4 5 6\n7 8 9", 3, 3),
+        ("1 2 3\n\n4 5 6\n   \n7 8 9\n", 3, 3),  # blank lines, a trailing newline
+        ("-0 -0.0 1e-3\n2.5 -7 .5", 2, 3),
+        ("1 2 3\n4 5 6\n7 8", 3, 3),  # a short last line
+        ("1 2\n3 4\n5 6 7", 3, 2),  # a long last line
+        ("1 2 3\n4 nan 6", 2, 3),
+        ("1 2 3\n4 x 6", 2, 3),
+        ("1 2 3\n4 5 6", 3, 3),  # fewer lines than frames
+        ("1\n2\n3\n4", 3, 1),  # more
+        ("", 1, 1),
+    ]
+    for block, f, c in cases:
+        got, want = bvh_mod.load_values(block, f, c), whole(block, f, c)
+        assert (got is None) == (want is None), block
+        if want is not None:
+            assert got is not None
+            np.testing.assert_array_equal(got, want)
+            assert np.array_equal(np.signbit(got), np.signbit(want))

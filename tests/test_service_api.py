@@ -549,6 +549,74 @@ def test_cpu_work_runs_on_at_most_one_thread_per_core() -> None:
     assert 1 <= peak[0] <= offload._cores()
 
 
+def test_heavy_work_runs_one_request_at_a_time() -> None:
+    """service.offload's heavy lane: however many large requests offload work at once, one runs
+    (the event loop then competes for the GIL with one of them); ordinary work is not held."""
+    import threading
+
+    import anyio
+    from dmin.service import offload
+
+    lock = threading.Lock()
+    running, peak = {"heavy": 0, "light": 0, "any": 0}, {"heavy": 0, "light": 0, "any": 0}
+
+    def work(kind: str) -> str:
+        with lock:
+            for k in {kind, "any"}:
+                running[k] += 1
+                peak[k] = max(peak[k], running[k])
+        threading.Event().wait(0.02)  # long enough for the others to pile up if they could
+        with lock:
+            for k in {kind, "any"}:
+                running[k] -= 1
+        return kind
+
+    async def main() -> list[str]:
+        out: list[str] = []
+
+        async def one(kind: str) -> None:
+            out.append(await offload.run_cpu(work, kind, heavy=kind == "heavy"))
+
+        async with anyio.create_task_group() as tg:
+            for k in range(12):
+                tg.start_soon(one, "heavy" if k % 2 else "light")
+        return out
+
+    done = anyio.run(main)
+    assert sorted(done) == ["heavy"] * 6 + ["light"] * 6
+    assert peak["heavy"] == 1
+    assert peak["any"] <= offload._cores()
+
+
+def test_large_requests_skip_the_micro_batcher(client: TestClient) -> None:
+    """A body of offload.HEAVY_FROM bytes or more runs alone in the heavy lane, not through the
+    micro-batcher; the answer is the same."""
+    from dmin.service import offload
+
+    batcher = client.app.state.dmin.batcher
+    n = batcher.items
+    small = client.post("/interpolate", json=BODY)
+    assert small.status_code == 200 and batcher.items == n + 1
+    big = {**BODY, "before": {"bvh": WALK + " " * offload.HEAVY_FROM}}
+    r = client.post("/interpolate", json=big)
+    assert r.status_code == 200 and batcher.items == n + 1
+    assert r.json()["transition"] == small.json()["transition"]
+
+
+def test_gil_switch_interval_is_a_setting(onnx_pair: tuple[Path, Path]) -> None:
+    """DMIN_GIL_SWITCH_MS sets the interpreter's thread switch interval when the app is made."""
+    import sys
+
+    old = sys.getswitchinterval()
+    try:
+        _client(onnx_pair, gil_switch_ms=2.5)
+        assert sys.getswitchinterval() == pytest.approx(0.0025)
+        _client(onnx_pair)
+        assert sys.getswitchinterval() == pytest.approx(Settings().gil_switch_ms / 1000)
+    finally:
+        sys.setswitchinterval(old)
+
+
 def test_batch_size_limit_and_timing(onnx_pair: tuple[Path, Path]) -> None:
     """DMIN_MAX_BATCH_ITEMS items are served, one more is 422; the batch's total time is the
     pipeline's own, within the call's wall time."""

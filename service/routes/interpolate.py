@@ -18,8 +18,8 @@ from dmin.service.body import (
 )
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
 from dmin.service.errors import APIError, ErrorResponse, request_id_of
-from dmin.service.jsonio import JSONBytes, dumps
-from dmin.service.offload import run_cpu
+from dmin.service.jsonio import JSONBytes, dumps, dumps_sliced
+from dmin.service.offload import HEAVY_FROM, run_cpu
 from dmin.service.respond import Answer
 from dmin.service.runner import InternalError
 from dmin.service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
@@ -84,10 +84,15 @@ async def interpolate(
     else:
         raise unsupported_media_type(mt, "application/json or multipart/form-data")
     # Concurrent requests are micro-batched; the CPU work runs in a worker thread, off the event
-    # loop, so /health and other requests keep being served meanwhile.
-    out = (
-        await state.batcher.submit(req) if state.batcher is not None else pipeline.interpolate_batch([req])[0]
-    )
+    # loop, so /health and other requests keep being served meanwhile. A large request gains
+    # nothing from a micro-batch: it runs alone, in the heavy lane (service.offload).
+    heavy = _body_size(request) >= HEAVY_FROM
+    if heavy:
+        out = (await run_cpu(pipeline.interpolate_batch, [req], heavy=True))[0]
+    elif state.batcher is not None:
+        out = await state.batcher.submit(req)
+    else:
+        out = pipeline.interpolate_batch([req])[0]
     if isinstance(out, InternalError):
         raise out.original  # a 500 with the request id (service.middleware)
     if isinstance(out, Exception):
@@ -96,7 +101,16 @@ async def interpolate(
     if not _large(out):
         return JSONBytes(dumps(out))
     # A large response is serialised off the event loop, as its request was parsed.
-    return JSONBytes(await run_cpu(dumps, out))
+    return JSONBytes(await run_cpu(dumps_sliced, out, heavy=heavy))
+
+
+def _body_size(request: Request) -> int:
+    """The request body's declared size (0 when not declared: a chunked body is bounded by
+    DMIN_MAX_BODY_BYTES all the same)."""
+    try:
+        return int(request.headers.get("content-length", "0"))
+    except ValueError:
+        return 0
 
 
 def _large(out: Answer) -> bool:
@@ -169,7 +183,7 @@ async def interpolate_batch(
 
     def ready(k: int, o: Answer | Exception) -> None:
         if not isinstance(o, Exception):
-            encoded[k] = dumps(o)
+            encoded[k] = dumps_sliced(o) if _large(o) else dumps(o)
 
     def run() -> tuple[list[Any], float]:
         import time
@@ -178,7 +192,7 @@ async def interpolate_batch(
         out = pipeline.interpolate_batch(valid, batch_request=True, on_result=ready) if valid else []
         return out, 1000.0 * (time.perf_counter() - t0)
 
-    outs, total = await run_cpu(run)
+    outs, total = await run_cpu(run, heavy=_body_size(request) >= HEAVY_FROM)
     it = iter(enumerate(outs))
     rid = request_id_of(request)
     results: list[bytes] = []
