@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from dmin.motion.image import CONTEXT
+from dmin.motion.kinematics import ancestors
 
 log = logging.getLogger(__name__)
 
@@ -125,11 +126,7 @@ def _body(parents: Array, positions: Array) -> tuple[list[tuple[int, int]], list
     origin) that are left out, with their link down to it."""
     moving = np.ptp(positions, axis=0).max(axis=-1) > 1e-6
     traj = int(np.flatnonzero(moving)[0]) if moving.any() else 0
-    hidden = set()
-    j = int(parents[traj])
-    while j >= 0:
-        hidden.add(j)
-        j = int(parents[j])
+    hidden = set(ancestors(parents, traj)[1:])
     bones = [(int(p), c) for c, p in enumerate(parents) if p >= 0 and c not in hidden and int(p) not in hidden]
     return bones, sorted(hidden)
 

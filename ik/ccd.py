@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from dmin.motion import quat, rotmat
+from dmin.motion.fk_levels import fk_matrices
+from dmin.motion.kinematics import subset_parents, with_ancestors
 
 Array = np.ndarray
 
@@ -133,16 +135,12 @@ def ccd(
     # Chain state as matrices, per chain position (slot): local rotation L and offset offs, world
     # rotation G and position P, each (..., F, C, 3, 3) or (..., F, C, 3). The parents of the
     # chain roots give the base frame. One quaternion -> matrix conversion for every joint used.
-    mats, col = _local_matrices(lrot, parents, chains)
-    if len(col) != mats.shape[-3]:
-        # A chain inside another's base would need the base re-evaluated as that chain moves.
-        raise ValueError("parallel chains must not hang off one another")
-    # The chain joints come last in ``mats``, chain-major: slots are views, no gathers.
-    chain_mats = mats[..., mats.shape[-3] - chains.size :, :, :].reshape(lead + (n_chains, n_slots, 3, 3))
+    base_g, base_p = _bases(lrot, lpos, parents, chains)
+    # Chain-major: slots are views, no gathers.
+    chain_mats = rotmat.from_quat(lrot[..., chains.ravel(), :]).reshape(lead + (n_chains, n_slots, 3, 3))
     chain_offs = lpos[..., chains.ravel(), :].reshape(lead + (n_chains, n_slots, 3))
     L = [chain_mats[..., s, :, :] for s in range(n_slots)]
     offs = [chain_offs[..., s, :] for s in range(n_slots)]
-    base_g, base_p = _bases(mats, col, lpos, parents, chains[:, 0], lead + (n_chains,))
     G: list[Array] = [base_g] * n_slots
     P: list[Array] = [base_p] * n_slots
 
@@ -236,39 +234,21 @@ def _check_chains(chains: Array, parents: Array, num_joints: int) -> None:
                 raise ValueError(f"joint {b} is not a child of {a}: a chain must follow the hierarchy")
 
 
-def _local_matrices(lrot: Array, parents: Array, chains: Array) -> tuple[Array, dict[int, int]]:
-    """Local rotation matrices (..., F, K, 3, 3) of the ancestors of the chain roots, then of
-    the chain joints in ``chains.ravel()`` order (last), and {joint: column in that array}."""
-    need: set[int] = set()
-    for r in chains[:, 0]:
-        j = int(parents[r])
-        while j >= 0 and j not in need:
-            need.add(j)
-            j = int(parents[j])
-    joints = sorted(need) + [int(j) for j in chains.ravel()]
-    return rotmat.from_quat(lrot[..., joints, :]), {j: i for i, j in enumerate(joints)}
-
-
-def _bases(
-    mats: Array, col: dict[int, int], lpos: Array, parents: Array, roots: Array, shape: tuple
-) -> tuple[Array, Array]:
-    """World rotation (shape + (3, 3)) and position (shape + (3,)) of each chain root's parent
-    (shape = (..., F, C)); the identity at the origin for a chain rooted at the skeleton root."""
-    memo: dict[int, tuple[Array, Array]] = {}
-
-    def world(j: int) -> tuple[Array, Array]:
-        if j not in memo:
-            m = mats[..., col[j], :, :]
-            if parents[j] < 0:
-                memo[j] = (m, lpos[..., j, :])
-            else:
-                pg, pp = world(int(parents[j]))
-                memo[j] = (pg @ m, pp + rotmat.apply(pg, lpos[..., j, :]))
-        return memo[j]
-
-    bases = [int(parents[r]) for r in roots]
+def _bases(lrot: Array, lpos: Array, parents: Array, chains: Array) -> tuple[Array, Array]:
+    """World rotation (..., F, C, 3, 3) and position (..., F, C, 3) of each chain root's parent,
+    through its ancestors only (:func:`dmin.motion.fk_levels.fk_matrices`); the identity at the
+    origin for a chain rooted at the skeleton root. lrot (..., F, J, 4), lpos (..., F, J, 3)."""
+    shape = lrot.shape[:-2] + (len(chains),)
+    bases = [int(parents[r]) for r in chains[:, 0]]
+    need = with_ancestors(parents, [b for b in bases if b >= 0])
+    if set(need) & set(chains.ravel().tolist()):
+        # A chain inside another's base would need the base re-evaluated as that chain moves.
+        raise ValueError("parallel chains must not hang off one another")
+    col = {j: k for k, j in enumerate(need)}
+    if need:
+        gm, gp = fk_matrices(lrot[..., need, :], lpos[..., need, :], subset_parents(parents, need))
     if len(set(bases)) == 1 and bases[0] >= 0:  # both legs hang off the hips: share one frame
-        g, p = world(bases[0])
+        g, p = gm[..., col[bases[0]], :, :], gp[..., col[bases[0]], :]
         return np.broadcast_to(g[..., None, :, :], shape + (3, 3)), np.broadcast_to(p[..., None, :], shape + (3,))
     gs, ps = [], []
     for b in bases:
@@ -276,9 +256,8 @@ def _bases(
             gs.append(np.broadcast_to(rotmat.EYE, shape[:-1] + (3, 3)))
             ps.append(np.zeros(shape[:-1] + (3,)))
         else:
-            g, p = world(b)
-            gs.append(g)
-            ps.append(p)
+            gs.append(gm[..., col[b], :, :])
+            ps.append(gp[..., col[b], :])
     return np.stack(gs, axis=-3), np.stack(ps, axis=-2)
 
 

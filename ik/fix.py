@@ -33,9 +33,9 @@ from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
-from dmin.ik.ccd import _bases, _local_matrices, ccd
+from dmin.ik.ccd import ccd
 from dmin.ik.contacts import CONTACT_SPEED, FOOT_HEIGHT, LEG_LENGTH, TOE_HEIGHT, contacts
-from dmin.motion import rotmat
+from dmin.motion.fk_levels import joint_positions as joint_positions  # re-exported: fix_legs's seam targets
 from dmin.motion.skeleton import leg_length
 
 Array = np.ndarray
@@ -108,21 +108,6 @@ class LegChains:
     @property
     def toes(self) -> tuple[int, ...]:
         return tuple(c[3] for c in self.chains)
-
-
-def joint_positions(lrot: Array, lpos: Array, parents: Array | Sequence[int], joints: Sequence[int]) -> Array:
-    """World positions (..., F, len(joints), 3) of some joints, from lrot (..., F, J, 4) and
-    lpos (..., F, J, 3); only the joints and their ancestors are evaluated, which is much
-    cheaper than a full :func:`motion.kinematics.fk` for a leg or two.
-    """
-    lrot = np.asarray(lrot, dtype=np.float64)
-    lpos = np.broadcast_to(np.asarray(lpos, dtype=np.float64), lrot.shape[:-1] + (3,))
-    parents = np.asarray(parents, dtype=np.int64)
-    joints = [int(j) for j in joints]
-    # Treat every joint as a one-joint chain: its parent's world frame is the chain base.
-    mats, col = _local_matrices(lrot, parents, np.asarray(joints)[:, None])
-    g, p = _bases(mats, col, lpos, parents, np.asarray(joints), lrot.shape[:-2] + (len(joints),))
-    return p + rotmat.apply(g, lpos[..., joints, :])
 
 
 def fix_legs(

@@ -10,6 +10,7 @@ w >= 0.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -31,23 +32,23 @@ def _levels(parents: tuple[int, ...]) -> tuple[tuple[Array, Array], ...]:
     return tuple(out)
 
 
-def levels(parents: Array | list[int]) -> tuple[tuple[Array, Array], ...]:
+def levels(parents: Array | Sequence[int]) -> tuple[tuple[Array, Array], ...]:
     """(joints, their parents) per depth level below the roots, top first (memoised)."""
     return _levels(tuple(int(p) for p in parents))
 
 
-def roots(parents: Array | list[int]) -> Array:
+def roots(parents: Array | Sequence[int]) -> Array:
     return np.flatnonzero(np.asarray(parents) < 0)
 
 
-def fk(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Array]:
+def fk(lrot: Array, lpos: Array, parents: Array | Sequence[int]) -> tuple[Array, Array]:
     """Local -> global: lrot (..., J, 4), lpos (..., J, 3) -> grot (..., J, 4) (w >= 0),
     gpos (..., J, 3)."""
     gm, gpos = fk_matrices(lrot, lpos, parents)
     return rotmat.to_quat(gm), gpos
 
 
-def fk_matrices(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Array]:
+def fk_matrices(lrot: Array, lpos: Array, parents: Array | Sequence[int]) -> tuple[Array, Array]:
     """:func:`fk` with the world rotations as matrices (..., J, 3, 3): for callers that only
     need positions, or that go on with matrices."""
     m = rotmat.from_quat(np.asarray(lrot, dtype=np.float64))
@@ -63,16 +64,19 @@ def fk_matrices(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[A
     return gm, gpos
 
 
-def joint_positions(lrot: Array, lpos: Array, parents: Array | list[int], joints: list[int]) -> Array:
+def joint_positions(lrot: Array, lpos: Array, parents: Array | Sequence[int], joints: Sequence[int]) -> Array:
     """World positions (..., len(joints), 3) of some joints, through their ancestors only:
-    lrot (..., J, 4), lpos (..., J, 3)."""
-    need = with_ancestors(parents, list(joints))
+    lrot (..., J, 4), lpos (..., J, 3) or broadcastable to it."""
+    lrot = np.asarray(lrot, dtype=np.float64)
+    joints = [int(j) for j in joints]
+    need = with_ancestors(parents, joints)
     col = {j: k for k, j in enumerate(need)}
-    _, gpos = fk_matrices(lrot[..., need, :], lpos[..., need, :], subset_parents(parents, need))
+    sub_pos = np.broadcast_to(np.asarray(lpos, dtype=np.float64)[..., need, :], lrot.shape[:-2] + (len(need), 3))
+    _, gpos = fk_matrices(lrot[..., need, :], sub_pos, subset_parents(parents, need))
     return gpos[..., [col[j] for j in joints], :]
 
 
-def fk_rot(lrot: Array, parents: Array | list[int]) -> Array:
+def fk_rot(lrot: Array, parents: Array | Sequence[int]) -> Array:
     """Global rotations only: lrot (..., J, 4) -> grot (..., J, 4) (w >= 0)."""
     m = rotmat.from_quat(np.asarray(lrot, dtype=np.float64))
     gm = np.empty_like(m)

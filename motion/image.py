@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.canonical import Rigid, apply, canonicalize
-from dmin.motion.kinematics import ancestors, fk
+from dmin.motion.kinematics import fk, subset_parents, with_ancestors
 
 Array = np.ndarray
 
@@ -185,9 +185,8 @@ def decode(image: Array, layout: Layout, ref_lpos: Array) -> tuple[Array, Array,
     else:
         # The root's parent chain keeps the generated rotations; its world transform turns the
         # root's predicted world position into the local position channel.
-        chain = ancestors(layout.parents, r)[:0:-1]  # the root of the hierarchy down to r's parent
-        sub_parents = [chain.index(layout.parents[c]) if k else -1 for k, c in enumerate(chain)]
-        pgrot, pgpos = fk(lrot[..., chain, :], lpos[..., chain, :], sub_parents)
+        chain = with_ancestors(layout.parents, [layout.parents[r]])  # the root of the hierarchy down to r's parent
+        pgrot, pgpos = fk(lrot[..., chain, :], lpos[..., chain, :], subset_parents(layout.parents, chain))
         lpos[..., r, :] = quat.inv_mul_vec(pgrot[..., -1, :], root_g - pgpos[..., -1, :])
     return lrot, lpos, legs
 

@@ -8,13 +8,15 @@ channels where a joint has them); ``grot``/``gpos`` the same in world space.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from dmin.motion import quat
 
 Array = np.ndarray
 
 
-def fk(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Array]:
+def fk(lrot: Array, lpos: Array, parents: Array | Sequence[int]) -> tuple[Array, Array]:
     """Local -> global. lrot (..., J, 4), lpos (..., J, 3) -> grot (..., J, 4), gpos (..., J, 3)."""
     grot = [lrot[..., 0, :]]
     gpos = [lpos[..., 0, :]]
@@ -25,7 +27,7 @@ def fk(lrot: Array, lpos: Array, parents: Array | list[int]) -> tuple[Array, Arr
     return np.stack(grot, axis=-2), np.stack(gpos, axis=-2)
 
 
-def fk_rot(lrot: Array, parents: Array | list[int]) -> Array:
+def fk_rot(lrot: Array, parents: Array | Sequence[int]) -> Array:
     """Global rotations only: lrot (..., J, 4) -> grot (..., J, 4)."""
     grot = [lrot[..., 0, :]]
     for j in range(1, len(parents)):
@@ -33,7 +35,7 @@ def fk_rot(lrot: Array, parents: Array | list[int]) -> Array:
     return np.stack(grot, axis=-2)
 
 
-def ik_rot(grot: Array, parents: Array | list[int]) -> Array:
+def ik_rot(grot: Array, parents: Array | Sequence[int]) -> Array:
     """Global -> local rotations: grot (..., J, 4) -> lrot (..., J, 4)."""
     lrot = grot.copy()
     for j in range(1, len(parents)):
@@ -41,7 +43,7 @@ def ik_rot(grot: Array, parents: Array | list[int]) -> Array:
     return lrot
 
 
-def ancestors(parents: Array | list[int], j: int) -> list[int]:
+def ancestors(parents: Array | Sequence[int], j: int) -> list[int]:
     """``j`` and its ancestors, ``j`` first."""
     out = []
     while j >= 0:
@@ -50,7 +52,7 @@ def ancestors(parents: Array | list[int], j: int) -> list[int]:
     return out
 
 
-def with_ancestors(parents: Array | list[int], joints: list[int]) -> list[int]:
+def with_ancestors(parents: Array | Sequence[int], joints: Sequence[int]) -> list[int]:
     """``joints`` and all their ancestors, parents first: the joints an FK of ``joints`` needs."""
     keep: set[int] = set()
     for j in joints:
@@ -60,11 +62,11 @@ def with_ancestors(parents: Array | list[int], joints: list[int]) -> list[int]:
     return sorted(keep)
 
 
-def subset_parents(parents: Array | list[int], keep: list[int]) -> Array:
+def subset_parents(parents: Array | Sequence[int], keep: Sequence[int]) -> Array:
     """The ``parents`` array of the skeleton made of ``keep`` (a :func:`with_ancestors` list)."""
     col = {j: k for k, j in enumerate(keep)}
     return np.array([col[int(parents[j])] if parents[j] >= 0 else -1 for j in keep], dtype=np.int64)
 
 
-def children_of(parents: Array | list[int], j: int) -> list[int]:
+def children_of(parents: Array | Sequence[int], j: int) -> list[int]:
     return [i for i, p in enumerate(parents) if p == j]

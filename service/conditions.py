@@ -20,7 +20,7 @@ from dmin.motion import quat
 from dmin.motion.bvh import NUMBER
 from dmin.motion.clip import Motion
 from dmin.motion.interp import interpolate_keys
-from dmin.motion.kinematics import ancestors
+from dmin.motion.kinematics import fk, subset_parents, with_ancestors
 from dmin.service.bvhcodec import Skeleton, to_motions
 from dmin.service.errors import APIError
 from dmin.service.schemas import InterpolateRequest, Key
@@ -177,14 +177,9 @@ def follow_path(lrot: Array, lpos: Array, parents: Array, joint: int, carrier: i
     Frames between path points move by the interpolated correction, fading to zero at the
     seams, so that the root stays smooth. lrot (n, J, 4)."""
     n = len(lrot)
-    chain = ancestors(parents, joint)[::-1]  # root first
-    g = lrot[:, chain[0]]
-    p = lpos[:, chain[0]].copy()
-    grot = {chain[0]: g}
-    for a in chain[1:]:
-        p = p + quat.mul_vec(g, lpos[:, a])
-        g = quat.mul(g, lrot[:, a])
-        grot[a] = g
+    chain = with_ancestors(parents, [joint])  # root first, joint last
+    grot, gpos = fk(lrot[:, chain], lpos[:, chain], subset_parents(parents, chain))
+    p = gpos[:, -1]
     delta = np.zeros((n, 3))
     at = frames - 1
     delta[at] = weight * (path - p[at])
@@ -198,7 +193,7 @@ def follow_path(lrot: Array, lpos: Array, parents: Array, joint: int, carrier: i
             delta[free, axis] = np.interp(free, xs, np.concatenate([[0.0], delta[at, axis], [0.0]]))
     par = int(parents[carrier])
     out = lpos.copy()
-    out[:, carrier] += delta if par < 0 else quat.inv_mul_vec(grot[par], delta)
+    out[:, carrier] += delta if par < 0 else quat.inv_mul_vec(grot[:, chain.index(par)], delta)
     return out
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.clip import FPS_RTOL, Motion
 from dmin.motion.image import Layout
-from dmin.motion.kinematics import ancestors
+from dmin.motion.kinematics import fk_rot, subset_parents, with_ancestors
 from dmin.motion.resample import frame_count, resample
 from dmin.motion.rig import (
     ModelRig,
@@ -123,9 +123,8 @@ def _upright(m: Motion, order: Array, model: ModelRig) -> bool:
     hips, head = model.root, model.joint("head")
     if head < 0:
         return True
-    g = m.lrot[-1, order[hips]]
-    for a in ancestors(model.parents, hips)[1:]:
-        g = quat.mul(m.lrot[-1, order[a]], g)
+    chain = with_ancestors(model.parents, [hips])
+    g = fk_rot(m.lrot[-1, order[chain]], subset_parents(model.parents, chain))[-1]
     v = quat.mul_vec(g, model.bones[hips, head])
     return int(np.argmax(np.abs(v))) == 1 and v[1] > 0
 
