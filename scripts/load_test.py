@@ -158,7 +158,9 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     # The probe runs in its own process: in this one it would wait for the GIL behind the
     # clients' threads, and its numbers would be the client's, not the server's.
     prober = subprocess.Popen(
-        [sys.executable, __file__, "--probe", base, "--seconds", str(args.seconds)], stdout=subprocess.PIPE
+        [sys.executable, "-m", "scripts.load_test", "--probe", base, "--seconds", str(args.seconds)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
     )
     threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(args.concurrency)]
     t0 = time.perf_counter()
