@@ -1,7 +1,8 @@
-"""Interpolation between two key frames: the Interp baseline, and the service's slerp method.
+"""Interpolation between key frames: the Interp baseline, the service's slerp method, keys.
 
-LERP of local positions and SLERP of local rotations (w, x, y, z) between the last frame before
-a gap and the first frame after it; shapes have the batch axes first.
+SLERP of local rotations (w, x, y, z) and LERP of local positions. :func:`interpolate_keys` is
+the one formula; :func:`fill` the n evenly spaced frames between two key poses; :func:`interp`
+the same for the gap of a window (the benchmark's method signature).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import numpy as np
 from dmin.motion import quat
 
 Array = np.ndarray
+Pose = tuple[Array, Array]  # local rotations (..., J, 4), local positions (..., J, 3)
 
 
 def check_gap(num_frames: int, gap: slice) -> tuple[int, int]:
@@ -25,9 +27,25 @@ def interp_weights(n: int) -> Array:
     return np.arange(1, n + 1, dtype=np.float64) / (n + 1)
 
 
-def interp(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
-    """LERP of local positions and SLERP of every local quaternion between the last frame before
-    the gap and the first frame after it.
+def interpolate_keys(key0: Pose, key1: Pose, u: Array) -> Pose:
+    """Local transforms between two key poses at ``u`` (F,) in [0, 1]: rotations by SLERP,
+    positions by LERP. Keys ((..., J, 4), (..., J, 3)) broadcast against a frame axis before J:
+    (J, ...) keys give (F, J, ...); (F, J, ...) keys one u per frame; (B, 1, J, ...) keys
+    (B, F, J, ...)."""
+    t = np.asarray(u, dtype=np.float64)[:, None, None]
+    return quat.slerp(key0[0], key1[0], t), quat.lerp(key0[1], key1[1], t)
+
+
+def fill(key0: Pose, key1: Pose, n: int) -> Pose:
+    """The n frames evenly spaced between two key poses (:func:`interp_weights`): keys
+    ((..., J, 4), (..., J, 3)) -> (n, J, 4), (n, J, 3) for (J, ...) keys, (B, n, J, ...) for
+    (B, 1, J, ...) keys. Rotations sit in key0's hemisphere, sign-continuous with the context."""
+    r, p = interpolate_keys(key0, key1, interp_weights(n))
+    return quat.align(r, key0[0]), p
+
+
+def interp(lrot: Array, lpos: Array, gap: slice) -> Pose:
+    """:func:`fill` between the last frame before the gap and the first frame after it.
 
     All local positions are lerped: only joints whose position channels move (the trajectory
     joint) change, the others are constant offsets and stay put.
@@ -35,23 +53,6 @@ def interp(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
     lrot (B, F, J, 4), lpos (B, F, J, 3), gap -> lrot (B, n, J, 4), lpos (B, n, J, 3).
     """
     s, e = check_gap(lrot.shape[-3], gap)
-    t = interp_weights(e - s)
-    a_r = lrot[..., s - 1 : s, :, :].astype(np.float64)
-    b_r = lrot[..., e : e + 1, :, :].astype(np.float64)
-    a_p = lpos[..., s - 1 : s, :, :].astype(np.float64)
-    b_p = lpos[..., e : e + 1, :, :].astype(np.float64)
-    # t over the frame axis; the trailing 1 broadcasts over the quaternion/vector components.
-    tr = t[:, None, None]
-    r = quat.slerp(a_r, b_r, tr)
-    # slerp takes the short arc, so the result may sit in the other hemisphere from key A;
-    # keeping it next to A makes the filled track sign-continuous with the context.
-    r = quat.align(r, a_r)
-    p = quat.lerp(a_p, b_p, tr)
-    return r, p
-
-
-def interpolate_keys(key0: tuple[Array, Array], key1: tuple[Array, Array], u: Array) -> tuple[Array, Array]:
-    """Local transforms between two key frames ((J, 4), (J, 3) each) at ``u`` (F,) in [0, 1]:
-    rotations by SLERP, positions by LERP -> (F, J, 4), (F, J, 3)."""
-    t = np.asarray(u, dtype=np.float64)[:, None, None]
-    return quat.slerp(key0[0][None], key1[0][None], t), key0[1][None] * (1.0 - t) + key1[1][None] * t
+    key0 = (lrot[..., s - 1 : s, :, :].astype(np.float64), lpos[..., s - 1 : s, :, :].astype(np.float64))
+    key1 = (lrot[..., e : e + 1, :, :].astype(np.float64), lpos[..., e : e + 1, :, :].astype(np.float64))
+    return fill(key0, key1, e - s)

@@ -166,8 +166,8 @@ def through_keys(key0: tuple[Array, Array], key1: tuple[Array, Array], cond: Con
     rots = np.concatenate([key0[0][None], cond.lrot, key1[0][None]])
     poss = np.concatenate([key0[1][None], cond.lpos, key1[1][None]])
     seg = np.clip(np.searchsorted(at, t, side="right") - 1, 0, len(at) - 2)
-    u = ((t - at[seg]) / (at[seg + 1] - at[seg]))[:, None, None]
-    return quat.slerp(rots[seg], rots[seg + 1], u), poss[seg] * (1.0 - u) + poss[seg + 1] * u
+    u = (t - at[seg]) / (at[seg + 1] - at[seg])
+    return interpolate_keys((rots[seg], poss[seg]), (rots[seg + 1], poss[seg + 1]), u)
 
 
 def follow_path(lrot: Array, lpos: Array, parents: Array, joint: int, carrier: int, frames: Array, path: Array, weight: float) -> Array:

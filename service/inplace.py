@@ -20,7 +20,7 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import Layout
-from dmin.motion.interp import interp_weights
+from dmin.motion.interp import fill
 from dmin.motion.kinematics import ancestors
 
 Array = np.ndarray
@@ -85,9 +85,7 @@ def blend(
     if low_a >= 1.0 and a_body >= 1.0:
         return lrot, lpos, legs
     n = len(lrot)
-    t = interp_weights(n)[:, None, None]
-    r_i = quat.align(quat.slerp(key0[0][None], key1[0][None], t), key0[0][None])
-    p_i = key0[1][None] * (1.0 - t) + key1[1][None] * t
+    r_i, p_i = fill(key0, key1, n)
     w = np.full(lrot.shape[1], a_body)
     w[lower_body(layout)] = low_a
     keep = w[None, :, None] >= 1.0  # the generator's own frames, to the bit

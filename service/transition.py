@@ -14,7 +14,7 @@ from dmin.motion.canonical import Rigid, apply
 from dmin.motion.clip import Motion
 from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import Layout, decode
-from dmin.motion.interp import interp
+from dmin.motion.interp import fill
 from dmin.motion.kinematics import ancestors
 from dmin.service import conditions, inplace
 
@@ -74,11 +74,7 @@ def decode_batch(images: Array, layout: Layout, ref_lpos: Array, xf: Rigid, scal
 
 def slerp(key0: tuple[Array, Array], key1: tuple[Array, Array], n: int) -> tuple[Array, Array]:
     """The Interp baseline between the key poses (J, 4), (J, 3): (n, J, 4), (n, J, 3)."""
-    (r0, p0), (r1, p1) = key0, key1
-    lrot = np.concatenate([r0[None], np.repeat(r0[None], n, 0), r1[None]])[None]
-    lpos = np.concatenate([p0[None], np.repeat(p0[None], n, 0), p1[None]])[None]
-    r, p = interp(lrot, lpos, slice(1, 1 + n))
-    return r[0], p[0]
+    return fill((key0[0].astype(np.float64), key0[1].astype(np.float64)), (key1[0].astype(np.float64), key1[1].astype(np.float64)), n)
 
 
 def slerp_conditioned(b: Motion, a: Motion, cond: conditions.Conditions, n: int, root: int) -> tuple[Array, Array]:

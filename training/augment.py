@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.kinematics import fk
+from dmin.motion.resample import resample
 
 Array = np.ndarray
 
@@ -126,26 +127,10 @@ class Mirror:
         return q[..., self.swap, :], p[..., self.swap, :], g
 
 
-def resample(lrot: Array, lpos: Array, at: Array) -> tuple[Array, Array]:
-    """Frames at fractional indices ``at`` (K,) of lrot (F, J, 4) (sign-continuous along F),
-    lpos (F, J, 3): SLERP and LERP between the neighbouring frames; an integer index gives
-    that frame exactly."""
-    f = lrot.shape[0]
-    at = np.clip(np.asarray(at, dtype=np.float64), 0.0, f - 1)
-    lo = np.floor(at).astype(np.int64)
-    hi = np.minimum(lo + 1, f - 1)
-    t = (at - lo)[:, None, None]
-    r = quat.slerp(lrot[lo].astype(np.float64), lrot[hi].astype(np.float64), t)
-    exact = (at == lo)
-    r[exact] = lrot[lo[exact]]
-    p = lpos[lo] * (1.0 - t) + lpos[hi] * t
-    return r, p
-
-
 def speed_window(lrot: Array, lpos: Array, parents: list[int] | Array, need: int, speed: float) -> tuple[Array, Array, Array]:
     """``need`` frames of a clip played at ``speed`` from its first frame: lrot (F, J, 4),
     lpos (F, J, 3) with F >= span(need, speed) -> (lrot, lpos, gpos) of ``need`` frames."""
-    r, p = resample(lrot, lpos, np.arange(need) * speed)
+    r, p = resample(np.asarray(lrot, dtype=np.float64), np.asarray(lpos, dtype=np.float64), np.arange(need) * speed)
     return r, p, fk(r, p, parents)[1]
 
 
