@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from dmin.evaluation.benchmark import CONTEXT, GROUND_TRUTH, GT_METRICS, METRICS, Roles
@@ -51,11 +52,7 @@ def plot_metrics(table: Mapping[str, Mapping[str, Mapping[str, float]]], gaps: l
         ax.set_xlabel("gap (frames)")
         ax.set_xticks(gaps)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, axes, path)
 
 
 def plot_rotation_curves(
@@ -80,6 +77,11 @@ def plot_rotation_curves(
         ax.set_title(f"{joint_name} local {comp}")
         ax.set_xlabel("frame")
         ax.grid(alpha=0.3)
+    return _save(plt, fig, axes, path)
+
+
+def _save(plt: Any, fig: Any, axes: Any, path: str) -> str:
+    """A legend on the first panel, then the figure written to ``path`` and closed."""
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

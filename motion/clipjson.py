@@ -27,7 +27,7 @@ from __future__ import annotations
 import itertools
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -156,34 +156,19 @@ def clip_to_motion(d: Any, limits: BVHLimits | None = None) -> Motion:
     root_pos = _array(d["root_positions"], "root_positions", (num_frames, 3), ("frames", "numbers"))
     lpos = np.repeat(offsets[None], num_frames, axis=0)
     lpos[:, roots[0]] = root_pos
-    jp = d.get("joint_positions")
-    if jp is not None:
-        if not isinstance(jp, Mapping):
-            raise ClipError("joint_positions", f"expected an object {{joint name: (F, 3)}}, got {_kind(jp)}")
-        for name, value in jp.items():
-            path = _key_path("joint_positions", name)
-            if name not in index:
-                raise ClipError(path, f"unknown joint {name!r}")
-            j = index[name]
-            if j == roots[0]:
-                raise ClipError(path, "the root's positions belong in root_positions")
-            declared = channels[j]
-            if declared is not None and not any(c in POSITION_CHANNELS for c in declared):
-                raise ClipError(path, f"joint {name!r} has no position channels")
-            lpos[:, j] = _array(value, path, (num_frames, 3), ("frames", "numbers"))
+    for j, name, path, value in _by_joint(d, "joint_positions", "(F, 3)", index):
+        if j == roots[0]:
+            raise ClipError(path, "the root's positions belong in root_positions")
+        declared = channels[j]
+        if declared is not None and not any(c in POSITION_CHANNELS for c in declared):
+            raise ClipError(path, f"joint {name!r} has no position channels")
+        lpos[:, j] = _array(value, path, (num_frames, 3), ("frames", "numbers"))
 
     end_sites: dict[int, Array] = {}
-    es = d.get("end_sites")
-    if es is not None:
-        if not isinstance(es, Mapping):
-            raise ClipError("end_sites", f"expected an object {{joint name: [x, y, z]}}, got {_kind(es)}")
-        for name, value in es.items():
-            path = _key_path("end_sites", name)
-            if name not in index:
-                raise ClipError(path, f"unknown joint {name!r}")
-            end_sites[index[name]] = _array(value, path, (3,), ("numbers",))
+    for j, _, path, value in _by_joint(d, "end_sites", "[x, y, z]", index):
+        end_sites[j] = _array(value, path, (3,), ("numbers",))
 
-    layout = _layout(channels, roots[0], jp or {}, names)
+    layout = _layout(channels, roots[0], d.get("joint_positions") or {}, names)
     if order != list(range(num_joints)):
         inv = {old: new for new, old in enumerate(order)}
         names = [names[i] for i in order]
@@ -238,6 +223,21 @@ def _finite(v: Any) -> bool:
         return math.isfinite(v)
     except OverflowError:
         return False
+
+
+def _by_joint(d: Mapping[str, Any], key: str, value_form: str, index: Mapping[str, int]) -> Iterator[tuple[int, str, str, Any]]:
+    """(joint, name, error path, value) of each entry of the optional {joint name: value} object
+    ``d[key]``; a ClipError for a non-object or an unknown joint."""
+    obj = d.get(key)
+    if obj is None:
+        return
+    if not isinstance(obj, Mapping):
+        raise ClipError(key, f"expected an object {{joint name: {value_form}}}, got {_kind(obj)}")
+    for name, value in obj.items():
+        path = _key_path(key, name)
+        if name not in index:
+            raise ClipError(path, f"unknown joint {name!r}")
+        yield index[name], name, path, value
 
 
 def _key_path(base: str, key: Any) -> str:

@@ -203,12 +203,16 @@ class BVHCodec:
         if not m.channels or not any(m.channels):
             return None
         skel = _skeleton(m, header)
+        self._remember(header, skel)
+        return skel
+
+    def _remember(self, header: str, skel: Skeleton) -> None:
+        """Keep ``skel`` for ``header``, the least recently used one out past ``max_skeletons``."""
         with self._lock:
             self._cache[header] = skel
             self._cache.move_to_end(header)
             while len(self._cache) > self._max:
                 self._cache.popitem(last=False)
-        return skel
 
     def _slow(
         self, text: str, limits: BVHLimits, header: str | None, keep: Keep | None = None
@@ -219,11 +223,7 @@ class BVHCodec:
             m = _MOTION.search(text)
             header = text[: m.start()] if m else ""
         skel = _skeleton(motion, header)
-        with self._lock:
-            self._cache[header] = skel
-            self._cache.move_to_end(header)
-            while len(self._cache) > self._max:
-                self._cache.popitem(last=False)
+        self._remember(header, skel)
         h = _HEAD.search(text)
         block = text[h.end() :].strip() if h else ""
         total = motion.num_frames
