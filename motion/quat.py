@@ -99,8 +99,8 @@ def unroll(q: Array, axis: int = 0) -> Array:
     predecessor, so that consecutive frames never jump between q and -q.
 
     Vectorised: flipping frame i flips its dot product with both neighbours, so the sign that
-    frame i needs is the running product of the signs of the consecutive dot products (a loop
-    over frames costs ~10 us a frame, which the BVH reader cannot afford)."""
+    frame i needs is the running product of the signs of the consecutive dot products (a Python
+    loop over frames would cost the BVH reader more than the rest of a frame's work)."""
     q = np.moveaxis(np.array(q, dtype=np.float64, copy=True), axis, 0)
     if len(q) < 2:
         return np.moveaxis(q, 0, axis)
@@ -190,8 +190,8 @@ def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
     ``order`` has 1 to 3 letters from X, Y, Z (case-insensitive, always intrinsic; repeated
     letters as in "ZXZ" work too). The result equals ``Rotation.from_euler(order.upper(), ...)``
     (tested against scipy), but is composed here as q = q_1 * q_2 * q_3 of single-axis
-    quaternions: scipy 1.17's ``from_euler`` costs ~2 us a rotation, which alone would exceed
-    the BVH reader's time budget.
+    quaternions: scipy's ``from_euler`` alone would exceed the BVH reader's time budget
+    (docs/benchmarks.md, "BVH parsing").
     """
     angles = np.asarray(angles, dtype=np.float64)
     order = order.upper()
@@ -203,8 +203,8 @@ def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
     s = np.sin(half)
     # Where cos >= 0 (half angles within +-90 degrees, every angle of a BVH in the usual ranges)
     # sqrt((1 - s)(1 + s)) keeps c^2 + s^2 == 1 to rounding and is cheaper than np.cos, the bulk
-    # of this function (docs/benchmarks.md). Chosen per element, so that a value never depends on its neighbours
-    # (clips converted together equal clips converted one by one).
+    # of this function (docs/benchmarks.md). Chosen per element, so that a value never depends on
+    # its neighbours (clips converted together equal clips converted one by one).
     c = np.sqrt((1.0 - s) * (1.0 + s))
     wide = np.abs(half) > np.pi / 2
     if wide.any():

@@ -3,8 +3,8 @@
 The motion image (rows = frames, columns = the features of :mod:`motion.image`) is convolved
 along time with every column as an input channel: a 2D convolution whose kernel spans the whole
 feature axis. Column adjacency in the image is arbitrary (joint order), so sliding a small
-kernel across it buys nothing but cost; on the 2-core CPU budget this is what lets the
-hourglass be wide and deep enough to win.
+kernel across it buys nothing but cost; within the service's CPU budget for a forward pass
+(docs/benchmarks.md) this is what lets the hourglass be wide and deep enough to win.
 
 Generator = encoder (conv + ResBlock) -> multi-scale hourglass (ResBlocks with Swish, residual
 merges across scales) -> decoder, plus the AdaIN branch (three Conv-ReLU embeddings of the
