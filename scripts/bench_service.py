@@ -248,11 +248,7 @@ def main() -> int:
         base = f"http://127.0.0.1:{port}"
         wait_ready(base, proc, 120, log_path)
         res["start_to_ready_s"] = time.perf_counter() - t0
-        # /ready is answered by whichever worker accepts; each process logs its own warm-up.
-        for _ in range(3000):
-            if log_path.read_text(errors="replace").count("warm-up done; ready") >= args.workers:
-                break
-            time.sleep(0.01)
+        wait_ready(base, proc, 120, log_path, workers=args.workers)
         res["start_to_all_ready_s"] = time.perf_counter() - t0
         before, after = args.before.read_text(), args.after.read_text()
         item = {"before": {"bvh": before}, "after": {"bvh": after}, "frames": args.frames, "ik": True, "output": "bvh"}

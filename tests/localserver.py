@@ -82,15 +82,33 @@ def _ready(opener: Any, base: str) -> bool:
         return False
 
 
+# Each server process logs this once its own warm-up is done (service.state).
+READY_LINE = "warm-up done; ready"
+
+
 def wait_ready(
-    base: str, proc: subprocess.Popen[bytes], timeout_s: float = 120.0, log_path: Path | None = None
+    base: str,
+    proc: subprocess.Popen[bytes],
+    timeout_s: float = 120.0,
+    log_path: Path | None = None,
+    workers: int = 1,
 ) -> float:
-    """Poll /ready until it answers 200; the seconds waited. RuntimeError (with the end of the
-    log) if the process exits or the time runs out first."""
+    """Poll /ready until it answers 200, and with several ``workers`` until each has logged
+    :data:`READY_LINE` to ``log_path`` (/ready is answered by whichever worker accepts, so one
+    200 says nothing of the others); the seconds waited. RuntimeError (with the end of the log)
+    if the process exits or the time runs out first."""
+    if workers > 1 and log_path is None:
+        raise ValueError("waiting for several workers needs the server's log")
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
     t0 = time.perf_counter()
     deadline = time.monotonic() + timeout_s
-    while not _ready(opener, base):
+
+    def all_ready() -> bool:
+        if not _ready(opener, base):
+            return False
+        return workers <= 1 or log_path is not None and log_path.read_text(errors="replace").count(READY_LINE) >= workers
+
+    while not all_ready():
         if proc.poll() is not None or time.monotonic() > deadline:
             log = log_path.read_text(errors="replace")[-4000:] if log_path is not None else ""
             raise RuntimeError(f"dmin serve did not become ready at {base}:\n{log}")

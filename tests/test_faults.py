@@ -194,7 +194,7 @@ def test_sigterm_under_load_drops_nothing(
     with open(log, "wb") as out:
         proc = start(free_port, _env(*onnx_pair, DMIN_WORKERS=str(workers)), out)
     try:
-        wait_ready(base, proc, 120, log)
+        wait_ready(base, proc, 120, log, workers=workers)  # a request on a warming worker is a 503
 
         n = 8
         body = json.dumps({"items": [BODY] * 3}).encode()
