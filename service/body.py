@@ -144,6 +144,15 @@ def load_json(body: bytes, depth_limit: int) -> Any:
 OFF_LOOP_FROM = 64 * 1024
 
 
+def is_heavy(request: Request) -> bool:
+    """Whether the request declares a body of offload.HEAVY_FROM bytes or more: its CPU work
+    then runs in the heavy lane (a chunked body, undeclared, is bounded by the body limit)."""
+    try:
+        return int(request.headers.get("content-length", "0")) >= HEAVY_FROM
+    except ValueError:
+        return False
+
+
 async def parse_body(request: Request, model: type[M], depth_limit: int) -> M:
     """The request's JSON body as ``model`` (:func:`parse_model`), off the event loop when large."""
     body = await request.body()

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 from dmin.service.body import (
     OFF_LOOP_FROM,
+    is_heavy,
     is_json,
     load_body,
     media_type,
@@ -19,7 +20,7 @@ from dmin.service.body import (
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
 from dmin.service.errors import APIError, ErrorResponse, request_id_of
 from dmin.service.jsonio import JSONBytes, dumps, dumps_sliced
-from dmin.service.offload import HEAVY_FROM, run_cpu
+from dmin.service.offload import run_cpu
 from dmin.service.respond import Answer
 from dmin.service.runner import InternalError
 from dmin.service.schemas import BatchResponse, InterpolateRequest, InterpolateResponse, Timing
@@ -86,7 +87,7 @@ async def interpolate(
     # Concurrent requests are micro-batched; the CPU work runs in a worker thread, off the event
     # loop, so /health and other requests keep being served meanwhile. A large request gains
     # nothing from a micro-batch: it runs alone, in the heavy lane (service.offload).
-    heavy = _body_size(request) >= HEAVY_FROM
+    heavy = is_heavy(request)
     if heavy:
         out = (await run_cpu(pipeline.interpolate_batch, [req], heavy=True))[0]
     elif state.batcher is not None:
@@ -102,15 +103,6 @@ async def interpolate(
         return JSONBytes(dumps(out))
     # A large response is serialised off the event loop, as its request was parsed.
     return JSONBytes(await run_cpu(dumps_sliced, out, heavy=heavy))
-
-
-def _body_size(request: Request) -> int:
-    """The request body's declared size (0 when not declared: a chunked body is bounded by
-    DMIN_MAX_BODY_BYTES all the same)."""
-    try:
-        return int(request.headers.get("content-length", "0"))
-    except ValueError:
-        return 0
 
 
 def _large(out: Answer) -> bool:
@@ -192,7 +184,7 @@ async def interpolate_batch(
         out = pipeline.interpolate_batch(valid, batch_request=True, on_result=ready) if valid else []
         return out, 1000.0 * (time.perf_counter() - t0)
 
-    outs, total = await run_cpu(run, heavy=_body_size(request) >= HEAVY_FROM)
+    outs, total = await run_cpu(run, heavy=is_heavy(request))
     it = iter(enumerate(outs))
     rid = request_id_of(request)
     results: list[bytes] = []

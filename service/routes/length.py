@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dmin.service.body import is_json, media_type, parse_body, unsupported_media_type
+from dmin.service.body import is_heavy, is_json, media_type, parse_body, unsupported_media_type
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import ErrorResponse
 from dmin.service.offload import run_cpu
@@ -30,4 +30,4 @@ async def predict_length(request: Request, pipeline: PipelineDep, settings: Sett
     if not is_json(mt):
         raise unsupported_media_type(mt, "application/json")
     req = await parse_body(request, LengthRequest, settings.max_json_depth)
-    return await run_cpu(pipeline.predict_length, req.before, req.after, req.joint_map, req.up)
+    return await run_cpu(pipeline.predict_length, req.before, req.after, req.joint_map, req.up, heavy=is_heavy(request))
