@@ -648,8 +648,8 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
     """Rows of fixed-point numbers joined by single spaces, (R, C) -> R strings: the same text
     as ``" ".join(["%.6f"] * C) % tuple(row)`` (tested to the character, "-0.000000" included).
 
-    Writing frames is most of the cost of a BVH answer, and Python's % formatting is ~0.4 us a
-    number. Here the digits are built with numpy integer arithmetic for a whole block at once;
+    Writing frames is most of the cost of a BVH answer, and Python's % formatting of every
+    number is slow (docs/benchmarks.md, "BVH parsing"). Here the digits are built with numpy integer arithmetic for a whole block at once;
     the few numbers that fall within ``_TIE`` of a rounding tie (where the product with
     10**precision could round the other way) or are too large for that product to be exact
     are formatted by Python instead, so the result is always printf's."""

@@ -2,8 +2,8 @@
 route takes either JSON or multipart/form-data.
 
 The depth check is a few numpy passes over the bytes (strings found from their unescaped
-quotes, then a cumulative sum over the brackets outside them): ~0.1 ms on a typical body, linear
-on a 16 MB hostile one, where a Python loop over the bytes would take seconds. Pydantic's parser
+quotes, then a cumulative sum over the brackets outside them): linear at C speed on a 16 MB
+hostile body, where a Python loop over the bytes would take seconds. Pydantic's parser
 always gets it first. orjson (:func:`load_json`, the batch route) refuses nesting deeper than
 1024 by itself, without recursing on the C stack, so a body of a megabyte or more is parsed
 first and its containers counted instead, which is cheaper for a batch of BVH texts.
@@ -36,7 +36,7 @@ _DROP = bytes(c for c in range(256) if c not in _KEEP)
 def _hides_quotes(body: bytes) -> bool:
     """Whether an escape could hide a quote: ``\\\\`` or ``\\"`` somewhere (not ``\\n``,
     ``\\t``, the escapes a BVH in JSON is full of). Looking at the byte after each backslash
-    in numpy beats searching for the two-byte needles, which CPython does at ~250 MB/s."""
+    in numpy beats searching for the two-byte needles with ``bytes.find``."""
     a = np.frombuffer(body, dtype=np.uint8)
     after = a[np.flatnonzero(a[:-1] == 92) + 1]
     return bool(((after == 92) | (after == 34)).any())

@@ -90,7 +90,7 @@ class Settings(BaseSettings):
     # worth of requests; each worker is a process with its own sessions and its own memory
     # (docs/benchmarks.md, "Service speed").
     workers: int = Field(
-        1, ge=1, le=64, description="server processes (uvicorn workers); 2 on a 2-core machine about doubles throughput"
+        1, ge=1, le=64, description="server processes (uvicorn workers), each with its own sessions and memory"
     )
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
