@@ -3,9 +3,11 @@
 Clients send the same skeleton in every request, and parsing its HIERARCHY is most of the cost
 of :func:`motion.bvh.parse_bvh` on a short clip. :class:`BVHCodec` keeps an LRU of the headers
 it has seen. A header it has not seen is read alone (:func:`motion.bvh.parse_hierarchy`, the
-reader's own code) and cached. Then only the MOTION block is read here, with the reader's own
-block parser and channel layout (:func:`motion.bvh.load_values`, :func:`motion.bvh.rows_to_pose`),
-so the frames are identical (tests check it bit for bit); every frame is parsed as numbers, but
+reader's own code) and cached. Then only the MOTION block is read here: by
+:func:`motion.fast_rows.read_rows` when the block is spelled the common way (tested against the
+plain reader), else by the reader's own block parser (:func:`motion.bvh.load_values`); the
+channel layout is the reader's (:func:`motion.bvh.rows_to_pose`), so the frames are identical
+(tests check it bit for bit); every frame is parsed as numbers, but
 only the frames the request needs become quaternions (the transition reads 10 frames on each
 side). Whenever the fast path meets anything unusual it hands the whole text to ``parse_bvh``
 (so does a header that does not parse), so errors always come from the one reader.
@@ -39,6 +41,7 @@ from dmin.motion.bvh import (
     rows_to_pose,
 )
 from dmin.motion.clip import Motion
+from dmin.motion.fast_rows import read_rows
 
 Array = np.ndarray
 
@@ -252,10 +255,12 @@ class BVHCodec:
         start, stop = _span(total, keep, frame_time)
         # Every frame is read as numbers (a bad line anywhere is an error, even in frames the
         # transition does not use); anything unusual is parse_bvh's to judge and report.
-        values = load_values(block, total, skel.num_channels)
-        if values is None:
-            return None
-        rows = values[start:stop]
+        rows = read_rows(block, total, skel.num_channels, start, stop)
+        if rows is None:
+            values = load_values(block, total, skel.num_channels)
+            if values is None:
+                return None
+            rows = values[start:stop]
         # Only the frames the request needs become quaternions (in read_many).
         return _Pending(skel, rows, frame_time, total, start, block)
 
