@@ -34,7 +34,7 @@ import io
 import os
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -417,25 +417,32 @@ def _channel_list(toks: _Tokens, line: int, joint: str) -> tuple[str, ...]:
 _SLICE_CHARS = 1 << 18
 
 
+def line_slices(block: str, size: int) -> Iterator[str]:
+    """``block`` in pieces of about ``size`` characters, cut at line ends (the breaks between
+    pieces dropped), for the readers that let the GIL go between pieces."""
+    pos, n = 0, len(block)
+    while pos < n:
+        end = block.find("\n", pos + size)
+        end = n if end < 0 else end
+        yield block[pos:end]
+        pos = end + 1
+
+
 def load_values(block: str, num_frames: int, num_channels: int) -> Array | None:
     """The (F, C) numbers of a motion block (``np.loadtxt``, C speed), or None when the block is
     not exactly that many finite numbers; :func:`parse_bvh` then says what is wrong."""
     parts: list[Array] = []
-    pos, n = 0, len(block)
-    while pos < n:
-        end = block.find("\n", pos + _SLICE_CHARS)
-        end = n if end < 0 else end
+    for piece in line_slices(block, _SLICE_CHARS):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "input contained no data": the shape check says it
-                part = np.loadtxt(io.StringIO(block[pos:end]), dtype=np.float64, comments=None, ndmin=2)
+                part = np.loadtxt(io.StringIO(piece), dtype=np.float64, comments=None, ndmin=2)
         except ValueError:
             return None
         if part.size:  # a slice of blank lines reads as (0, 0)
             if part.shape[1] != num_channels:
                 return None
             parts.append(part)
-        pos = end + 1
     values = np.concatenate(parts) if parts else np.zeros((0, num_channels))
     if values.shape != (num_frames, num_channels) or not np.isfinite(values).all():
         return None

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.canonical import Rigid, facing
-from dmin.motion.image import Layout
+from dmin.motion.image import Layout, rows
 
 Array = np.ndarray
 
@@ -26,12 +26,6 @@ def _turn(lrot: Array, gpos: Array, xf: Rigid) -> tuple[Array, Array]:
     q[..., 0, :] = quat.mul(xf.rot[..., None, :], q[..., 0, :])
     pos = Rigid(xf.rot[..., None, None, :], xf.pos[..., None, None, :]).move(gpos)
     return q, pos
-
-
-def _rows(q: Array, pos: Array) -> Array:
-    """q (..., F, J, 4), pos (..., F, 9, 3) -> image rows (..., F, D) float32."""
-    lead = q.shape[:-2]
-    return np.concatenate([q.reshape(*lead, -1), pos.reshape(*lead, -1)], axis=-1).astype(np.float32)
 
 
 def canonical_rows(
@@ -58,7 +52,7 @@ def canonical_rows(
         flip = np.sum(q[..., e, :, :] * q[..., s - 1, :, :], axis=-1) < 0.0  # (..., J)
         q[..., e:, :, :] *= np.where(flip, -1.0, 1.0)[..., None, :, None]
     q = q * np.where(q[..., ref : ref + 1, :, :1] < 0.0, -1.0, 1.0)
-    return _rows(q, pos), xf
+    return rows(q, pos), xf
 
 
 def key_rows(lrot: Array, gpos: Array, xf: Rigid, ref_quats: Array) -> Array:
@@ -69,4 +63,4 @@ def key_rows(lrot: Array, gpos: Array, xf: Rigid, ref_quats: Array) -> Array:
     last context row before the gap. -> (K, D) float32.
     """
     q, pos = _turn(lrot, gpos, xf)
-    return _rows(quat.align(q, ref_quats[None]), pos)
+    return rows(quat.align(q, ref_quats[None]), pos)

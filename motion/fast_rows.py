@@ -13,6 +13,7 @@ from __future__ import annotations
 import re
 
 import numpy as np
+from dmin.motion.bvh import line_slices
 from orjson import loads
 
 Array = np.ndarray
@@ -28,16 +29,13 @@ def read_rows(block: str, total: int, num_channels: int, start: int, stop: int) 
     num_channels) float64, every row checked; None when this reader cannot vouch for the whole
     block. ``block`` has no whitespace at either end."""
     kept: list[Array] = []
-    row, pos, n = 0, 0, len(block)
-    while pos < n:
-        end = block.find("\n", pos + _SLICE_CHARS)
-        end = n if end < 0 else end
+    row = 0
+    for piece in line_slices(block, _SLICE_CHARS):
         try:
-            b = block[pos:end].encode("ascii")
+            b = piece.encode("ascii")
         except UnicodeEncodeError:
             return None
-        pos = end + 1
-        if b.translate(None, _NUMERIC) or _MINUS_ZERO.search(b):
+        if b.translate(None, _NUMERIC):
             return None
         if b" \n" in b:
             b = b.replace(b" \n", b"\n")  # writers that end every line with a space
@@ -54,6 +52,8 @@ def read_rows(block: str, total: int, num_channels: int, start: int, stop: int) 
             return None
         lo, hi = max(start, row), min(stop, row + len(lines))
         if lo < hi:
+            if _MINUS_ZERO.search(b"\n".join(lines[lo - row : hi - row])):
+                return None  # a kept "-0" (orjson's integer 0) is np.loadtxt's to read
             kept.append(np.array(rows[lo - row : hi - row], dtype=np.float64))
         row += len(lines)
     if row != total:

@@ -155,13 +155,15 @@ def encode(lrot: Array, lpos: Array, layout: Layout, ref: int = 0) -> Array:
     _, gpos = fk(lrot, lpos, layout.parents)
     q = quat.unroll(lrot, axis=-3)
     q = q * np.where(q[..., ref : ref + 1, :, :1] < 0.0, -1.0, 1.0)
-    lead = lrot.shape[:-2]
-    cols = [
-        q.reshape(*lead, -1),
-        gpos[..., layout.root, :],
-        gpos[..., layout.leg_joints, :].reshape(*lead, -1),
-    ]
-    return np.concatenate(cols, axis=-1).astype(np.float32)
+    return rows(q, gpos[..., layout.image_joints, :])
+
+
+def rows(q: Array, pos: Array) -> Array:
+    """The image's columns, in their one order: q (..., F, J, 4) local rotations and pos
+    (..., F, 9, 3) world positions of ``Layout.image_joints`` (the root, then the leg joints)
+    -> rows (..., F, D) float32."""
+    lead = q.shape[:-2]
+    return np.concatenate([q.reshape(*lead, -1), pos.reshape(*lead, -1)], axis=-1).astype(np.float32)
 
 
 def decode(image: Array, layout: Layout, ref_lpos: Array) -> tuple[Array, Array, Array]:
@@ -280,8 +282,14 @@ def read_transition(window: Window, out_canvas: Array, layout: Layout) -> tuple[
     out_canvas (T, D) -> lrot (n, J, 4), lpos (n, J, 3), leg world positions (n, 8, 3).
     """
     s, e = window.gap
-    lrot, lpos, legs = decode(out_canvas[s:e], layout, window.ref_lpos)
-    inv = window.xf.inverse()
+    return from_canonical(*decode(out_canvas[s:e], layout, window.ref_lpos), window.xf)
+
+
+def from_canonical(lrot: Array, lpos: Array, legs: Array, xf: Rigid) -> tuple[Array, Array, Array]:
+    """Decoded frames lrot (..., n, J, 4), lpos (..., n, J, 3) and leg positions (..., n, 8, 3)
+    of windows made in the canonical frames ``xf`` (Rigid (..., 4), (..., 3)) -> the same in
+    the clip's frame, the quaternions unrolled along n."""
+    inv = xf.inverse()
     lrot, lpos = apply(lrot, lpos, inv)
-    legs = inv.move(legs)
-    return quat.unroll(lrot, axis=0), lpos, legs
+    legs = Rigid(inv.rot[..., None, None, :], inv.pos[..., None, None, :]).move(legs)
+    return quat.unroll(lrot, axis=-3), lpos, legs

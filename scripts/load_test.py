@@ -113,9 +113,8 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     """Warm RSS, then the heavy mix at --concurrency with /health probed, then 10 s of RSS."""
     mix = requests_mix()
     heavy = heavy_mix()
-    stop_at = {"warm": False, "heavy": False, "probe": False}
+    stop_at = {"warm": False, "heavy": False}
     lat: dict[str, list[float]] = {name: [] for name, _, _ in heavy}
-    health: list[float] = []
     errors: list[str] = []
     lock = threading.Lock()
 
@@ -156,10 +155,12 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     rss_warm = rss_mb(pid)
 
     # The probe runs in its own process: in this one it would wait for the GIL behind the
-    # clients' threads, and its numbers would be the client's, not the server's.
+    # clients' threads, and its numbers would be the client's, not the server's. It probes
+    # until its stdin closes, after the last heavy response.
     prober = subprocess.Popen(
-        [sys.executable, "-m", "scripts.load_test", "--probe", base, "--seconds", str(args.seconds)],
+        [sys.executable, "-m", "scripts.load_test", "--probe", base],
         cwd=ROOT,
+        stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
     )
     threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(args.concurrency)]
@@ -174,7 +175,7 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     for t in threads:
         t.join(130)
     out, _ = prober.communicate(timeout=60)
-    health.extend(json.loads(out))
+    health: list[float] = json.loads(out)
     # After the last heavy response: the RSS every half second for 10 s.
     after = []
     t1 = time.perf_counter()
@@ -198,12 +199,13 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
     }
 
 
-def probe(base: str, seconds: float) -> list[float]:
-    """GET /health every 10 ms for ``seconds``: the latencies (s) of the 200s."""
+def probe(base: str) -> list[float]:
+    """GET /health every 10 ms until stdin closes: the latencies (s) of the 200s."""
     health: list[float] = []
-    end = time.perf_counter() + seconds
+    done = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
     with httpx.Client(base_url=base, timeout=30) as c:
-        while time.perf_counter() < end:
+        while not done.is_set():
             t0 = time.perf_counter()
             r = c.get("/health")
             dt = time.perf_counter() - t0
@@ -234,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--probe", metavar="URL", help=argparse.SUPPRESS)  # --heavy's /health prober process
     args = ap.parse_args(argv)
     if args.probe:
-        sys.stdout.write(json.dumps(probe(args.probe, args.seconds)))
+        sys.stdout.write(json.dumps(probe(args.probe)))
         return 0
 
     port = free_port()

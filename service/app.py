@@ -66,7 +66,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             await state.batcher.stop()
-            state.close()
+            await run_in_threadpool(state.close)
 
     app = FastAPI(
         title="DMIN-serve",

@@ -60,10 +60,12 @@ class Batcher:
                 pass
         self._tasks = []
 
-    async def submit(self, req: InterpolateRequest) -> Answer | Exception:
-        """The response, or the item's exception (APIError / InternalError) as a value."""
-        if self._queue is None:  # not started (e.g. a bare pipeline in tests): run directly
-            return (await run_cpu(self.pipeline.interpolate_batch, [req]))[0]
+    async def submit(self, req: InterpolateRequest, heavy: bool = False) -> Answer | Exception:
+        """The response, or the item's exception (APIError / InternalError) as a value. A
+        ``heavy`` request (a large body) gains nothing from a micro-batch: it runs alone, in the
+        heavy lane (service.offload)."""
+        if heavy or self._queue is None:  # or not started (e.g. a bare pipeline in tests)
+            return (await run_cpu(self.pipeline.interpolate_batch, [req], heavy=heavy))[0]
         job = _Job(req, time.perf_counter())
         await self._queue.put(job)
         return await job.future

@@ -145,28 +145,38 @@ OFF_LOOP_FROM = 64 * 1024
 
 
 def is_heavy(request: Request) -> bool:
-    """Whether the request declares a body of offload.HEAVY_FROM bytes or more: its CPU work
-    then runs in the heavy lane (a chunked body, undeclared, is bounded by the body limit)."""
-    try:
-        return int(request.headers.get("content-length", "0")) >= HEAVY_FROM
-    except ValueError:
-        return False
+    """Whether the request's body is offload.HEAVY_FROM bytes or more, so that its CPU work runs
+    in the heavy lane: its size as read (:func:`parse_body` and :func:`load_body` record it),
+    else as declared (a multipart body is read part by part)."""
+    size = getattr(request.state, "body_size", None)
+    if size is None:
+        try:
+            size = int(request.headers.get("content-length", "0"))
+        except ValueError:
+            size = 0
+    return size >= HEAVY_FROM
+
+
+async def _read(request: Request) -> bytes:
+    body = await request.body()
+    request.state.body_size = len(body)
+    return body
 
 
 async def parse_body(request: Request, model: type[M], depth_limit: int) -> M:
     """The request's JSON body as ``model`` (:func:`parse_model`), off the event loop when large."""
-    body = await request.body()
+    body = await _read(request)
     if len(body) < OFF_LOOP_FROM:
         return parse_model(body, model, depth_limit)
-    return await run_cpu(parse_model, body, model, depth_limit, heavy=len(body) >= HEAVY_FROM)
+    return await run_cpu(parse_model, body, model, depth_limit, heavy=is_heavy(request))
 
 
 async def load_body(request: Request, depth_limit: int) -> Any:
     """The request's JSON body as Python objects (:func:`load_json`), off the event loop when large."""
-    body = await request.body()
+    body = await _read(request)
     if len(body) < OFF_LOOP_FROM:
         return load_json(body, depth_limit)
-    return await run_cpu(load_json, body, depth_limit, heavy=len(body) >= HEAVY_FROM)
+    return await run_cpu(load_json, body, depth_limit, heavy=is_heavy(request))
 
 
 def validate(obj: Any, model: type[M], loc: tuple[str, ...] = ("body",)) -> M:
@@ -268,7 +278,7 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
                     if not isinstance(raw, bytes)
                     else raw.decode("utf-8-sig")
                     if len(raw) < OFF_LOOP_FROM
-                    else await run_cpu(raw.decode, "utf-8-sig", heavy=len(raw) >= HEAVY_FROM)
+                    else await run_cpu(raw.decode, "utf-8-sig", heavy=is_heavy(request))
                 )
             except UnicodeDecodeError:
                 raise APIError(
@@ -307,4 +317,4 @@ async def read_interpolate_form(request: Request, model: type[M], depth_limit: i
         await form.close()
     if sum(len(v["bvh"]) for v in (obj["before"], obj["after"])) < OFF_LOOP_FROM:
         return validate(obj, model)
-    return await run_cpu(validate, obj, model)
+    return await run_cpu(validate, obj, model, heavy=is_heavy(request))

@@ -263,7 +263,7 @@ def with_defaults(rows: Iterable[Row], frames: int | None, options: dict[str, An
 
 def _error(exc: BaseException) -> str:
     from dmin.service.errors import APIError
-    from dmin.service.pipeline import InternalError
+    from dmin.service.runner import InternalError
 
     if isinstance(exc, APIError):
         return f"{exc.code}: {exc.message}"

@@ -8,45 +8,42 @@ loop waits for at most as many. One limiter for all of them.
 
 from __future__ import annotations
 
-import asyncio
-import functools
 import os
-import weakref
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import anyio
 import anyio.to_thread
+from anyio.lowlevel import RunVar
 
 T = TypeVar("T")
 
-# One limiter per event loop (a test client runs its own loop; a limiter belongs to one).
-_limiters: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, anyio.CapacityLimiter] = weakref.WeakKeyDictionary()
+# One limiter and one heavy lane per event loop (a test client runs its own loop).
+_limiter: RunVar[anyio.CapacityLimiter] = RunVar("dmin_cpu_limiter")
+_lane: RunVar[anyio.Lock] = RunVar("dmin_heavy_lane")
+
+# Requests with bodies from this size run their CPU work one at a time (``heavy=True``).
+HEAVY_FROM = 1 << 20
 
 
 def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-_heavy: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, anyio.Lock] = weakref.WeakKeyDictionary()
-
-# Requests with bodies from this size run their CPU work one at a time (``heavy=True``).
-HEAVY_FROM = 1 << 20
+def _of(var: RunVar[Any], make: Callable[[], Any]) -> Any:
+    try:
+        return var.get()
+    except LookupError:
+        var.set(value := make())
+        return value
 
 
 async def run_cpu(fn: Callable[..., T], *args: Any, heavy: bool = False) -> T:
     """``fn(*args)`` in a worker thread, one of at most as many as there are cores. ``heavy``
     work (a large request's) also waits for the one heavy lane: however many large requests
     arrive, they hold one thread, and the event loop competes for the GIL with one of them."""
-    loop = asyncio.get_running_loop()
-    limiter = _limiters.get(loop)
-    if limiter is None:
-        limiter = _limiters[loop] = anyio.CapacityLimiter(max(1, _cores()))
-    call = functools.partial(fn, *args)
+    limiter: anyio.CapacityLimiter = _of(_limiter, lambda: anyio.CapacityLimiter(max(1, _cores())))
     if not heavy:
-        return await anyio.to_thread.run_sync(call, limiter=limiter)
-    lane = _heavy.get(loop)
-    if lane is None:
-        lane = _heavy[loop] = anyio.Lock()
-    async with lane:
-        return await anyio.to_thread.run_sync(call, limiter=limiter)
+        return await anyio.to_thread.run_sync(fn, *args, limiter=limiter)
+    async with _of(_lane, anyio.Lock):
+        return await anyio.to_thread.run_sync(fn, *args, limiter=limiter)

@@ -31,7 +31,7 @@ from dmin.service.clips import BatchLedger, ClipLimits
 from dmin.service.engine import Engine
 from dmin.service.errors import APIError
 from dmin.service.intake import Clip, ClipKey, Intake, Parsed, Submitted
-from dmin.service.prepare import MAX_TRAVEL, Fitted, Prepare, Sized
+from dmin.service.prepare import Fitted, Prepare, Sized
 from dmin.service.respond import Answer, Made, Respond, timing
 from dmin.service.runner import InternalError, Job, NonFiniteOutput, each, fail, stage
 from dmin.service.schemas import InterpolateRequest, LengthResponse
@@ -44,8 +44,6 @@ from dmin.service.transition import (
     slerp_conditioned,
     trajectory_joint,
 )
-
-__all__ = ["MAX_TRAVEL", "PIPELINE_CHUNK", "PIPELINE_MIN", "Answer", "InternalError", "NonFiniteOutput", "Pipeline"]
 
 log = logging.getLogger(__name__)
 
@@ -163,11 +161,10 @@ class Pipeline:
             raise NonFiniteOutput("the AIN returned non-finite probabilities")
         classes = self.engine.classes
         k = int(np.argmax(probs))
-        frames = self.prep.clamp(classes[k])
+        frames = self.prep.clip_frames(f, self.prep.clamp(classes[k]))
         if f.rig is not None:  # the AIN counts the model's frames; the client counts its own
             fps = f.parsed.before.motion.fps
             classes = [rigs.clip_frames(n, fps, self.model_fps) for n in classes]
-            frames = min(rigs.clip_frames(frames, fps, self.model_fps), rigs.max_frames(self.max_gap, fps, self.model_fps))
         return LengthResponse(frames=frames, classes=classes, probabilities=[float(p) for p in probs])
 
     def fit(self, items: list[Submitted]) -> list[Fitted]:

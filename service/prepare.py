@@ -17,7 +17,7 @@ from dmin.service.errors import APIError
 from dmin.service.intake import Parsed
 from dmin.service.runner import Job, NonFiniteOutput
 from dmin.service.transition import context_pose
-from dmin.service.window import context_images, encode_rows, to_canonical
+from dmin.service.window import context_images, encode_rows
 
 Array = np.ndarray
 
@@ -181,8 +181,6 @@ class Prepare:
         try:
             rp = rigs.plan_clip(b, lay, req.joint_map, None if req.up == "auto" else req.up)
             native_rate = rigs.same_rate(b.fps, self.model_fps)
-            if not native_rate:
-                rigs.check_fps(b.fps)
             if rp.kind != "native" or not native_rate:
                 # The rig or the rate is converted on the way in and out (service.rigs): the
                 # model-order stages then see the model's skeleton as it is.
@@ -227,6 +225,14 @@ class Prepare:
             return Sized(p, f, self.clamp(rigs.model_frames(frames, p.before.motion.fps, self.model_fps)), frames, "request")
         return Sized(p, f, frames, frames, "request")
 
+    def clip_frames(self, f: Fitted, n: int) -> int:
+        """A length of ``n`` model frames in the clip's frames (the AIN counts the model's; the
+        client counts its own), within the longest gap."""
+        if f.rig is None:
+            return n
+        fps = f.parsed.before.motion.fps
+        return min(rigs.clip_frames(n, fps, self.model_fps), rigs.max_frames(self.max_gap, fps, self.model_fps))
+
     def ain(self, items: list[Fitted]) -> list[Sized | Exception]:
         """The AIN's length for each item: one forward pass for all."""
         probs = self.engine.predict(np.stack([f.window.image for f in items]))
@@ -236,12 +242,9 @@ class Prepare:
                 out.append(NonFiniteOutput("the AIN returned non-finite probabilities"))
                 continue
             n = self.clamp(self.engine.classes[int(k)])
-            clip_n = n
-            if f.rig is not None:
-                fps = f.parsed.before.motion.fps
-                clip_n = min(rigs.clip_frames(n, fps, self.model_fps), rigs.max_frames(self.max_gap, fps, self.model_fps))
-                if f.parsed.req.method == "slerp":  # interpolated in the clip's own frames
-                    n = clip_n
+            clip_n = self.clip_frames(f, n)
+            if f.parsed.req.method == "slerp":  # interpolated in the clip's own frames
+                n = clip_n
             out.append(Sized(f.parsed, f, n, clip_n, "ain"))
         return out
 
@@ -274,5 +277,5 @@ class Prepare:
             # (conditioned on the path, the answer would be on it whatever the weight).
             rows = start - 1 + s.rows(cond.path_frames)
             free = mask[rows, 0] > 0.5  # a key's row has its root already
-            pts = to_canonical(s.path_to_model(cond.path), w.xf)
+            pts = w.xf.move(s.path_to_model(cond.path))
             add_root_path(canvas, mask, rows[free], pts[free], lay)

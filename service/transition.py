@@ -9,11 +9,10 @@ from collections.abc import Callable, Hashable, Iterable
 from typing import TypeVar
 
 import numpy as np
-from dmin.motion import quat
-from dmin.motion.canonical import Rigid, apply
+from dmin.motion.canonical import Rigid
 from dmin.motion.clip import Motion
 from dmin.motion.fk_levels import joint_positions
-from dmin.motion.image import Layout, decode
+from dmin.motion.image import Layout, decode, from_canonical
 from dmin.motion.interp import fill
 from dmin.motion.kinematics import ancestors
 from dmin.service import conditions, inplace
@@ -63,11 +62,7 @@ def decode_batch(images: Array, layout: Layout, ref_lpos: Array, xf: Rigid, scal
     reference local positions (B, J, 3) -> lrot (B, n, J, 4) unrolled in time, lpos (B, n, J, 3)
     and the predicted leg positions (B, n, 8, 3), in the clip's frame and size (``scale`` (B,)
     took the clip to the model's)."""
-    lrot, lpos, legs = decode(images, layout, ref_lpos)
-    inv = xf.inverse()
-    lrot, lpos = apply(lrot, lpos, inv)
-    legs = quat.mul_vec(inv.rot[:, None, None, :], legs) + inv.pos[:, None, None, :]
-    lrot = quat.unroll(lrot, axis=1)
+    lrot, lpos, legs = from_canonical(*decode(images, layout, ref_lpos), xf)
     s = scale[:, None, None, None]
     return lrot, lpos / s, legs / s
 

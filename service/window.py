@@ -34,8 +34,3 @@ def encode_rows(lrot: Array, lpos: Array, layout: Layout, xf: Rigid, ref_quats: 
     window's last context frame before the gap): inner keys of that window."""
     gpos = joint_positions(lrot, lpos, list(layout.parents), layout.image_joints)  # (K, 9, 3)
     return key_rows(lrot, gpos, xf, ref_quats)
-
-
-def to_canonical(points: Array, xf: Rigid) -> Array:
-    """World points (..., 3) of the clip's frame (model units) -> a window's canonical frame."""
-    return xf.move(points)

@@ -7,9 +7,9 @@ from typing import Annotated
 from dmin.service.bench import CLIP_PAIR, run_benchmark
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep, State
 from dmin.service.errors import APIError, ErrorResponse
+from dmin.service.offload import run_cpu
 from dmin.service.schemas import BenchmarkResult
 from fastapi import APIRouter, Query
-from fastapi.concurrency import run_in_threadpool
 
 router = APIRouter(tags=["model"], dependencies=[Authorized])
 
@@ -59,5 +59,5 @@ async def benchmark(
             {"frames": bad, "max": pipeline.max_gap},
         )
     async with state.benchmark_lock:
-        ms = await run_in_threadpool(run_benchmark, pipeline, runs, gaps)
+        ms = await run_cpu(run_benchmark, pipeline, runs, gaps)
     return BenchmarkResult(runs=runs, frames=gaps, clip_pair=list(CLIP_PAIR), ms=ms)

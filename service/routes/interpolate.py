@@ -85,15 +85,11 @@ async def interpolate(
     else:
         raise unsupported_media_type(mt, "application/json or multipart/form-data")
     # Concurrent requests are micro-batched; the CPU work runs in a worker thread, off the event
-    # loop, so /health and other requests keep being served meanwhile. A large request gains
-    # nothing from a micro-batch: it runs alone, in the heavy lane (service.offload).
+    # loop, so /health and other requests keep being served meanwhile.
     heavy = is_heavy(request)
-    if heavy:
-        out = (await run_cpu(pipeline.interpolate_batch, [req], heavy=True))[0]
-    elif state.batcher is not None:
-        out = await state.batcher.submit(req)
-    else:
-        out = pipeline.interpolate_batch([req])[0]
+    out = (
+        await state.batcher.submit(req, heavy) if state.batcher is not None else pipeline.interpolate_batch([req])[0]
+    )
     if isinstance(out, InternalError):
         raise out.original  # a 500 with the request id (service.middleware)
     if isinstance(out, Exception):

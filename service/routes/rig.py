@@ -10,14 +10,14 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from dmin.service import rigs
-from dmin.service.body import is_json, media_type, parse_body, unsupported_media_type
+from dmin.service.body import is_heavy, is_json, media_type, parse_body, unsupported_media_type
 from dmin.service.clips import parse_clip
 from dmin.service.deps import Authorized, PipelineDep, SettingsDep
 from dmin.service.errors import APIError, ErrorResponse
+from dmin.service.offload import run_cpu
 from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import BVHClip, JSONClip, UpAxis
 from fastapi import APIRouter, Request
-from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
 router = APIRouter(tags=["rig"], dependencies=[Authorized])
@@ -82,7 +82,7 @@ async def rig(request: Request, pipeline: PipelineDep, settings: SettingsDep) ->
     if not is_json(mt):
         raise unsupported_media_type(mt, "application/json")
     req = await parse_body(request, RigRequest, settings.max_json_depth)
-    return await run_in_threadpool(inspect_rig, pipeline, req)
+    return await run_cpu(inspect_rig, pipeline, req, heavy=is_heavy(request))
 
 
 def inspect_rig(pipeline: Pipeline, req: RigRequest) -> RigResponse:
