@@ -18,7 +18,7 @@ from dmin.service import __version__
 from dmin.service.bench import CLIP_PAIR
 from dmin.service.deps import require_token
 from dmin.service.errors import APIError, install_handlers
-from dmin.service.memory import limit_malloc_arenas
+from dmin.service.memory import fix_thresholds, limit_malloc_arenas
 from dmin.service.middleware import BodyLimitMiddleware, ObservabilityMiddleware
 from dmin.service.routes import benchmark, health, interpolate, length, metrics, model, rig, ui
 from dmin.service.schemas import BatchRequest, InterpolateRequest, LengthRequest
@@ -47,6 +47,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     if settings.malloc_arenas:
         limit_malloc_arenas(settings.malloc_arenas)
+    if settings.malloc_trim_from:
+        fix_thresholds(settings.malloc_trim_from)
     sys.setswitchinterval(settings.gil_switch_ms / 1000.0)
     state = ServiceState(settings)
 

@@ -1,13 +1,17 @@
 """glibc's malloc, tuned for a server that sees a few very large requests among many small ones.
 
-glibc keeps memory a process has freed: a large block freed from the heap stays mapped until
-the top of the heap is free, and each freed ``mmap`` block raises the threshold above which the
-next ones are mapped, so that the next large request's buffers come from the heap and stay. The
-resident size then stays at its high-water mark after one heavy request. ``malloc_trim(0)``
-gives every free page of every arena back to the kernel; :func:`release_soon` runs it in a
-thread of its own after a request that moved a lot of bytes (service.middleware). Where there
-is no glibc (macOS, Windows, musl without these symbols) every function here does nothing and
-says so by returning False.
+glibc keeps memory a process has freed. Each freed ``mmap`` block raises the threshold above
+which the next blocks are mapped (up to 32 MiB) and, with it, the trim threshold, to twice that:
+after one heavy request the next one's body-sized buffers come from an arena, and once freed
+they stay at its top, too small to be trimmed. ``malloc_trim`` gives back the top of the main
+arena only, not of a thread's, so the resident size stays up after the load.
+:func:`fix_thresholds` stops the sliding: blocks up to glibc's largest threshold (32 MiB) come
+from the arenas, as they would after a heavy request anyway, and any arena gives back the free
+memory at its top once that reaches the trim threshold, at the free that makes it so.
+:func:`release_soon` runs ``malloc_trim(0)`` (the free pages inside the arenas) in a thread of
+its own after a request that moved a lot of bytes (service.middleware). Where there is no glibc
+(macOS, Windows, musl without these symbols) every function here does nothing and says so by
+returning False.
 """
 
 from __future__ import annotations
@@ -19,7 +23,12 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-_M_ARENA_MAX = -8  # glibc <malloc.h>
+# glibc <malloc.h>
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+_M_ARENA_MAX = -8
+# The most glibc's sliding mmap threshold reaches on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX).
+MMAP_MAX = 32 << 20
 
 # A request whose body and response together reach this many bytes is followed by a trim: a
 # small request frees too little to matter, and a trim walks every arena.
@@ -51,6 +60,18 @@ def limit_malloc_arenas(n: int) -> bool:
     if mallopt is None:  # macOS, Windows: no mallopt
         return False
     return bool(mallopt(_M_ARENA_MAX, int(n)))
+
+
+def fix_thresholds(trim_from: int, mmap_from: int = MMAP_MAX) -> bool:
+    """From now on: blocks of ``mmap_from`` bytes or more are mapped on their own (and unmapped
+    when freed), and an arena whose top reaches ``trim_from`` free bytes gives them back
+    (``mallopt`` M_MMAP_THRESHOLD and M_TRIM_THRESHOLD; setting them stops glibc sliding both as
+    large blocks are freed). With two arenas (``limit_malloc_arenas(2)``) at most about
+    2 x ``trim_from`` stays free at their tops. False where there is no glibc or it refused a value."""
+    mallopt = getattr(_LIBC, "mallopt", None)
+    if mallopt is None:
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, int(mmap_from))) and bool(mallopt(_M_TRIM_THRESHOLD, int(trim_from)))
 
 
 def release() -> bool:

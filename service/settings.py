@@ -80,6 +80,15 @@ class Settings(BaseSettings):
     malloc_arenas: int = Field(
         2, ge=0, le=64, description="glibc malloc arenas (M_ARENA_MAX) of the server process; 0: glibc's default"
     )
+    # glibc slides its mmap and trim thresholds up as large blocks are freed, so after a heavy
+    # request a body-sized block can stay free at the top of a thread's arena, which malloc_trim
+    # never gives back (service.memory): fixed thresholds give it back when it is freed.
+    malloc_trim_from: int = Field(
+        8 << 20,
+        ge=0,
+        le=1 << 30,
+        description="bytes of free memory at the top of a malloc arena from which glibc gives them back (M_TRIM_THRESHOLD, fixed, with the mmap threshold fixed at 32 MiB); 0: glibc's sliding thresholds",
+    )
     # A worker thread holding the GIL keeps it for up to this long before the event loop gets
     # a turn: Python's 5 ms default, paid several times per request, is what /health waits
     # behind while large requests run (docs/security.md, the event-loop guarantee).

@@ -458,6 +458,16 @@ def test_malloc_arenas_are_capped_at_start(onnx_pair: tuple[Path, Path], monkeyp
         assert app_module.limit_malloc_arenas(2) is True
 
 
+def test_malloc_thresholds_are_fixed_at_start(onnx_pair: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    import dmin.service.app as app_module
+
+    calls: list[int] = []
+    monkeypatch.setattr(app_module, "fix_thresholds", lambda n: calls.append(n) or True)
+    create_app(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1]))
+    create_app(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], malloc_trim_from=0))
+    assert calls == [8 << 20]  # the default; 0 leaves glibc's sliding thresholds
+
+
 def test_heavy_requests_give_memory_back(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
     """After a request that moved a megabyte or more the freed heap goes back to the kernel
     (service.memory); small requests do not pay for a trim."""
