@@ -35,6 +35,15 @@ def exported(tmp_path_factory):
     return layout, g.eval(), a, export_generator(g, layout, d / "g.onnx", "t1"), export_ain(a, layout, d / "a.onnx", "t1")
 
 
+@pytest.fixture(scope="module")
+def exported_hint(exported, tmp_path_factory):
+    layout = exported[0]
+    torch.manual_seed(1)
+    cols = (layout.columns["root"][0], layout.columns["legs"][1])
+    a = AIN(AINConfig(width=layout.width, channels=8, hint=True, points=cols)).eval()
+    return a, export_ain(a, layout, tmp_path_factory.mktemp("onnx-hint") / "a.onnx", "t1")
+
+
 def _batch(layout: Layout, gaps: list[int], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     cs, ms = [], []
@@ -68,6 +77,24 @@ def test_ain_parity(exported, batch):
         ref = torch.softmax(a(torch.from_numpy(x)), -1).numpy()
     assert np.abs(p - ref).max() <= 1e-4
     np.testing.assert_allclose(p.sum(-1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("batch", [1, 7])
+def test_ain_with_the_hint_parity(exported, exported_hint, batch):
+    """The distance/speed estimate is part of the graph: the service feeds the context only."""
+    layout = exported[0]
+    a, path = exported_hint
+    rng = np.random.default_rng(batch)
+    x = rng.normal(size=(batch, 20, layout.width)).astype(np.float32)
+    lo, hi = layout.columns["root"][0], layout.columns["legs"][1]
+    x[..., lo:hi] *= 30.0  # positions in centimetres
+    x[0, :, lo:hi] = 0.0  # a still pair: no estimate
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (p,) = sess.run(None, {"context": x})
+    with torch.no_grad():
+        ref = torch.softmax(a(torch.from_numpy(x)), -1).numpy()
+    assert np.isfinite(p).all()
+    assert np.abs(p - ref).max() <= 1e-4
 
 
 def test_symbolic_batch_and_metadata(exported):

@@ -98,6 +98,26 @@ def test_discriminator_is_patchgan():
 def test_ain_shapes():
     a = AIN(AINConfig(width=D)).eval()
     assert a(torch.randn(3, 20, D)).shape == (3, 5)
+    h = AIN(AINConfig(width=D, hint=True, points=(D - 27, D))).eval()
+    assert h(torch.randn(3, 20, D)).shape == (3, 5)
+
+
+@pytest.mark.parametrize("gap", [5, 30, 85])
+def test_ain_hint_is_exact_for_steady_motion(gap):
+    """Points moving at one velocity through both contexts and the gap: distance over speed is
+    the gap; a still pair gives no estimate (0) rather than a division by zero."""
+    a = AIN(AINConfig(width=D, hint=True, points=(D - 27, D))).eval()
+    c = 10
+    t = torch.cat([torch.arange(c), torch.arange(c) + c + gap]).double()  # frame times, the gap hidden
+    v = torch.tensor([3.0, 0.0, -1.5], dtype=torch.float64)  # per frame
+    img = torch.zeros(2, 2 * c, D, dtype=torch.float64)
+    base = torch.randn(9, 3, dtype=torch.float64) * 20.0
+    img[0, :, D - 27 :] = (base[None] + t[:, None, None] * v).reshape(2 * c, 27)
+    img[1, :, D - 27 :] = base.reshape(1, 27)  # standing still
+    frames, dist, speed = a.hint_frames(img)
+    torch.testing.assert_close(frames[0], torch.tensor(float(gap), dtype=torch.float64))
+    torch.testing.assert_close(speed[0], torch.linalg.vector_norm(v))
+    assert frames[1] == 0.0 and dist[1] == 0.0
 
 
 def test_seams_are_velocity_matched():

@@ -90,6 +90,14 @@ def test_train_ain(cache, tmp_path):
     torch.testing.assert_close(p.sum(-1), torch.ones(2))
 
 
+def test_train_ain_with_the_hint(cache, tmp_path):
+    """The hint's point columns come from the layout and travel in the checkpoint."""
+    cfg = AINTrainConfig(cache=str(cache), out=str(tmp_path / "ain"), steps=2, batch=8, val_every=2, val_windows=16, threads=1)
+    train_ain(cfg, AINConfig(channels=8, classes=(5, 25, 45), hint=True))
+    model, layout, _ = load_ain(tmp_path / "ain" / "last.pt")
+    assert model.cfg.hint and model.cfg.points == (layout.columns["root"][0], layout.columns["legs"][1])
+
+
 @pytest.mark.slow
 def test_torchrun_two_processes(cache, tmp_path):
     out = tmp_path / "ddp"

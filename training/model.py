@@ -52,6 +52,13 @@ class AINConfig:
     context: int = 2 * CONTEXT  # rows: the context before the gap, then after it
     channels: int = 64
     classes: tuple[int, ...] = AIN_CLASSES
+    # The distance/speed estimate of the gap as an input beside the convolutions: the image
+    # columns [points[0], points[1]) are world positions (the root, then the leg joints).
+    # A network trained on ten contents learns their timings; this estimate is exact for
+    # steady motion of any speed, and the network learns when to trust it (docs/model-card.md).
+    hint: bool = False
+    points: tuple[int, int] = (0, 0)
+    hint_width: float = 0.5  # of the estimate's likelihood over the classes, in log(1 + frames)
 
 
 def _act(swish: bool) -> nn.Module:
@@ -325,10 +332,13 @@ class Discriminator(nn.Module):
 
 
 class AIN(nn.Module):
-    """Three conv-bn-relu blocks and a fully connected layer: gap-length class from context."""
+    """Three conv-bn-relu blocks and a fully connected layer: gap-length class from context.
+    With ``cfg.hint`` the layer also reads the distance/speed estimate of the gap, as a
+    likelihood over the classes, with the points' speed and distance (:meth:`hint_frames`)."""
 
     mean: Tensor  # buffers, registered in __init__
     std: Tensor
+    centres: Tensor
 
     def __init__(self, cfg: AINConfig) -> None:
         super().__init__()
@@ -343,17 +353,38 @@ class AIN(nn.Module):
         )  # fmt: skip
         length = (cfg.context + 1) // 2
         length = (length + 1) // 2
-        self.fc = nn.Linear(2 * c * length, len(cfg.classes))
+        extra = len(cfg.classes) + 2 if cfg.hint else 0
+        self.fc = nn.Linear(2 * c * length + extra, len(cfg.classes))
+        self.register_buffer("centres", torch.log1p(torch.tensor(cfg.classes, dtype=torch.float32)), persistent=False)
 
     def set_normalisation(self, mean: Tensor, std: Tensor) -> None:
         self.mean.copy_(mean)
         self.std.copy_(std)
 
+    def hint_frames(self, context: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The gap estimated from distance over speed: context (B, 2C, D) raw image rows ->
+        frames (B,), the mean distance of the points from the last frame before the gap to the
+        first after it (B,) and their mean speed per frame inside the contexts (B,)."""
+        B, L, D = context.shape
+        lo, hi = self.cfg.points
+        p = context[..., lo:hi].reshape(B, L, -1, 3)  # (B, 2C, P, 3) world positions
+        c = L // 2
+        dist = torch.linalg.vector_norm(p[:, c] - p[:, c - 1], dim=-1).mean(-1)  # (B,)
+        steps = torch.cat([p[:, 1:c] - p[:, : c - 1], p[:, c + 1 :] - p[:, c:-1]], dim=1)  # (B, 2C - 2, P, 3)
+        speed = torch.linalg.vector_norm(steps, dim=-1).mean(dim=(1, 2))  # (B,)
+        frames = (dist / speed.clamp_min(1e-3) - 1.0).clamp(0.0, 1000.0)
+        return frames, dist, speed
+
     def forward(self, context: Tensor) -> Tensor:
         """context (B, 20, D) raw image rows -> logits (B, K)."""
         B, L, D = context.shape
         z = ((context - self.mean) / self.std).transpose(1, 2)  # (B, D, L)
-        return self.fc(self.features(z).reshape(B, -1))
+        h = self.features(z).reshape(B, -1)
+        if self.cfg.hint:
+            frames, dist, speed = self.hint_frames(context)
+            rbf = torch.exp(-0.5 * ((torch.log1p(frames)[:, None] - self.centres) / self.cfg.hint_width) ** 2)  # (B, K)
+            h = torch.cat([h, rbf, torch.log1p(speed)[:, None], torch.log1p(dist)[:, None]], dim=1)
+        return self.fc(h)
 
 
 def config_dict(cfg: GeneratorConfig | AINConfig) -> dict:
