@@ -13,7 +13,7 @@ from __future__ import annotations
 import re
 
 import numpy as np
-from dmin.motion.bvh import line_slices
+from dmin.motion.bvh import _SLICE_CHARS, line_slices
 from orjson import loads
 
 Array = np.ndarray
@@ -21,7 +21,6 @@ Array = np.ndarray
 _NUMERIC = b"0123456789.-+eE \n"
 # JSON reads "-0" as the integer 0, BVH readers as -0.0.
 _MINUS_ZERO = re.compile(rb"-0(?![0-9.eE])")
-_SLICE_CHARS = 1 << 18
 
 
 def read_rows(block: str, total: int, num_channels: int, start: int, stop: int) -> Array | None:

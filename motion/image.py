@@ -125,6 +125,11 @@ class Layout:
         return [*self.legs[0], *self.legs[1]]
 
     @property
+    def position_columns(self) -> tuple[int, int]:
+        """[start, stop) of the world-position columns: the root, then the leg joints."""
+        return self.columns["root"][0], self.columns["legs"][1]
+
+    @property
     def image_joints(self) -> list[int]:
         """The joints whose world positions are image columns: the root, then the leg joints."""
         return [self.root, *self.leg_joints]

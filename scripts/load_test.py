@@ -17,7 +17,7 @@ Prints a summary and writes JSON (--out). Only 127.0.0.1 is contacted.
 above at concurrency 2 (the warm RSS), ``--concurrency`` clients send the heaviest requests the
 default budgets accept (two 512-joint clips filling the body limit; the same with the clips
 echoed in BVH; a batch of 512-joint items up to DMIN_MAX_OUTPUT), pre-encoded, while one more
-client asks ``/health`` every 10 ms on its own connection. It prints the /health p50/p99/max
+client, in a process of its own, asks ``/health`` every 10 ms. It prints the /health p50/p99/max
 during the load (target: p99 <= 50 ms) and the RSS every half second for 10 s after the last
 heavy request (target: back within 20% of the warm RSS by then):
 
@@ -163,18 +163,21 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
     )
-    threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(args.concurrency)]
-    t0 = time.perf_counter()
-    for t in threads:
-        t.start()
-    peak = rss_warm
-    while time.perf_counter() - t0 < args.seconds:
-        time.sleep(0.25)
-        peak = max(peak, rss_mb(pid))
-    stop_at["heavy"] = True
-    for t in threads:
-        t.join(130)
-    out, _ = prober.communicate(timeout=60)
+    try:
+        threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(args.concurrency)]
+        t0 = time.perf_counter()
+        for t in threads:
+            t.start()
+        peak = rss_warm
+        while time.perf_counter() - t0 < args.seconds:
+            time.sleep(0.25)
+            peak = max(peak, rss_mb(pid))
+        stop_at["heavy"] = True
+        for t in threads:
+            t.join(130)
+        out, _ = prober.communicate(timeout=60)
+    finally:
+        prober.kill()  # a no-op once it has exited
     health: list[float] = json.loads(out)
     # After the last heavy response: the RSS every half second for 10 s.
     after = []
@@ -200,16 +203,25 @@ def heavy_phase(base: str, pid: int, args: argparse.Namespace) -> dict[str, Any]
 
 
 def probe(base: str) -> list[float]:
-    """GET /health every 10 ms until stdin closes: the latencies (s) of the 200s."""
+    """GET /health every 10 ms until stdin closes: the latencies (s) of the 200s (a failed
+    probe is left out, as a non-200 is)."""
     health: list[float] = []
     done = threading.Event()
-    threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+
+    def wait_for_eof() -> None:
+        sys.stdin.read()
+        done.set()
+
+    threading.Thread(target=wait_for_eof, daemon=True).start()
     with httpx.Client(base_url=base, timeout=30) as c:
         while not done.is_set():
             t0 = time.perf_counter()
-            r = c.get("/health")
+            try:
+                good = c.get("/health").status_code == 200
+            except httpx.HTTPError:
+                good = False
             dt = time.perf_counter() - t0
-            if r.status_code == 200:
+            if good:
                 health.append(dt)
             time.sleep(max(0.0, 0.01 - dt))
     return health

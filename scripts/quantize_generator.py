@@ -41,8 +41,9 @@ from typing import Any
 import numpy as np
 import onnx
 from dmin.evaluation.benchmark import TRAIN, extract_windows, find_roles
-from dmin.evaluation.models import check_skeleton
+from dmin.evaluation.models import check_skeleton, layout_of
 from dmin.motion.image import Layout, make_window
+from dmin.service.engine import session as _service_session
 
 ROOT = Path(__file__).resolve().parent.parent
 GENERATOR = ROOT / "service" / "models" / "dmin-generator.onnx"
@@ -52,11 +53,6 @@ GAPS = (5, 45)  # calibration gaps drawn from this range (inclusive): the benchm
 
 # --------------------------------------------------------------------------------------------
 # Calibration canvases
-
-
-def layout_of(model: onnx.ModelProto) -> Layout:
-    meta = {p.key: p.value for p in model.metadata_props}
-    return Layout.from_json(meta["dmin.layout"])
 
 
 def canvases(cache_path: str, layout: Layout, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -111,11 +107,14 @@ def _convs(model: onnx.ModelProto) -> list[onnx.NodeProto]:
 
 
 def _edge_convs(model: onnx.ModelProto) -> list[str]:
-    """The convolutions that read a graph-level tensor of the canvas width (the raw canvas +
-    mask: the encoder's and the AdaIN embedding's first) and the last one (the output)."""
+    """The convolutions that read the raw canvas + mask (their weights take as many channels
+    as the graph's two inputs together: the encoder's and the AdaIN embedding's first) and the
+    last one (the output)."""
+    inputs = {i.name: i.type.tensor_type.shape.dim[-1].dim_value for i in model.graph.input}
     inits = {i.name: i for i in model.graph.initializer}
     convs = _convs(model)
-    first = [n.name for n in convs if n.input[1] in inits and inits[n.input[1]].dims[1] > 100]
+    width = inputs["motion"] + inputs["mask"]
+    first = [n.name for n in convs if n.input[1] in inits and inits[n.input[1]].dims[1] == width]
     return first + [convs[-1].name]
 
 
@@ -228,22 +227,13 @@ def _ort_version() -> str:
 
 
 def session(path: Path) -> Any:
-    """A session with the service's settings (service/engine.py): one intra-op and one inter-op
-    thread, ORT_ENABLE_ALL, no spinning."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.intra_op_num_threads = 1
-    so.inter_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+    """A session with the service's settings (service/engine.py): one intra-op and one
+    inter-op thread."""
+    return _service_session(path, 1, 1)
 
 
 def bench(
-    paths: dict[str, Path],
+    sessions: dict[str, Any],
     canvas: np.ndarray,
     mask: np.ndarray,
     batches: Iterable[int],
@@ -251,7 +241,6 @@ def bench(
     runs: int,
 ) -> dict[int, dict[str, float]]:
     """-> {batch: {model: median ms per forward pass}}, every model interleaved round by round."""
-    sessions = {k: session(p) for k, p in paths.items()}
     out: dict[int, dict[str, float]] = {}
     for b in batches:
         feed = {"motion": canvas[:b], "mask": mask[:b]}
@@ -272,12 +261,11 @@ def bench(
     return out
 
 
-def agreement(paths: dict[str, Path], canvas: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+def agreement(sessions: dict[str, Any], canvas: np.ndarray, mask: np.ndarray) -> dict[str, float]:
     """Mean absolute difference of each model's gap rows from the first model's (fp32)."""
     res, ref = {}, None
     gap = mask[..., 0] > 0.5
-    for k, p in paths.items():
-        s = session(p)
+    for k, s in sessions.items():
         out = np.concatenate(
             [
                 s.run(None, {"motion": canvas[i : i + 32], "mask": mask[i : i + 32]})[0]
@@ -304,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--calib", type=int, default=400, help="calibration windows")
     ap.add_argument("--bench", action="store_true", help="also time fp32 and the variants (interleaved)")
-    ap.add_argument("--no-quantize", action="store_true", help="time the files already in --out")
+    ap.add_argument("--no-quantize", action="store_true", help="use the files already in --out (no quantisation)")
     ap.add_argument("--batches", default="1,32")
     ap.add_argument("--rounds", type=int, default=30)
     ap.add_argument("--runs", type=int, default=20)
@@ -313,22 +301,23 @@ def main(argv: list[str] | None = None) -> int:
 
     src, out_dir = Path(a.model), Path(a.out)
     variants = [v for v in a.variants.split(",") if v]
-    model = onnx.load(str(src))
-    canvas, mask = canvases(a.cache, layout_of(model), a.calib)
+    fp32 = session(src)
+    canvas, mask = canvases(a.cache, layout_of(fp32), a.calib)
     print(f"{len(canvas)} calibration canvases from the training split of {a.cache}")
     if a.no_quantize:
         written = {v: out_dir / f"dmin-generator-{v}.onnx" for v in variants}
     else:
         written = quantize(src, out_dir, variants, canvas, mask)
     paths = {"fp32": src, **written}
+    sessions = {"fp32": fp32, **{k: session(p) for k, p in written.items()}}
     report: dict[str, Any] = {"sizes": {k: p.stat().st_size for k, p in paths.items()}}
-    report["mean_abs_diff_gap_rows"] = agreement(paths, canvas, mask)
+    report["mean_abs_diff_gap_rows"] = agreement(sessions, canvas, mask)
     print("| model | file size | mean abs diff from fp32 (gap rows) |\n| --- | ---: | ---: |")
     for k in paths:
         print(f"| {k} | {report['sizes'][k] / 1e6:.2f} MB | {report['mean_abs_diff_gap_rows'][k]:.4f} |")
     if a.bench:
         batches = [int(b) for b in a.batches.split(",")]
-        t = bench(paths, canvas, mask, batches, a.rounds, a.runs)
+        t = bench(sessions, canvas, mask, batches, a.rounds, a.runs)
         report["ms"] = t
         print(f"\nforward ms, median of {a.rounds} rounds x {a.runs} runs, interleaved, 1 intra-op thread")
         print("| model | " + " | ".join(f"b{b} ms | b{b} / fp32" for b in batches) + " |")
@@ -340,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
                 + " |"
             )
     if a.json:
-        Path(a.json).write_text(json.dumps(report, indent=2, default=str))
+        Path(a.json).write_text(json.dumps(report, indent=2))
     return 0
 
 

@@ -33,7 +33,7 @@ class ModelLoadError(RuntimeError):
     """An ONNX file is missing, unreadable or lacks the metadata the service needs."""
 
 
-def _session(path: Path, intra: int, inter: int) -> Any:
+def session(path: Path, intra: int, inter: int) -> Any:
     import onnxruntime as ort  # heavy; only when a model is actually loaded
 
     if not path.is_file():
@@ -117,7 +117,7 @@ class Engine:
         t0 = time.perf_counter()
         self.generator_path = Path(self.generator_path)
         self.ain_path = Path(self.ain_path)
-        self._gen = _session(self.generator_path, self.intra_threads, self.inter_threads)
+        self._gen = session(self.generator_path, self.intra_threads, self.inter_threads)
         self._split = self.batch_threads or (os.cpu_count() or 1)
         self._pool: ThreadPoolExecutor | None = None
         # One thread for forward passes that overlap the caller's own work (:meth:`submit`).
@@ -125,7 +125,7 @@ class Engine:
         if self._split > 1:
             self._pool = ThreadPoolExecutor(self._split, thread_name_prefix="dmin-batch")
             self._background = ThreadPoolExecutor(1, thread_name_prefix="dmin-forward")
-        self._ain = _session(self.ain_path, self.intra_threads, self.inter_threads)
+        self._ain = session(self.ain_path, self.intra_threads, self.inter_threads)
         gmeta, ameta = _meta(self._gen), _meta(self._ain)
         if "dmin.layout" not in gmeta:
             raise ModelLoadError(f"{self.generator_path} has no dmin.layout metadata")

@@ -28,7 +28,7 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 _M_ARENA_MAX = -8
 # The most glibc's sliding mmap threshold reaches on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX).
-MMAP_MAX = 32 << 20
+_MMAP_MAX = 32 << 20
 
 # A request whose body and response together reach this many bytes is followed by a trim: a
 # small request frees too little to matter, and a trim walks every arena.
@@ -62,21 +62,22 @@ def limit_malloc_arenas(n: int) -> bool:
     return bool(mallopt(_M_ARENA_MAX, int(n)))
 
 
-def fix_thresholds(trim_from: int, mmap_from: int = MMAP_MAX) -> bool:
-    """From now on: blocks of ``mmap_from`` bytes or more are mapped on their own (and unmapped
-    when freed), and an arena whose top reaches ``trim_from`` free bytes gives them back
+def fix_thresholds(trim_from: int) -> bool:
+    """From now on: blocks of 32 MiB or more are mapped on their own (and unmapped when freed),
+    and an arena whose top reaches ``trim_from`` free bytes gives them back
     (``mallopt`` M_MMAP_THRESHOLD and M_TRIM_THRESHOLD; setting them stops glibc sliding both as
     large blocks are freed). With two arenas (``limit_malloc_arenas(2)``) at most about
     2 x ``trim_from`` stays free at their tops. False where there is no glibc or it refused a value."""
     mallopt = getattr(_LIBC, "mallopt", None)
     if mallopt is None:
         return False
-    return bool(mallopt(_M_MMAP_THRESHOLD, int(mmap_from))) and bool(mallopt(_M_TRIM_THRESHOLD, int(trim_from)))
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_MAX)) and bool(mallopt(_M_TRIM_THRESHOLD, int(trim_from)))
 
 
 def release() -> bool:
-    """Give the free memory of every malloc arena back to the kernel now (``malloc_trim(0)``).
-    True when glibc released something; False when it did not, or there is no glibc."""
+    """Give the free pages inside every malloc arena, and the main arena's free top, back to the
+    kernel now (``malloc_trim(0)``). True when glibc released something; False when it did
+    not, or there is no glibc."""
     if _TRIM is None:
         return False
     return bool(_TRIM(0))

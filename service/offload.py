@@ -3,11 +3,14 @@
 Parsing a large body, running the pipeline and serialising a response hold the GIL for long
 stretches. Sent to an unbounded thread pool, eight such requests make eight threads that the
 event loop queues behind for the GIL, so even ``/health`` waits; with one thread per core the
-loop waits for at most as many. One limiter for all of them.
+loop waits for at most as many. One limiter for all of them. Large requests' work
+(``heavy=True``, see ``body.is_heavy``) also takes one heavy lane, so that however many arrive,
+the loop competes for the GIL with one of them.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -22,7 +25,7 @@ T = TypeVar("T")
 _limiter: RunVar[anyio.CapacityLimiter] = RunVar("dmin_cpu_limiter")
 _lane: RunVar[anyio.Lock] = RunVar("dmin_heavy_lane")
 
-# Requests with bodies from this size run their CPU work one at a time (``heavy=True``).
+# Requests whose bodies reach this size are heavy (body.is_heavy): their CPU work runs in the lane.
 HEAVY_FROM = 1 << 20
 
 
@@ -43,7 +46,5 @@ async def run_cpu(fn: Callable[..., T], *args: Any, heavy: bool = False) -> T:
     work (a large request's) also waits for the one heavy lane: however many large requests
     arrive, they hold one thread, and the event loop competes for the GIL with one of them."""
     limiter: anyio.CapacityLimiter = _of(_limiter, lambda: anyio.CapacityLimiter(max(1, _cores())))
-    if not heavy:
-        return await anyio.to_thread.run_sync(fn, *args, limiter=limiter)
-    async with _of(_lane, anyio.Lock):
+    async with _of(_lane, anyio.Lock) if heavy else contextlib.nullcontext():
         return await anyio.to_thread.run_sync(fn, *args, limiter=limiter)

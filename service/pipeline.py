@@ -157,11 +157,8 @@ class Pipeline:
             raise job.error
         f = fitted[0]
         probs = self.engine.predict(f.window.image[None])[0]
-        if not np.isfinite(probs).all():
-            raise NonFiniteOutput("the AIN returned non-finite probabilities")
+        _, frames = self.prep.ain_length(f, probs)
         classes = self.engine.classes
-        k = int(np.argmax(probs))
-        frames = self.prep.clip_frames(f, self.prep.clamp(classes[k]))
         if f.rig is not None:  # the AIN counts the model's frames; the client counts its own
             fps = f.parsed.before.motion.fps
             classes = [rigs.clip_frames(n, fps, self.model_fps) for n in classes]

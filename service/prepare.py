@@ -233,16 +233,23 @@ class Prepare:
         fps = f.parsed.before.motion.fps
         return min(rigs.clip_frames(n, fps, self.model_fps), rigs.max_frames(self.max_gap, fps, self.model_fps))
 
+    def ain_length(self, f: Fitted, probs: Array) -> tuple[int, int]:
+        """The length the AIN's probabilities (K,) choose for ``f``: (model frames, clip frames)."""
+        if not np.isfinite(probs).all():  # argmax of NaN is 0: a silent wrong answer
+            raise NonFiniteOutput("the AIN returned non-finite probabilities")
+        n = self.clamp(self.engine.classes[int(np.argmax(probs))])
+        return n, self.clip_frames(f, n)
+
     def ain(self, items: list[Fitted]) -> list[Sized | Exception]:
         """The AIN's length for each item: one forward pass for all."""
         probs = self.engine.predict(np.stack([f.window.image for f in items]))
         out: list[Sized | Exception] = []
-        for f, pr, k in zip(items, probs, np.argmax(probs, axis=1), strict=True):
-            if not np.isfinite(pr).all():  # argmax of NaN is 0: a silent wrong answer
-                out.append(NonFiniteOutput("the AIN returned non-finite probabilities"))
+        for f, pr in zip(items, probs, strict=True):
+            try:
+                n, clip_n = self.ain_length(f, pr)
+            except NonFiniteOutput as err:
+                out.append(err)
                 continue
-            n = self.clamp(self.engine.classes[int(k)])
-            clip_n = self.clip_frames(f, n)
             if f.parsed.req.method == "slerp":  # interpolated in the clip's own frames
                 n = clip_n
             out.append(Sized(f.parsed, f, n, clip_n, "ain"))

@@ -39,7 +39,7 @@ def exported(tmp_path_factory):
 def exported_hint(exported, tmp_path_factory):
     layout = exported[0]
     torch.manual_seed(1)
-    cols = (layout.columns["root"][0], layout.columns["legs"][1])
+    cols = layout.position_columns
     a = AIN(AINConfig(width=layout.width, channels=8, hint=True, points=cols)).eval()
     return a, export_ain(a, layout, tmp_path_factory.mktemp("onnx-hint") / "a.onnx", "t1")
 
@@ -86,7 +86,7 @@ def test_ain_with_the_hint_parity(exported, exported_hint, batch):
     a, path = exported_hint
     rng = np.random.default_rng(batch)
     x = rng.normal(size=(batch, 20, layout.width)).astype(np.float32)
-    lo, hi = layout.columns["root"][0], layout.columns["legs"][1]
+    lo, hi = layout.position_columns
     x[..., lo:hi] *= 30.0  # positions in centimetres
     x[0, :, lo:hi] = 0.0  # a still pair: no estimate
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

@@ -59,7 +59,7 @@ def quantised(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarra
         pytest.skip("no test generator or Bandai fixtures")
     q = _script()
     src = MODELS / "dmin-generator.onnx"
-    canvas, mask = _canvases(q.layout_of(onnx.load(str(src))))
+    canvas, mask = _canvases(q.layout_of(q.session(src)))
     out = q.quantize(src, tmp_path_factory.mktemp("int8"), ["static-inner"], canvas[:32], mask[:32])
     return out["static-inner"], canvas[32:], mask[32:]
 

@@ -355,7 +355,12 @@ class AIN(nn.Module):
         length = (length + 1) // 2
         extra = len(cfg.classes) + 2 if cfg.hint else 0
         self.fc = nn.Linear(2 * c * length + extra, len(cfg.classes))
-        self.register_buffer("centres", torch.log1p(torch.tensor(cfg.classes, dtype=torch.float32)), persistent=False)
+        if cfg.hint:
+            lo, hi = cfg.points
+            if hi - lo < 3 or (hi - lo) % 3:
+                raise ValueError(f"the hint needs the image's world-position columns, not {cfg.points}")
+            # The classes in log(1 + frames), where the estimate's likelihood is measured.
+            self.register_buffer("centres", torch.log1p(torch.tensor(cfg.classes, dtype=torch.float32)), persistent=False)
 
     def set_normalisation(self, mean: Tensor, std: Tensor) -> None:
         self.mean.copy_(mean)
@@ -365,7 +370,7 @@ class AIN(nn.Module):
         """The gap estimated from distance over speed: context (B, 2C, D) raw image rows ->
         frames (B,), the mean distance of the points from the last frame before the gap to the
         first after it (B,) and their mean speed per frame inside the contexts (B,)."""
-        B, L, D = context.shape
+        B, L, _ = context.shape
         lo, hi = self.cfg.points
         p = context[..., lo:hi].reshape(B, L, -1, 3)  # (B, 2C, P, 3) world positions
         c = L // 2

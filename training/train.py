@@ -445,7 +445,8 @@ def load_ain(path: str | Path, map_location: str = "cpu") -> tuple[AIN, Layout, 
     ck = torch.load(path, map_location=map_location, weights_only=False)
     mc = dict(ck["model_config"])
     mc["classes"] = tuple(mc["classes"])
-    mc["points"] = tuple(mc.get("points", (0, 0)))
+    if "points" in mc:  # AINs before 3.0 have no hint
+        mc["points"] = tuple(mc["points"])
     model = AIN(AINConfig(**mc))
     model.load_state_dict(ck["model"])
     model.eval()
@@ -460,7 +461,7 @@ def train_ain(cfg: AINTrainConfig, model_cfg: AINConfig) -> Path:
     data = data_summary(cache)
     model_cfg.width = layout.width
     model_cfg.context = 2 * layout.context
-    model_cfg.points = (layout.columns["root"][0], layout.columns["legs"][1])
+    model_cfg.points = layout.position_columns
     model = AIN(model_cfg).to(d.device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best = 0, math.inf
