@@ -31,7 +31,7 @@ $(VENV)/.serve: pyproject.toml | $(BIN)/python
 # The tests also train and export a little (dmin-train in train/: dmin train, dmin export; the
 # train extra pins torch==2.13.0) and run dmin batch on a local Ray instance (the cluster extra).
 $(VENV)/.dev: pyproject.toml train/pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e '.[dev,train,cluster]' -e ./train
+	$(BIN)/pip install --quiet -e '.[dev,train,cluster,jit]' -e ./train
 	@touch $@ $(VENV)/.serve
 
 tests/web/node_modules/.package-lock.json: tests/web/package-lock.json

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from dmin.motion import quat, rotmat
+from dmin.motion import fast_rig, quat, rotmat
 from dmin.motion.clip import FPS_RTOL, Motion
 from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
@@ -46,6 +46,7 @@ LIMBS = {
 CENTRE = ("hips", "spine", "chest", "neck", "head")
 SIDES = ("l", "r")
 ROLES = (*CENTRE, *(f"{r}_{s}" for s in SIDES for limb in LIMBS.values() for r in limb))
+_ROLE_INDEX = {r: i for i, r in enumerate(ROLES)}
 REQUIRED = tuple(f"{r}_{s}" for s in SIDES for r in ("upper_leg", "lower_leg", "foot"))
 
 # Name stems (lower case, side and digits removed) -> role; weak stems count only when no
@@ -410,6 +411,7 @@ class Retarget:
     up_axis: str = "y"
     _keep: list[int] = field(default_factory=list)
     _sub_parents: Array = field(default_factory=lambda: np.zeros(0, np.int64))
+    _cols: _Columns | None = None
 
     # ------------------------------------------------------------------ fit
     @classmethod
@@ -432,7 +434,10 @@ class Retarget:
         keep = with_ancestors(parents, [j for j in rig.clip_of if j >= 0])
         sub = subset_parents(parents, keep)
         col = {j: k for k, j in enumerate(keep)}
-        g, p = fk(key_lrot[keep], key_lpos[keep], sub)
+        if fast_rig.ENABLED:
+            g, p = (a[0] for a in fast_rig.fk(_f64(key_lrot[keep], 4), _f64(key_lpos[keep], 3), sub))
+        else:
+            g, p = fk(key_lrot[keep], key_lpos[keep], sub)
         gpos = {r: p[col[j]] for r, j in roles.items() if j in col}
 
         if up is None:
@@ -456,7 +461,7 @@ class Retarget:
             k = [col[j] for _, j in ends]
             tips = p[k] + quat.mul_vec(g[k], np.stack([np.asarray(end_sites[j], dtype=float) for _, j in ends]))  # type: ignore[index]
             end = dict(zip([r for r, _ in ends], quat.mul_vec(u, tips), strict=True))
-        gm = _fit_pose(model, wpos, end, leg * _SHORT)
+        gm = _fit_pose_fast(model, wpos, end, leg * _SHORT)
         offset = quat.eye((len(model.names),))
         on = np.flatnonzero(rig.clip_of >= 0)
         cols = [col[int(c)] for c in rig.clip_of[on]]
@@ -465,7 +470,7 @@ class Retarget:
         hips = roles["hips"]
         pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
         carrier = next((a for a in ancestors(parents, hips) if pos_ok[a]), 0)
-        return cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub)
+        return cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub, _columns(rig, model, parents, keep, col, carrier))
 
     def ground(self, lrot: Array, lpos: Array) -> Array:
         """Fix the floor from model frames (..., F, Jm, 4), (..., F, Jm, 3) made with
@@ -474,7 +479,11 @@ class Retarget:
         model = self.model
         feet = [model.joint("foot_l"), model.joint("foot_r")]
         need = with_ancestors(model.parents, feet)
-        _, p = fk(lrot[..., need, :], lpos[..., need, :], subset_parents(model.parents, need))
+        sub = subset_parents(model.parents, need)
+        if fast_rig.ENABLED:
+            _, p = fast_rig.fk(_f64(lrot[..., need, :], 4), _f64(lpos[..., need, :], 3), sub)
+        else:
+            _, p = fk(lrot[..., need, :], lpos[..., need, :], sub)
         low = float(np.min(p[..., [need.index(f) for f in feet], 1]))
         shift = ANKLE_HEIGHT * model.leg_length - low
         self.floor += shift
@@ -503,6 +512,12 @@ class Retarget:
     def kept_to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
         """:meth:`to_model` of the :attr:`keep` joints only: lrot (..., F, K, 4), lpos (..., F, K, 3)."""
         model, clip_of = self.model, self.rig.clip_of
+        if fast_rig.ENABLED and self._cols is not None:
+            c, shape, jm = self._cols, lrot.shape[:-2], len(model.names)
+            r, p = fast_rig.to_model(_f64(lrot, 4), _f64(lpos, 3), self._sub_parents, self.up, self.offset, c.mcol,
+                                     model.parents, model.neutral, model.offsets, model.root, c.above, c.hips,
+                                     self.scale, self.floor)  # fmt: skip
+            return r.reshape(*shape, jm, 4), p.reshape(*shape, jm, 3)
         col = {j: k for k, j in enumerate(self._keep)}
         g, p = fk(lrot, lpos, self._sub_parents)
         jm = len(model.names)
@@ -546,6 +561,12 @@ class Retarget:
         """:meth:`to_clip` of the :attr:`keep` joints only: (F, K, 4), (F, K, 3). The other
         clip joints are :func:`interpolate_keys` of the key frames."""
         model, clip_of, parents = self.model, self.rig.clip_of, self.parents
+        if fast_rig.ENABLED and self._cols is not None:
+            c, k = self._cols, self._keep
+            keys = (np.ascontiguousarray(a[k], dtype=np.float64) for a in (*key0, *key1))
+            return fast_rig.to_clip(_f64(lrot, 4), _f64(lpos, 3), model.parents, *keys, np.ascontiguousarray(u, dtype=np.float64),
+                                    c.plays, self._sub_parents, self.up, self.offset, model.root, self.floor, self.scale,
+                                    c.chain, c.carrier, c.carrier_parent)  # fmt: skip
         mg, mp = fk(lrot, lpos, model.parents)
         keep, sub = self._keep, self._sub_parents
         local, out_pos = interpolate_keys((key0[0][keep], key0[1][keep]), (key1[0][keep], key1[1][keep]), u)
@@ -637,6 +658,132 @@ def retarget_clip(m: Motion, layout: Layout, fps: float = 30.0, joint_map: dict[
     rt = Retarget.fit(rig, model, m.parents, lrot[0], lpos[0], m.end_sites, pos_ok)
     r, p = rt.to_model(lrot, lpos)
     return quat.unroll(r, axis=0), rt.ground(r, p), rig.present
+
+
+def _f64(a: Array, width: int) -> Array:
+    """a (..., K, width) as one C-contiguous float64 block (N, K, width), the kernels' input."""
+    a = np.asarray(a, dtype=np.float64)
+    return np.ascontiguousarray(a.reshape(-1, *a.shape[-2:]) if a.ndim != 3 else a)
+
+
+@dataclass(frozen=True)
+class _Columns:
+    """A fitted transfer's index sets for the kernels of :mod:`dmin.motion.fast_rig`: mcol (Jm,)
+    the kept column of each model joint (-1: none); above (Jm,) the model's joints above its
+    root; hips: the hips' kept column; plays (K,) the model joint each kept joint plays (-1:
+    none); chain: kept columns from the root down to the hips; carrier: the column that carries
+    the hips, carrier_parent its parent's (-1: a root)."""
+
+    mcol: Array
+    above: Array
+    hips: int
+    plays: Array
+    chain: Array
+    carrier: int
+    carrier_parent: int
+
+
+def _columns(rig: RigMap, model: ModelRig, parents: Array, keep: list[int], col: dict[int, int], carrier: int) -> _Columns:
+    mcol = np.array([col[int(c)] if c >= 0 else -1 for c in rig.clip_of], dtype=np.int64)
+    plays = np.full(len(keep), -1, dtype=np.int64)
+    on = np.flatnonzero(mcol >= 0)
+    plays[mcol[on]] = on
+    above = np.zeros(len(model.names), dtype=np.bool_)
+    above[ancestors(model.parents, model.root)[1:]] = True
+    hips = col[rig.roles["hips"]]
+    chain = np.array(ancestors(subset_parents(parents, keep), hips)[::-1], dtype=np.int64)
+    par = int(parents[carrier])
+    return _Columns(mcol, above, hips, plays, chain, col[carrier], col[par] if par >= 0 else -1)
+
+
+_PROGRAMS: dict[tuple, tuple[Array, ...]] = {}
+_MAX_PROGRAMS = 256
+
+
+def _fit_program(model: ModelRig, wroles: frozenset[str], eroles: frozenset[str]) -> tuple[Array, ...]:
+    """:func:`_fit_pose`'s decisions that depend only on which roles the key frame has (wroles:
+    positions; eroles: End Sites), as the index arrays of :func:`dmin.motion.fast_rig.fit_pose`.
+    Points: row i is the position of ROLES[i], row len(ROLES) + i the End Site of ROLES[i]."""
+    key = (model.names, model.role_of, wroles, eroles)
+    got = _PROGRAMS.get(key)
+    if got is not None:
+        return got
+    jm, nr = len(model.names), len(ROLES)
+    w = {r: i for i, r in enumerate(ROLES)}
+    kind = np.zeros(jm, dtype=np.int64)
+    cstart, cand_d, cand_i0, cand_i1 = [0], [], [], []
+    cand_thr: list[float] = []
+    bend = np.full((jm, 3), -1, dtype=np.int64)
+    pstart, pair_i, pair_d = [0], [], []
+    dflt_i = np.full((jm, 2), -1, dtype=np.int64)
+    dflt_d = np.full((jm, 2), -1, dtype=np.int64)
+
+    def add(d: int, i0: int, i1: int, thr: float) -> None:
+        cand_d.append(d)
+        cand_i0.append(i0)
+        cand_i1.append(i1)
+        cand_thr.append(thr)
+
+    def chain(m: int, roles: tuple[str, ...]) -> None:  # _fit_pose's first()
+        r0 = model.role_of[m]
+        if r0 not in wroles:
+            return
+        for r in roles:
+            d = model.joint(r)
+            if d < 0:
+                continue
+            if r in wroles:
+                add(d, w[r0], w[r], 1.0)
+            elif r0 in eroles:
+                add(d, w[r0], nr + w[r0], 1.0)
+
+    for m in range(jm):
+        role = model.role_of[m]
+        if model.parents[m] >= 0 and role in ("hips", "chest") and role in wroles:
+            kind[m] = 1
+            chain(m, ("spine", "chest", "neck", "head") if role == "hips" else ("neck", "head"))
+            limb = LIMBS["leg"] if role == "hips" else LIMBS["arm"]
+            for r in limb:
+                e = (f"{r}_l", f"{r}_r")
+                if all(x in wroles and model.joint(x) >= 0 for x in e):
+                    pair_i.append((w[e[0]], w[e[1]]))
+                    pair_d.append((model.joint(e[0]), model.joint(e[1])))
+            e = (f"{limb[0]}_l", f"{limb[0]}_r")
+            if all(x in wroles and model.joint(x) >= 0 for x in e):
+                dflt_i[m] = (w[e[0]], w[e[1]])
+                dflt_d[m] = (model.joint(e[0]), model.joint(e[1]))
+        elif model.parents[m] >= 0 and role in _NEXT:
+            kind[m] = 2
+            chain(m, _NEXT[role])
+            d = model.joint(_NEXT[role][0])
+            if role in eroles and d >= 0:
+                add(d, w[role], nr + w[role], 0.2)
+            tip = _BEND.get(role)
+            if tip is not None and model.joint(tip) >= 0 and tip in wroles:
+                bend[m] = (model.joint(tip), w[role], w[tip])
+        cstart.append(len(cand_d))
+        pstart.append(len(pair_d))
+    ints = [np.asarray(x, dtype=np.int64) for x in (cstart, cand_d, cand_i0, cand_i1)]
+    pairs = [np.asarray(x, dtype=np.int64).reshape(-1, 2) for x in (pair_i, pair_d)]
+    got = (kind, *ints, np.asarray(cand_thr, dtype=np.float64), bend[:, 0].copy(), bend[:, 1].copy(), bend[:, 2].copy(),
+           np.asarray(pstart, dtype=np.int64), *pairs, dflt_i, dflt_d)  # fmt: skip
+    if len(_PROGRAMS) >= _MAX_PROGRAMS:
+        _PROGRAMS.clear()
+    _PROGRAMS[key] = got
+    return got
+
+
+def _fit_pose_fast(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], short: float) -> Array:
+    """:func:`_fit_pose` through :func:`dmin.motion.fast_rig.fit_pose` (tested against it)."""
+    prog = _fit_program(model, frozenset(wpos), frozenset(end))
+    nr = len(ROLES)
+    points = np.zeros((2 * nr, 3))
+    w = _ROLE_INDEX
+    if wpos:
+        points[[w[r] for r in wpos]] = np.stack(list(wpos.values()))
+    if end:
+        points[[nr + w[r] for r in end]] = np.stack(list(end.values()))
+    return fast_rig.fit_pose(points, float(short), model.parents, model.neutral, model.bones, model.n_grot, *prog)
 
 
 def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], short: float) -> Array:

@@ -6,8 +6,9 @@ model's skeleton) and ``service.rigs.back`` (the transition onto the client's sk
 The clip is a bundled Bandai pair resampled to ``--fps`` and renamed to a Reallusion-CC-like rig
 with a pelvis inserted and twist and finger bones added up to ``--joints`` joints.
 
-    python scripts/bench_rig.py                       # 100 joints at 60 fps, 30-frame gap
-    python scripts/bench_rig.py --joints 65 --fps 30
+    python -m scripts.bench_rig                       # 100 joints at 60 fps, 60-frame gap
+    python -m scripts.bench_rig --joints 65 --fps 30
+    python -m scripts.bench_rig --no-jit              # without numba (the base install)
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from dmin.motion import fast_rig
 from dmin.motion.bvh import read_bvh, write_bvh
 from dmin.motion.image import Layout
 from dmin.motion.resample import frame_count, resample
@@ -50,9 +52,11 @@ def main() -> int:
     ap.add_argument("--fps", type=float, default=60.0)
     ap.add_argument("--frames", type=int, default=60, help="the gap in the clip's frames")
     ap.add_argument("--runs", type=int, default=300)
+    ap.add_argument("--no-jit", action="store_true", help="the plain numpy functions (the base install, without numba)")
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--write", type=Path, default=None, help="also write the before/after clips as BVH into this folder")
     args = ap.parse_args()
+    jit = False if args.no_jit else fast_rig.enable()
 
     b = foreign(ROOT / "service" / "examples" / "walk.bvh", args.fps, args.joints)
     a = foreign(ROOT / "service" / "examples" / "wave.bvh", args.fps, args.joints)
@@ -84,7 +88,7 @@ def main() -> int:
         stages["back"].append(t3 - t2)
     total = np.sum([stages[s] for s in stages], axis=0)
     out = {
-        "joints": b.num_joints, "fps": args.fps, "gap_frames": args.frames, "kind": p.kind, "runs": args.runs,
+        "joints": b.num_joints, "fps": args.fps, "gap_frames": args.frames, "kind": p.kind, "jit": jit, "runs": args.runs,
         "p50_ms": {s: round(1000 * float(np.median(v)), 3) for s, v in stages.items()},
         "total_p50_ms": round(1000 * float(np.median(total)), 3),
         "total_p95_ms": round(1000 * float(np.percentile(total, 95)), 3),

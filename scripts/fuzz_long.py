@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     t_all = time.perf_counter()
     for name, strategy, check, share in PLAN:
         n = max(1, round(args.cases * share))
-        count = [0, 0.0]
+        count: list[float] = [0, 0.0]
 
         def make(check: Any, count: list) -> Any:
             def run(x: Any) -> None:
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.write(f"FAIL {name}: {exc!r}\n")
             failed = True
         dt = time.perf_counter() - t0
-        total += count[0]
+        total += int(count[0])
         slowest = max(slowest, count[1])
         sys.stdout.write(f"{name:40s} {count[0]:7d} cases {dt:7.1f} s  slowest {1000 * count[1]:7.1f} ms\n")
     dt = time.perf_counter() - t_all

@@ -38,6 +38,10 @@ class Settings(BaseSettings):
         description="threads that run chunks of a POST /interpolate/batch forward pass (8+ items) in parallel (0: one per core; 1: off)",
     )
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
+    jit: bool = Field(
+        True,
+        description="compile the rig step's kernels with numba where it is installed (the jit extra; about 140 MB more resident memory); false: numpy",
+    )
     inplace_gate: bool = Field(
         True, description="transitions between two standing clips keep the legs on the interpolation (service.inplace)"
     )

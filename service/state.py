@@ -7,6 +7,7 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
+from dmin.motion import fast_rig
 from dmin.service.batcher import Batcher
 from dmin.service.clips import ClipLimits, WorkBudget
 from dmin.service.engine import Engine
@@ -28,6 +29,7 @@ class ServiceState:
     benchmark_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     warmup_thread: threading.Thread | None = None
     batcher: Batcher | None = None
+    jit: bool = False  # the rig step runs motion.fast_rig's compiled kernels
 
     def limits(self) -> ClipLimits:
         s = self.settings
@@ -35,9 +37,13 @@ class ServiceState:
         return ClipLimits(max_frames=s.max_frames, max_joints=s.max_joints, max_bytes=s.max_body_bytes, work=work)
 
     def load(self) -> None:
-        """Create the onnxruntime sessions (once) and the pipeline around them."""
+        """Create the onnxruntime sessions (once) and the pipeline around them; compile the rig
+        step's kernels where numba is installed and ``jit`` is on."""
         s = self.settings
         m = self.metrics
+        self.jit = fast_rig.enable() if s.jit else False
+        if not self.jit:
+            fast_rig.disable()
         self.engine = Engine(
             s.generator_path,
             s.ain_path,

@@ -26,6 +26,8 @@ def server(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactor
         "DMIN_GENERATOR_PATH": str(onnx_pair[0]),
         "DMIN_AIN_PATH": str(onnx_pair[1]),
         "DMIN_API_TOKEN": "",
+        # The base install (make serve): no numba, so the footprint test measures what it ships.
+        "DMIN_JIT": "false",
     }
     log = tmp_path_factory.mktemp("server") / "server.log"
     with local_server(env, log) as srv:  # a busy CI machine starts slowly: 120 s to be ready
@@ -56,6 +58,7 @@ def test_starts_fast_and_small(server: dict) -> None:
     # RSS <= 250 MB after warm-up is a property of the process, so it is asserted; ready <= 3 s
     # is a speed, measured by scripts/bench_service.py (a shared CI machine can take far longer).
     assert rss_mb(server["pid"]) <= 250, rss_mb(server["pid"])
+    assert "llvmlite" not in Path(f"/proc/{server['pid']}/maps").read_text()  # numba never loaded
 
 
 def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
