@@ -4,11 +4,10 @@ A request on a foreign rig fits the transfer on one key frame and moves a few do
 few dozen joints through it, both ways. In numpy that is hundreds of calls on arrays of a few
 dozen quaternions, where the per-call overhead is the whole cost. Here each step is one loop over
 frames and joints on scalars: :func:`fit_pose` (one frame) runs as plain Python, faster than the
-numpy version already; :func:`enable` compiles every function with numba when it is installed
-(the ``jit`` extra; ``cache=True``: compiled once per machine, then loaded from ``__pycache__``
-or ``NUMBA_CACHE_DIR``), and the callers then use the multi-frame kernels too. The plain numpy
-functions stay the reference: every kernel is tested against them to float precision
-(tests/test_fast_rig.py).
+numpy version already; :func:`dmin.motion.jit.enable` compiles every function with numba when
+it is installed (the ``jit`` extra), and the callers then use the multi-frame kernels too. The
+plain numpy functions stay the reference: every kernel is tested against them to float
+precision (tests/test_fast_rig.py).
 
 Quaternions are (w, x, y, z) as in :mod:`dmin.motion.quat`; inside the kernels they are tuples
 of four floats, vectors tuples of three. Arrays have frames first; ``parents`` arrays list
@@ -17,18 +16,9 @@ every parent before its children.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 Array = np.ndarray
-
-log = logging.getLogger(__name__)
-
-# Whether the compiled kernels are in use (:func:`enable`); off, the callers run the plain
-# numpy functions, except :func:`fit_pose`, which runs as Python (one frame of one skeleton).
-ENABLED = False
-
 
 _EPS = 1e-8  # quat's eps
 
@@ -384,45 +374,14 @@ def to_clip(lrot, lpos, mparents, k0r, k0p, k1r, k1p, u, plays, sub, up, offset,
     return local, out_p
 
 
-# The functions numba compiles, callees first (a kernel compiles against the callees it finds
-# in this module's globals at its first call).
-_HELPERS = ("_mul", "_conj", "_cross", "_dot3", "_sub3", "_add3", "_scale3", "_norm3", "_rot", "_normalize",
-            "_positive", "_get4", "_get3", "_set4", "_set3", "_put4", "_row4", "_row3", "_between", "_angle_axis",
-            "_slerp", "_first", "_two_vector", "_bend_twist")  # fmt: skip
-_KERNELS = ("resample", "interpolate_keys", "fk", "fit_pose", "to_model", "to_clip")
-PYTHON = {name: globals()[name] for name in (*_HELPERS, *_KERNELS)}  # the uncompiled functions
+# What dmin.motion.jit compiles, callees first.
+JIT = ("_mul", "_conj", "_cross", "_dot3", "_sub3", "_add3", "_scale3", "_norm3", "_rot", "_normalize", "_positive",
+       "_get4", "_get3", "_set4", "_set3", "_put4", "_row4", "_row3", "_between", "_angle_axis", "_slerp", "_first",
+       "_two_vector", "_bend_twist", "resample", "interpolate_keys", "fk", "fit_pose", "to_model", "to_clip")  # fmt: skip
 
 
-def enable() -> bool:
-    """Compile the kernels with numba (the ``jit`` extra), or load them from its on-disk cache,
-    and switch the callers to them; False (and nothing changes) when numba is not installed.
-    numba costs the process about 140 MB of resident memory (docs/service.md)."""
-    global ENABLED
-    if ENABLED:
-        return True
-    if not any(hasattr(globals()[k], "py_func") for k in _KERNELS):
-        try:
-            from numba import njit
-        except ImportError:
-            return False
-        for name in (*_HELPERS, *_KERNELS):
-            f = PYTHON[name]
-            try:
-                globals()[name] = njit(cache=True)(f)
-            except RuntimeError:  # no writable cache folder (a read-only file system): compile in memory
-                globals()[name] = njit(f)
-    _warm()
-    ENABLED = True
-    return True
-
-
-def disable() -> None:
-    global ENABLED
-    ENABLED = False
-
-
-def _warm() -> None:
-    """Compile (or load) every kernel on tiny inputs, so that no request pays for it."""
+def warm() -> None:
+    """Call every kernel once on tiny inputs (compiling or loading it), so that no request pays for it."""
     q = np.zeros((2, 2, 4))
     q[..., 0] = 1.0
     v = np.zeros((2, 2, 3))
@@ -439,4 +398,3 @@ def _warm() -> None:
     to_model(q, v, par, q[0, 0], q[0], np.array([0, 1]), par, q[0], v[0], 0, np.zeros(2, dtype=np.bool_), 0, 1.0, 0.0)
     to_clip(q, v, par, q[0], v[0], q[1], v[1], np.array([0.0, 1.0]), np.array([0, 1]), par, q[0, 0], q[0], 0, 0.0, 1.0,
             np.array([0, 1]), 0, -1)  # fmt: skip
-    log.info("the rig step's compiled kernels are ready")

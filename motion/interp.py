@@ -8,7 +8,7 @@ the same for the gap of a window (the benchmark's method signature).
 from __future__ import annotations
 
 import numpy as np
-from dmin.motion import fast_rig, quat
+from dmin.motion import fast_rig, jit, quat
 
 Array = np.ndarray
 Pose = tuple[Array, Array]  # local rotations (..., J, 4), local positions (..., J, 3)
@@ -33,7 +33,7 @@ def interpolate_keys(key0: Pose, key1: Pose, u: Array) -> Pose:
     (J, ...) keys give (F, J, ...); (F, J, ...) keys one u per frame; (B, 1, J, ...) keys
     (B, F, J, ...)."""
     r0, p0, r1, p1 = (np.asarray(a) for a in (*key0, *key1))
-    if fast_rig.ENABLED and r0.ndim == r1.ndim == 2 and p0.ndim == p1.ndim == 2 and r0.shape == r1.shape and p0.shape == p1.shape:
+    if jit.ENABLED and r0.ndim == r1.ndim == 2 and p0.ndim == p1.ndim == 2 and r0.shape == r1.shape and p0.shape == p1.shape:
         return fast_rig.interpolate_keys(*(np.ascontiguousarray(a, dtype=np.float64) for a in (r0, p0, r1, p1)),
                                          np.ascontiguousarray(u, dtype=np.float64).reshape(-1))  # fmt: skip
     t = np.asarray(u, dtype=np.float64)[:, None, None]

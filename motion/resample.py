@@ -7,7 +7,7 @@ and for the speed augmentation of training.
 from __future__ import annotations
 
 import numpy as np
-from dmin.motion import fast_rig, quat
+from dmin.motion import fast_rig, jit, quat
 
 Array = np.ndarray
 
@@ -17,7 +17,7 @@ def resample(lrot: Array, lpos: Array, at: Array) -> tuple[Array, Array]:
 
     Indices are clamped to [0, F - 1]; an integer index returns that frame exactly.
     -> lrot (K, J, 4), lpos (K, J, 3)."""
-    if fast_rig.ENABLED and lrot.ndim == 3 and lrot.dtype == np.float64 and lpos.dtype == np.float64:
+    if jit.ENABLED and lrot.ndim == 3 and lrot.dtype == np.float64 and lpos.dtype == np.float64:
         return fast_rig.resample(np.ascontiguousarray(lrot), np.ascontiguousarray(lpos), np.asarray(at, dtype=np.float64).reshape(-1))
     f = lrot.shape[0]
     at = np.clip(np.asarray(at, dtype=np.float64), 0.0, f - 1)

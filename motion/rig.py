@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from dmin.motion import fast_rig, quat, rotmat
+from dmin.motion import fast_rig, jit, quat, rotmat
 from dmin.motion.clip import FPS_RTOL, Motion
 from dmin.motion.fk_levels import fk, levels, roots
 from dmin.motion.image import Layout
@@ -434,7 +434,7 @@ class Retarget:
         keep = with_ancestors(parents, [j for j in rig.clip_of if j >= 0])
         sub = subset_parents(parents, keep)
         col = {j: k for k, j in enumerate(keep)}
-        if fast_rig.ENABLED:
+        if jit.ENABLED:
             g, p = (a[0] for a in fast_rig.fk(_f64(key_lrot[keep], 4), _f64(key_lpos[keep], 3), sub))
         else:
             g, p = fk(key_lrot[keep], key_lpos[keep], sub)
@@ -480,7 +480,7 @@ class Retarget:
         feet = [model.joint("foot_l"), model.joint("foot_r")]
         need = with_ancestors(model.parents, feet)
         sub = subset_parents(model.parents, need)
-        if fast_rig.ENABLED:
+        if jit.ENABLED:
             _, p = fast_rig.fk(_f64(lrot[..., need, :], 4), _f64(lpos[..., need, :], 3), sub)
         else:
             _, p = fk(lrot[..., need, :], lpos[..., need, :], sub)
@@ -512,7 +512,7 @@ class Retarget:
     def kept_to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
         """:meth:`to_model` of the :attr:`keep` joints only: lrot (..., F, K, 4), lpos (..., F, K, 3)."""
         model, clip_of = self.model, self.rig.clip_of
-        if fast_rig.ENABLED and self._cols is not None:
+        if jit.ENABLED and self._cols is not None:
             c, shape, jm = self._cols, lrot.shape[:-2], len(model.names)
             r, p = fast_rig.to_model(_f64(lrot, 4), _f64(lpos, 3), self._sub_parents, self.up, self.offset, c.mcol,
                                      model.parents, model.neutral, model.offsets, model.root, c.above, c.hips,
@@ -561,7 +561,7 @@ class Retarget:
         """:meth:`to_clip` of the :attr:`keep` joints only: (F, K, 4), (F, K, 3). The other
         clip joints are :func:`interpolate_keys` of the key frames."""
         model, clip_of, parents = self.model, self.rig.clip_of, self.parents
-        if fast_rig.ENABLED and self._cols is not None:
+        if jit.ENABLED and self._cols is not None:
             c, k = self._cols, self._keep
             keys = (np.ascontiguousarray(a[k], dtype=np.float64) for a in (*key0, *key1))
             return fast_rig.to_clip(_f64(lrot, 4), _f64(lpos, 3), model.parents, *keys, np.ascontiguousarray(u, dtype=np.float64),

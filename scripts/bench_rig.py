@@ -20,7 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from dmin.motion import fast_rig
+from dmin.motion import jit
 from dmin.motion.bvh import read_bvh, write_bvh
 from dmin.motion.image import Layout
 from dmin.motion.resample import frame_count, resample
@@ -56,7 +56,7 @@ def main() -> int:
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--write", type=Path, default=None, help="also write the before/after clips as BVH into this folder")
     args = ap.parse_args()
-    jit = False if args.no_jit else fast_rig.enable()
+    compiled = False if args.no_jit else jit.enable()
 
     b = foreign(ROOT / "service" / "examples" / "walk.bvh", args.fps, args.joints)
     a = foreign(ROOT / "service" / "examples" / "wave.bvh", args.fps, args.joints)
@@ -88,7 +88,7 @@ def main() -> int:
         stages["back"].append(t3 - t2)
     total = np.sum([stages[s] for s in stages], axis=0)
     out = {
-        "joints": b.num_joints, "fps": args.fps, "gap_frames": args.frames, "kind": p.kind, "jit": jit, "runs": args.runs,
+        "joints": b.num_joints, "fps": args.fps, "gap_frames": args.frames, "kind": p.kind, "jit": compiled, "runs": args.runs,
         "p50_ms": {s: round(1000 * float(np.median(v)), 3) for s, v in stages.items()},
         "total_p50_ms": round(1000 * float(np.median(total)), 3),
         "total_p95_ms": round(1000 * float(np.percentile(total, 95)), 3),

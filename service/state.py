@@ -7,7 +7,7 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
-from dmin.motion import fast_rig
+from dmin.motion import jit
 from dmin.service.batcher import Batcher
 from dmin.service.clips import ClipLimits, WorkBudget
 from dmin.service.engine import Engine
@@ -29,7 +29,7 @@ class ServiceState:
     benchmark_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     warmup_thread: threading.Thread | None = None
     batcher: Batcher | None = None
-    jit: bool = False  # the rig step runs motion.fast_rig's compiled kernels
+    jit: bool = False  # the compiled kernels are on (dmin.motion.jit)
 
     def limits(self) -> ClipLimits:
         s = self.settings
@@ -41,9 +41,9 @@ class ServiceState:
         step's kernels where numba is installed and ``jit`` is on."""
         s = self.settings
         m = self.metrics
-        self.jit = fast_rig.enable() if s.jit else False
+        self.jit = jit.enable() if s.jit else False
         if not self.jit:
-            fast_rig.disable()
+            jit.disable()
         self.engine = Engine(
             s.generator_path,
             s.ain_path,

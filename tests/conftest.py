@@ -14,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dmin.motion import fast_rig
+from dmin.motion import jit
 from dmin.service.engine import Engine
 from dmin.service.pipeline import Pipeline
 
 # One rig path for the whole run, whatever order the tests run in: the compiled kernels where
-# the jit extra is installed (as the service runs them), tested against numpy in test_fast_rig.
-fast_rig.enable()
+# the jit extra is installed (as the service runs them), tested against numpy in test_fast_rig
+# and test_fast_rows.
+jit.enable()
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = Path(__file__).resolve().parent / "fixtures"

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dmin.motion import fast_rig, fk_levels, interp, quat, resample, rig
+from dmin.motion import fast_rig, fk_levels, interp, jit, quat, resample, rig
 from dmin.motion.bvh import read_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.image import Layout
@@ -23,7 +23,7 @@ REACTIDLE = ROOT / "tests" / "fixtures" / "reactidle" / "001_acted_cut.bvh"
 SALSA = ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh"
 
 # The multi-frame kernels run compiled only; fit_pose also runs as Python (without numba).
-needs_jit = pytest.mark.skipif(not fast_rig.enable(), reason="numba is not installed (the jit extra)")
+needs_jit = pytest.mark.skipif(not jit.enable(), reason="numba is not installed (the jit extra)")
 
 Array = np.ndarray
 
@@ -31,12 +31,13 @@ Array = np.ndarray
 @contextmanager
 def plain() -> Iterator[None]:
     """The plain numpy functions (what DMIN_JIT=0 runs)."""
-    was = fast_rig.ENABLED
-    fast_rig.ENABLED = False
+    was = jit.ENABLED
+    jit.disable()
     try:
         yield
     finally:
-        fast_rig.ENABLED = was
+        if was:
+            jit.enable()
 
 
 def both(f: Callable[[], object]) -> tuple[object, object]:
@@ -194,9 +195,9 @@ def test_batched_transfer_equals_one_by_one(model: rig.ModelRig) -> None:
 
 @needs_jit
 def test_enable_compiles_every_kernel() -> None:
-    assert fast_rig.enable() and fast_rig.ENABLED
-    for kernel in (fast_rig.fk, fast_rig.resample, fast_rig.interpolate_keys, fast_rig.fit_pose, fast_rig.to_model, fast_rig.to_clip):
-        assert kernel.signatures, kernel  # type: ignore[attr-defined]
+    assert jit.enable() and jit.ENABLED
+    for name in ("resample", "interpolate_keys", "fk", "fit_pose", "to_model", "to_clip"):
+        assert getattr(fast_rig, name).signatures, name  # the helpers compile inside them
 
 
 def _poses(model: rig.ModelRig) -> Iterator[tuple[dict[str, Array], dict[str, Array]]]:
@@ -227,10 +228,10 @@ def _poses(model: rig.ModelRig) -> Iterator[tuple[dict[str, Array], dict[str, Ar
 @pytest.mark.parametrize("compiled", [True, False])
 def test_fit_pose_matches_plain_on_deformed_poses(model: rig.ModelRig, compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
     """The scalar fit, compiled or as plain Python (what runs without numba), against numpy."""
-    if compiled and not fast_rig.enable():
+    if compiled and not jit.enable():
         pytest.skip("numba is not installed (the jit extra)")
     if not compiled:
-        monkeypatch.setattr(fast_rig, "fit_pose", fast_rig.PYTHON["fit_pose"])
+        monkeypatch.setattr(fast_rig, "fit_pose", jit.PYTHON.get(("dmin.motion.fast_rig", "fit_pose"), fast_rig.fit_pose))
     short = model.leg_length * 0.05
     n = 0
     for wpos, end in _poses(model):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dmin.motion import fast_rig, quat
+from dmin.motion import jit, quat
 from dmin.motion.bvh import parse_bvh, read_bvh, write_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.kinematics import fk
@@ -176,7 +176,7 @@ def test_up_axis_option(pipeline: Pipeline) -> None:
     assert ya.frames == 10
 
 
-@pytest.mark.skipif(not fast_rig.enable(), reason="numba is not installed (the jit extra)")
+@pytest.mark.skipif(not jit.enable(), reason="numba is not installed (the jit extra)")
 @pytest.mark.parametrize("path, cut, gap", [(REACTIDLE, 40, 24), (SALSA, 60, 45), (MARTIAL, 80, 120)])
 def test_compiled_rig_step_answers_as_numpy(pipeline: Pipeline, path: Path, cut: int, gap: int) -> None:
     """A foreign rig's whole answer (JSON and BVH) is the same with the compiled kernels as with
@@ -184,11 +184,11 @@ def test_compiled_rig_step_answers_as_numpy(pipeline: Pipeline, path: Path, cut:
     b, a = _split(path, cut, gap)
     req = InterpolateRequest(before=_bvh(b), after=_bvh(a), frames=gap, output="bvh", include_context=True)
     got = pipeline.interpolate(req)
-    fast_rig.disable()
+    jit.disable()
     try:
         want = pipeline.interpolate(req)
     finally:
-        fast_rig.enable()
+        jit.enable()
     np.testing.assert_allclose(np.asarray(got.transition.rotations), np.asarray(want.transition.rotations), atol=1e-6)
     np.testing.assert_allclose(np.asarray(got.transition.root_positions), np.asarray(want.transition.root_positions), atol=1e-4)
     gb, wb = parse_bvh(got.bvh), parse_bvh(want.bvh)

@@ -1,0 +1,59 @@
+"""The switch of the compiled speed tricks: numba kernels where the ``jit`` extra is installed.
+
+Two modules hold kernels written as plain Python over scalars and small arrays:
+:mod:`dmin.motion.fast_rig` (the rig step) and :mod:`dmin.motion.fast_rows` (a BVH motion
+block's numbers). Each lists them in ``JIT`` (callees first: a kernel compiles against the
+functions it finds in its module's globals at its first call) and has a ``warm()`` that calls
+each once. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
+loaded from ``__pycache__``, ``~/.cache/numba`` or ``NUMBA_CACHE_DIR``; ``nogil=True``: a kernel
+lets other threads run) and turns :data:`ENABLED` on; callers then take the kernels, and the
+plain numpy functions otherwise. numba costs the process about 140 MB of resident memory, which
+is why it is an extra (docs/service.md, "The rig step's speed").
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from collections.abc import Callable
+
+log = logging.getLogger(__name__)
+
+MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows")
+ENABLED = False
+PYTHON: dict[tuple[str, str], Callable] = {}  # (module, name) -> the uncompiled function
+_compiled = False
+
+
+def enable() -> bool:
+    """Compile (or load) every kernel and turn them on; False, and nothing changes, without numba."""
+    global ENABLED, _compiled
+    if ENABLED:
+        return True
+    if not _compiled:
+        try:
+            from numba import njit
+        except ImportError:
+            return False
+        for name in MODULES:
+            mod = importlib.import_module(name)
+            for fn in mod.JIT:
+                f = getattr(mod, fn)
+                PYTHON[(name, fn)] = f
+                try:
+                    setattr(mod, fn, njit(cache=True, nogil=True)(f))
+                except RuntimeError:  # no writable cache folder (a read-only file system)
+                    log.warning("numba cannot cache %s.%s here; set NUMBA_CACHE_DIR to a writable folder", name, fn)
+                    setattr(mod, fn, njit(nogil=True)(f))
+        for name in MODULES:
+            importlib.import_module(name).warm()
+        _compiled = True
+        log.info("compiled kernels ready (%s)", ", ".join(MODULES))
+    ENABLED = True
+    return True
+
+
+def disable() -> None:
+    """Back to the plain numpy functions (the kernels stay compiled for a later :func:`enable`)."""
+    global ENABLED
+    ENABLED = False
