@@ -38,7 +38,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from dmin.motion import quat
+from dmin.motion import fast_digits, jit, quat
 from dmin.motion.clip import POSITION_CHANNELS, ROTATION_CHANNELS, Motion
 
 Array = np.ndarray
@@ -679,6 +679,10 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
     slow = np.flatnonzero((np.abs(s - np.floor(s) - 0.5) < _TIE) | (a >= _FAST_ABS))
     if slow.size:
         q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
+    if jit.ENABLED:
+        out = np.empty(rows * (cols * (precision + 22) + 1), dtype=np.uint8)
+        n = fast_digits.spell(q, np.signbit(v), precision, out)
+        return out[:n].tobytes().decode("ascii").split("\n")[:rows]
     # Integer digits: numpy divides integer arrays by a scalar with multiply-shift (libdivide),
     # cheaper than float floor division, and cheaper still on int32 (docs/benchmarks.md).
     qi = q.astype(np.int64)

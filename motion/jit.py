@@ -1,8 +1,8 @@
 """The switch of the compiled speed tricks: numba kernels where the ``jit`` extra is installed.
 
-Two modules hold kernels written as plain Python over scalars and small arrays:
-:mod:`dmin.motion.fast_rig` (the rig step) and :mod:`dmin.motion.fast_rows` (a BVH motion
-block's numbers). Each lists them in ``JIT`` (callees first: a kernel compiles against the
+Three modules hold kernels written as plain Python over scalars and small arrays:
+:mod:`dmin.motion.fast_rig` (the rig step), :mod:`dmin.motion.fast_rows` (a BVH motion block's
+numbers read) and :mod:`dmin.motion.fast_digits` (numbers written). Each lists them in ``JIT`` (callees first: a kernel compiles against the
 functions it finds in its module's globals at its first call) and has a ``warm()`` that calls
 each once. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
 loaded from ``__pycache__``, ``~/.cache/numba`` or ``NUMBA_CACHE_DIR``; ``nogil=True``: a kernel
@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
-MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows")
+MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows", "dmin.motion.fast_digits")
 ENABLED = False
 PYTHON: dict[tuple[str, str], Callable] = {}  # (module, name) -> the uncompiled function
 _compiled = False

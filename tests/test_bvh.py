@@ -546,9 +546,19 @@ def test_mutations_raise_only_bvh_error(data):
     np.testing.assert_allclose(np.linalg.norm(m.lrot, axis=-1), 1.0, atol=1e-9)
 
 
+@pytest.fixture(params=[True, False], ids=["compiled", "numpy"])
+def spelling(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> None:
+    """format_rows with motion.fast_digits' compiled spelling, and with numpy's."""
+    from dmin.motion import jit
+
+    if request.param and not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    monkeypatch.setattr(jit, "ENABLED", request.param)
+
+
 @pytest.mark.parametrize("scale", [1e-7, 1e-3, 1.0, 180.0, 1e4, 3e6, 1e11])
 @pytest.mark.parametrize("precision", [0, 3, 6, 9])
-def test_format_rows_is_printf(scale: float, precision: int) -> None:
+def test_format_rows_is_printf(scale: float, precision: int, spelling: None) -> None:
     from dmin.motion.bvh import format_rows
 
     rng = np.random.default_rng(int(scale * 7) % 1000 + precision)
@@ -560,7 +570,7 @@ def test_format_rows_is_printf(scale: float, precision: int) -> None:
     assert format_rows(v, precision) == [row % tuple(r) for r in v.tolist()]
 
 
-def test_format_rows_edges() -> None:
+def test_format_rows_edges(spelling: None) -> None:
     from dmin.motion.bvh import format_rows
 
     assert format_rows(np.array([[-0.5, 0.25], [1.0, -2.0]])) == ["-0.500000 0.250000", "1.000000 -2.000000"]
@@ -573,7 +583,7 @@ def test_format_rows_edges() -> None:
 
 
 @pytest.mark.parametrize("scale", [1e-7, 0.3, 3.0])
-def test_format_rows_small_numbers_only(scale: float) -> None:
+def test_format_rows_small_numbers_only(scale: float, spelling: None) -> None:
     from dmin.motion.bvh import format_rows
 
     v = np.random.default_rng(3).normal(size=(9, 31)) * scale  # one integer digit everywhere
