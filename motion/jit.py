@@ -7,7 +7,7 @@ functions it finds in its module's globals at its first call) and has a ``warm()
 each once. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
 loaded from ``__pycache__``, ``~/.cache/numba`` or ``NUMBA_CACHE_DIR``; ``nogil=True``: a kernel
 lets other threads run) and turns :data:`ENABLED` on; callers then take the kernels, and the
-plain numpy functions otherwise. numba costs the process about 140 MB of resident memory, which
+plain numpy functions otherwise. numba costs the process about 115 MB of resident memory, which
 is why it is an extra (docs/service.md, "The rig step's speed").
 """
 

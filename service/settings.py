@@ -40,7 +40,7 @@ class Settings(BaseSettings):
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
     jit: bool = Field(
         True,
-        description="compile the rig step's kernels with numba where it is installed (the jit extra; about 140 MB more resident memory); false: numpy",
+        description="compile the rig step's kernels with numba where it is installed (the jit extra; about 115 MB more resident memory); false: numpy",
     )
     inplace_gate: bool = Field(
         True, description="transitions between two standing clips keep the legs on the interpolation (service.inplace)"
