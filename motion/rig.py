@@ -704,12 +704,11 @@ def _fit_program(model: ModelRig, wroles: frozenset[str], eroles: frozenset[str]
     """:func:`_fit_pose`'s decisions that depend only on which roles the key frame has (wroles:
     positions; eroles: End Sites), as the index arrays of :func:`dmin.motion.fast_rig.fit_pose`.
     Points: row i is the position of ROLES[i], row len(ROLES) + i the End Site of ROLES[i]."""
-    key = (model.names, model.role_of, wroles, eroles)
+    key = (model.names, model.parents.tobytes(), model.role_of, wroles, eroles)
     got = _PROGRAMS.get(key)
     if got is not None:
         return got
-    jm, nr = len(model.names), len(ROLES)
-    w = {r: i for i, r in enumerate(ROLES)}
+    jm, nr, w = len(model.names), len(ROLES), _ROLE_INDEX
     kind = np.zeros(jm, dtype=np.int64)
     cstart, cand_d, cand_i0, cand_i1 = [0], [], [], []
     cand_thr: list[float] = []
@@ -789,7 +788,8 @@ def _fit_pose_fast(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array
 def _fit_pose(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], short: float) -> Array:
     """The model's world rotations (Jm, 4) whose bones point along the clip's (wpos: role ->
     world position in the Y-up world; end: role -> the End Site of that joint), twisted like
-    the neutral pose where the bones leave the twist open."""
+    the neutral pose where the bones leave the twist open. The reference of
+    :func:`_fit_pose_fast`, which the fit runs."""
     jm = len(model.names)
     role_of = model.role_of
     gm = np.empty((jm, 4))

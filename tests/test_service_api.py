@@ -627,6 +627,26 @@ def test_gil_switch_interval_is_a_setting(onnx_pair: tuple[Path, Path]) -> None:
         sys.setswitchinterval(old)
 
 
+def test_jit_is_a_setting(onnx_pair: tuple[Path, Path]) -> None:
+    """DMIN_JIT=false runs the numpy functions; true compiles the kernels where numba is
+    installed (the jit extra), before the models load."""
+    from dmin.motion import jit
+    from dmin.service.state import ServiceState
+
+    available = jit.enable()
+    try:
+        for on in (False, True, False):
+            state = ServiceState(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], jit=on, warmup=False))
+            state.load()
+            try:
+                assert state.jit == jit.ENABLED == (on and available)
+            finally:
+                state.close()
+    finally:
+        if available:
+            jit.enable()
+
+
 def test_batch_size_limit_and_timing(onnx_pair: tuple[Path, Path]) -> None:
     """DMIN_MAX_BATCH_ITEMS items are served, one more is 422; the batch's total time is the
     pipeline's own, within the call's wall time."""
