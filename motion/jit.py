@@ -1,8 +1,9 @@
 """The switch of the compiled speed tricks: numba kernels where the ``jit`` extra is installed.
 
-Three modules hold kernels written as plain Python over scalars and small arrays:
+Four modules hold kernels written as plain Python over scalars and small arrays:
 :mod:`dmin.motion.fast_rig` (the rig step), :mod:`dmin.motion.fast_rows` (a BVH motion block's
-numbers read) and :mod:`dmin.motion.fast_digits` (numbers written). Each lists them in ``JIT`` (callees first: a kernel compiles against the
+numbers read), :mod:`dmin.motion.fast_digits` (numbers written) and
+:mod:`dmin.motion.fast_euler` (Euler angles both ways). Each lists them in ``JIT`` (callees first: a kernel compiles against the
 functions it finds in its module's globals at its first call) and has a ``warm()`` that calls
 each once. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
 loaded from ``__pycache__``, ``~/.cache/numba`` or ``NUMBA_CACHE_DIR``; ``nogil=True``: a kernel
@@ -19,7 +20,7 @@ from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
-MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows", "dmin.motion.fast_digits")
+MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows", "dmin.motion.fast_digits", "dmin.motion.fast_euler")
 ENABLED = False
 PYTHON: dict[tuple[str, str], Callable] = {}  # (module, name) -> the uncompiled function
 _compiled = False

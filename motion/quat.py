@@ -11,6 +11,7 @@ is handled the same, tested way.
 from __future__ import annotations
 
 import numpy as np
+from dmin.motion import fast_euler, jit
 from scipy.spatial.transform import Rotation
 
 Array = np.ndarray
@@ -199,6 +200,11 @@ def from_euler(angles: Array, order: str, degrees: bool = True) -> Array:
         raise ValueError(f"bad Euler order {order!r}")
     if angles.shape[-1:] != (len(order),):
         raise ValueError(f"angles must have shape (..., {len(order)}), got {angles.shape}")
+    if jit.ENABLED:
+        flat = np.ascontiguousarray(angles.reshape(-1, len(order)))
+        out = np.empty((len(flat), 4))
+        fast_euler.from_euler(flat, np.array([_AXES[a] - 1 for a in order], dtype=np.int64), degrees, out)
+        return out.reshape(*angles.shape[:-1], 4)
     half = angles * (np.pi / 360.0) if degrees else angles * 0.5
     s = np.sin(half)
     # Where cos >= 0 (half angles within +-90 degrees, every angle of a BVH in the usual ranges)
@@ -233,8 +239,13 @@ def to_euler(q: Array, order: str, degrees: bool = True) -> Array:
     """(..., 4) -> intrinsic Euler angles (..., 3) in ``order``."""
     q = np.asarray(q, dtype=np.float64)
     shape = q.shape[:-1]
+    seq = order.upper()
+    if jit.ENABLED and len(seq) == 3 and len(set(seq)) == 3 and set(seq) <= set(_AXES):
+        out = np.empty((int(np.prod(shape)), 3))
+        fast_euler.to_euler(np.ascontiguousarray(q.reshape(-1, 4)), np.array([_AXES[a] - 1 for a in seq], dtype=np.int64), degrees, out)
+        return out.reshape(*shape, 3)
     r = Rotation.from_quat(_to_scipy(normalize(q)).reshape(-1, 4))
-    return r.as_euler(order.upper(), degrees=degrees).reshape(*shape, 3)
+    return r.as_euler(seq, degrees=degrees).reshape(*shape, 3)
 
 
 def to_matrix(q: Array) -> Array:

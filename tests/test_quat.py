@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import warnings
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -228,3 +230,51 @@ def test_between_opposite_directions():
 def test_from_euler_refuses_four_letters_and_others(order):
     with pytest.raises(ValueError, match="bad Euler order"):
         quat.from_euler(np.zeros(max(len(order), 1)), order)
+
+
+@pytest.fixture
+def compiled() -> Iterator[None]:
+    from dmin.motion import jit
+
+    if not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    yield
+
+
+def _special_quats() -> np.ndarray:
+    """Random rotations, both signs, and the corners: gimbal lock both ways, half turns, identity."""
+    rng = np.random.default_rng(11)
+    q = quat.normalize(rng.normal(size=(3000, 4)))
+    corners = np.array([[30.0, 90.0, 10.0], [30.0, -90.0, 5.0], [0.0, 0.0, 0.0], [180.0, 0.0, 0.0], [-180.0, 90.0, 0.0],
+                        [45.0, 89.99999, 3.0], [180.0, 180.0, 180.0], [90.0, 0.0, -180.0], [0.0, -90.0, 0.0]])  # fmt: skip
+    return np.concatenate([q, -q[:200], np.eye(4), -np.eye(4), quat.from_euler(corners, "ZXY"), quat.from_euler(corners, "XYZ")])
+
+
+@pytest.mark.parametrize("order", ["ZXY", "XYZ", "YZX", "ZYX", "YXZ", "XZY", "zxy"])
+def test_compiled_to_euler_is_scipys(order: str, compiled: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """motion.fast_euler.to_euler gives scipy's angles: its ranges, +180 kept, its choice at
+    gimbal lock (the last angle zero)."""
+    from dmin.motion import jit
+
+    q = _special_quats()
+    got = quat.to_euler(q, order)
+    monkeypatch.setattr(jit, "ENABLED", False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        want = quat.to_euler(q, order)
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    assert quat.to_euler(q[:3], "ZXZ").shape == (3, 3)  # a repeated axis: scipy's own path
+
+
+@pytest.mark.parametrize("order", ["ZXY", "XY", "Z", "ZXZ", "yxz"])
+def test_compiled_from_euler_is_numpys(order: str, compiled: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    from dmin.motion import jit
+
+    rng = np.random.default_rng(12)
+    angles = rng.uniform(-400.0, 400.0, size=(4, 50, len(order)))
+    angles[0, :3] = 90.0
+    got = quat.from_euler(angles, order)
+    monkeypatch.setattr(jit, "ENABLED", False)
+    want = quat.from_euler(angles, order)
+    assert got.shape == (4, 50, 4)
+    np.testing.assert_allclose(got, want, atol=1e-15)
