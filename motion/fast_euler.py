@@ -58,7 +58,7 @@ def from_euler(angles: Array, axes: Array, degrees: bool, out: Array) -> None:
     """Intrinsic angles (N, A) about ``axes`` (A,), 1 to 3 of them -> q (N, 4) in ``out``."""
     f = np.pi / 360.0 if degrees else 0.5
     for n in range(angles.shape[0]):
-        q = np.zeros(4)
+        w, x, y, z = 1.0, 0.0, 0.0, 0.0
         for t in range(axes.shape[0]):
             half = angles[n, t] * f
             s = np.sin(half)
@@ -66,17 +66,14 @@ def from_euler(angles: Array, axes: Array, degrees: bool, out: Array) -> None:
             c = np.sqrt((1.0 - s) * (1.0 + s)) if abs(half) <= np.pi / 2 else np.cos(half)
             ax = axes[t]
             if t == 0:
-                q[0] = c
-                q[1 + ax] = s
-                continue
-            w, x, y, z = q[0], q[1], q[2], q[3]
-            if ax == 0:
-                q[0], q[1], q[2], q[3] = w * c - x * s, w * s + x * c, y * c + z * s, z * c - y * s
+                w, x, y, z = c, s if ax == 0 else 0.0, s if ax == 1 else 0.0, s if ax == 2 else 0.0
+            elif ax == 0:
+                w, x, y, z = w * c - x * s, w * s + x * c, y * c + z * s, z * c - y * s
             elif ax == 1:
-                q[0], q[1], q[2], q[3] = w * c - y * s, x * c - z * s, w * s + y * c, x * s + z * c
+                w, x, y, z = w * c - y * s, x * c - z * s, w * s + y * c, x * s + z * c
             else:
-                q[0], q[1], q[2], q[3] = w * c - z * s, x * c + y * s, y * c - x * s, w * s + z * c
-        out[n, 0], out[n, 1], out[n, 2], out[n, 3] = q[0], q[1], q[2], q[3]
+                w, x, y, z = w * c - z * s, x * c + y * s, y * c - x * s, w * s + z * c
+        out[n, 0], out[n, 1], out[n, 2], out[n, 3] = w, x, y, z
 
 
 JIT = ("to_euler", "from_euler")

@@ -1,4 +1,6 @@
-"""Compiled kernels for the rig step: a speed trick for :mod:`dmin.motion.rig` and :mod:`dmin.motion.resample`.
+"""Compiled kernels for the rig step: a speed trick for :mod:`dmin.motion.rig` and the FK, key
+interpolation and resampling it uses (:mod:`~dmin.motion.fk_levels`, :mod:`~dmin.motion.interp`,
+:mod:`~dmin.motion.resample`).
 
 A request on a foreign rig fits the transfer on one key frame and moves a few dozen frames of a
 few dozen joints through it, both ways. In numpy that is hundreds of calls on arrays of a few
@@ -131,20 +133,29 @@ def _angle_axis(angle, axis):  # type: ignore[no-untyped-def]
     return (np.cos(angle / 2.0), s * a[0], s * a[1], s * a[2])
 
 
-def _slerp(a, b, t):  # type: ignore[no-untyped-def]
-    """quat.slerp of two unit quaternions at one t."""
+def _arc(a, b):  # type: ignore[no-untyped-def]
+    """The arc of quat.slerp from unit a to unit b: b in a's hemisphere, the angle, its sine."""
     d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
     if d < 0.0:
         b = (-b[0], -b[1], -b[2], -b[3])
         d = -d
-    d = min(max(d, -1.0), 1.0)
-    omega = np.arccos(d)
-    s = np.sin(omega)
+    omega = np.arccos(min(max(d, -1.0), 1.0))
+    return b, omega, np.sin(omega)
+
+
+def _along(a, b, omega, s, t):  # type: ignore[no-untyped-def]
+    """The point at t of the arc (:func:`_arc`) from a to b; nlerp where it is too short."""
     if s < 1e-6:
         wa, wb = 1.0 - t, t
     else:
         wa, wb = np.sin((1.0 - t) * omega) / s, np.sin(t * omega) / s
     return _normalize((wa * a[0] + wb * b[0], wa * a[1] + wb * b[1], wa * a[2] + wb * b[2], wa * a[3] + wb * b[3]), _EPS)
+
+
+def _slerp(a, b, t):  # type: ignore[no-untyped-def]
+    """quat.slerp of two unit quaternions at one t."""
+    b, omega, s = _arc(a, b)
+    return _along(a, b, omega, s, t)
 
 
 # --------------------------------------------------------------------------- time
@@ -180,21 +191,10 @@ def interpolate_keys(r0, p0, r1, p1, u):  # type: ignore[no-untyped-def]
     for j in range(nj):
         a, b = _row4(r0, j), _row4(r1, j)
         pa, pb = _row3(p0, j), _row3(p1, j)
-        # _slerp with the arc measured once per joint
-        d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
-        if d < 0.0:
-            b = (-b[0], -b[1], -b[2], -b[3])
-            d = -d
-        omega = np.arccos(min(max(d, -1.0), 1.0))
-        s = np.sin(omega)
+        b, omega, s = _arc(a, b)  # once per joint
         for i in range(f):
             t = u[i]
-            if s < 1e-6:
-                wa, wb = 1.0 - t, t
-            else:
-                wa, wb = np.sin((1.0 - t) * omega) / s, np.sin(t * omega) / s
-            q = _normalize((wa * a[0] + wb * b[0], wa * a[1] + wb * b[1], wa * a[2] + wb * b[2], wa * a[3] + wb * b[3]), _EPS)
-            _set4(out_r, i, j, q)
+            _set4(out_r, i, j, _along(a, b, omega, s, t))
             _set3(out_p, i, j, (pa[0] * (1.0 - t) + pb[0] * t, pa[1] * (1.0 - t) + pb[1] * t, pa[2] * (1.0 - t) + pb[2] * t))
     return out_r, out_p
 
@@ -374,9 +374,9 @@ def to_clip(lrot, lpos, mparents, k0r, k0p, k1r, k1p, u, plays, sub, up, offset,
     return local, out_p
 
 
-# What dmin.motion.jit compiles, callees first.
+# What dmin.motion.jit compiles.
 JIT = ("_mul", "_conj", "_cross", "_dot3", "_sub3", "_add3", "_scale3", "_norm3", "_rot", "_normalize", "_positive",
-       "_get4", "_get3", "_set4", "_set3", "_put4", "_row4", "_row3", "_between", "_angle_axis", "_slerp", "_first",
+       "_get4", "_get3", "_set4", "_set3", "_put4", "_row4", "_row3", "_between", "_angle_axis", "_arc", "_along", "_slerp", "_first",
        "_two_vector", "_bend_twist", "resample", "interpolate_keys", "fk", "fit_pose", "to_model", "to_clip")  # fmt: skip
 
 

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
-from dmin.motion import rotmat
+from dmin.motion import fast_rig, jit, rotmat
 from dmin.motion.kinematics import subset_parents, with_ancestors
 
 Array = np.ndarray
@@ -43,7 +43,13 @@ def roots(parents: Array | Sequence[int]) -> Array:
 
 def fk(lrot: Array, lpos: Array, parents: Array | Sequence[int]) -> tuple[Array, Array]:
     """Local -> global: lrot (..., J, 4), lpos (..., J, 3) -> grot (..., J, 4) (w >= 0),
-    gpos (..., J, 3)."""
+    gpos (..., J, 3). With the compiled kernels on (:mod:`dmin.motion.jit`), one loop over
+    frames and joints (:func:`dmin.motion.fast_rig.fk`)."""
+    if jit.ENABLED:
+        r = np.ascontiguousarray(np.asarray(lrot, dtype=np.float64).reshape(-1, *lrot.shape[-2:]))
+        p = np.ascontiguousarray(np.asarray(lpos, dtype=np.float64).reshape(-1, *lpos.shape[-2:]))
+        grot, gpos = fast_rig.fk(r, p, np.asarray(parents, dtype=np.int64))
+        return grot.reshape(lrot.shape), gpos.reshape(lpos.shape)
     gm, gpos = fk_matrices(lrot, lpos, parents)
     return rotmat.to_quat(gm), gpos
 

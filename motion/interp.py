@@ -32,10 +32,11 @@ def interpolate_keys(key0: Pose, key1: Pose, u: Array) -> Pose:
     positions by LERP. Keys ((..., J, 4), (..., J, 3)) broadcast against a frame axis before J:
     (J, ...) keys give (F, J, ...); (F, J, ...) keys one u per frame; (B, 1, J, ...) keys
     (B, F, J, ...)."""
-    r0, p0, r1, p1 = (np.asarray(a) for a in (*key0, *key1))
-    if jit.ENABLED and r0.ndim == r1.ndim == 2 and p0.ndim == p1.ndim == 2 and r0.shape == r1.shape and p0.shape == p1.shape:
-        return fast_rig.interpolate_keys(*(np.ascontiguousarray(a, dtype=np.float64) for a in (r0, p0, r1, p1)),
-                                         np.ascontiguousarray(u, dtype=np.float64).reshape(-1))  # fmt: skip
+    if jit.ENABLED:
+        r0, p0, r1, p1 = (np.asarray(a) for a in (*key0, *key1))
+        if r0.ndim == p0.ndim == 2 and r0.shape == r1.shape and p0.shape == p1.shape:  # (J, 4), (J, 3) keys
+            return fast_rig.interpolate_keys(*(np.ascontiguousarray(a, dtype=np.float64) for a in (r0, p0, r1, p1)),
+                                             np.ascontiguousarray(u, dtype=np.float64).reshape(-1))  # fmt: skip
     t = np.asarray(u, dtype=np.float64)[:, None, None]
     return quat.slerp(key0[0], key1[0], t), quat.lerp(key0[1], key1[1], t)
 

@@ -3,9 +3,10 @@
 Four modules hold kernels written as plain Python over scalars and small arrays:
 :mod:`dmin.motion.fast_rig` (the rig step), :mod:`dmin.motion.fast_rows` (a BVH motion block's
 numbers read), :mod:`dmin.motion.fast_digits` (numbers written) and
-:mod:`dmin.motion.fast_euler` (Euler angles both ways). Each lists them in ``JIT`` (callees first: a kernel compiles against the
-functions it finds in its module's globals at its first call) and has a ``warm()`` that calls
-each once. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
+:mod:`dmin.motion.fast_euler` (Euler angles both ways). Each lists them in ``JIT`` (a kernel
+compiles at its first call, against the compiled functions it then finds in its module's
+globals) and has a ``warm()`` that calls each once; a compiled function's ``py_func`` is the
+Python one. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
 loaded from ``__pycache__``, ``~/.cache/numba`` or ``NUMBA_CACHE_DIR``; ``nogil=True``: a kernel
 lets other threads run) and turns :data:`ENABLED` on; callers then take the kernels, and the
 plain numpy functions otherwise. numba costs the process about 115 MB of resident memory, which
@@ -16,13 +17,11 @@ from __future__ import annotations
 
 import importlib
 import logging
-from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
 MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows", "dmin.motion.fast_digits", "dmin.motion.fast_euler")
 ENABLED = False
-PYTHON: dict[tuple[str, str], Callable] = {}  # (module, name) -> the uncompiled function
 _compiled = False
 
 
@@ -40,7 +39,6 @@ def enable() -> bool:
             mod = importlib.import_module(name)
             for fn in mod.JIT:
                 f = getattr(mod, fn)
-                PYTHON[(name, fn)] = f
                 try:
                     setattr(mod, fn, njit(cache=True, nogil=True)(f))
                 except RuntimeError:  # no writable cache folder (a read-only file system)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from dmin.motion import fast_rig, jit, quat, rotmat
@@ -411,7 +411,6 @@ class Retarget:
     up_axis: str = "y"
     _keep: list[int] = field(default_factory=list)
     _sub_parents: Array = field(default_factory=lambda: np.zeros(0, np.int64))
-    _cols: _Columns | None = None
 
     # ------------------------------------------------------------------ fit
     @classmethod
@@ -434,10 +433,7 @@ class Retarget:
         keep = with_ancestors(parents, [j for j in rig.clip_of if j >= 0])
         sub = subset_parents(parents, keep)
         col = {j: k for k, j in enumerate(keep)}
-        if jit.ENABLED:
-            g, p = (a[0] for a in fast_rig.fk(_f64(key_lrot[keep], 4), _f64(key_lpos[keep], 3), sub))
-        else:
-            g, p = fk(key_lrot[keep], key_lpos[keep], sub)
+        g, p = fk(key_lrot[keep], key_lpos[keep], sub)
         gpos = {r: p[col[j]] for r, j in roles.items() if j in col}
 
         if up is None:
@@ -470,7 +466,7 @@ class Retarget:
         hips = roles["hips"]
         pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
         carrier = next((a for a in ancestors(parents, hips) if pos_ok[a]), 0)
-        return cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub, _columns(rig, model, parents, keep, col, carrier))
+        return cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub)
 
     def ground(self, lrot: Array, lpos: Array) -> Array:
         """Fix the floor from model frames (..., F, Jm, 4), (..., F, Jm, 3) made with
@@ -479,11 +475,7 @@ class Retarget:
         model = self.model
         feet = [model.joint("foot_l"), model.joint("foot_r")]
         need = with_ancestors(model.parents, feet)
-        sub = subset_parents(model.parents, need)
-        if jit.ENABLED:
-            _, p = fast_rig.fk(_f64(lrot[..., need, :], 4), _f64(lpos[..., need, :], 3), sub)
-        else:
-            _, p = fk(lrot[..., need, :], lpos[..., need, :], sub)
+        _, p = fk(lrot[..., need, :], lpos[..., need, :], subset_parents(model.parents, need))
         low = float(np.min(p[..., [need.index(f) for f in feet], 1]))
         shift = ANKLE_HEIGHT * model.leg_length - low
         self.floor += shift
@@ -499,6 +491,11 @@ class Retarget:
         out[..., 1] += self.floor
         return out
 
+    @cached_property
+    def _cols(self) -> _Columns:
+        """The index sets of the compiled transfers (:class:`_Columns`)."""
+        return _columns(self.rig, self.model, self.parents, self._keep, self.carrier)
+
     @property
     def keep(self) -> list[int]:
         """The clip joints the transfer reads: the mapped joints and their ancestors (sorted)."""
@@ -512,7 +509,7 @@ class Retarget:
     def kept_to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
         """:meth:`to_model` of the :attr:`keep` joints only: lrot (..., F, K, 4), lpos (..., F, K, 3)."""
         model, clip_of = self.model, self.rig.clip_of
-        if jit.ENABLED and self._cols is not None:
+        if jit.ENABLED:
             c, shape, jm = self._cols, lrot.shape[:-2], len(model.names)
             r, p = fast_rig.to_model(_f64(lrot, 4), _f64(lpos, 3), self._sub_parents, self.up, self.offset, c.mcol,
                                      model.parents, model.neutral, model.offsets, model.root, c.above, c.hips,
@@ -561,7 +558,7 @@ class Retarget:
         """:meth:`to_clip` of the :attr:`keep` joints only: (F, K, 4), (F, K, 3). The other
         clip joints are :func:`interpolate_keys` of the key frames."""
         model, clip_of, parents = self.model, self.rig.clip_of, self.parents
-        if jit.ENABLED and self._cols is not None:
+        if jit.ENABLED:
             c, k = self._cols, self._keep
             keys = (np.ascontiguousarray(a[k], dtype=np.float64) for a in (*key0, *key1))
             return fast_rig.to_clip(_f64(lrot, 4), _f64(lpos, 3), model.parents, *keys, np.ascontiguousarray(u, dtype=np.float64),
@@ -683,7 +680,8 @@ class _Columns:
     carrier_parent: int
 
 
-def _columns(rig: RigMap, model: ModelRig, parents: Array, keep: list[int], col: dict[int, int], carrier: int) -> _Columns:
+def _columns(rig: RigMap, model: ModelRig, parents: Array, keep: list[int], carrier: int) -> _Columns:
+    col = {j: k for k, j in enumerate(keep)}
     mcol = np.array([col[int(c)] if c >= 0 else -1 for c in rig.clip_of], dtype=np.int64)
     plays = np.full(len(keep), -1, dtype=np.int64)
     on = np.flatnonzero(mcol >= 0)
@@ -696,19 +694,17 @@ def _columns(rig: RigMap, model: ModelRig, parents: Array, keep: list[int], col:
     return _Columns(mcol, above, hips, plays, chain, col[carrier], col[par] if par >= 0 else -1)
 
 
-_PROGRAMS: dict[tuple, tuple[Array, ...]] = {}
-_MAX_PROGRAMS = 256
+@lru_cache(maxsize=256)
+def _fit_program(role_of: tuple[str, ...], parents: tuple[int, ...], wroles: frozenset[str], eroles: frozenset[str]) -> tuple[Array, ...]:
+    """:func:`_fit_pose`'s decisions that depend only on the model's roles and hierarchy and on
+    which roles the key frame has (wroles: positions; eroles: End Sites), as the index arrays of
+    :func:`dmin.motion.fast_rig.fit_pose`. Points: row i is the position of ROLES[i], row
+    len(ROLES) + i the End Site of ROLES[i]."""
 
+    def joint(role: str) -> int:  # ModelRig.joint
+        return role_of.index(role) if role in role_of else -1
 
-def _fit_program(model: ModelRig, wroles: frozenset[str], eroles: frozenset[str]) -> tuple[Array, ...]:
-    """:func:`_fit_pose`'s decisions that depend only on which roles the key frame has (wroles:
-    positions; eroles: End Sites), as the index arrays of :func:`dmin.motion.fast_rig.fit_pose`.
-    Points: row i is the position of ROLES[i], row len(ROLES) + i the End Site of ROLES[i]."""
-    key = (model.names, model.parents.tobytes(), model.role_of, wroles, eroles)
-    got = _PROGRAMS.get(key)
-    if got is not None:
-        return got
-    jm, nr, w = len(model.names), len(ROLES), _ROLE_INDEX
+    jm, nr, w = len(role_of), len(ROLES), _ROLE_INDEX
     kind = np.zeros(jm, dtype=np.int64)
     cstart, cand_d, cand_i0, cand_i1 = [0], [], [], []
     cand_thr: list[float] = []
@@ -724,11 +720,11 @@ def _fit_program(model: ModelRig, wroles: frozenset[str], eroles: frozenset[str]
         cand_thr.append(thr)
 
     def chain(m: int, roles: tuple[str, ...]) -> None:  # _fit_pose's first()
-        r0 = model.role_of[m]
+        r0 = role_of[m]
         if r0 not in wroles:
             return
         for r in roles:
-            d = model.joint(r)
+            d = joint(r)
             if d < 0:
                 continue
             if r in wroles:
@@ -737,44 +733,40 @@ def _fit_program(model: ModelRig, wroles: frozenset[str], eroles: frozenset[str]
                 add(d, w[r0], nr + w[r0], 1.0)
 
     for m in range(jm):
-        role = model.role_of[m]
-        if model.parents[m] >= 0 and role in ("hips", "chest") and role in wroles:
+        role = role_of[m]
+        if parents[m] >= 0 and role in ("hips", "chest") and role in wroles:
             kind[m] = 1
             chain(m, ("spine", "chest", "neck", "head") if role == "hips" else ("neck", "head"))
             limb = LIMBS["leg"] if role == "hips" else LIMBS["arm"]
             for r in limb:
                 e = (f"{r}_l", f"{r}_r")
-                if all(x in wroles and model.joint(x) >= 0 for x in e):
+                if all(x in wroles and joint(x) >= 0 for x in e):
                     pair_i.append((w[e[0]], w[e[1]]))
-                    pair_d.append((model.joint(e[0]), model.joint(e[1])))
+                    pair_d.append((joint(e[0]), joint(e[1])))
             e = (f"{limb[0]}_l", f"{limb[0]}_r")
-            if all(x in wroles and model.joint(x) >= 0 for x in e):
+            if all(x in wroles and joint(x) >= 0 for x in e):
                 dflt_i[m] = (w[e[0]], w[e[1]])
-                dflt_d[m] = (model.joint(e[0]), model.joint(e[1]))
-        elif model.parents[m] >= 0 and role in _NEXT:
+                dflt_d[m] = (joint(e[0]), joint(e[1]))
+        elif parents[m] >= 0 and role in _NEXT:
             kind[m] = 2
             chain(m, _NEXT[role])
-            d = model.joint(_NEXT[role][0])
+            d = joint(_NEXT[role][0])
             if role in eroles and d >= 0:
                 add(d, w[role], nr + w[role], 0.2)
             tip = _BEND.get(role)
-            if tip is not None and model.joint(tip) >= 0 and tip in wroles:
-                bend[m] = (model.joint(tip), w[role], w[tip])
+            if tip is not None and joint(tip) >= 0 and tip in wroles:
+                bend[m] = (joint(tip), w[role], w[tip])
         cstart.append(len(cand_d))
         pstart.append(len(pair_d))
     ints = [np.asarray(x, dtype=np.int64) for x in (cstart, cand_d, cand_i0, cand_i1)]
     pairs = [np.asarray(x, dtype=np.int64).reshape(-1, 2) for x in (pair_i, pair_d)]
-    got = (kind, *ints, np.asarray(cand_thr, dtype=np.float64), bend[:, 0].copy(), bend[:, 1].copy(), bend[:, 2].copy(),
-           np.asarray(pstart, dtype=np.int64), *pairs, dflt_i, dflt_d)  # fmt: skip
-    if len(_PROGRAMS) >= _MAX_PROGRAMS:
-        _PROGRAMS.clear()
-    _PROGRAMS[key] = got
-    return got
+    return (kind, *ints, np.asarray(cand_thr, dtype=np.float64), bend[:, 0].copy(), bend[:, 1].copy(), bend[:, 2].copy(),
+            np.asarray(pstart, dtype=np.int64), *pairs, dflt_i, dflt_d)  # fmt: skip
 
 
 def _fit_pose_fast(model: ModelRig, wpos: dict[str, Array], end: dict[str, Array], short: float) -> Array:
     """:func:`_fit_pose` through :func:`dmin.motion.fast_rig.fit_pose` (tested against it)."""
-    prog = _fit_program(model, frozenset(wpos), frozenset(end))
+    prog = _fit_program(model.role_of, tuple(int(p) for p in model.parents), frozenset(wpos), frozenset(end))
     nr = len(ROLES)
     points = np.zeros((2 * nr, 3))
     w = _ROLE_INDEX

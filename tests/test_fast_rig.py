@@ -71,7 +71,8 @@ def test_fk_matches_fk_levels() -> None:
     parents = _tree(rng, 17)
     lrot, lpos = _random_quats(rng, (5, 17)), rng.normal(size=(5, 17, 3))
     grot, gpos = fast_rig.fk(lrot, lpos, parents)
-    want_r, want_p = fk_levels.fk(lrot, lpos, parents)
+    with plain():
+        want_r, want_p = fk_levels.fk(lrot, lpos, parents)
     np.testing.assert_allclose(grot, want_r, atol=1e-12)  # both w >= 0
     np.testing.assert_allclose(gpos, want_p, atol=1e-12)
 
@@ -231,7 +232,7 @@ def test_fit_pose_matches_plain_on_deformed_poses(model: rig.ModelRig, compiled:
     if compiled and not jit.enable():
         pytest.skip("numba is not installed (the jit extra)")
     if not compiled:
-        monkeypatch.setattr(fast_rig, "fit_pose", jit.PYTHON.get(("dmin.motion.fast_rig", "fit_pose"), fast_rig.fit_pose))
+        monkeypatch.setattr(fast_rig, "fit_pose", getattr(fast_rig.fit_pose, "py_func", fast_rig.fit_pose))
     short = model.leg_length * 0.05
     n = 0
     for wpos, end in _poses(model):

@@ -6,13 +6,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from dmin.motion import fk_levels, kinematics, quat
+import pytest
+from dmin.motion import fk_levels, jit, kinematics, quat
 from dmin.motion.bvh import read_bvh
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_equals_the_plain_fk_on_real_and_random_skeletons() -> None:
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_equals_the_plain_fk_on_real_and_random_skeletons(compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both ways fk runs: the level loop on matrices, and the compiled kernel (motion.fast_rig.fk)."""
+    if compiled and not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    monkeypatch.setattr(jit, "ENABLED", compiled)
     for path in ("service/examples/walk.bvh", "tests/fixtures/cmu/salsa_01_cut.bvh", "tests/fixtures/reactidle/001_acted_cut.bvh"):
         m = read_bvh(ROOT / path)
         g0, p0 = kinematics.fk(m.lrot, m.lpos, m.parents)

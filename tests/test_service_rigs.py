@@ -193,4 +193,4 @@ def test_compiled_rig_step_answers_as_numpy(pipeline: Pipeline, path: Path, cut:
     np.testing.assert_allclose(np.asarray(got.transition.root_positions), np.asarray(want.transition.root_positions), atol=1e-4)
     gb, wb = parse_bvh(got.bvh), parse_bvh(want.bvh)
     np.testing.assert_allclose(gb.lpos, wb.lpos, atol=1e-3)
-    assert quat.dot(gb.lrot, wb.lrot).__abs__().min() > 1 - 1e-6
+    assert np.abs(quat.dot(gb.lrot, wb.lrot)).min() > 1 - 1e-6
