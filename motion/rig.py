@@ -877,7 +877,7 @@ _NEXT = {
     **{f"{a}_{s}": (f"{b}_{s}",) for s in SIDES for limb in LIMBS.values() for a, b in zip(limb, limb[1:], strict=False)},
 }  # fmt: skip
 # Upper limbs and the end of their hinge: the knee and the elbow bend in the clip's plane.
-_BEND = {f"{limb[1]}_{s}": f"{limb[2]}_{s}" for s in SIDES for limb in LIMBS.values()}
+_BEND = {f"{a}_{s}": f"{b}_{s}" for s in SIDES for a, b in (("upper_leg", "foot"), ("upper_arm", "hand"))}
 
 
 def _bend_twist(g: Array, axis: Array, a: Array, b: Array) -> Array:

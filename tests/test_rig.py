@@ -163,6 +163,20 @@ def test_bandai_through_the_retarget_keeps_every_world_position(walk: Motion, la
     np.testing.assert_allclose(g1[:, 1:] - [0.0, rt.floor, 0.0], g0[:, 1:], atol=1e-4)
 
 
+@pytest.mark.parametrize("path", [WALK, WAVE])
+def test_knees_bend_in_the_clips_plane(path: Path, model: rig.ModelRig) -> None:
+    """The upper leg's twist comes from the clip's hip-knee-foot plane, so that the model's
+    knee is a hinge as in its own data: Bandai through the retarget gives the native knees
+    whichever key frame fits (a twist from the neutral pose alone was off by up to 6 degrees)."""
+    clip = read_bvh(path)
+    m = reorient(clip, np.random.default_rng(3))  # the retarget path, not the native one
+    for key in (0, len(clip.lrot) // 2, -1):
+        r, _ = _fit(m, model, key=key).to_model(m.lrot, m.lpos)
+        for name in ("LowerLeg_L", "LowerLeg_R"):
+            j = clip.names.index(name)
+            assert _angle(r[:, j], clip.lrot[:, j]).mean() < 1.0, (path.name, key, name)
+
+
 def test_round_trip_reproduces_the_key_frames(model: rig.ModelRig) -> None:
     """clip -> model skeleton -> clip with no generation: the key frames come back to 1e-4
     (rotations) and 1e-3 cm, extra joints included."""
