@@ -232,3 +232,76 @@ def test_seams_at_an_inner_key_share_one_velocity():
         res = g.match_seams(x, out, m[..., 0])
     assert float(jump(res)) < 1e-4
     torch.testing.assert_close(res[0, k], x[0, k])
+
+
+def _hermite_reference(x: torch.Tensor, gap: torch.Tensor, k: float) -> torch.Tensor:
+    """Row by row: each run of gap rows on the cubic Hermite between its known ends, with the
+    known neighbour's velocity as the tangent (the chord's beside an inner key), that tangent's
+    departure from the chord scaled by min(1, k / span)."""
+    out = x.clone()
+    g = gap[0] > 0.5
+    rows = x[0].numpy().astype(np.float64)
+
+    def same(q, ref):  # quaternions of row q in the hemispheres of row ref
+        q = q.copy()
+        for j in range(J):
+            if np.dot(q[4 * j : 4 * j + 4], ref[4 * j : 4 * j + 4]) < 0:
+                q[4 * j : 4 * j + 4] *= -1
+        return q
+
+    t = 0
+    while t < T:
+        if not g[t]:
+            t += 1
+            continue
+        a = t - 1
+        b = t
+        while g[b]:
+            b += 1
+        xa, xb = rows[a], same(rows[b], rows[a])
+        span = b - a
+        chord = (xb - xa) / span
+        ma = xa - same(rows[a - 1], xa) if not g[a - 1] else chord
+        mb = same(rows[b + 1], xb) - xb if not g[b + 1] else chord
+        sig = min(1.0, k / span)
+        for r in range(a + 1, b):
+            s = (r - a) / span
+            h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+            ta, tb = chord + sig * (ma - chord), chord + sig * (mb - chord)
+            out[0, r] = torch.from_numpy(h00 * xa + h10 * span * ta + h01 * xb + h11 * span * tb)
+        t = b
+    return out
+
+
+@pytest.mark.parametrize("n, k", [(1, 30.0), (12, 30.0), (45, 30.0), (90, 30.0), (30, 8.0)])
+def test_hermite_base_is_the_cubic_through_the_keys_velocities(n, k):
+    """``tangent_frames``: the gap rows start on a Hermite curve that leaves and meets the
+    context at its own velocities (inner keys split it; beside a key the chord is the
+    tangent), and an untrained network is that curve."""
+    cfg = GeneratorConfig(channels=16, max_channels=16, seam_frames=0, tangent_frames=k)
+    g = Generator(cfg).eval()
+    x, m = _canvas(n, seed=n)
+    gap = m[..., 0].clone()
+    if n >= 30:  # an inner key
+        s = int(torch.nonzero(gap[0] > 0.5)[0])
+        gap[0, s + n // 3] = 0.0
+        m[0, s + n // 3, 0], m[0, s + n // 3, 1] = 0.0, 1.0
+    want = _hermite_reference(x, gap, k)
+    base = g.base(x, gap)
+    torch.testing.assert_close(base, want, atol=1e-4, rtol=1e-4)
+    with torch.no_grad():
+        y = g(x, m)
+    gp = gap[0] > 0.5
+    torch.testing.assert_close(y[0, gp, 4 * J :], want[0, gp, 4 * J :], atol=1e-4, rtol=1e-4)
+    assert not torch.allclose(base[0, gp], g.interpolate(x, gap)[0, gp])
+
+
+def test_hermite_base_keeps_a_steady_motion():
+    """A context moving at one velocity on both sides, in line with the keys, is filled exactly
+    along that line: the Hermite base reduces to the interpolation there."""
+    g = Generator(GeneratorConfig(channels=16, max_channels=16, tangent_frames=30.0))
+    x, m = _canvas(20, seed=5)
+    line = torch.arange(T, dtype=torch.float32)[:, None] * torch.linspace(-1.0, 1.0, D - 4 * J)[None]
+    x[0, :, 4 * J :] = line
+    base = g.base(x, m[..., 0])
+    torch.testing.assert_close(base[0, :, 4 * J :], line, atol=1e-4, rtol=0)

@@ -9,9 +9,10 @@ kernel across it buys nothing but cost; within the service's CPU budget for a fo
 Generator = encoder (conv + ResBlock) -> multi-scale hourglass (ResBlocks with Swish, residual
 merges across scales) -> decoder, plus the AdaIN branch (three Conv-ReLU embeddings of the
 motion before and after the gap, AdaIN(E1, E2), Conv-ReLU-nearest-upsampling decoder) whose
-output is concatenated before the last layer. The graph first fills the gap with linear
-interpolation between the two keys, and the network predicts a correction on top: known
-frames are copied through exactly and quaternions are normalised.
+output is concatenated before the last layer. The graph first fills the gap between the known
+rows (linearly, or on a Hermite curve that keeps their velocities: ``tangent_frames``), and the
+network predicts a correction on top: known frames are copied through exactly and quaternions
+are normalised.
 """
 
 from __future__ import annotations
@@ -44,6 +45,12 @@ class GeneratorConfig:
     # 2: the mask is (gap rows, known rows); 3: also the gap rows whose root position is given
     # (a root path). Known rows inside the gap are inner keys either way.
     mask_channels: int = 3
+    # The base the network corrects: 0 the linear interpolation between the known rows (models
+    # before 4.0); K > 0 a cubic Hermite whose end tangents are the known rows' own velocities,
+    # their share of the gap scaled by min(1, K / span) so that a long gap does not carry a
+    # velocity across it. Off the training data the network's correction is small and the base
+    # is what a client gets: the linear one throws away the motion's velocity at both keys.
+    tangent_frames: float = 0.0
 
 
 @dataclass
@@ -166,11 +173,19 @@ class Generator(nn.Module):
         prev, nxt = _neighbours(gap)
         return _lerp_rows(motion, gap, prev, nxt, self.cfg.num_joints)
 
+    def base(self, motion: Tensor, gap: Tensor) -> Tensor:
+        """The gap rows the network starts from: :meth:`interpolate`, or the Hermite fill of
+        ``GeneratorConfig.tangent_frames``. motion (B, T, D), gap (B, T) -> (B, T, D)."""
+        if self.cfg.tangent_frames <= 0:
+            return self.interpolate(motion, gap)
+        prev, nxt = _neighbours(gap)
+        return _hermite_rows(motion, gap, prev, nxt, self.cfg.num_joints, self.cfg.tangent_frames)
+
     def _fill(self, motion: Tensor, mask: Tensor) -> Tensor:
-        """:meth:`interpolate`, with the given root path (mask channel 2) in place of the
-        interpolated root where there is one."""
+        """:meth:`base`, with the given root path (mask channel 2) in place of the filled root
+        where there is one."""
         gap = mask[..., 0]
-        filled = self.interpolate(motion, gap)
+        filled = self.base(motion, gap)
         if self.cfg.mask_channels < 3:
             return filled
         j = self.cfg.num_joints
@@ -311,6 +326,29 @@ def _lerp_rows(motion: Tensor, gap: Tensor, prev: Tensor, nxt: Tensor, j: int) -
     alpha = ((t - prev.to(motion.dtype)) / span).unsqueeze(-1)
     g = gap.unsqueeze(-1)
     return motion * (1.0 - g) + (xa + (xb - xa) * alpha) * g
+
+
+def _hermite_rows(motion: Tensor, gap: Tensor, prev: Tensor, nxt: Tensor, j: int, k: float) -> Tensor:
+    """Gap rows of motion (B, T, D) on the cubic Hermite between rows prev and nxt (B, T) of
+    each, with the velocity of the known row beyond each end as its tangent (the chord's where
+    that row is generated: an inner key), that tangent's difference from the chord scaled by
+    min(1, k / span). Equal tangents and chord give :func:`_lerp_rows`."""
+    xa, xb = _rows(motion, prev), _rows(motion, nxt)
+    xb = _flip(xb, _hemisphere(xa, xb, j), j)
+    xa2, xb2 = _rows(motion, prev - 1), _rows(motion, nxt + 1)
+    xa2 = _flip(xa2, _hemisphere(xa, xa2, j), j)
+    xb2 = _flip(xb2, _hemisphere(xb, xb2, j), j)
+    ga = gap.unsqueeze(-1)
+    known_a, known_b = 1.0 - _rows(ga, prev - 1), 1.0 - _rows(ga, nxt + 1)  # (B, T, 1)
+    t = torch.arange(motion.shape[1], device=gap.device, dtype=motion.dtype).unsqueeze(0)
+    span = (nxt - prev).to(motion.dtype).clamp_min(1.0).unsqueeze(-1)  # (B, T, 1)
+    s = (t - prev.to(motion.dtype)).unsqueeze(-1) / span
+    chord = (xb - xa) / span
+    da = (xa - xa2 - chord) * known_a  # (B, T, D): tangent minus chord, per row
+    db = (xb2 - xb - chord) * known_b
+    u = 1.0 - s
+    lift = torch.clamp(k / span, max=1.0) * span * (s * u * u * da - s * s * u * db)
+    return motion * (1.0 - ga) + (xa + (xb - xa) * s + lift) * ga
 
 
 class Discriminator(nn.Module):
