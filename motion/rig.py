@@ -491,6 +491,28 @@ class Retarget:
         out[..., 1] += self.floor
         return out
 
+    def proportions(self, key_lrot: Array, key_lpos: Array) -> Array:
+        """The model's offsets (Jm, 3) with the clip's bones: for each mapped model joint whose
+        parent is mapped too, the vector between the two clip joints at the key frame (Jc, 4),
+        (Jc, 3), in model units and in the model parent's frame; the model's own elsewhere.
+        The offset between two joints' world rotations is constant, so model frames from
+        :meth:`to_model` with these offsets put the mapped joints where the clip has them in
+        every frame (as long as the clip joints carried between them hold their key pose):
+        what a leg solve on the model skeleton must see to keep the client's feet still."""
+        model, clip_of, keep = self.model, self.rig.clip_of, self._keep
+        col = {j: k for k, j in enumerate(keep)}
+        _, p = fk(key_lrot[keep], key_lpos[keep], self._sub_parents)
+        at = self.point_to_model(p)  # (K, 3)
+        r, q = self.kept_to_model(key_lrot[keep], key_lpos[keep])
+        g, _ = fk(r, q, model.parents)
+        off = model.offsets.copy()
+        par = model.parents
+        on = [m for m in range(len(par)) if par[m] >= 0 and clip_of[m] >= 0 and clip_of[par[m]] >= 0]
+        if on:
+            bone = at[[col[int(clip_of[m])] for m in on]] - at[[col[int(clip_of[par[m]])] for m in on]]
+            off[on] = quat.inv_mul_vec(g[par[on]], bone)
+        return off
+
     @cached_property
     def _cols(self) -> _Columns:
         """The index sets of the compiled transfers (:class:`_Columns`)."""

@@ -24,7 +24,8 @@ from typing import Any, TypeAlias
 
 import numpy as np
 from dmin.motion.canonical import Rigid
-from dmin.motion.image import CONTEXT, MAX_GAP
+from dmin.motion.fk_levels import joint_positions
+from dmin.motion.image import CONTEXT, MAX_GAP, Layout
 from dmin.service import conditions, inplace, rigs
 from dmin.service.bvhcodec import BVHCodec
 from dmin.service.clips import BatchLedger, ClipLimits
@@ -352,13 +353,15 @@ class Pipeline:
 
     def _ik(self, items: list[Decoded]) -> list[Decoded]:
         assert self.engine is not None  # IK runs on generated items, which need an engine
+        lay = self.engine.layout
         for group in group_by(items, lambda d: d.sized.n).values():
+            legs = [_ik_view(d, lay) for d in group]
             fixed = fix_legs(
                 np.stack([d.lrot for d in group]),
-                np.stack([d.lpos for d in group]),
-                np.stack([d.legs for d in group]),
-                np.stack([d.sized.model.window.legs for d in group]),
-                self.engine.layout,
+                np.stack([v[0] for v in legs]),
+                np.stack([v[1] for v in legs]),
+                np.stack([v[2] for v in legs]),
+                lay,
             )
             for k, d in enumerate(group):
                 d.lrot = fixed[k]
@@ -387,6 +390,24 @@ class Pipeline:
         if s.fit is not None and self.engine is not None:
             return int(s.fit.match.order[self.engine.layout.root])
         return trajectory_joint(s.parsed.before.motion)
+
+
+def _ik_view(d: Decoded, layout: Layout) -> tuple[Array, Array, Array]:
+    """What the leg solve of ``d`` sees: its local positions (n, J, 3), the targets (n, 8, 3)
+    and the context's leg positions (2C, 8, 3). A converted clip's legs have the client's
+    proportions (Context.offsets), not the model's: a foot held still on the model's
+    skeleton would slide on the client's, whose rotations are the same. The generator's
+    targets move with them (by the difference the proportions make to the generated pose)."""
+    rig = d.sized.model.rig
+    if rig is None or rig.ctx.offsets is None:
+        return d.lpos, d.legs, d.sized.model.window.legs
+    parents, joints = list(layout.parents), list(layout.leg_joints)
+    lpos = np.broadcast_to(rig.ctx.offsets, d.lpos.shape).copy()
+    lpos[:, layout.root] = d.lpos[:, layout.root]
+    own = joint_positions(d.lrot, lpos, parents, joints) - joint_positions(d.lrot, d.lpos, parents, joints)
+    ctx = np.broadcast_to(rig.ctx.offsets, rig.ctx.lpos.shape).copy()
+    ctx[:, layout.root] = rig.ctx.lpos[:, layout.root]
+    return lpos, d.legs + own, joint_positions(rig.ctx.lrot, ctx, parents, joints)
 
 
 def _generates(s: Sized) -> bool:

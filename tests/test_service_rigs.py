@@ -3,6 +3,7 @@ the client's own skeleton, channel layout and rate."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from dmin.motion.kinematics import fk
 from dmin.motion.resample import resample
 from dmin.motion.variants import BANDAI, CONVENTIONS, add_leaf, insert_joint, reorient, z_up
 from dmin.service import rigs
+from dmin.service.engine import Engine
 from dmin.service.errors import APIError
 from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import BVHClip, InterpolateRequest
@@ -194,3 +196,45 @@ def test_compiled_rig_step_answers_as_numpy(pipeline: Pipeline, path: Path, cut:
     gb, wb = parse_bvh(got.bvh), parse_bvh(want.bvh)
     np.testing.assert_allclose(gb.lpos, wb.lpos, atol=1e-3)
     assert np.abs(quat.dot(gb.lrot, wb.lrot)).min() > 1 - 1e-6
+
+
+BANDAI_WALK = ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_walk_normal_010.bvh"
+SHIPPED = ROOT / "service" / "models"
+
+
+@pytest.fixture(scope="module")
+def shipped() -> Iterator[Pipeline]:
+    """The shipped models: where the IK holds a foot depends on the contacts the generator
+    predicts, which the test exports' random weights do not."""
+    with Engine(SHIPPED / "dmin-generator.onnx", SHIPPED / "dmin-ain.onnx") as e:
+        yield Pipeline(e)
+
+
+@pytest.mark.parametrize("cut", [108, 174])
+def test_the_ik_holds_the_clients_own_feet(shipped: Pipeline, monkeypatch: pytest.MonkeyPatch, cut: int) -> None:
+    """A rig with other leg proportions than the model's (a shorter thigh, a longer shin): the
+    leg solve sees the client's bones, so a foot planted at the seam stays where the client's
+    foot stood. Solved on the model's own bones, the same rotations move the client's foot."""
+    pipeline = shipped
+    w = read_bvh(BANDAI_WALK)
+    off, lpos = w.offsets.copy(), w.lpos.copy()
+    for side in "LR":
+        for name, f in ((f"LowerLeg_{side}", 0.75), (f"Foot_{side}", 1.3)):
+            j = w.names.index(name)
+            off[j] *= f
+            lpos[:, j] *= f
+    m = reorient(replace(w, offsets=off, lpos=lpos), np.random.default_rng(0))
+    _, g = fk(m.lrot, m.lpos, m.parents)
+    foot = m.names.index("Foot_R")
+    assert np.linalg.norm(np.diff(g[cut - 3 : cut, foot][:, [0, 2]], axis=0), axis=-1).max() < 0.6  # planted
+
+    def drift() -> float:
+        req = InterpolateRequest(before=_bvh(m.slice(0, cut)), after=_bvh(m.slice(cut + 20, m.num_frames)), frames=20, ik=True)
+        first = _world(pipeline.interpolate(req), m)[0, foot]
+        return float(np.linalg.norm((first - g[cut - 1, foot])[[0, 2]]))
+
+    assert drift() < 0.05
+    from dmin.motion import rig
+
+    monkeypatch.setattr(rig.Retarget, "proportions", lambda self, r, p: self.model.offsets.copy())
+    assert drift() > 0.3
