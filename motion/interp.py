@@ -2,7 +2,8 @@
 
 SLERP of local rotations (w, x, y, z) and LERP of local positions. :func:`interpolate_keys` is
 the one formula; :func:`fill` the n evenly spaced frames between two key poses; :func:`interp`
-the same for the gap of a window (the benchmark's method signature).
+the same for the gap of a window (the benchmark's method signature); :func:`hermite` the
+generator's own base, which keeps the velocities at the keys.
 """
 
 from __future__ import annotations
@@ -47,6 +48,35 @@ def fill(key0: Pose, key1: Pose, n: int) -> Pose:
     (B, 1, J, ...) keys. Rotations sit in key0's hemisphere, sign-continuous with the context."""
     r, p = interpolate_keys(key0, key1, interp_weights(n))
     return quat.align(r, key0[0]), p
+
+
+def hermite(edges: Pose, n: int, k: float) -> Pose:
+    """The n frames between two key poses on the cubic Hermite whose end tangents are the
+    velocities at the keys: the generator's base (``GeneratorConfig.tangent_frames``, in the
+    graph), here in the clip's frame, which changes nothing: the curve is affine in the rows.
+
+    edges: ((4, J, 4), (4, J, 3)) the frame before the first key, the first key (the last frame
+    before the gap), the second key (the first after it) and the frame after it. Each
+    tangent's departure from the chord is scaled by min(1, k / (n + 1)); quaternions are taken
+    componentwise in the hemisphere of their neighbour (the first key's side first) and
+    normalised. k <= 0: :func:`fill` of the two keys. -> (n, J, 4), (n, J, 3)."""
+    r, p = (np.asarray(a, dtype=np.float64) for a in edges)
+    if k <= 0:
+        return fill((r[1], p[1]), (r[2], p[2]), n)
+    r = r.copy()
+    r[0] = quat.align(r[0], r[1])
+    r[2] = quat.align(r[2], r[1])
+    r[3] = quat.align(r[3], r[2])
+    span = n + 1.0
+    s = interp_weights(n)[:, None, None]
+    u = 1.0 - s
+
+    def curve(x: Array) -> Array:
+        chord = (x[2] - x[1]) / span
+        lift = min(1.0, k / span) * span * (s * u * u * (x[1] - x[0] - chord) - s * s * u * (x[3] - x[2] - chord))
+        return x[1] + (x[2] - x[1]) * s + lift
+
+    return quat.normalize(curve(r)), curve(p)
 
 
 def interp(lrot: Array, lpos: Array, gap: slice) -> Pose:

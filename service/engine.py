@@ -111,6 +111,7 @@ class Engine:
     layout: Layout = field(init=False)
     classes: list[int] = field(init=False)
     fps: float = field(init=False)
+    tangent_frames: float = field(init=False)
     metadata: dict[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -139,6 +140,10 @@ class Engine:
         config = _json_meta(gmeta, "dmin.config")
         layout_d = _json_meta(gmeta, "dmin.layout")
         self.fps = _find_fps(layout_d, config, _json_meta(ameta, "dmin.config")) or DEFAULT_FPS
+        # The base the generator corrects (its config's tangent_frames; 0: the linear fill):
+        # what the still-pair blend falls back to (service.inplace).
+        model_cfg = config.get("model", {}) if isinstance(config, dict) else {}
+        self.tangent_frames = float(model_cfg.get("tangent_frames", 0.0) or 0.0)
         self._gen_in = [i.name for i in self._gen.get_inputs()]
         self._gen_out = self._gen.get_outputs()[0].name
         # 3: the model reads inner keys and a root path (motion.image's mask); 2: an older model.

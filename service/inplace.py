@@ -3,7 +3,9 @@
 A generator trained mostly on locomotion invents steps between two standing poses: the feet
 slide where the character stood still, and between two idle clips it makes motion that neither
 side shows. Two label-free confidences, read from the contexts, blend the generated frames
-towards the interpolation between the two key frames (which keeps a planted foot planted):
+towards the generator's own base between the two key frames (the interpolation, or the Hermite
+curve that keeps the contexts' velocities for a model that starts from it: nearly the same for a
+still pair, and it keeps a planted foot planted):
 
 * ``alpha`` of the root's travel on the ground (both contexts, and key to key): the legs and the
   root follow it, the upper body does not (a wave in place keeps its generated arms);
@@ -20,7 +22,7 @@ import numpy as np
 from dmin.motion import quat
 from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import Layout
-from dmin.motion.interp import fill
+from dmin.motion.interp import hermite
 from dmin.motion.kinematics import ancestors
 
 Array = np.ndarray
@@ -72,20 +74,22 @@ def blend(
     lrot: Array,
     lpos: Array,
     legs: Array,
-    key0: tuple[Array, Array],
-    key1: tuple[Array, Array],
+    edges: tuple[Array, Array],
     a: float,
     layout: Layout,
     a_body: float = 1.0,
+    tangent_frames: float = 0.0,
 ) -> tuple[Array, Array, Array]:
     """One transition lrot (n, J, 4), lpos (n, J, 3) and its predicted leg positions legs (n, 8, 3)
-    blended towards the interpolation of key0 -> key1 ((J, 4), (J, 3)): the lower body by
+    blended towards the generator's base between the keys (edges: the two frames on each side
+    of the gap, (4, J, 4), (4, J, 3); :func:`dmin.motion.interp.hermite` with the model's
+    ``tangent_frames``, the linear interpolation for 0): the lower body by
     ``1 - min(a, a_body)``, the rest by ``1 - a_body``. The IK's targets (legs) follow."""
     low_a = min(a, a_body)
     if low_a >= 1.0 and a_body >= 1.0:
         return lrot, lpos, legs
     n = len(lrot)
-    r_i, p_i = fill(key0, key1, n)
+    r_i, p_i = hermite(edges, n, tangent_frames)
     w = np.full(lrot.shape[1], a_body)
     w[lower_body(layout)] = low_a
     keep = w[None, :, None] >= 1.0  # the generator's own frames, to the bit

@@ -345,9 +345,8 @@ class Pipeline:
         weights, turning = gate_weights(ctx, np.array([d.sized.n for d in items]), lay, self.model_fps)
         for d, a, a_body in zip(items, weights, turning, strict=True):
             if min(a, a_body) < 1.0 and d.sized.parsed.cond is None:  # keys and paths say how it moves
-                k = d.sized.model.window.keys
                 d.lrot, d.lpos, d.legs = inplace.blend(
-                    d.lrot, d.lpos, d.legs, (k[0], k[1]), (k[2], k[3]), float(a), lay, float(a_body)
+                    d.lrot, d.lpos, d.legs, d.sized.model.window.edges, float(a), lay, float(a_body), self.engine.tangent_frames
                 )
         return items
 

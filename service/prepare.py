@@ -40,14 +40,14 @@ class Window:
     """The model's view of a transition's context: ``image`` (2C, D) in the canonical frame
     ``xf`` (clip -> canonical), ``ref_lpos`` (J, 3) the canonical local positions of the last
     before-frame, ``legs`` (2C, 8, 3) the leg joints' world positions (clip size, for the IK),
-    ``keys`` the key frames (J, 4), (J, 3), (J, 4), (J, 3) in the model's joint order, as decode
-    gives frames."""
+    ``edges`` the last two frames before the gap and the first two after it, (4, J, 4) and
+    (4, J, 3) in the model's joint order, as decode gives frames (the middle two are the keys)."""
 
     image: Array
     xf: Rigid
     ref_lpos: Array
     legs: Array
-    keys: tuple[Array, Array, Array, Array]
+    edges: tuple[Array, Array]
 
 
 @dataclass(eq=False)
@@ -133,7 +133,7 @@ class Prepare:
         (:func:`service.window.context_images`: the canonical frame of the last before-frame)."""
         lay, c = self.layout, self.context
         out: list[Fitted | Exception] = [RuntimeError("not fitted")] * len(items)
-        staged: list[tuple[int, Match, Converted | None, tuple[Array, Array, Array, Array]]] = []
+        staged: list[tuple[int, Match, Converted | None, tuple[Array, Array]]] = []
         rs, ps = [], []
         for k, p in enumerate(items):
             try:
@@ -144,28 +144,31 @@ class Prepare:
                     rc = rigs.context(plan, b, a, c, self.model_fps)
                     rig = Converted(plan, rc)
                     lrot, lpos = rc.lrot, rc.lpos
-                    keys = (lrot[c - 1], lpos[c - 1], lrot[c], lpos[c])
+                    edges = (lrot[c - 2 : c + 2], lpos[c - 2 : c + 2])
                 else:
                     o = match.order
                     # decode gives the clip's size: the key frames unscaled, in the model's order
-                    keys = (b.lrot[-1, o], b.lpos[-1, o], a.lrot[0, o], a.lpos[0, o])
+                    # a one-frame clip repeats its frame, as the canvas's context does
+                    at_b, at_a = [max(b.num_frames - 2, 0), b.num_frames - 1], [0, min(1, a.num_frames - 1)]
+                    edges = (np.concatenate([b.lrot[at_b][:, o], a.lrot[at_a][:, o]]),
+                             np.concatenate([b.lpos[at_b][:, o], a.lpos[at_a][:, o]]))  # fmt: skip
                     lrot, lpos = context_pose(b, a, o, match.scale, c)
             except Exception as exc:  # fails this item only
                 out[k] = exc
                 continue
-            staged.append((k, match, rig, keys))
+            staged.append((k, match, rig, edges))
             rs.append(lrot)
             ps.append(lpos)
         if not staged:
             return out
         img, xf, ref_lpos, legs = context_images(np.stack(rs), np.stack(ps), lay, c - 1)
         lo, hi = lay.columns["root"]
-        for i, (k, match, rig, keys) in enumerate(staged):
+        for i, (k, match, rig, edges) in enumerate(staged):
             p = items[k]
             try:
                 if p.req.method == "dmin":
                     self._check_travel(img[i, :, lo:hi], match, rig)
-                window = Window(img[i], Rigid(xf.rot[i], xf.pos[i]), ref_lpos[i], legs[i] / match.scale, keys)
+                window = Window(img[i], Rigid(xf.rot[i], xf.pos[i]), ref_lpos[i], legs[i] / match.scale, edges)
                 out[k] = Fitted(p, match, rig, window)
             except Exception as exc:  # fails this item only
                 out[k] = exc

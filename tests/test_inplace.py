@@ -9,7 +9,7 @@ import pytest
 from dmin.motion import quat
 from dmin.motion.bvh import read_bvh, write_bvh
 from dmin.motion.image import Layout
-from dmin.motion.interp import interp
+from dmin.motion.interp import hermite, interp
 from dmin.motion.kinematics import fk
 from dmin.service import inplace
 from dmin.service.engine import Engine
@@ -47,10 +47,11 @@ def test_blend_keeps_the_upper_body_and_interpolates_the_legs() -> None:
     lrot = quat.normalize(m.lrot[5 : 5 + n] + 0.05 * rng.normal(size=(n, m.num_joints, 4)))
     lpos = m.lpos[5 : 5 + n].copy()
     legs = fk(lrot, lpos, m.parents)[1][:, lay.leg_joints]
-    k0, k1 = (m.lrot[4], m.lpos[4]), (m.lrot[5 + n], m.lpos[5 + n])
-    same = inplace.blend(lrot, lpos, legs, k0, k1, 1.0, lay)
+    at = [3, 4, 5 + n, 6 + n]
+    edges = (m.lrot[at], m.lpos[at])
+    same = inplace.blend(lrot, lpos, legs, edges, 1.0, lay)
     assert all(a is b for a, b in zip(same, (lrot, lpos, legs), strict=True))
-    r, p, t = inplace.blend(lrot, lpos, legs, k0, k1, 0.0, lay)
+    r, p, t = inplace.blend(lrot, lpos, legs, edges, 0.0, lay)
     window_r = np.concatenate([m.lrot[4:5], lrot, m.lrot[5 + n : 6 + n]])[None]
     window_p = np.concatenate([m.lpos[4:5], lpos, m.lpos[5 + n : 6 + n]])[None]
     ir, ip = interp(window_r, window_p, slice(1, 1 + n))
@@ -84,12 +85,20 @@ def test_a_still_body_gets_the_interpolation_everywhere() -> None:
     n = 8
     lrot, lpos = m.lrot[5 : 5 + n].copy(), m.lpos[5 : 5 + n].copy()
     legs = fk(lrot, lpos, m.parents)[1][:, lay.leg_joints]
-    k0, k1 = (m.lrot[4], m.lpos[4]), (m.lrot[5 + n], m.lpos[5 + n])
-    r, p, _ = inplace.blend(lrot, lpos, legs, k0, k1, 1.0, lay, a_body=0.0)
+    at = [3, 4, 5 + n, 6 + n]
+    edges = (m.lrot[at], m.lpos[at])
+    r, p, _ = inplace.blend(lrot, lpos, legs, edges, 1.0, lay, a_body=0.0)
     ir, ip = interp(np.concatenate([m.lrot[4:5], lrot, m.lrot[5 + n : 6 + n]])[None],
                     np.concatenate([m.lpos[4:5], lpos, m.lpos[5 + n : 6 + n]])[None], slice(1, 1 + n))  # fmt: skip
     np.testing.assert_allclose(np.abs(quat.dot(r, ir[0])), 1.0, atol=1e-9)
     np.testing.assert_allclose(p, ip[0], atol=1e-9)
+    # A model that starts from the Hermite base falls back to that base, which keeps the
+    # contexts' velocities: not the interpolation, but the same keys.
+    hr, hp = hermite(edges, n, 30.0)
+    r, p, _ = inplace.blend(lrot, lpos, legs, edges, 1.0, lay, a_body=0.0, tangent_frames=30.0)
+    np.testing.assert_allclose(np.abs(quat.dot(r, hr)), 1.0, atol=1e-9)
+    np.testing.assert_allclose(p, hp, atol=1e-9)
+    assert np.abs(p[:, lay.root] - ip[0][:, lay.root]).max() > 1e-3
 
 
 def test_a_standing_pair_keeps_its_feet_and_a_walk_is_untouched(engine: Engine) -> None:

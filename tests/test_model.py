@@ -305,3 +305,23 @@ def test_hermite_base_keeps_a_steady_motion():
     x[0, :, 4 * J :] = line
     base = g.base(x, m[..., 0])
     torch.testing.assert_close(base[0, :, 4 * J :], line, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("n", [1, 12, 45])
+def test_the_services_hermite_is_the_graphs_base(n):
+    """motion.interp.hermite (the still-pair blend's target) computes the graph's base from
+    the two frames on each side of the gap: the quaternions up to their normalisation."""
+    from dmin.motion.interp import hermite
+
+    g = Generator(GeneratorConfig(channels=16, max_channels=16, tangent_frames=30.0))
+    x, m = _canvas(n, seed=7 + n)
+    gap = m[0, :, 0] > 0.5
+    s = int(torch.nonzero(gap)[0])
+    rows = x[0, [s - 2, s - 1, s + n, s + n + 1]].double().numpy()
+    edges = (rows[:, : 4 * J].reshape(4, J, 4), rows[:, 4 * J :].reshape(4, -1, 3))
+    r, p = hermite(edges, n, 30.0)
+    base = g.base(x, m[..., 0])[0, gap].double().numpy()
+    q = base[:, : 4 * J].reshape(n, J, 4)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    np.testing.assert_allclose(np.abs((q * r).sum(-1)), 1.0, atol=1e-5)
+    np.testing.assert_allclose(p.reshape(n, -1), base[:, 4 * J :], atol=1e-4)
