@@ -36,8 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--keys", default="0.5,0.25,0.15,0.1", metavar="P0,P1,P2,P3", help="probabilities of 0-3 random inner keys per training window")
     g.add_argument("--root-path", type=float, default=0.25, metavar="P", help="probability that a training window gets a root path")
     g.add_argument("--init", default="", metavar="PT|ONNX", help="fine-tune: start from this generator's weights (a checkpoint or an export)")
-    g.add_argument("--tangent-frames", type=float, default=0.0, metavar="K",
-                   help="the base the network corrects: 0 linear, K > 0 a Hermite fill with the known rows' velocities (model 4.0: 30)")  # fmt: skip
+    g.add_argument("--tangent-frames", type=float, default=30.0, metavar="K",
+                   help="the base the network corrects: a Hermite fill with the known rows' velocities (GeneratorConfig.tangent_frames; 0: linear, as models before 4.0)")  # fmt: skip
     g.add_argument("--plain", action="store_true", help="ablation: no inner keys or root paths (a two-channel mask, as models before 3.0)")
     for name in _LOSSES:
         g.add_argument(f"--w-{name}", type=float, default=None, help=f"weight of the {name} loss (0 disables it)")
