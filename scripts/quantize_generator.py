@@ -3,6 +3,8 @@
     python -m scripts.quantize_generator --out /tmp/dmin-int8            # every variant
     python -m scripts.quantize_generator --out /tmp/dmin-int8 --variants static,dynamic
     python -m scripts.quantize_generator --out /tmp/dmin-int8 --bench    # + the timing below
+    python -m scripts.quantize_generator --model A.onnx --variants "" --no-quantize --bench --compare B.onnx
+                                                                         # two fp32 generators side by side
 
 Variants (each written as ``<out>/dmin-generator-<variant>.onnx``, with the fp32 model's
 ``metadata_props`` copied over and ``dmin.quantization`` added, so that the service's
@@ -297,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=30)
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--json", help="write sizes, agreement and timings here")
+    ap.add_argument("--compare", nargs="*", default=[], help="other generator files to time and compare beside --model, as they are")
     a = ap.parse_args(argv)
 
     src, out_dir = Path(a.model), Path(a.out)
@@ -308,8 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         written = {v: out_dir / f"dmin-generator-{v}.onnx" for v in variants}
     else:
         written = quantize(src, out_dir, variants, canvas, mask)
-    paths = {"fp32": src, **written}
-    sessions = {"fp32": fp32, **{k: session(p) for k, p in written.items()}}
+    paths = {"fp32": src, **written, **{str(p): Path(p) for p in a.compare}}
+    sessions = {"fp32": fp32, **{k: session(p) for k, p in paths.items() if k != "fp32"}}
     report: dict[str, Any] = {"sizes": {k: p.stat().st_size for k, p in paths.items()}}
     report["mean_abs_diff_gap_rows"] = agreement(sessions, canvas, mask)
     print("| model | file size | mean abs diff from fp32 (gap rows) |\n| --- | ---: | ---: |")
