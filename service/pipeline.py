@@ -400,13 +400,16 @@ def _ik_view(d: Decoded, layout: Layout) -> tuple[Array, Array, Array]:
     rig = d.sized.model.rig
     if rig is None or rig.ctx.offsets is None:
         return d.lpos, d.legs, d.sized.model.window.legs
-    parents, joints = list(layout.parents), list(layout.leg_joints)
-    lpos = np.broadcast_to(rig.ctx.offsets, d.lpos.shape).copy()
-    lpos[:, layout.root] = d.lpos[:, layout.root]
+    parents, joints, off = list(layout.parents), list(layout.leg_joints), rig.ctx.offsets
+
+    def with_bones(lpos: Array) -> Array:  # the frames' root positions, the client's bones
+        out = np.broadcast_to(off, lpos.shape).copy()
+        out[:, layout.root] = lpos[:, layout.root]
+        return out
+
+    lpos = with_bones(d.lpos)
     own = joint_positions(d.lrot, lpos, parents, joints) - joint_positions(d.lrot, d.lpos, parents, joints)
-    ctx = np.broadcast_to(rig.ctx.offsets, rig.ctx.lpos.shape).copy()
-    ctx[:, layout.root] = rig.ctx.lpos[:, layout.root]
-    return lpos, d.legs + own, joint_positions(rig.ctx.lrot, ctx, parents, joints)
+    return lpos, d.legs + own, joint_positions(rig.ctx.lrot, with_bones(rig.ctx.lpos), parents, joints)
 
 
 def _generates(s: Sized) -> bool:
