@@ -394,13 +394,15 @@ class Pipeline:
 def _ik_view(d: Decoded, layout: Layout) -> tuple[Array, Array, Array]:
     """What the leg solve of ``d`` sees: its local positions (n, J, 3), the targets (n, 8, 3)
     and the context's leg positions (2C, 8, 3). A converted clip's legs have the client's
-    proportions (Context.offsets), not the model's: a foot held still on the model's
-    skeleton would slide on the client's, whose rotations are the same. The generator's
-    targets move with them (by the difference the proportions make to the generated pose)."""
+    proportions (``Retarget.proportions`` at the key frame, only for items the IK runs on), not
+    the model's: a foot held still on the model's skeleton would slide on the client's, whose
+    rotations are the same. The generator's targets move with them (by the difference the
+    proportions make to the generated pose)."""
     rig = d.sized.model.rig
-    if rig is None or rig.ctx.offsets is None:
+    if rig is None or rig.ctx.retarget is None:
         return d.lpos, d.legs, d.sized.model.window.legs
-    parents, joints, off = list(layout.parents), list(layout.leg_joints), rig.ctx.offsets
+    parents, joints = list(layout.parents), list(layout.leg_joints)
+    off = rig.ctx.retarget.proportions(*rig.ctx.key0)
 
     def with_bones(lpos: Array) -> Array:  # the frames' root positions, the client's bones
         out = np.broadcast_to(off, lpos.shape).copy()

@@ -170,8 +170,6 @@ class Context:
     scale: float
     key0: tuple[Array, Array]  # the clip's last before-frame (Jc, 4), (Jc, 3)
     key1: tuple[Array, Array]  # the clip's first after-frame
-    # (Jm, 3) the model's offsets with the clip's bones (Retarget.proportions), for the IK
-    offsets: Array | None = None
 
 
 def _edges(m: Motion, c: int, ratio: float, before: bool, joints: list[int] | None = None) -> tuple[Array, Array]:
@@ -208,7 +206,7 @@ def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float) -> Conte
     ar, ap = _edges(a, c, ratio, before=False, joints=rt.keep)
     lrot, lpos = rt.kept_to_model(np.concatenate([br, ar]), np.concatenate([bp, ap]))
     lpos = rt.ground(lrot, lpos)
-    return Context(quat.normalize(lrot), lpos, rt, 1.0, key0, key1, rt.proportions(*key0))
+    return Context(quat.normalize(lrot), lpos, rt, 1.0, key0, key1)
 
 
 def back(p: RigPlan, ctx: Context, lrot: Array, lpos: Array, n_clip: int, cond: Conditions | None = None) -> tuple[Array, Array]:
