@@ -200,11 +200,12 @@ class Group:
     joints: list[int]
 
 
-def eval_groups(cache: Any) -> tuple[Group, list[Group]]:
+def eval_groups(cache: Any, which: int = TEST) -> tuple[Group, list[Group]]:
     """The main test set and the generalisation groups of a cache.
 
-    Main: the test clips of the cache's first source (all test clips of a one-source cache,
-    as before). Groups: the test clips of every other source (``test:NAME``), then every
+    Main: the clips of split ``which`` (TEST, or VALIDATION to choose a setting without looking
+    at the test clips) of the cache's first source (all of them for a one-source cache). Groups:
+    that split's clips of every other source (``test:NAME``, ``validation:NAME``), then every
     held-out group (``held-out:content:C``, ``held-out:source:S``)."""
     split = np.asarray(cache.split)
     C, J = len(split), len(cache.names)
@@ -218,8 +219,9 @@ def eval_groups(cache: Any) -> tuple[Group, list[Group]]:
         return Group(name, sel, [int(j) for j in np.flatnonzero(have)])
 
     src = np.asarray(source, dtype=object)
-    main = group("test", (split == TEST) & (src == sources[0]))
-    groups = [group(f"test:{s}", (split == TEST) & (src == s)) for s in sources[1:]]
+    label = "validation" if which == VALIDATION else "test"
+    main = group(label, (split == which) & (src == sources[0]))
+    groups = [group(f"{label}:{s}", (split == which) & (src == s)) for s in sources[1:]]
     hel = np.asarray(heldout, dtype=object)
     for g in dict.fromkeys(h for h in heldout if h):
         groups.append(group(f"held-out:{g}", (split == HELDOUT) & (hel == g)))

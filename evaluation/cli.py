@@ -34,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gaps", default="5,15,30,45", help="comma-separated gap lengths (default 5,15,30,45)")
     p.add_argument("--model", help="dmin-generator.onnx: adds the DMIN method")
     p.add_argument("--ik", action="store_true", help="with --model: also DMIN+IK (ik.fix.fix_legs)")
+    p.add_argument(
+        "--ik-weight", type=float, default=None,
+        help="with --ik and --cache: the IK targets' weight of the predicted leg positions against the FK of the "
+        "predicted rotations (default: ik.fix.PREDICTION_WEIGHT, the service's)",
+    )  # fmt: skip
     p.add_argument("--ain", help="dmin-ain.onnx: evaluate the gap-length classifier")
     p.add_argument(
         "--ain-baseline",
@@ -67,7 +72,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(evaluation.rigs; gaps in seconds with --gaps-seconds; --model/--ain the ONNX files)",
     )
     p.add_argument("--gaps-seconds", default="0.5,1,1.5", help="with --rig: gaps in seconds")
-    p.add_argument("--split", default="test", choices=("test", "validation", "train", "all"), help="with --rig: which clips")
+    p.add_argument("--split", default="test", choices=("test", "validation", "train", "all"), help="which clips: with --rig any; with --cache test (default) or validation")
     p.add_argument("--max-clips", type=int, default=0, help="with --rig: at most N clips")
     p.add_argument("--no-gate", action="store_true", help="with --rig: without the still-pair blend (service.inplace)")
     p.set_defaults(func=run)
@@ -104,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
     if any(g < 1 or 2 * bm.CONTEXT + g > bm.WINDOW for g in gaps):
         sys.stderr.write(f"dmin evaluate: gaps must lie in 1..{bm.WINDOW - 2 * bm.CONTEXT}\n")
         return 2
+    if args.split not in ("test", "validation"):
+        sys.stderr.write("dmin evaluate: with --cache, --split is test or validation\n")
+        return 2
+    which = bm.VALIDATION if args.split == "validation" else bm.TEST
     if args.ik and not args.model:
         sys.stderr.write("dmin evaluate: --ik needs --model\n")
         return 2
@@ -152,13 +161,16 @@ def run(args: argparse.Namespace) -> int:
             models.check_skeleton(layout, names, parents)
             methods["DMIN"] = models.make_generator_method(sessions["model"], layout)
             if args.ik:
-                methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout)
+                methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout, prediction_weight=args.ik_weight)
+                from dmin.ik.fix import PREDICTION_WEIGHT
+
+                report["ik_prediction_weight"] = PREDICTION_WEIGHT if args.ik_weight is None else args.ik_weight
         stats = train_stats()
-        main, groups = bm.eval_groups(cache)
+        main, groups = bm.eval_groups(cache, which)
         windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
         n_clips = len(np.unique(windows.clip))
         sys.stdout.write(
-            f"test windows: {len(windows)} (from {n_clips} clips; {bm.WINDOW} frames every {bm.STRIDE})\n"
+            f"{main.name} windows: {len(windows)} (from {n_clips} clips; {bm.WINDOW} frames every {bm.STRIDE})\n"
         )
         if len(windows) == 0:
             sys.stderr.write("dmin evaluate: no test window\n")
@@ -172,11 +184,11 @@ def run(args: argparse.Namespace) -> int:
             gaps=gaps,
             methods=[bm.GROUND_TRUTH, *methods],
             results=table,
-            protocol={"window": bm.WINDOW, "stride": bm.STRIDE, "context": bm.CONTEXT, "split": "test"},
+            protocol={"window": bm.WINDOW, "stride": bm.STRIDE, "context": bm.CONTEXT, "split": main.name},
             contact_height_cm={names[j]: float(h) for j, h in zip(roles.feet, stats.contact, strict=True)},
             train_windows=stats.n_windows,
         )
-        md_parts.append(f"{len(windows)} test windows from {n_clips} clips.\n")
+        md_parts.append(f"{len(windows)} {main.name} windows from {n_clips} clips.\n")
         md_parts.append(bm.markdown(table, gaps))
         if best:
             report["ratio"] = {"method": best, "base": "Interp", "ratios": bm.ratio_table(table, best)}
@@ -229,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
             models.check_skeleton(ain_layout, names, parents)
             predictors["AIN"] = ain_eval.onnx_predictor(ain_sess, ain_layout)
         predictors["distance/speed heuristic"] = ain_eval.heuristic_predictor(parents, classes)
-        main, groups = bm.eval_groups(cache)
+        main, groups = bm.eval_groups(cache, which)
         data = ain_eval.extract_ain_windows(cache, classes, roles, max_per_class=args.max_windows, select=main.select)
         sys.stdout.write(f"AIN windows: {len(data.label)}\n")
         ain_res = ain_eval.evaluate_ain(data, predictors, classes)
@@ -283,8 +295,8 @@ def _keys_section(
         if why:
             unavailable = {m: why for m in (["DMIN", "DMIN+IK"] if args.ik else ["DMIN"])}
         else:
-            dmin = keys.make_dmin_methods(session, layout, ik=args.ik)
-    main, _ = bm.eval_groups(cache)
+            dmin = keys.make_dmin_methods(session, layout, ik=args.ik, prediction_weight=args.ik_weight)
+    main, _ = bm.eval_groups(cache, bm.VALIDATION if args.split == "validation" else bm.TEST)
     # The main benchmark's windows (65 frames hold the longest gap of the protocol, 45).
     windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
     if len(windows) == 0:

@@ -228,7 +228,8 @@ def key_images(
 
 
 def make_dmin_methods(
-    session: Any, layout: Any, ik: bool = False, batch_size: int = 64, before_frames: int = 2
+    session: Any, layout: Any, ik: bool = False, batch_size: int = 64, before_frames: int = 2,
+    prediction_weight: float | None = None,
 ) -> dict[str, KeyMethod]:
     """{"DMIN": ..., "DMIN+IK": ... (with ``ik``)}: the generator with the keys and the path in
     its canvas, in one forward pass per window as a service request would run it.
@@ -298,7 +299,8 @@ def make_dmin_methods(
         after = fix.joint_positions(lrot[:, e : e + k], lpos[:, e : e + k], parents, chains.joints)
         # The legs are the image's leg columns (chains.joints order, the windows' frame): the IK
         # keeps the feet where the network put them after the root moved onto the path.
-        r_new, _ = fix.fix_legs(r, p, parents, chains, legs, before, after)
+        w = fix.PREDICTION_WEIGHT if prediction_weight is None else prediction_weight
+        r_new, _ = fix.fix_legs(r, p, parents, chains, legs, before, after, prediction_weight=w)
         r_new = np.array(r_new, dtype=np.float64, copy=True)
         pin_keys(r_new, p, gap, given)
         return r_new, p

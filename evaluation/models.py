@@ -97,10 +97,13 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
     return method, run
 
 
-def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frames: int = 2) -> Method:
+def make_ik_method(
+    session: Any, layout: Any, batch_size: int = 64, before_frames: int = 2, prediction_weight: float | None = None
+) -> Method:
     """The "DMIN+IK" method: the generator, then ``ik.fix.fix_legs`` re-solving both legs (CCD)
     toward the generated foot and toe positions, with feet planted at a seam held where the
-    context left them (``before_frames`` context frames on each side give the seams a speed)."""
+    context left them (``before_frames`` context frames on each side give the seams a speed).
+    ``prediction_weight``: fix_legs's (None: its default, as the service)."""
     from dmin.ik import fix  # the CCD IK package; imported here so the benchmark runs without it
 
     _, run = _generator(session, layout, batch_size)
@@ -116,7 +119,8 @@ def make_ik_method(session: Any, layout: Any, batch_size: int = 64, before_frame
         after = fix.joint_positions(lrot[:, e : e + k], lpos[:, e : e + k], parents, chains.joints)
         # Batched: fix_legs takes any leading axes; legs are the image's leg columns, which are
         # in chains.joints order, in the windows' world frame (read_transition put them there).
-        r_new, info = fix.fix_legs(r, p, parents, chains, legs, before, after)
+        w = fix.PREDICTION_WEIGHT if prediction_weight is None else prediction_weight
+        r_new, info = fix.fix_legs(r, p, parents, chains, legs, before, after, prediction_weight=w)
         errors.setdefault(e - s, []).append(
             (info.get("mean_error_before", np.nan), info.get("mean_error", np.nan), len(r))
         )

@@ -22,6 +22,12 @@ Targets, per leg and per foot joint (foot, then toes), over the n transition fra
 * easing never runs past the far seam: a short transition compresses it;
 * elsewhere the target is the prediction.
 
+"The prediction" is a weighted mean of the generator's two estimates of each foot and toe
+joint: the leg positions it draws in the motion image (weight ``prediction_weight``), and
+forward kinematics of the rotations it draws. Both come from one network with partly
+independent errors, so the mean lies nearer the truth than either (docs/benchmarks.md, "The
+IK's targets", where the weight was chosen on the validation clips).
+
 Then :func:`ik.ccd.ccd` on both legs at once, knees as hinges: hip and knee bring the foot to
 its target, the foot turns the toes to theirs.
 """
@@ -48,6 +54,11 @@ BANDAI_LEGS = (
 BLEND = 4
 """Frames over which a target eases between a planted position and the prediction (133 ms at
 30 fps): long enough to hide the switch, short enough to keep the predicted lift-off timing."""
+
+PREDICTION_WEIGHT = 0.7
+"""Weight of the image's predicted leg positions in the IK's targets; the rest is forward
+kinematics of the predicted rotations. 1: the paper's targets (the positions alone); 0: the
+rotations' own feet, where the IK only plants contacts."""
 
 TOLERANCE = 0.01
 """cm on the Bandai skeleton (scaled like the contact thresholds): CCD stops once every foot
@@ -127,6 +138,7 @@ def fix_legs(
     iterations: int = 10,
     tolerance: float | None = None,
     lock_interior: bool = True,
+    prediction_weight: float = PREDICTION_WEIGHT,
 ) -> tuple[Array, dict]:
     """Re-solve the legs of a generated transition toward the predicted foot and toe positions.
 
@@ -136,6 +148,8 @@ def fix_legs(
     targets_gpos: (..., n, 4 L, 3): the generator's predicted world positions of the leg joints
         in ``legs.joints`` order (the motion image's leg columns); only the feet and toes are
         used. The same world frame as forward kinematics of lrot/lpos.
+        ``prediction_weight`` of them and the rest forward kinematics of lrot/lpos make the
+        targets (:data:`PREDICTION_WEIGHT`).
     before_gpos: (..., kb, 4 L, 3): world positions of the leg joints in the last kb >= 1
         context frames before the gap (two or more give the seam a real speed), or None: no
         planting at the start. after_gpos: (..., ka, 4 L, 3): the first ka context frames after
@@ -168,6 +182,11 @@ def fix_legs(
     if pred.shape[-3:] != (n, 4 * nl, 3):
         raise ValueError(f"targets_gpos must be (..., {n}, {4 * nl}, 3), got {pred.shape}")
     batch = np.broadcast_shapes(lrot.shape[:-3], pred.shape[:-3])
+    if not 0.0 <= prediction_weight <= 1.0:
+        raise ValueError(f"prediction_weight must lie in [0, 1], got {prediction_weight}")
+    if prediction_weight < 1.0:
+        own = joint_positions(lrot, lpos, parents, legs.joints)  # (..., n, 4 L, 3)
+        pred = prediction_weight * pred + (1.0 - prediction_weight) * own
 
     def feet_of(x: Array | None) -> Array:
         # (..., k, 4 L, 3) -> the foot and toe joints as (..., L, 2, k, 3), frames next to last.

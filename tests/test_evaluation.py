@@ -428,6 +428,8 @@ def _args(**kw) -> argparse.Namespace:
         no_progress=True,
         skip_benchmark=False,
         ain_baseline=False,
+        split="test",
+        ik_weight=None,
     )
     base.update(kw)
     return argparse.Namespace(**base)
@@ -473,6 +475,23 @@ def test_cli_requires_cache(monkeypatch) -> None:
 
     monkeypatch.delenv("DMIN_CACHE", raising=False)
     assert cli.run(_args()) == 2
+
+
+def test_cli_cache_splits(tmp_path, monkeypatch, capsys) -> None:
+    from dmin.evaluation import cli
+
+    cache = _multi_source_cache()
+    cache.split = np.array([0, 1, 0, 2, 2, 1, 3, 3], dtype=np.int8)
+    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    cache_file = tmp_path / "cache.npz"
+    cache_file.write_bytes(b"stand-in")
+    assert cli.run(_args(cache=str(cache_file), split="train")) == 2
+    assert "--split is test or validation" in capsys.readouterr().err
+    out = tmp_path / "out"
+    assert cli.run(_args(cache=str(cache_file), split="validation", out=str(out))) == 0
+    rep = json.loads((out / "benchmark.json").read_text())
+    assert rep["protocol"]["split"] == "validation" and set(rep["groups"]) == {"validation:idle", "held-out:content:wave-left-hand"}
+    assert (out / "benchmark.md").read_text().startswith(f"{rep['n_windows']} validation windows")
 
 
 def _identity_onnx(
@@ -541,13 +560,14 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:
     import dmin.ik
     import dmin.ik.fix as real_fix
 
-    def fix_legs(lrot, lpos, parents, legs, targets, before, after):
-        calls.append((lrot.shape, targets.shape, legs.chains, before.shape, after.shape))
+    def fix_legs(lrot, lpos, parents, legs, targets, before, after, prediction_weight):
+        calls.append((lrot.shape, targets.shape, legs.chains, before.shape, after.shape, prediction_weight))
         return lrot, {}
 
     stub = types.ModuleType("dmin.ik.fix")
     stub.fix_legs = fix_legs
     stub.LegChains = real_fix.LegChains
+    stub.PREDICTION_WEIGHT = real_fix.PREDICTION_WEIGHT
     stub.joint_positions = real_fix.joint_positions
     monkeypatch.setitem(sys.modules, "dmin.ik.fix", stub)
     monkeypatch.setattr(dmin.ik, "fix", stub, raising=False)
@@ -563,7 +583,8 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:
     )
     assert rc == 0
     rep = json.loads((out / "benchmark.json").read_text())
-    shape, targets, chains, before, after = calls[0]
+    shape, targets, chains, before, after, weight = calls[0]
+    assert weight == real_fix.PREDICTION_WEIGHT and rep["ik_prediction_weight"] == weight
     b = shape[0]
     assert shape[1:] == (5, 22, 4) and targets == (b, 5, 8, 3) and chains == tuple(layout.legs)
     assert before == (b, 2, 8, 3) and after == (b, 2, 8, 3)
@@ -603,6 +624,17 @@ def test_eval_groups() -> None:
     assert [g.name for g in groups] == ["test:idle", "held-out:content:wave-left-hand"]
     assert np.flatnonzero(groups[0].select).tolist() == [5] and 17 not in groups[0].joints and len(groups[0].joints) == 20
     assert np.flatnonzero(groups[1].select).tolist() == [6, 7] and len(groups[1].joints) == 22
+
+
+def test_eval_groups_on_the_validation_split() -> None:
+    c = _multi_source_cache()
+    c.split = np.array([0, 1, 0, 2, 2, 1, 3, 3], dtype=np.int8)
+    main, groups = benchmark.eval_groups(c, benchmark.VALIDATION)
+    assert main.name == "validation" and np.flatnonzero(main.select).tolist() == [1]
+    assert [g.name for g in groups] == ["validation:idle", "held-out:content:wave-left-hand"]
+    assert np.flatnonzero(groups[0].select).tolist() == [5]
+    # The held-out groups are the same whichever split the main set comes from.
+    assert np.flatnonzero(groups[1].select).tolist() == [6, 7]
 
 
 def test_evaluate_on_a_subset_of_joints() -> None:

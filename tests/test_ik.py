@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from dmin.ik import LegChains, ccd, contacts, fix_legs, horizontal_speed, joint_positions
-from dmin.ik.fix import _plant_weights
+from dmin.ik.fix import PREDICTION_WEIGHT, _plant_weights
 from dmin.motion import quat
 from dmin.motion.kinematics import fk
 
@@ -312,7 +312,8 @@ def _stance_scene(n: int = 30):
 
 def test_fix_legs_keeps_planted_foot_at_seams():
     lrot, lpos, pred, before, after, plant_b, plant_a = _stance_scene()
-    out, info = fix_legs(lrot, lpos, PARENTS, LEGS, pred, before, after, foot_height=14.0, toe_height=8.0)
+    # The scene's prediction is the targets themselves (the paper's), not blended with the pose's own.
+    out, info = fix_legs(lrot, lpos, PARENTS, LEGS, pred, before, after, foot_height=14.0, toe_height=8.0, prediction_weight=1.0)
     gpos = positions(out, lpos)
     for j, col in ((6, 2), (7, 3)):
         lead = np.linalg.norm(gpos[:8, j] - plant_b[col], axis=-1)
@@ -336,11 +337,37 @@ def test_fix_legs_without_context_tracks_prediction():
     rng = np.random.default_rng(16)
     lrot, lpos = natural_pose(rng, 20)
     pred = positions(other_pose_same_root(rng, lrot, lpos), lpos)[:, list(LEGS.joints)]
-    out, info = fix_legs(lrot, lpos, PARENTS, ((4, 5, 6, 7), (8, 9, 10, 11)), pred)
+    out, info = fix_legs(lrot, lpos, PARENTS, ((4, 5, 6, 7), (8, 9, 10, 11)), pred, prediction_weight=1.0)
     gpos = positions(out, lpos)
     np.testing.assert_allclose(gpos[:, [6, 7, 10, 11]], pred[:, [2, 3, 6, 7]], atol=0.01)
     assert info["planted_frames"] == 0 and not info["planted"].any()
     assert info["max_error"] < 0.01
+
+
+def test_fix_legs_targets_a_mean_of_the_two_predictions():
+    rng = np.random.default_rng(16)
+    lrot, lpos = natural_pose(rng, 20)
+    legs = ((4, 5, 6, 7), (8, 9, 10, 11))
+    cols = [6, 7, 10, 11]
+    own = positions(lrot, lpos)
+    pred = positions(other_pose_same_root(rng, lrot, lpos), lpos)[:, list(LEGS.joints)]
+    out, info = fix_legs(lrot, lpos, PARENTS, legs, pred, prediction_weight=0.5)
+    half = 0.5 * pred[:, [2, 3, 6, 7]] + 0.5 * own[:, cols]
+    np.testing.assert_allclose(info["targets"].reshape(20, 4, 3), half, atol=1e-9)
+    # The feet reach their mean targets; a toe's may be out of the foot's reach.
+    np.testing.assert_allclose(positions(out, lpos)[:, [6, 10]], half[:, [0, 2]], atol=0.01)
+    assert info["mean_error"] < 0.5 * info["mean_error_before"]
+    # Weight 0: the targets are the pose's own feet, whatever the image drew.
+    out0, info0 = fix_legs(lrot, lpos, PARENTS, legs, pred, prediction_weight=0.0)
+    np.testing.assert_allclose(info0["targets"].reshape(20, 4, 3), own[:, cols], atol=1e-9)
+    np.testing.assert_allclose(positions(out0, lpos)[:, cols], own[:, cols], atol=0.01)
+    # The default weight: the drawn positions count for more than the rotations' own feet.
+    _, info_d = fix_legs(lrot, lpos, PARENTS, legs, pred)
+    w = PREDICTION_WEIGHT
+    assert 0.5 < w < 1.0
+    np.testing.assert_allclose(info_d["targets"].reshape(20, 4, 3), w * pred[:, [2, 3, 6, 7]] + (1 - w) * own[:, cols], atol=1e-9)
+    with pytest.raises(ValueError, match="prediction_weight"):
+        fix_legs(lrot, lpos, PARENTS, legs, pred, prediction_weight=1.5)
 
 
 def test_fix_legs_batched_equals_single():
