@@ -109,10 +109,11 @@ def run(args: argparse.Namespace) -> int:
     if any(g < 1 or 2 * bm.CONTEXT + g > bm.WINDOW for g in gaps):
         sys.stderr.write(f"dmin evaluate: gaps must lie in 1..{bm.WINDOW - 2 * bm.CONTEXT}\n")
         return 2
-    if args.split not in ("test", "validation"):
+    split = getattr(args, "split", "test")
+    if split not in ("test", "validation"):
         sys.stderr.write("dmin evaluate: with --cache, --split is test or validation\n")
         return 2
-    which = bm.VALIDATION if args.split == "validation" else bm.TEST
+    which = bm.VALIDATION if split == "validation" else bm.TEST
     if args.ik and not args.model:
         sys.stderr.write("dmin evaluate: --ik needs --model\n")
         return 2
@@ -161,10 +162,11 @@ def run(args: argparse.Namespace) -> int:
             models.check_skeleton(layout, names, parents)
             methods["DMIN"] = models.make_generator_method(sessions["model"], layout)
             if args.ik:
-                methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout, prediction_weight=args.ik_weight)
+                methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout, prediction_weight=getattr(args, "ik_weight", None))
                 from dmin.ik.fix import PREDICTION_WEIGHT
 
-                report["ik_prediction_weight"] = PREDICTION_WEIGHT if args.ik_weight is None else args.ik_weight
+                weight = getattr(args, "ik_weight", None)
+                report["ik_prediction_weight"] = PREDICTION_WEIGHT if weight is None else weight
         stats = train_stats()
         main, groups = bm.eval_groups(cache, which)
         windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
@@ -295,8 +297,8 @@ def _keys_section(
         if why:
             unavailable = {m: why for m in (["DMIN", "DMIN+IK"] if args.ik else ["DMIN"])}
         else:
-            dmin = keys.make_dmin_methods(session, layout, ik=args.ik, prediction_weight=args.ik_weight)
-    main, _ = bm.eval_groups(cache, bm.VALIDATION if args.split == "validation" else bm.TEST)
+            dmin = keys.make_dmin_methods(session, layout, ik=args.ik, prediction_weight=getattr(args, "ik_weight", None))
+    main, _ = bm.eval_groups(cache, bm.VALIDATION if getattr(args, "split", "test") == "validation" else bm.TEST)
     # The main benchmark's windows (65 frames hold the longest gap of the protocol, 45).
     windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
     if len(windows) == 0:
