@@ -39,6 +39,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="with --ik and --cache: the IK targets' weight of the predicted leg positions against the FK of the "
         "predicted rotations (default: ik.fix.PREDICTION_WEIGHT, the service's)",
     )  # fmt: skip
+    p.add_argument(
+        "--hermite", default="",
+        help="with --cache: comma-separated tangent frames K; adds the baseline 'Hermite K' (the generator's base, "
+        "motion.interp.hermite, without the network) for each",
+    )  # fmt: skip
     p.add_argument("--ain", help="dmin-ain.onnx: evaluate the gap-length classifier")
     p.add_argument(
         "--ain-baseline",
@@ -96,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
     from dmin.evaluation import ain as ain_eval
     from dmin.evaluation import benchmark as bm
-    from dmin.evaluation.baselines import BASELINES
+    from dmin.evaluation.baselines import BASELINES, hermite_method
 
     if not args.cache:
         sys.stderr.write("dmin evaluate: give --cache FILE or set DMIN_CACHE\n")
@@ -105,6 +110,11 @@ def run(args: argparse.Namespace) -> int:
         gaps = [int(g) for g in str(args.gaps).split(",") if g.strip()]
     except ValueError:
         sys.stderr.write(f"dmin evaluate: bad --gaps {args.gaps!r}\n")
+        return 2
+    try:
+        tangents = [float(k) for k in str(getattr(args, "hermite", "") or "").split(",") if k.strip()]
+    except ValueError:
+        sys.stderr.write(f"dmin evaluate: bad --hermite {args.hermite!r}\n")
         return 2
     if any(g < 1 or 2 * bm.CONTEXT + g > bm.WINDOW for g in gaps):
         sys.stderr.write(f"dmin evaluate: gaps must lie in 1..{bm.WINDOW - 2 * bm.CONTEXT}\n")
@@ -157,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         from dmin.evaluation import models
 
         methods: dict[str, bm.Method] = dict(BASELINES)
+        for k in tangents:
+            methods[f"Hermite {k:g}"] = hermite_method(k)
         if args.model:
             layout = models.layout_of(sessions["model"])
             models.check_skeleton(layout, names, parents)

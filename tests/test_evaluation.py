@@ -692,3 +692,42 @@ def test_cli_reports_every_group(tmp_path, monkeypatch) -> None:
     assert set(rep["ain"]["groups"]) == {"test:idle", "held-out:content:wave-left-hand"}
     md = (out / "benchmark.md").read_text()
     assert "### test:idle" in md and "scored without Toes_L, Toes_R" in md and "**DMIN / Interp**" in md
+
+
+def test_hermite_baseline_is_the_base_per_window() -> None:
+    """``hermite_method(k)``: each window's gap filled by motion.interp.hermite from its two
+    frames on each side; k = 0 is Interp."""
+    from dmin.motion.interp import hermite
+
+    rng = np.random.default_rng(3)
+    lrot = quat.normalize(rng.normal(size=(3, 12, 4, 4)))
+    lpos = rng.normal(size=(3, 12, 4, 3))
+    gap = slice(4, 9)
+    r, p = baselines.hermite_method(15.0)(lrot, lpos, gap)
+    assert r.shape == (3, 5, 4, 4) and p.shape == (3, 5, 4, 3)
+    for b in range(3):
+        er, ep = hermite((lrot[b, [2, 3, 9, 10]], lpos[b, [2, 3, 9, 10]]), 5, 15.0)
+        np.testing.assert_array_equal(r[b], er)
+        np.testing.assert_array_equal(p[b], ep)
+    r0, p0 = baselines.hermite_method(0.0)(lrot, lpos, gap)
+    ir, ip = baselines.interp(lrot, lpos, gap)
+    np.testing.assert_allclose(np.abs(quat.dot(r0, ir)), 1.0, atol=1e-12)
+    np.testing.assert_allclose(p0, ip, atol=1e-12)
+    with pytest.raises(ValueError, match="two frames"):
+        baselines.hermite_method(15.0)(lrot, lpos, slice(1, 5))
+
+
+def test_cli_hermite_baselines(tmp_path, monkeypatch, capsys) -> None:
+    from dmin.evaluation import cli
+
+    monkeypatch.setattr(cli, "_load_cache", lambda path: _bandai_like_cache())
+    cache_file = tmp_path / "cache.npz"
+    cache_file.write_bytes(b"stand-in")
+    assert cli.run(_args(cache=str(cache_file), hermite="x")) == 2
+    assert "bad --hermite" in capsys.readouterr().err
+    out = tmp_path / "out"
+    assert cli.run(_args(cache=str(cache_file), hermite="30,0", out=str(out))) == 0
+    rep = json.loads((out / "benchmark.json").read_text())
+    assert {"Hermite 30", "Hermite 0"} <= set(rep["results"])
+    assert rep["results"]["Hermite 0"]["5"]["L2P"] == pytest.approx(rep["results"]["Interp"]["5"]["L2P"], rel=1e-9)
+    assert rep["results"]["Hermite 30"]["5"]["L2P"] != pytest.approx(rep["results"]["Interp"]["5"]["L2P"], rel=1e-3)
