@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 from dmin.ik import LegChains, ccd, fix_legs, joint_positions
+from dmin.ik.fix import PREDICTION_WEIGHT
 from dmin.motion import quat
 
 DEFAULT_BVH = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "bandai", "dataset-2_walk_normal_010.bvh")
@@ -90,6 +91,10 @@ def main() -> int:
     p.add_argument("--repeat", type=int, default=300)
     p.add_argument("--noise", type=float, default=0.5, help="cm of noise on the predicted positions")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--prediction-weight", type=float, default=None,
+        help="fix_legs's weight of the predicted positions (default: ik.fix.PREDICTION_WEIGHT)",
+    )  # fmt: skip
     args = p.parse_args()
 
     source, names, parents, lrot, lpos = load(args)
@@ -108,8 +113,10 @@ def main() -> int:
     before, after = gl[s - 2 : s], gl[e : e + 2]
     tlpos = lpos[s:e]
 
+    weight = PREDICTION_WEIGHT if args.prediction_weight is None else args.prediction_weight
+
     def run():
-        return fix_legs(gen, tlpos, parents, legs, pred, before, after)
+        return fix_legs(gen, tlpos, parents, legs, pred, before, after, prediction_weight=weight)
 
     _, info = run()
     tg = info["targets"]
