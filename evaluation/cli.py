@@ -174,11 +174,9 @@ def run(args: argparse.Namespace) -> int:
             models.check_skeleton(layout, names, parents)
             methods["DMIN"] = models.make_generator_method(sessions["model"], layout)
             if args.ik:
-                methods["DMIN+IK"] = models.make_ik_method(sessions["model"], layout, prediction_weight=getattr(args, "ik_weight", None))
-                from dmin.ik.fix import PREDICTION_WEIGHT
-
-                weight = getattr(args, "ik_weight", None)
-                report["ik_prediction_weight"] = PREDICTION_WEIGHT if weight is None else weight
+                ik_method = models.make_ik_method(sessions["model"], layout, prediction_weight=getattr(args, "ik_weight", None))
+                methods["DMIN+IK"] = ik_method
+                report["ik_prediction_weight"] = ik_method.prediction_weight  # type: ignore[attr-defined]
         stats = train_stats()
         main, groups = bm.eval_groups(cache, which)
         windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)

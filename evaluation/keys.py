@@ -290,6 +290,7 @@ def make_dmin_methods(
     from dmin.ik import fix  # the CCD IK package; imported here so the protocol runs without it
 
     chains = fix.LegChains.coerce(layout.legs)
+    weight = fix.PREDICTION_WEIGHT if prediction_weight is None else prediction_weight
 
     def dmin_ik(lrot: Array, lpos: Array, gap: slice, given: Given) -> tuple[Array, Array]:
         s, e = gap.start, gap.stop
@@ -299,8 +300,7 @@ def make_dmin_methods(
         after = fix.joint_positions(lrot[:, e : e + k], lpos[:, e : e + k], parents, chains.joints)
         # The legs are the image's leg columns (chains.joints order, the windows' frame): the IK
         # keeps the feet where the network put them after the root moved onto the path.
-        w = fix.PREDICTION_WEIGHT if prediction_weight is None else prediction_weight
-        r_new, _ = fix.fix_legs(r, p, parents, chains, legs, before, after, prediction_weight=w)
+        r_new, _ = fix.fix_legs(r, p, parents, chains, legs, before, after, prediction_weight=weight)
         r_new = np.array(r_new, dtype=np.float64, copy=True)
         pin_keys(r_new, p, gap, given)
         return r_new, p

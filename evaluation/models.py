@@ -110,6 +110,7 @@ def make_ik_method(
     parents = np.asarray(layout.parents)
     chains = fix.LegChains.coerce(layout.legs)
     errors: dict[int, list[tuple[float, float, int]]] = {}
+    w = fix.PREDICTION_WEIGHT if prediction_weight is None else prediction_weight
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
         s, e = gap.start, gap.stop
@@ -119,7 +120,6 @@ def make_ik_method(
         after = fix.joint_positions(lrot[:, e : e + k], lpos[:, e : e + k], parents, chains.joints)
         # Batched: fix_legs takes any leading axes; legs are the image's leg columns, which are
         # in chains.joints order, in the windows' world frame (read_transition put them there).
-        w = fix.PREDICTION_WEIGHT if prediction_weight is None else prediction_weight
         r_new, info = fix.fix_legs(r, p, parents, chains, legs, before, after, prediction_weight=w)
         errors.setdefault(e - s, []).append(
             (info.get("mean_error_before", np.nan), info.get("mean_error", np.nan), len(r))
@@ -132,6 +132,7 @@ def make_ik_method(
         return np.asarray(r_new), p
 
     method.ik_errors = errors  # type: ignore[attr-defined]  # per gap: (before, after, windows)
+    method.prediction_weight = w  # type: ignore[attr-defined]
     return method
 
 
