@@ -477,18 +477,26 @@ def test_cli_requires_cache(monkeypatch) -> None:
     assert cli.run(_args()) == 2
 
 
+def _stand_in_cache(tmp_path, monkeypatch, cache) -> str:
+    """A cache file on disk (its fingerprint is read) that the CLI loads as ``cache``."""
+    from dmin.evaluation import cli
+
+    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    cache_file = tmp_path / "cache.npz"
+    cache_file.write_bytes(b"stand-in")
+    return str(cache_file)
+
+
 def test_cli_cache_splits(tmp_path, monkeypatch, capsys) -> None:
     from dmin.evaluation import cli
 
     cache = _multi_source_cache()
     cache.split = np.array([0, 1, 0, 2, 2, 1, 3, 3], dtype=np.int8)
-    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
-    cache_file = tmp_path / "cache.npz"
-    cache_file.write_bytes(b"stand-in")
-    assert cli.run(_args(cache=str(cache_file), split="train")) == 2
+    cache_file = _stand_in_cache(tmp_path, monkeypatch, cache)
+    assert cli.run(_args(cache=cache_file, split="train")) == 2
     assert "--split is test or validation" in capsys.readouterr().err
     out = tmp_path / "out"
-    assert cli.run(_args(cache=str(cache_file), split="validation", out=str(out))) == 0
+    assert cli.run(_args(cache=cache_file, split="validation", out=str(out))) == 0
     rep = json.loads((out / "benchmark.json").read_text())
     assert rep["protocol"]["split"] == "validation" and set(rep["groups"]) == {"validation:idle", "held-out:content:wave-left-hand"}
     assert (out / "benchmark.md").read_text().startswith(f"{rep['n_windows']} validation windows")
@@ -720,13 +728,11 @@ def test_hermite_baseline_is_the_base_per_window() -> None:
 def test_cli_hermite_baselines(tmp_path, monkeypatch, capsys) -> None:
     from dmin.evaluation import cli
 
-    monkeypatch.setattr(cli, "_load_cache", lambda path: _bandai_like_cache())
-    cache_file = tmp_path / "cache.npz"
-    cache_file.write_bytes(b"stand-in")
-    assert cli.run(_args(cache=str(cache_file), hermite="x")) == 2
+    cache_file = _stand_in_cache(tmp_path, monkeypatch, _bandai_like_cache())
+    assert cli.run(_args(cache=cache_file, hermite="x")) == 2
     assert "bad --hermite" in capsys.readouterr().err
     out = tmp_path / "out"
-    assert cli.run(_args(cache=str(cache_file), hermite="30,0", out=str(out))) == 0
+    assert cli.run(_args(cache=cache_file, hermite="30,0", out=str(out))) == 0
     rep = json.loads((out / "benchmark.json").read_text())
     assert {"Hermite 30", "Hermite 0"} <= set(rep["results"])
     assert rep["results"]["Hermite 0"]["5"]["L2P"] == pytest.approx(rep["results"]["Interp"]["5"]["L2P"], rel=1e-9)
