@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
             f"{main.name} windows: {len(windows)} (from {n_clips} clips; {bm.WINDOW} frames every {bm.STRIDE})\n"
         )
         if len(windows) == 0:
-            sys.stderr.write("dmin evaluate: no test window\n")
+            sys.stderr.write(f"dmin evaluate: no {main.name} window\n")
             return 1
         results = bm.evaluate(windows, gaps, methods, parents, roles, stats, args.batch_size, progress, main.joints)
         table = bm.results_table(results, list(methods))
@@ -236,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
             report["groups"][grp.name] = entry
 
     if getattr(args, "keys", False):
-        rc = _keys_section(args, cache, names, parents, roles, train_stats(), sessions.get("model"), report, md_parts)
+        rc = _keys_section(args, cache, which, names, parents, roles, train_stats(), sessions.get("model"), report, md_parts)
         if rc:
             return rc
 
@@ -286,6 +286,7 @@ def run(args: argparse.Namespace) -> int:
 def _keys_section(
     args: argparse.Namespace,
     cache: Any,
+    which: int,
     names: list[str],
     parents: np.ndarray,
     roles: Any,
@@ -294,7 +295,7 @@ def _keys_section(
     report: dict[str, Any],
     md_parts: list[str],
 ) -> int:
-    """The --keys protocol on the main test set: report["keys"] and its Markdown."""
+    """The --keys protocol on the main set of split ``which``: report["keys"] and its Markdown."""
     from dmin.evaluation import benchmark as bm
     from dmin.evaluation import keys, models
 
@@ -308,11 +309,11 @@ def _keys_section(
             unavailable = {m: why for m in (["DMIN", "DMIN+IK"] if args.ik else ["DMIN"])}
         else:
             dmin = keys.make_dmin_methods(session, layout, ik=args.ik, prediction_weight=getattr(args, "ik_weight", None))
-    main, _ = bm.eval_groups(cache, bm.VALIDATION if getattr(args, "split", "test") == "validation" else bm.TEST)
+    main, _ = bm.eval_groups(cache, which)
     # The main benchmark's windows (65 frames hold the longest gap of the protocol, 45).
     windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)
     if len(windows) == 0:
-        sys.stderr.write("dmin evaluate: no test window for --keys\n")
+        sys.stderr.write(f"dmin evaluate: no {main.name} window for --keys\n")
         return 1
     section = keys.evaluate_keys(
         windows, parents, roles, stats, dmin, unavailable, keys.KEY_GAPS, args.batch_size, not args.no_progress, main.joints
