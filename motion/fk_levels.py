@@ -72,14 +72,29 @@ def fk_matrices(lrot: Array, lpos: Array, parents: Array | Sequence[int]) -> tup
 
 def joint_positions(lrot: Array, lpos: Array, parents: Array | Sequence[int], joints: Sequence[int]) -> Array:
     """World positions (..., len(joints), 3) of some joints, through their ancestors only:
-    lrot (..., J, 4), lpos (..., J, 3) or broadcastable to it."""
+    lrot (..., J, 4), lpos (..., J, 3) or broadcastable to it. With the compiled kernels on,
+    through :func:`fk`'s kernel (the level loop's numpy calls cost more than the arithmetic on
+    a few leg chains)."""
     lrot = np.asarray(lrot, dtype=np.float64)
-    joints = [int(j) for j in joints]
-    need = with_ancestors(parents, joints)
-    col = {j: k for k, j in enumerate(need)}
+    need, sub_parents, cols = _chains(tuple(int(p) for p in parents), tuple(int(j) for j in joints))
     sub_pos = np.broadcast_to(np.asarray(lpos, dtype=np.float64)[..., need, :], lrot.shape[:-2] + (len(need), 3))
-    _, gpos = fk_matrices(lrot[..., need, :], sub_pos, subset_parents(parents, need))
-    return gpos[..., [col[j] for j in joints], :]
+    if jit.ENABLED:
+        _, gpos = fk(lrot[..., need, :], sub_pos, sub_parents)
+    else:
+        _, gpos = fk_matrices(lrot[..., need, :], sub_pos, sub_parents)
+    return gpos[..., cols, :]
+
+
+@lru_cache(maxsize=128)
+def _chains(parents: tuple[int, ...], joints: tuple[int, ...]) -> tuple[Array, Array, Array]:
+    """The joints with their ancestors, that subset's parents, and where each of ``joints`` is
+    in it (memoised: :func:`joint_positions` runs several times per request)."""
+    need = with_ancestors(parents, list(joints))
+    col = {j: k for k, j in enumerate(need)}
+    out = np.asarray(need, dtype=np.int64), subset_parents(parents, need), np.array([col[j] for j in joints], dtype=np.int64)
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 def fk_rot(lrot: Array, parents: Array | Sequence[int]) -> Array:

@@ -410,8 +410,9 @@ def _ik_view(d: Decoded, layout: Layout) -> tuple[Array, Array, Array]:
         return out
 
     lpos = with_bones(d.lpos)
-    own = joint_positions(d.lrot, lpos, parents, joints) - joint_positions(d.lrot, d.lpos, parents, joints)
-    return lpos, d.legs + own, joint_positions(rig.ctx.lrot, with_bones(rig.ctx.lpos), parents, joints)
+    two = (2, *d.lrot.shape)
+    both = joint_positions(np.broadcast_to(d.lrot, two), np.stack([lpos, d.lpos]), parents, joints)  # (2, n, 8, 3)
+    return lpos, d.legs + (both[0] - both[1]), joint_positions(rig.ctx.lrot, with_bones(rig.ctx.lpos), parents, joints)
 
 
 def _generates(s: Sized) -> bool:

@@ -54,7 +54,11 @@ def test_matrices_are_the_rotations_of_the_quaternions() -> None:
     np.testing.assert_allclose(p, p0, atol=1e-9)
 
 
-def test_joint_positions_through_the_ancestors_only() -> None:
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_joint_positions_through_the_ancestors_only(compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    if compiled and not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    monkeypatch.setattr(jit, "ENABLED", compiled)
     m = read_bvh(ROOT / "tests/fixtures/cmu/salsa_01_cut.bvh")
     _, p0 = kinematics.fk(m.lrot[:7], m.lpos[:7], m.parents)
     joints = [m.num_joints - 1, 3, 0]

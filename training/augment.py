@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from dmin.motion import quat
-from dmin.motion.kinematics import fk
+from dmin.motion.fk_levels import fk
 from dmin.motion.resample import resample
 
 Array = np.ndarray
