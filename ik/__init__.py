@@ -1,4 +1,5 @@
-"""CCD inverse kinematics for the legs of generated transitions (numpy only).
+"""CCD inverse kinematics for the legs of generated transitions (numpy; the sweeps compiled
+with the ``jit`` extra, :mod:`dmin.ik.fast_ccd`).
 
 ``ccd`` solves chains toward world targets; ``contacts`` flags planted feet; ``fix_legs`` is the
 step the service and the benchmark run on a generated transition.

@@ -37,7 +37,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from dmin.motion import quat, rotmat
+from dmin.ik import fast_ccd
+from dmin.motion import jit, quat, rotmat
 from dmin.motion.fk_levels import fk_matrices
 from dmin.motion.kinematics import subset_parents, with_ancestors
 
@@ -132,13 +133,21 @@ def ccd(
             raise ValueError(f"hinge {h} must be a chain joint other than a chain root or end")
         hinge_slots.add(slot_of[int(h)])
 
+    chain_offs = lpos[..., chains.ravel(), :].reshape(lead + (n_chains, n_slots, 3))
+    if tolerance is None:
+        bones = chain_offs[..., 1:, :]  # the bones inside the chains: each slot's offset but the root's
+        tolerance = TOLERANCE * np.sqrt(np.sum(bones * bones, axis=-1)).sum(-1).mean(axis=(-2, -1))
+    tol = np.asarray(tolerance, dtype=np.float64)
+    tol = tol.reshape(tol.shape + (1, 1))  # against (..., F, C) errors
+    if jit.ENABLED:
+        return _compiled(lrot, lpos, parents, chains, tgt, eff_slots, w, hinge_slots, iterations, tol, max_bend)
+
     # Chain state as matrices, per chain position (slot): local rotation L and offset offs, world
     # rotation G and position P, each (..., F, C, 3, 3) or (..., F, C, 3). The parents of the
     # chain roots give the base frame. One quaternion -> matrix conversion for every joint used.
     base_g, base_p = _bases(lrot, lpos, parents, chains)
     # Chain-major: slots are views, no gathers.
     chain_mats = rotmat.from_quat(lrot[..., chains.ravel(), :]).reshape(lead + (n_chains, n_slots, 3, 3))
-    chain_offs = lpos[..., chains.ravel(), :].reshape(lead + (n_chains, n_slots, 3))
     L = [chain_mats[..., s, :, :] for s in range(n_slots)]
     offs = [chain_offs[..., s, :] for s in range(n_slots)]
     G: list[Array] = [base_g] * n_slots
@@ -159,14 +168,8 @@ def ccd(
     def errors(s: int) -> Array:
         return rotmat.norm(P[s] - tgt[s])  # (..., F, C)
 
-    if tolerance is None:
-        bones = chain_offs[..., 1:, :]  # the bones inside the chains: each slot's offset but the root's
-        tolerance = TOLERANCE * np.sqrt(np.sum(bones * bones, axis=-1)).sum(-1).mean(axis=(-2, -1))
-    tol = np.asarray(tolerance, dtype=np.float64)
-    tol = tol.reshape(tol.shape + (1, 1))  # against (..., F, C) errors
-
-    update(0, n_slots - 1)
     hinge = {s: _Hinge.setup(L[s], offs[s], offs[s + 1]) for s in sorted(hinge_slots)}
+    update(0, n_slots - 1)
     err_before = {s: errors(s) for s in eff_slots}
     used: dict[int, int] = {}
     changed: list[int] = []
@@ -206,15 +209,62 @@ def ccd(
                 update(e + 1, n_slots - 1)  # the slots below the effector follow it
         first = e
 
+    info = _info(chains, eff_slots, err_before, {s: errors(s) for s in eff_slots}, used)
+    return _written(lrot, chains, L, sorted(set(changed))), info
+
+
+def _written(lrot: Array, chains: Array, L: Sequence[Array], changed: list[int]) -> Array:
+    """lrot with the chain slots ``changed`` set from their local matrices L[s] (..., F, C, 3, 3),
+    each quaternion in the hemisphere of the one it replaces."""
     out = lrot.copy()
-    changed = sorted(set(changed))
     if changed:
         idx = chains[:, changed].T.ravel()  # slot-major, matching the stack below
         new_q = rotmat.to_quat(np.concatenate([L[s] for s in changed], axis=-3))
         out[..., idx, :] = quat.align(new_q, lrot[..., idx, :])
+    return out
 
-    info = _info(chains, eff_slots, err_before, {s: errors(s) for s in eff_slots}, used)
-    return out, info
+
+def _compiled(
+    lrot: Array,
+    lpos: Array,
+    parents: Array,
+    chains: Array,
+    tgt: dict[int, Array],
+    eff_slots: list[int],
+    w: Array,
+    hinge_slots: set[int],
+    iterations: int,
+    tol: Array,
+    max_bend: float,
+) -> tuple[Array, dict]:
+    """:func:`ccd` from its checked arguments in :func:`dmin.ik.fast_ccd.solve`: the frames
+    flattened over the batch axes, the result and ``info`` as the numpy loop gives them."""
+    lead = lrot.shape[:-2]
+    n_chains, n_slots = chains.shape
+    n, nj = int(np.prod(lead)), lrot.shape[-2]
+    bases, need = _base_joints(parents, chains)
+    col = {j: k for k, j in enumerate(need)}
+    targets = np.zeros((n, n_chains, n_slots, 3))
+    for s in eff_slots:
+        targets[:, :, s] = tgt[s].reshape(n, n_chains, 3)
+    is_hinge = np.zeros(n_slots, dtype=np.bool_)
+    is_hinge[sorted(hinge_slots)] = True
+    q = np.ascontiguousarray(lrot.reshape(n, nj, 4))
+    out = q.copy()
+    err0, err1 = np.empty((n, n_chains, len(eff_slots))), np.empty((n, n_chains, len(eff_slots)))
+    used = np.zeros(len(eff_slots), dtype=np.int64)
+    fast_ccd.solve(
+        q, np.ascontiguousarray(lpos.reshape(n, nj, 3)), lead[-1] if lead else 1, np.asarray(need, dtype=np.int64),
+        np.array([col.get(int(parents[j]), -1) for j in need], dtype=np.int64),
+        np.array([col.get(b, -1) for b in bases], dtype=np.int64), chains, targets, np.asarray(eff_slots, dtype=np.int64),
+        np.asarray(w, dtype=np.float64), is_hinge, float(_HINGE_PRIOR), np.broadcast_to(tol[..., 0], lead).reshape(n),
+        int(iterations), float(max_bend), _STALL, out, err0, err1, used,
+    )  # fmt: skip
+    shape = lead + (n_chains,)
+    before = {s: err0[:, :, i].reshape(shape) for i, s in enumerate(eff_slots)}
+    after = {s: err1[:, :, i].reshape(shape) for i, s in enumerate(eff_slots)}
+    info = _info(chains, eff_slots, before, after, {s: int(used[i]) for i, s in enumerate(eff_slots)})
+    return out.reshape(lrot.shape), info
 
 
 def _check_chains(chains: Array, parents: Array, num_joints: int) -> None:
@@ -234,16 +284,23 @@ def _check_chains(chains: Array, parents: Array, num_joints: int) -> None:
                 raise ValueError(f"joint {b} is not a child of {a}: a chain must follow the hierarchy")
 
 
-def _bases(lrot: Array, lpos: Array, parents: Array, chains: Array) -> tuple[Array, Array]:
-    """World rotation (..., F, C, 3, 3) and position (..., F, C, 3) of each chain root's parent,
-    through its ancestors only (:func:`dmin.motion.fk_levels.fk_matrices`); the identity at the
-    origin for a chain rooted at the skeleton root. lrot (..., F, J, 4), lpos (..., F, J, 3)."""
-    shape = lrot.shape[:-2] + (len(chains),)
+def _base_joints(parents: Array, chains: Array) -> tuple[list[int], list[int]]:
+    """The parent of each chain root (-1: the chain starts at a root), and those joints with
+    their ancestors (parents first): what the chains' base frames need."""
     bases = [int(parents[r]) for r in chains[:, 0]]
     need = with_ancestors(parents, [b for b in bases if b >= 0])
     if set(need) & set(chains.ravel().tolist()):
         # A chain inside another's base would need the base re-evaluated as that chain moves.
         raise ValueError("parallel chains must not hang off one another")
+    return bases, need
+
+
+def _bases(lrot: Array, lpos: Array, parents: Array, chains: Array) -> tuple[Array, Array]:
+    """World rotation (..., F, C, 3, 3) and position (..., F, C, 3) of each chain root's parent,
+    through its ancestors only (:func:`dmin.motion.fk_levels.fk_matrices`); the identity at the
+    origin for a chain rooted at the skeleton root. lrot (..., F, J, 4), lpos (..., F, J, 3)."""
+    shape = lrot.shape[:-2] + (len(chains),)
+    bases, need = _base_joints(parents, chains)
     col = {j: k for k, j in enumerate(need)}
     if need:
         gm, gp = fk_matrices(lrot[..., need, :], lpos[..., need, :], subset_parents(parents, need))

@@ -16,6 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
 def test_equals_the_plain_fk_on_real_and_random_skeletons(compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
     """Both ways fk runs: the level loop on matrices, and the compiled kernel (motion.fast_rig.fk)."""
+    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)  # restored after the test
     if compiled and not jit.enable():
         pytest.skip("numba is not installed (the jit extra)")
     monkeypatch.setattr(jit, "ENABLED", compiled)
@@ -56,6 +57,7 @@ def test_matrices_are_the_rotations_of_the_quaternions() -> None:
 
 @pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
 def test_joint_positions_through_the_ancestors_only(compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)  # restored after the test
     if compiled and not jit.enable():
         pytest.skip("numba is not installed (the jit extra)")
     monkeypatch.setattr(jit, "ENABLED", compiled)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from dmin.ik import LegChains, ccd, contacts, fix_legs, horizontal_speed, joint_positions
 from dmin.ik.fix import PREDICTION_WEIGHT, _plant_weights
-from dmin.motion import quat
+from dmin.motion import jit, quat
 from dmin.motion.kinematics import fk
 
 # A small biped, Y up, centimetres: 0 root (trajectory), 1 pelvis, 2 spine, 3 head; left leg
@@ -67,7 +67,63 @@ def other_pose_same_root(rng: np.random.Generator, lrot: np.ndarray, lpos: np.nd
     return other
 
 
+@pytest.fixture(autouse=True, params=["numpy", "compiled"])
+def solver(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Every test of this module with the numpy sweeps and with the compiled ones
+    (dmin.ik.fast_ccd, the jit extra), which must behave the same."""
+    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)  # restored after the test
+    if request.param == "compiled" and not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    monkeypatch.setattr(jit, "ENABLED", request.param == "compiled")
+    return str(request.param)
+
+
 # ---------------------------------------------------------------------------------------- ccd
+
+
+def _both(fn):  # type: ignore[no-untyped-def]
+    """fn() with the numpy sweeps, then with the compiled ones."""
+    was = jit.ENABLED
+    try:
+        jit.ENABLED = False
+        a = fn()
+        jit.ENABLED = True
+        return a, fn()
+    finally:
+        jit.ENABLED = was
+
+
+def test_compiled_sweeps_equal_the_numpy_loop(solver: str) -> None:
+    """The same rotations, errors and sweep counts on the exact leg solve, weighted
+    (iterating) chains, unreachable targets (the stall rule), batch axes with a tolerance per
+    entry, chains hanging off the root, and a target straight behind a joint."""
+    if solver != "compiled":
+        pytest.skip("compares the two; runs once")
+    rng = np.random.default_rng(11)
+    lrot, lpos = natural_pose(rng, 14, batch=(2, 3))
+    tg = leg_targets(other_pose_same_root(rng, lrot, lpos), lpos, [6, 7, 10, 11])
+    far = {j: t * 3.0 for j, t in tg.items()}
+    root_chain = [0, 1, 2, 3]
+    behind = positions(lrot, lpos)
+    straight = {3: 2.0 * behind[..., 2, :] - behind[..., 3, :]}  # the head's bone turned around
+    cases = [
+        dict(chain=[LEFT, RIGHT], targets=tg, hinges=[5, 9]),
+        dict(chain=[LEFT, RIGHT], targets=tg, hinges=[5, 9], tolerance=np.array([[1e-3, 1e-2, 0.1], [1e-4, 1.0, 1e-2]])),
+        dict(chain=LEFT, targets={6: tg[6], 7: tg[7]}, hinges=[5], weights=[0.5, 1.0, 0.8, 1.0], iterations=6),
+        dict(chain=LEFT, targets={7: tg[7]}, iterations=8),
+        dict(chain=[LEFT, RIGHT], targets=far, hinges=[5, 9], iterations=10),
+        dict(chain=root_chain, targets={2: behind[..., 2, :] + 1.0, 3: straight[3]}),
+        dict(chain=[2, 3], targets=straight, weights=[0.5, 1.0]),
+    ]
+    for k, case in enumerate(cases):
+        kw = dict(case)
+        chain, targets = kw.pop("chain"), kw.pop("targets")
+        (a, ia), (b, ib) = _both(lambda: ccd(lrot, lpos, PARENTS, chain, targets, **kw))  # noqa: B023
+        np.testing.assert_allclose(b, a, atol=1e-9, err_msg=f"case {k}")
+        assert ib["iterations_per_effector"] == ia["iterations_per_effector"], k
+        for j in ia["error"]:
+            np.testing.assert_allclose(ib["error"][j], ia["error"][j], atol=1e-8, err_msg=f"case {k}")
+            assert ib["max_before"][j] == pytest.approx(ia["max_before"][j], abs=1e-9)
 
 
 def test_plain_ccd_reaches_reachable_target():
