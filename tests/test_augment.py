@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dmin.motion import quat
+from dmin.motion import jit, quat
 from dmin.motion.bvh import read_bvh
 from dmin.motion.canonical import canonicalize
 from dmin.motion.image import Layout
@@ -107,6 +107,22 @@ def test_speed_resampling(clips):
     slow = speed_window(m.lrot, m.lpos, m.parents, 30, 0.8)[2]
     d = lambda x: np.linalg.norm(x[-1, hips, [0, 2]] - x[0, hips, [0, 2]])  # noqa: E731
     assert d(g) > d(slow) * 1.3
+
+
+def test_speed_window_compiled_equals_numpy(clips, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Training enables the compiled kernels (dmin.motion.jit): the speed augmentation's
+    resampling and FK give the numpy windows to float precision."""
+    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)  # restored after the test
+    if not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    m = clips[-1][2]
+    for speed in (0.8, 1.0, 1.25):
+        jit.ENABLED = False
+        want = speed_window(m.lrot, m.lpos, m.parents, 40, speed)
+        jit.ENABLED = True
+        got = speed_window(m.lrot, m.lpos, m.parents, 40, speed)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-9)
 
 
 def test_root_yaw_before_canonicalisation_changes_nothing(clips):

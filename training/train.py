@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
+from dmin.motion import jit
 from dmin.motion.dataset import HELDOUT, TRAIN, VALIDATION, Cache, load_cache
 from dmin.motion.image import Layout
 from dmin.training.data import Augment, Batch, Conditioning, WindowSampler, fixed_windows, normalisation
@@ -117,6 +118,9 @@ def setup(device: str, threads: int) -> Dist:
     # Denormals appear as the zero-initialised output layer starts to learn and slow CPU
     # kernels by orders of magnitude.
     torch.set_flush_denormal(True)
+    # The windows' resampling and FK (the speed augmentation) as compiled kernels where numba is
+    # installed (the train extra has it): the same windows to float precision, in a third of the time.
+    jit.enable()
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if use_cuda else "gloo")
     return Dist(rank, world, dev)
