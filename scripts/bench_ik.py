@@ -8,6 +8,7 @@ planted at a seam must be pulled back onto it, and the rest must follow the pred
 
     python scripts/bench_ik.py                      # Bandai walk clip, 30 frames
     python scripts/bench_ik.py --synthetic --frames 60 --batch 8
+    python scripts/bench_ik.py --jit                # the compiled kernels (the jit extra), as the service runs
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import time
 import numpy as np
 from dmin.ik import LegChains, ccd, fix_legs, joint_positions
 from dmin.ik.fix import PREDICTION_WEIGHT
-from dmin.motion import quat
+from dmin.motion import jit, quat
 
 DEFAULT_BVH = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "bandai", "dataset-2_walk_normal_010.bvh")
 
@@ -95,7 +96,10 @@ def main() -> int:
         "--prediction-weight", type=float, default=None,
         help="fix_legs's weight of the predicted positions (default: ik.fix.PREDICTION_WEIGHT)",
     )  # fmt: skip
+    p.add_argument("--jit", action="store_true", help="the compiled kernels (dmin.motion.jit; the jit extra)")
     args = p.parse_args()
+    if args.jit and not jit.enable():
+        p.error("--jit needs numba (the jit extra)")
 
     source, names, parents, lrot, lpos = load(args)
     legs = LegChains.from_names(names)
@@ -128,7 +132,7 @@ def main() -> int:
     t_ctx = timed(lambda: joint_positions(lrot[s - 2 : s], lpos[s - 2 : s], parents, legs.joints), args.repeat)
 
     print(f"source: {source}; {len(names)} joints; transition {args.frames} frames; batch {args.batch}")
-    print(f"numpy {np.__version__}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}")
+    print(f"numpy {np.__version__}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}; compiled kernels {jit.ENABLED}")
     for label, t in (("fix_legs", t_fix), ("ccd (both legs)", t_ccd), ("context leg positions", t_ctx)):
         print(f"{label:>22}: min {t[0]:.3f} ms, median {t[1]:.3f} ms, min CPU {t[2]:.3f} ms")
     print(
