@@ -12,7 +12,12 @@ DMIN_AIN_PATH), then measures, with bounded loops that stop by themselves:
    differs in one number, so that nothing is shared);
 4. start-to-ready time and the server's RSS after the runs (every process with --workers).
 
-Run from the repository root: ``python -m scripts.bench_service [--out results.json]``.
+Run from the repository root: ``python -m scripts.bench_service [--out results.json]``. With
+``--http-only``, only the second item, printed as one JSON line: short enough to alternate two
+checkouts (each with its own venv) on one machine, one server start per line::
+
+    for tree in ../base .; do (cd $tree && .venv/bin/python -m scripts.bench_service --http-only \
+        --tag $tree --load 3000 --max-seconds 20 --before ... --after ... --frames 60); done
 
 Prints a Markdown table and writes the numbers as JSON (--out). Only 127.0.0.1 is contacted.
 """
@@ -213,6 +218,11 @@ def main() -> int:
     ap.add_argument("--after", type=Path, default=EXAMPLES / "wave.bvh", help="the after clip of the HTTP runs")
     ap.add_argument("--frames", type=int, default=30, help="the gap of the HTTP runs, in the clips' frames")
     ap.add_argument("--keys", type=int, default=0, help="inner keys in the HTTP runs' request (poses of the before clip, spread over the gap)")
+    ap.add_argument(
+        "--http-only", action="store_true",
+        help="only the warm-up and the concurrency 1 and 16 runs (one JSON line): short enough to alternate two checkouts",
+    )  # fmt: skip
+    ap.add_argument("--tag", default="", help="with --http-only: copied into the JSON line")
     args = ap.parse_args()
 
     from dmin.service.settings import Settings
@@ -228,8 +238,9 @@ def main() -> int:
         },
         "models": {"generator": str(gen), "ain": str(ain)},
     }
-    res["generator_ms"] = generator_bench(gen, ain, args.runs, s.ort_intra_op_threads)
-    res["pipeline_cpu_ms"] = pipeline_cpu(gen, ain, args.runs)
+    if not args.http_only:
+        res["generator_ms"] = generator_bench(gen, ain, args.runs, s.ort_intra_op_threads)
+        res["pipeline_cpu_ms"] = pipeline_cpu(gen, ain, args.runs)
 
     port = free_port()
     env = {
@@ -271,6 +282,14 @@ def main() -> int:
             res[key]["server_cpu_ms_per_request"] = (
                 1000 * (cpu_s(proc.pid) - c0) / max(res[key]["requests"], 1)
             )
+        if args.http_only:
+            line = {"tag": args.tag, "workers": args.workers}
+            for key in ("c1", "c16"):
+                r = res[key]
+                line.update({f"{key}_p50_ms": round(r["p50"], 2), f"{key}_rps": round(r["rps"], 1),
+                             f"{key}_server_cpu_ms": round(r["server_cpu_ms_per_request"], 2), f"{key}_errors": r["errors"]})  # fmt: skip
+            print(json.dumps(line), flush=True)
+            return 0
         res["batch1"] = asyncio.run(run_load(port, batch1, 1, 30, args.max_seconds))
         res["batch32"] = asyncio.run(run_load(port, batch32, 1, 30, args.max_seconds))
         res["distinct32"] = asyncio.run(run_load(port, distinct32, 1, 30, args.max_seconds))
