@@ -31,6 +31,17 @@ GENERATOR = "dmin-generator.onnx"
 AIN = "dmin-ain.onnx"
 
 
+@pytest.fixture(params=[False, True], ids=["numpy", "compiled"])
+def compiled(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> bool:
+    """A test with the plain numpy functions, then with the compiled kernels (dmin.motion.jit;
+    skipped without numba, the jit extra). The switch is restored afterwards."""
+    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)
+    if request.param and not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    monkeypatch.setattr(jit, "ENABLED", bool(request.param))
+    return bool(request.param)
+
+
 @pytest.fixture(scope="session")
 def bandai_dir() -> Path:
     if not any(BANDAI_DIR.glob("*.bvh")):

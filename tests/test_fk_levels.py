@@ -6,20 +6,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
-from dmin.motion import fk_levels, jit, kinematics, quat
+from dmin.motion import fk_levels, kinematics, quat
 from dmin.motion.bvh import read_bvh
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_equals_the_plain_fk_on_real_and_random_skeletons(compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_equals_the_plain_fk_on_real_and_random_skeletons(compiled: bool) -> None:
     """Both ways fk runs: the level loop on matrices, and the compiled kernel (motion.fast_rig.fk)."""
-    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)  # restored after the test
-    if compiled and not jit.enable():
-        pytest.skip("numba is not installed (the jit extra)")
-    monkeypatch.setattr(jit, "ENABLED", compiled)
     for path in ("service/examples/walk.bvh", "tests/fixtures/cmu/salsa_01_cut.bvh", "tests/fixtures/reactidle/001_acted_cut.bvh"):
         m = read_bvh(ROOT / path)
         g0, p0 = kinematics.fk(m.lrot, m.lpos, m.parents)
@@ -55,12 +49,7 @@ def test_matrices_are_the_rotations_of_the_quaternions() -> None:
     np.testing.assert_allclose(p, p0, atol=1e-9)
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
-def test_joint_positions_through_the_ancestors_only(compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)  # restored after the test
-    if compiled and not jit.enable():
-        pytest.skip("numba is not installed (the jit extra)")
-    monkeypatch.setattr(jit, "ENABLED", compiled)
+def test_joint_positions_through_the_ancestors_only(compiled: bool) -> None:
     m = read_bvh(ROOT / "tests/fixtures/cmu/salsa_01_cut.bvh")
     _, p0 = kinematics.fk(m.lrot[:7], m.lpos[:7], m.parents)
     joints = [m.num_joints - 1, 3, 0]

@@ -67,15 +67,11 @@ def other_pose_same_root(rng: np.random.Generator, lrot: np.ndarray, lpos: np.nd
     return other
 
 
-@pytest.fixture(autouse=True, params=["numpy", "compiled"])
-def solver(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+@pytest.fixture(autouse=True)
+def solver(compiled: bool) -> str:
     """Every test of this module with the numpy sweeps and with the compiled ones
     (dmin.ik.fast_ccd, the jit extra), which must behave the same."""
-    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)  # restored after the test
-    if request.param == "compiled" and not jit.enable():
-        pytest.skip("numba is not installed (the jit extra)")
-    monkeypatch.setattr(jit, "ENABLED", request.param == "compiled")
-    return str(request.param)
+    return "compiled" if compiled else "numpy"
 
 
 # ---------------------------------------------------------------------------------------- ccd
