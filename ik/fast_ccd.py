@@ -270,7 +270,7 @@ def _to_quat(m, ref, out):  # type: ignore[no-untyped-def]
         a, b, c, d = m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], d2, m[1, 2] + m[2, 1]
     else:
         a, b, c, d = m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], d3
-    n = math.sqrt(a * a + b * b + c * c + d * d)
+    n = max(math.sqrt(a * a + b * b + c * c + d * d), 1e-300)  # no ZeroDivisionError on a degenerate matrix
     if a < 0.0:
         n = -n
     a, b, c, d = a / n, b / n, c / n, d / n
@@ -384,6 +384,7 @@ def setup_hinges(L, offs, frames, hinge, prior, axis, into_a, kmat, k2mat, bend)
                     if math.sqrt(_dot(mean, mean)) < 1e-6:
                         mean[0], mean[1], mean[2] = 0.0, into[2], -into[1]  # into x e_x
                     nm = math.sqrt(_dot(mean, mean))
+                nm = max(nm, 1e-300)  # a zero-length bone: no axis, and no ZeroDivisionError
                 for i in range(3):
                     mean[i] /= nm
                 for n in range(b0, b0 + frames):
@@ -391,7 +392,7 @@ def setup_hinges(L, offs, frames, hinge, prior, axis, into_a, kmat, k2mat, bend)
                     sign = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
                     for i in range(3):
                         tmp[i] = sign * cr[n, i] + prior * mean[i]
-                    na = math.sqrt(_dot(tmp, tmp))
+                    na = max(math.sqrt(_dot(tmp, tmp)), 1e-300)
                     a = axis[n, c, s]
                     for i in range(3):
                         a[i] = tmp[i] / na

@@ -233,6 +233,25 @@ def test_degenerate_targets_stay_finite(hinges):
     assert np.isfinite(info["max_after"][6])
 
 
+def test_degenerate_bones_and_non_finite_poses_do_not_raise(solver: str) -> None:
+    """A zero-length shin (no bend plane) and a NaN rotation (which the hinge's mean axis spreads
+    over the clip's frames): a result of the input's shape, no exception (the compiled kernel's
+    float division would raise where numpy gives NaN)."""
+    rng = np.random.default_rng(12)
+    lrot, lpos = natural_pose(rng, 6)
+    targets = leg_targets(other_pose_same_root(rng, lrot, lpos), lpos, [6, 7])
+    flat = lpos.copy()
+    flat[:, 5] = 0.0  # the knee on the hip
+    flat[:, 6] = 0.0  # the foot on the knee
+    with np.errstate(all="ignore"):
+        out, _ = ccd(lrot, flat, PARENTS, LEFT, targets, hinges=[5])
+        assert out.shape == lrot.shape
+        bad = lrot.copy()
+        bad[2, 5] = np.nan
+        out, _ = ccd(bad, lpos, PARENTS, LEFT, targets, hinges=[5])
+        assert out.shape == lrot.shape
+
+
 def test_only_chain_joints_change():
     rng = np.random.default_rng(9)
     lrot, lpos = natural_pose(rng, 6)
