@@ -209,19 +209,15 @@ def ccd(
                 update(e + 1, n_slots - 1)  # the slots below the effector follow it
         first = e
 
-    info = _info(chains, eff_slots, err_before, {s: errors(s) for s in eff_slots}, used)
-    return _written(lrot, chains, L, sorted(set(changed))), info
-
-
-def _written(lrot: Array, chains: Array, L: Sequence[Array], changed: list[int]) -> Array:
-    """lrot with the chain slots ``changed`` set from their local matrices L[s] (..., F, C, 3, 3),
-    each quaternion in the hemisphere of the one it replaces."""
     out = lrot.copy()
+    changed = sorted(set(changed))
     if changed:
         idx = chains[:, changed].T.ravel()  # slot-major, matching the stack below
         new_q = rotmat.to_quat(np.concatenate([L[s] for s in changed], axis=-3))
         out[..., idx, :] = quat.align(new_q, lrot[..., idx, :])
-    return out
+
+    info = _info(chains, eff_slots, err_before, {s: errors(s) for s in eff_slots}, used)
+    return out, info
 
 
 def _compiled(

@@ -350,6 +350,7 @@ def setup_hinges(L, offs, frames, hinge, prior, axis, into_a, kmat, k2mat, bend)
     entry's frames; its cross-product matrices and the bend angle. Shapes as in :func:`solve`."""
     N, C, S = L.shape[0], L.shape[1], L.shape[2]
     cr = np.empty((N, 3))
+    outs = np.empty((N, 3))  # the bone out of the hinge, unit, per frame
     into = np.empty(3)
     out = np.empty(3)
     mean = np.empty(3)
@@ -370,6 +371,7 @@ def setup_hinges(L, offs, frames, hinge, prior, axis, into_a, kmat, k2mat, bend)
                         out[i] /= no
                     _cross(into, out, tmp)  # the frame's bend axis, length sin(bend)
                     cr[n] = tmp
+                    outs[n] = out
                 mean[:] = 0.0
                 for n in range(b0, b0 + frames):
                     for i in range(3):
@@ -405,11 +407,7 @@ def setup_hinges(L, offs, frames, hinge, prior, axis, into_a, kmat, k2mat, bend)
                     for i in range(3):
                         for j in range(3):
                             k2[i, j] = a[i] * a[j] - (1.0 if i == j else 0.0)
-                    _apply(L[n, c, s], offs[n, c, s + 1], out)
-                    no = max(math.sqrt(_dot(out, out)), 1e-9)
-                    for i in range(3):
-                        out[i] /= no
-                    bend[n, c, s] = _angle_from_into(o, into_a[n, c, s], a, out, tmp)
+                    bend[n, c, s] = _angle_from_into(o, into_a[n, c, s], a, outs[n], tmp)
 
 
 JIT = ("_matmul", "_matmul_t", "_apply", "_apply_t", "_dot", "_cross", "_axis_angle", "_between", "_update", "_error",
