@@ -13,7 +13,10 @@ still pair, and it keeps a planted foot planted):
   pair of idle clips gets the interpolation and a dance or a wave the generator.
 
 Each weight (1: the generator, 0: the interpolation) rises linearly from a still to a moving
-speed, so that walking, running and gestures are untouched.
+speed, so that walking, running and gestures are untouched. The IK's change to the legs is taken
+in the same share as the legs' generated motion (:func:`partial`): legs that follow the base
+between the two key poses have no generated step for the IK to correct, and pinning their feet
+to the context's would move them from where the keys put them.
 """
 
 from __future__ import annotations
@@ -97,3 +100,12 @@ def blend(
     out_p = np.where(keep, lpos, p_i * (1.0 - w[None, :, None]) + lpos * w[None, :, None])
     target = joint_positions(out_r, out_p, list(layout.parents), list(layout.leg_joints))
     return out_r, out_p, target * (1.0 - low_a) + legs * low_a
+
+
+def partial(lrot: Array, fixed: Array, w: float) -> Array:
+    """Rotations (n, J, 4) a share ``w`` in [0, 1] of the way from ``lrot`` to ``fixed`` (the IK's
+    answer for them): joints the IK left as they were stay so to the bit."""
+    if w <= 0.0 or w >= 1.0:
+        return lrot if w <= 0.0 else fixed
+    same = (lrot == fixed).all(axis=-1, keepdims=True)
+    return np.where(same, lrot, quat.slerp(lrot, quat.align(fixed, lrot), w))

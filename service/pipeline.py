@@ -65,6 +65,9 @@ class Decoded(Made):
     the generator's leg positions (n, 8, 3) (clip size), the IK's targets."""
 
     legs: Array = field(kw_only=True)
+    # The share of the generator's own legs (service.inplace: below 1 for a still pair), which
+    # is the share of the IK's change that the answer takes.
+    leg_weight: float = field(default=1.0, kw_only=True)
 
 
 Generated: TypeAlias = dict[int, tuple[Array, tuple[int, int]]]  # id(Sized) -> canvas output (T, D), gap rows
@@ -348,12 +351,17 @@ class Pipeline:
                 d.lrot, d.lpos, d.legs = inplace.blend(
                     d.lrot, d.lpos, d.legs, d.sized.model.window.edges, float(a), lay, float(a_body), self.engine.tangent_frames
                 )
+                d.leg_weight = float(min(a, a_body))
         return items
 
     def _ik(self, items: list[Decoded]) -> list[Decoded]:
+        """CCD on the legs, its change taken by each item's ``leg_weight``: the legs of a still
+        pair follow the base between the key poses (``_gate``), which keeps planted feet where
+        the keys have them, and the IK's pinning to the context's feet would move them
+        (docs/benchmarks.md, "Foreign rigs")."""
         assert self.engine is not None  # IK runs on generated items, which need an engine
         lay = self.engine.layout
-        for group in group_by(items, lambda d: d.sized.n).values():
+        for group in group_by([d for d in items if d.leg_weight > 0.0], lambda d: d.sized.n).values():
             legs = [_ik_view(d, lay) for d in group]
             fixed = fix_legs(
                 np.stack([d.lrot for d in group]),
@@ -363,7 +371,7 @@ class Pipeline:
                 lay,
             )
             for k, d in enumerate(group):
-                d.lrot = fixed[k]
+                d.lrot = inplace.partial(d.lrot, fixed[k], d.leg_weight)
                 d.ik_applied = True
         return items
 

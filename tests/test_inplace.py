@@ -123,3 +123,35 @@ def test_a_standing_pair_keeps_its_feet_and_a_walk_is_untouched(engine: Engine) 
     walk = InterpolateRequest(before=BVHClip(bvh=WALK.read_text()), after=BVHClip(bvh=WAVE.read_text()), frames=30)
     on, off = Pipeline(engine).interpolate(walk), Pipeline(engine, inplace=False).interpolate(walk)
     np.testing.assert_array_equal(np.asarray(on.transition.rotations), np.asarray(off.transition.rotations))
+
+
+def test_partial_goes_a_share_of_the_way_and_keeps_untouched_joints() -> None:
+    rng = np.random.default_rng(3)
+    lrot = quat.normalize(rng.normal(size=(6, 5, 4)))
+    fixed = lrot.copy()
+    fixed[:, 2:4] = quat.normalize(rng.normal(size=(6, 2, 4)))
+    np.testing.assert_array_equal(inplace.partial(lrot, fixed, 0.0), lrot)
+    one = inplace.partial(lrot, fixed, 1.0)
+    np.testing.assert_allclose(np.abs(quat.dot(one, fixed)), 1.0, atol=1e-9)  # the same rotations
+    half = inplace.partial(lrot, fixed, 0.5)
+    np.testing.assert_array_equal(half[:, [0, 1, 4]], lrot[:, [0, 1, 4]])  # bit for bit
+    a = 2 * np.arccos(np.clip(np.abs(quat.dot(half[:, 2:4], lrot[:, 2:4])), 0, 1))
+    b = 2 * np.arccos(np.clip(np.abs(quat.dot(half[:, 2:4], fixed[:, 2:4])), 0, 1))
+    np.testing.assert_allclose(a, b, atol=1e-9)  # halfway along the arc
+
+
+def test_the_ik_takes_the_share_of_the_generators_legs(engine: Engine) -> None:
+    """A still pair's legs follow the base, and the IK's change with them: none for a pair whose
+    legs are the base's alone; a walk gets the whole of it."""
+    idle = read_bvh(IDLE)
+    b, a = idle.slice(0, 40), idle.slice(70, 96)
+    still = InterpolateRequest(before=BVHClip(bvh=write_bvh(b)), after=BVHClip(bvh=write_bvh(a)), frames=30)
+    p = Pipeline(engine)
+    with_ik = p.interpolate(still)
+    without = p.interpolate(still.model_copy(update={"ik": False}))
+    assert not with_ik.ik_applied  # the legs' share of the generator is 0 here
+    np.testing.assert_array_equal(np.asarray(with_ik.transition.rotations), np.asarray(without.transition.rotations))
+    walk = InterpolateRequest(before=BVHClip(bvh=WALK.read_text()), after=BVHClip(bvh=WAVE.read_text()), frames=30)
+    on, off = p.interpolate(walk), p.interpolate(walk.model_copy(update={"ik": False}))
+    assert on.ik_applied
+    assert np.abs(np.asarray(on.transition.rotations) - np.asarray(off.transition.rotations)).max() > 1e-3
