@@ -50,7 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="evaluate the gap-length heuristic alone (classes 5,25,45,65,85) when there is no --ain model",
     )
-    p.add_argument("--out", help="directory for benchmark.md and benchmark.json")
+    p.add_argument("--out", help="directory for benchmark.md and benchmark.json (with --rig: a folder for rig.json, or the .json file itself)")
     p.add_argument("--plots", help="directory for the figures")
     p.add_argument("--stats", help="training-statistics .npz to read or write (default: OUT/train_stats.npz)")
     p.add_argument(
@@ -89,6 +89,14 @@ def _load_cache(path: str) -> Any:
     return load_cache(path)
 
 
+def _rig_out(out: str | None) -> str | None:
+    """Where ``--rig``'s results go: a path ending in .json is the file itself, anything else a
+    folder for rig.json (the docs' commands name the file)."""
+    if not out:
+        return None
+    return out if out.endswith(".json") else os.path.join(out, "rig.json")
+
+
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "rig", None):
         from dmin.evaluation import rigs
@@ -96,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         return rigs.run(
             argparse.Namespace(
                 rig=args.rig, split=args.split, gaps_seconds=args.gaps_seconds, generator=args.model,
-                ain=args.ain, no_ik=not args.ik, max_clips=args.max_clips, no_gate=args.no_gate, out=args.out and os.path.join(args.out, "rig.json"),
+                ain=args.ain, no_ik=not args.ik, max_clips=args.max_clips, no_gate=args.no_gate, out=_rig_out(args.out),
             )
         )  # fmt: skip
     from dmin.evaluation import ain as ain_eval

@@ -60,3 +60,9 @@ def test_dmin_evaluate_rig_writes_the_table(onnx_pair: tuple[Path, Path], tmp_pa
     assert rc == 0
     res = json.loads((out / "rig.json").read_text())
     assert res["clips"] == ["salsa_01"] and res["results"]["0.5"]["dmin"]["windows"] == 1
+    # a path ending in .json is the file, as the docs' commands write it
+    file = tmp_path / "named" / "idle.json"
+    rc = main(["evaluate", "--rig", str(clips), "--split", "all", "--model", str(gen), "--ain", str(ain),
+               "--ik", "--gaps-seconds", "0.5", "--out", str(file)])  # fmt: skip
+    assert rc == 0 and file.is_file()
+    assert json.loads(file.read_text())["results"] == res["results"]
