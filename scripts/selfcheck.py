@@ -22,43 +22,21 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
 
 import numpy as np
 import onnxruntime as ort
 from dmin.evaluation import benchmark as bm
-from dmin.evaluation.models import layout_of, run_windows
-from dmin.motion import quat
+from dmin.evaluation.baselines import hermite_method, interp
+from dmin.evaluation.models import layout_of, make_generator_method, read_metadata
 from dmin.motion.dataset import load_cache
-from dmin.motion.image import make_window
-from dmin.motion.interp import fill, hermite
 from dmin.motion.kinematics import fk
 
 Array = np.ndarray
-Pose = tuple[Array, Array]
 
 
-def fills(sess: Any, layout: Any, k: float, lrot: Array, lpos: Array, s: int, e: int) -> tuple[Pose, Pose, Pose]:
-    """The generator's, the base's and the interpolation's fill of the gap [s, e) of windows
-    lrot (B, F, J, 4), lpos (B, F, J, 3): each (B, n, J, 4), (B, n, J, 3)."""
-    c, n = layout.context, e - s
-    wins = [make_window(lrot[b, s - c : s], lpos[b, s - c : s], lrot[b, e : e + c], lpos[b, e : e + c], n, layout) for b in range(len(lrot))]
-    r, p, _ = run_windows(sess, wins, layout, lrot[:, s - 1], 64)
-    br, bp = [], []
-    for b in range(len(lrot)):
-        edges = (lrot[b, [s - 2, s - 1, e, e + 1]], lpos[b, [s - 2, s - 1, e, e + 1]])
-        x, y = hermite(edges, n, k)
-        br.append(quat.align(x, lrot[b, s - 1]))
-        bp.append(y)
-    ir, ip = fill((lrot[:, s - 1 : s], lpos[:, s - 1 : s]), (lrot[:, e : e + 1], lpos[:, e : e + 1]), n)
-    return (r, p), (np.stack(br), np.stack(bp)), (ir, ip)
-
-
-def error(pred: Pose, truth: Pose, parents: Array, joints: list[int]) -> Array:
-    """Mean world-position error (B,) over frames of the ``joints``."""
-    _, g = fk(pred[0], pred[1], parents)
-    _, t = fk(truth[0], truth[1], parents)
-    return np.sqrt(((g[..., joints, :] - t[..., joints, :]) ** 2).sum(-1)).mean(axis=(-1, -2))
+def positions(lrot: Array, lpos: Array, parents: Array, joints: list[int]) -> Array:
+    """World positions (B, n, len(joints), 3)."""
+    return fk(lrot, lpos, parents)[1][..., joints, :]
 
 
 def main() -> int:
@@ -76,8 +54,8 @@ def main() -> int:
     so.intra_op_num_threads = 1
     sess = ort.InferenceSession(args.model, so, providers=["CPUExecutionProvider"])
     layout = layout_of(sess)
-    meta = dict(sess.get_modelmeta().custom_metadata_map)
-    k = float(json.loads(meta["dmin.config"])["model"].get("tangent_frames", 0.0))
+    k = float(json.loads(read_metadata(sess)["dmin.config"])["model"].get("tangent_frames", 0.0))
+    methods = (make_generator_method(sess, layout), hermite_method(k), interp)  # generator, base, interpolation
     c, parents = layout.context, np.asarray(layout.parents)
     roles = bm.find_roles(cache.names)
     which = bm.TEST if args.split == "test" else bm.VALIDATION
@@ -96,8 +74,10 @@ def main() -> int:
             spans = [(s0, s0 + n), (c, c + m), (s0 + n + c, s0 + n + c + m)]
             errs = []  # per span: (generator, base, interpolation) errors (B,)
             for s, e in spans:
-                truth = (lr[:, s:e], lp[:, s:e])
-                errs.append(np.stack([error(f, truth, parents, joints) for f in fills(sess, layout, k, lr, lp, s, e)]))
+                truth = positions(lr[:, s:e], lp[:, s:e], parents, joints)
+                fills = [f(lr, lp, slice(s, e)) for f in methods]
+                # the joints' error norms (cm), mean over joints and frames
+                errs.append(np.stack([np.linalg.norm(positions(r, p, parents, joints) - truth, axis=-1).mean(axis=(-1, -2)) for r, p in fills]))
             gap, check = errs[0], errs[1] + errs[2]
             ref = gap[2].mean()
             cols = np.arange(gap.shape[1])

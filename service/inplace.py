@@ -108,4 +108,4 @@ def partial(lrot: Array, fixed: Array, w: float) -> Array:
     if w <= 0.0 or w >= 1.0:
         return lrot if w <= 0.0 else fixed
     same = (lrot == fixed).all(axis=-1, keepdims=True)
-    return np.where(same, lrot, quat.slerp(lrot, quat.align(fixed, lrot), w))
+    return np.where(same, lrot, quat.slerp(lrot, fixed, w))  # slerp takes the shorter arc

@@ -42,6 +42,16 @@ def compiled(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) ->
     return bool(request.param)
 
 
+@pytest.fixture
+def kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled kernels ready (dmin.motion.jit), for a test that compares them with the
+    numpy functions by switching ``jit.ENABLED``; skipped without numba. The switch is restored
+    afterwards."""
+    monkeypatch.setattr(jit, "ENABLED", jit.ENABLED)
+    if not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+
+
 @pytest.fixture(scope="session")
 def bandai_dir() -> Path:
     if not any(BANDAI_DIR.glob("*.bvh")):

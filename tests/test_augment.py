@@ -109,11 +109,9 @@ def test_speed_resampling(clips):
     assert d(g) > d(slow) * 1.3
 
 
-def test_speed_window_compiled_equals_numpy(clips, compiled: bool) -> None:
+def test_speed_window_compiled_equals_numpy(clips, kernels: None) -> None:
     """Training enables the compiled kernels (dmin.motion.jit): the speed augmentation's
     resampling and FK give the numpy windows to float precision."""
-    if not compiled:
-        pytest.skip("compares the two; runs once")
     m = clips[-1][2]
     for speed in (0.8, 1.0, 1.25):
         jit.ENABLED = False
