@@ -80,6 +80,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test", choices=("test", "validation", "train", "all"), help="which clips: with --rig any; with --cache test (default) or validation")
     p.add_argument("--max-clips", type=int, default=0, help="with --rig: at most N clips")
     p.add_argument("--no-gate", action="store_true", help="with --rig: without the still-pair blend (service.inplace)")
+    p.add_argument("--no-self-check", action="store_true", help="with --rig: without the self-check (service.selfcheck)")
+    p.add_argument("--context-seconds", type=float, default=1.0,
+                   help="with --rig: each window's context on both sides (the self-check needs two model contexts and the gap)")  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -105,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
             argparse.Namespace(
                 rig=args.rig, split=args.split, gaps_seconds=args.gaps_seconds, generator=args.model,
                 ain=args.ain, no_ik=not args.ik, max_clips=args.max_clips, no_gate=args.no_gate, out=_rig_out(args.out),
+                no_self_check=args.no_self_check, context_seconds=args.context_seconds,
             )
         )  # fmt: skip
     from dmin.evaluation import ain as ain_eval

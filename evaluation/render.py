@@ -101,7 +101,8 @@ def render_data(clip: Path, start: int | None, gap: int, model: Path | None = No
         raise ValueError(f"a gap of {gap} from frame {start} leaves no frame before or after it in a clip of {f} frames")
     gen, ain = _models(model)
     with Engine(gen, ain) as engine:
-        pipeline = Pipeline(engine, ClipLimits(max_frames=max(f, 2)))
+        # each method as itself: the self-check would answer 'dmin' with the interpolation where it wins
+        pipeline = Pipeline(engine, ClipLimits(max_frames=max(f, 2)), self_check=False)
         before, after = motion_to_clip(m.slice(0, start)), motion_to_clip(m.slice(start + gap, f))
         lo, hi = max(0, start - context), min(f, start + gap + context)
         truth = fk(m.lrot[lo:hi], m.lpos[lo:hi], m.parents)[1]

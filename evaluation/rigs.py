@@ -48,9 +48,12 @@ class Window:
     truth: Motion  # the gap's frames
 
 
-def windows(m: Motion, name: str, gap_s: float, stride_s: float = STRIDE_SECONDS) -> list[Window]:
-    """Windows of one clip: 1 s of context, the gap, 1 s of context, every ``stride_s``."""
-    c = int(round(CONTEXT_SECONDS * m.fps))
+def windows(
+    m: Motion, name: str, gap_s: float, stride_s: float = STRIDE_SECONDS, context_s: float = CONTEXT_SECONDS
+) -> list[Window]:
+    """Windows of one clip: ``context_s`` of context, the gap, ``context_s`` of context, every
+    ``stride_s``."""
+    c = int(round(context_s * m.fps))
     n = max(1, int(round(gap_s * m.fps)))
     stride = max(1, int(round(stride_s * m.fps)))
     out = []
@@ -87,10 +90,17 @@ def _scores(w: Window, lrot: Array, lpos: Array, body: list[int], feet: list[int
 
 
 def evaluate_folder(
-    pipeline: Any, files: list[Path], gaps_s: tuple[float, ...] = DEFAULT_GAPS, ik: bool = True, batch: int = 16
+    pipeline: Any,
+    files: list[Path],
+    gaps_s: tuple[float, ...] = DEFAULT_GAPS,
+    ik: bool = True,
+    batch: int = 16,
+    context_s: float = CONTEXT_SECONDS,
 ) -> dict[str, dict[str, dict[str, float]]]:
-    """{gap seconds: {method: {l2p, skate, windows}}} over the clips of ``files``, for the
-    service pipeline's 'dmin' (with IK as given) and 'slerp'."""
+    """{gap seconds: {method: {l2p, skate, windows, checked, slerp}}} over the clips of
+    ``files``, for the service pipeline's 'dmin' (with IK as given) and 'slerp'; ``checked`` and
+    ``slerp``: how many of the windows the self-check ran on and how many it answered with the
+    interpolation (service.selfcheck: with contexts longer than the gap and two model contexts)."""
     from dmin.motion import rig
     from dmin.service import rigs
     from dmin.service.schemas import InterpolateRequest
@@ -102,10 +112,10 @@ def evaluate_folder(
     maps = {name: rig.map_rig(m.names, m.parents, model) for name, m in clips}
     out: dict[str, dict[str, dict[str, float]]] = {}
     for gap in gaps_s:
-        ws = [w for name, m in clips for w in windows(m, name, gap)]
+        ws = [w for name, m in clips for w in windows(m, name, gap, context_s=context_s)]
         row: dict[str, dict[str, float]] = {}
         for method in ("dmin", "slerp"):
-            l2p, skate, steps = [], 0.0, 0.0
+            l2p, skate, steps, checked, fell_back = [], 0.0, 0.0, 0, 0
             for k in tqdm(range(0, len(ws), batch), desc=f"{gap:g} s {method}", leave=False):
                 chunk = ws[k : k + batch]
                 reqs = [
@@ -128,6 +138,9 @@ def evaluate_folder(
                     leg = model.leg_length / rt.scale
                     lrot, lpos = _frames(resp, m)
                     e, s, c = _scores(w, lrot, lpos, body, feet, rt.up, rt.scale, leg)
+                    if resp.self_check is not None:
+                        checked += 1
+                        fell_back += resp.self_check.method == "slerp"
                     l2p.append(e)
                     skate += s
                     steps += c
@@ -135,6 +148,8 @@ def evaluate_folder(
                 "l2p": float(np.mean(l2p)) if l2p else float("nan"),
                 "skate": skate / max(steps, 1.0),
                 "windows": float(len(l2p)),
+                "checked": float(checked),
+                "slerp": float(fell_back),
             }
         row["ratio"] = {k: row["dmin"][k] / max(row["slerp"][k], 1e-12) for k in ("l2p", "skate")}
         out[f"{gap:g}"] = row
@@ -143,13 +158,13 @@ def evaluate_folder(
 
 
 def markdown(results: dict[str, dict[str, dict[str, float]]]) -> str:
-    lines = ["| gap (s) | windows | L2P Interp | L2P DMIN+IK | ratio | skate Interp | skate DMIN+IK |",
-             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    lines = ["| gap (s) | windows | checked (slerp) | L2P Interp | L2P DMIN+IK | ratio | skate Interp | skate DMIN+IK |",
+             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
     for gap, row in results.items():
         d, s = row["dmin"], row["slerp"]
         lines.append(
-            f"| {gap} | {int(d['windows'])} | {s['l2p']:.3f} | {d['l2p']:.3f} | {row['ratio']['l2p']:.2f} | "
-            f"{s['skate']:.3f} | {d['skate']:.3f} |"
+            f"| {gap} | {int(d['windows'])} | {int(d.get('checked', 0))} ({int(d.get('slerp', 0))}) | {s['l2p']:.3f} | "
+            f"{d['l2p']:.3f} | {row['ratio']['l2p']:.3f} | {s['skate']:.3f} | {d['skate']:.3f} |"
         )
     return "\n".join(lines)
 
@@ -183,8 +198,8 @@ def run(args: argparse.Namespace) -> int:
         files = files[: args.max_clips]
     gaps = tuple(float(g) for g in args.gaps_seconds.split(","))
     with Engine(gen, ain) as engine:
-        pipeline = Pipeline(engine, inplace=not getattr(args, "no_gate", False))
-        results = evaluate_folder(pipeline, files, gaps, ik=not args.no_ik)
+        pipeline = Pipeline(engine, inplace=not getattr(args, "no_gate", False), self_check=not getattr(args, "no_self_check", False))
+        results = evaluate_folder(pipeline, files, gaps, ik=not args.no_ik, context_s=getattr(args, "context_seconds", CONTEXT_SECONDS))
     text = markdown(results)
     log.info("%s (%d clips)\n%s", folder, len(files), text)
     if args.out:
@@ -206,6 +221,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ain", default=None, help="AIN ONNX (default: the service's)")
     p.add_argument("--no-ik", action="store_true")
     p.add_argument("--no-gate", action="store_true", help="without the still-pair blend (service.inplace)")
+    p.add_argument("--no-self-check", action="store_true", help="without the self-check (service.selfcheck)")
+    p.add_argument("--context-seconds", type=float, default=CONTEXT_SECONDS,
+                   help="context of each window on both sides; the self-check runs where it holds two model contexts and the gap")  # fmt: skip
     p.add_argument("--max-clips", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON file for the results")
     p.set_defaults(func=run)

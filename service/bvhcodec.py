@@ -279,12 +279,17 @@ class BVHCodec:
         )
 
 
-def _span(total: int, keep: Keep | None, frame_time: float) -> tuple[int, int]:
-    if keep is None:
-        return 0, total
-    how, k, *rate = keep
+def keep_frames(keep: Keep, frame_time: float) -> int:
+    """How many of a clip's frames ``keep`` asks for (before the clip's length bounds it)."""
+    _, k, *rate = keep
     if rate and frame_time > 0 and 1.0 / frame_time > rate[0]:
         # k frames at that rate span (k - 1) / rate seconds: as many of this clip's frames.
         k = int(np.ceil((k - 1) / (rate[0] * frame_time) - 1e-3)) + 1
-    k = min(max(k, 1), total)
-    return (total - k, total) if how == "last" else (0, k)
+    return max(k, 1)
+
+
+def _span(total: int, keep: Keep | None, frame_time: float) -> tuple[int, int]:
+    if keep is None:
+        return 0, total
+    k = min(keep_frames(keep, frame_time), total)
+    return (total - k, total) if keep[0] == "last" else (0, k)

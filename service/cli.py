@@ -165,7 +165,7 @@ def _pipeline(args: argparse.Namespace, need_model: bool) -> Iterator[Pipeline]:
         except ModelLoadError as exc:
             raise SystemExit(f"dmin: {exc}") from None
     try:
-        yield Pipeline(engine, ClipLimits(s.max_frames, s.max_joints, s.max_body_bytes), s.max_gap, inplace=s.inplace_gate)
+        yield Pipeline(engine, ClipLimits(s.max_frames, s.max_joints, s.max_body_bytes), s.max_gap, inplace=s.inplace_gate, self_check=s.self_check)
     finally:
         if engine is not None:
             engine.close()

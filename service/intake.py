@@ -10,7 +10,7 @@ from typing import Any
 from dmin.motion.bvh import BVHError
 from dmin.motion.clip import Motion
 from dmin.service import conditions, rigs
-from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH
+from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH, keep_frames
 from dmin.service.clips import BatchLedger, ClipLimits, bvh_error, check_pair, parse_clip, too_much_work
 from dmin.service.errors import APIError
 from dmin.service.runner import Job
@@ -19,6 +19,13 @@ from dmin.service.schemas import BVHClip, InterpolateRequest
 _ROLES = ("before", "after")
 
 ClipKey = tuple  # (role, keep, text) in a batch body, else (item, role)
+
+
+def stretch_span(context: int, max_gap: int) -> int:
+    """The model frames (at its rate) of each clip that a self-checked request reads
+    (service.selfcheck): both contexts and the longest gap, and a little for the rounding
+    between rates."""
+    return 2 * context + max_gap + 2
 
 
 @dataclass
@@ -58,19 +65,26 @@ class Parsed:
 class Intake:
     """Parses the clips of many requests at once (see :meth:`parse`)."""
 
-    def __init__(self, codec: BVHCodec, limits: ClipLimits, context: int, model_fps: float, max_gap: int) -> None:
+    def __init__(
+        self, codec: BVHCodec, limits: ClipLimits, context: int, model_fps: float, max_gap: int, self_check: bool = False
+    ) -> None:
         self.codec = codec
         self.limits = limits
         self.context = context
         self.model_fps = model_fps
         self.max_gap = max_gap
+        self.self_check = self_check  # checked requests read the stretches of service.selfcheck too
 
-    def keeps(self) -> tuple[Keep, Keep]:
+    def keeps(self, req: InterpolateRequest | None = None) -> tuple[Keep, Keep]:
         # Only the frames the model reads are converted, whatever the output: the clips that
         # include_context repeats are the client's own frame lines (service.respond), and
         # converting every frame of two long clips would cost several times the whole request.
-        # The context's span in seconds, at any frame rate.
-        return ("last", self.context, self.model_fps), ("first", self.context, self.model_fps)
+        # The context's span in seconds, at any frame rate; for a checked request the
+        # self-check's stretches too (reading the text again would cost more than converting them).
+        k = self.context
+        if req is not None and self.self_check and req.method == "dmin" and req.self_check and req.keys is None and req.root_path is None:
+            k = stretch_span(self.context, self.max_gap)
+        return ("last", k, self.model_fps), ("first", k, self.model_fps)
 
     def parse(
         self,
@@ -89,7 +103,7 @@ class Intake:
         wanted: list[list[ClipKey | None]] = []  # per item: keys of before, after
         for it in items:
             keys: list[ClipKey | None] = []
-            for clip, which, keep in zip((it.req.before, it.req.after), _ROLES, self.keeps(), strict=True):
+            for clip, which, keep in zip((it.req.before, it.req.after), _ROLES, self.keeps(it.req), strict=True):
                 if not isinstance(clip, BVHClip) or not clip.bvh or clip.bvh.isspace():
                     keys.append(None)  # the JSON clip form, or an empty text (reported by _one)
                     continue
@@ -114,6 +128,19 @@ class Intake:
             except Exception as exc:  # reported per item
                 out.append(exc)
         return out
+
+    def context_frames(self, fps: float) -> int:
+        """How many frames of a clip at ``fps`` the context reads (:meth:`keeps`)."""
+        return keep_frames(self.keeps()[0], 1.0 / fps)
+
+    def extend(self, clip: Clip, sent: Any, which: str, frames: int) -> Clip:
+        """``clip`` with at least its last (before) or first (after) ``frames`` frames, or all
+        it has: read again where the context's keep left them out."""
+        if clip.motion.num_frames >= min(frames, clip.total):
+            return clip
+        assert isinstance(sent, BVHClip)  # the JSON clip form is always read whole
+        r = self.codec.read(sent.bvh, self.limits.bvh(), ("last" if which == "before" else "first", frames))
+        return Clip(r.motion, r.total, r.start, r)
 
     def whole(self, clip: Clip, sent: Any) -> Motion:
         """Every frame of a clip that was parsed for its context window only (:meth:`keeps`):

@@ -19,14 +19,14 @@ import logging
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, TypeAlias
 
 import numpy as np
 from dmin.motion.canonical import Rigid
 from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import CONTEXT, MAX_GAP, Layout
-from dmin.service import conditions, inplace, rigs
+from dmin.service import conditions, inplace, rigs, selfcheck
 from dmin.service.bvhcodec import BVHCodec
 from dmin.service.clips import BatchLedger, ClipLimits
 from dmin.service.engine import Engine
@@ -34,7 +34,7 @@ from dmin.service.errors import APIError
 from dmin.service.intake import Clip, ClipKey, Intake, Parsed, Submitted
 from dmin.service.prepare import Fitted, Prepare, Sized
 from dmin.service.respond import Answer, Made, Respond, timing
-from dmin.service.runner import InternalError, Job, NonFiniteOutput, each, fail, stage
+from dmin.service.runner import InternalError, Job, NonFiniteOutput, add_time, each, fail, stage
 from dmin.service.schemas import InterpolateRequest, LengthResponse
 from dmin.service.transition import (
     decode_batch,
@@ -71,6 +71,7 @@ class Decoded(Made):
 
 
 Generated: TypeAlias = dict[int, tuple[Array, tuple[int, int]]]  # id(Sized) -> canvas output (T, D), gap rows
+Checks: TypeAlias = dict[int, list[selfcheck.Check]]  # id(Sized) of a checked transition -> its stretches
 
 
 class Pipeline:
@@ -84,6 +85,7 @@ class Pipeline:
         on_stage: Any = None,
         codec: BVHCodec | None = None,
         inplace: bool = True,
+        self_check: bool = True,
     ) -> None:
         self.engine = engine
         self.limits = limits or ClipLimits()
@@ -94,7 +96,8 @@ class Pipeline:
         self.context = engine.layout.context if engine is not None else CONTEXT
         self.model_fps = engine.fps if engine is not None else rigs.DEFAULT_FPS
         self.inplace = inplace  # service.inplace: standing pairs keep their legs still
-        self.intake = Intake(self.codec, self.limits, self.context, self.model_fps, self.max_gap)
+        self.self_check = self_check  # service.selfcheck: requests may ask for it (the default)
+        self.intake = Intake(self.codec, self.limits, self.context, self.model_fps, self.max_gap, self_check and engine is not None)
         self.prep = Prepare(engine, self.max_gap) if engine is not None else None
         self.respond = Respond(self.codec, self.intake)
 
@@ -131,22 +134,22 @@ class Pipeline:
         results: list[Result] = [InternalError(RuntimeError("no result"))] * len(items)  # by index
         chunks = self._chunks(items) if batch_request else [items]
         if len(chunks) == 1:
-            sized = self._front(items, memo, ledger)
-            generated = self._generate(sized, batch_request)
-            self._back(items, sized, generated, results, on_result)
+            sized, checks = self._front(items, memo, ledger)
+            generated = self._generate(sized + _checked(checks), batch_request)
+            self._back(items, sized, checks, generated, results, on_result)
         else:
             # A long batch as a pipeline of chunks: while onnxruntime runs one chunk's forward
             # pass in the engine's background thread (it releases the GIL), this thread parses
             # and prepares the next chunk and finishes the previous one.
-            running: tuple[list[Submitted], list[Sized], Any] | None = None  # chunk, its items, forward pass
+            running: tuple[list[Submitted], list[Sized], Checks, Any] | None = None  # chunk, its items, forward pass
             for chunk in chunks:
-                sized = self._front(chunk, memo, ledger)
-                started = self._submit(sized)
+                sized, checks = self._front(chunk, memo, ledger)
+                started = self._submit(sized + _checked(checks))
                 if running is not None:
-                    self._back(running[0], running[1], self._collect(running[2]), results, on_result)
-                running = (chunk, sized, started)
+                    self._back(running[0], running[1], running[2], self._collect(running[3]), results, on_result)
+                running = (chunk, sized, checks, started)
             if running is not None:
-                self._back(running[0], running[1], self._collect(running[2]), results, on_result)
+                self._back(running[0], running[1], running[2], self._collect(running[3]), results, on_result)
         return results
 
     def predict_length(
@@ -188,8 +191,9 @@ class Pipeline:
 
     def _front(
         self, items: list[Submitted], memo: dict[ClipKey, Clip | APIError] | None, ledger: BatchLedger | None
-    ) -> list[Sized]:
-        """Everything before the generator: parse, the context windows, the gap lengths."""
+    ) -> tuple[list[Sized], Checks]:
+        """Everything before the generator: parse, the context windows, the gap lengths, the
+        self-check's stretches."""
         parsed = stage("parse", items, lambda todo: self.intake.parse(todo, memo, ledger))
         fits = {id(f.parsed): f for f in stage("prepare", [p for p in parsed if p.needs_window], self._fit)}
         sized: list[Sized] = []
@@ -203,7 +207,58 @@ class Pipeline:
                 sized.append(self.prep.requested(p, f, p.req.frames))
         if self.prep is not None:
             sized += stage("ain", [f for f in fits.values() if f.parsed.req.frames is None], self.prep.ain)
-        return sorted(sized, key=lambda s: s.job.index)
+        sized.sort(key=lambda s: s.job.index)
+        return sized, self._checks(sized)
+
+    def _checks(self, sized: list[Sized]) -> Checks:
+        """service.selfcheck: the stretches of the items that ask for it and whose clips are
+        long enough, fitted and sized as their own requests (a stretch that fails leaves its item
+        unchecked)."""
+        todo = [
+            s for s in sized
+            if self.self_check and s.job.error is None and _generates(s) and s.parsed.req.self_check and s.parsed.cond is None
+        ]  # fmt: skip
+        if not todo or self.prep is None:
+            return {}
+        t = time.perf_counter()
+        found: list[tuple[Sized, list[selfcheck.Stretch]]] = []
+        for s in todo:
+            p = s.parsed
+            try:
+                ctx = self.intake.context_frames(p.before.motion.fps)
+                k = selfcheck.needed(ctx, s.clip_n)
+                if p.before.total < k or p.after.total < k:
+                    continue
+                b = self.intake.extend(p.before, p.req.before, "before", k)
+                a = self.intake.extend(p.after, p.req.after, "after", k)
+                st = selfcheck.stretches(b, a, ctx, s.clip_n)
+            except Exception:  # the item goes unchecked, not failed
+                log.exception("self-check stretches of item %d", s.job.index)
+                continue
+            if st is not None:
+                found.append((s, st))
+        req_of = {id(s): s.parsed.req.model_copy(update={"output": "json", "include_context": False}) for s, _ in found}
+        parsed = [
+            Parsed(Job(-1, t), req_of[id(s)].model_copy(update={"frames": s.clip_n}), x.before, x.after, None)
+            for s, st in found for x in st
+        ]  # fmt: skip
+        fits = self._fit(parsed) if parsed else []
+        out: Checks = {}
+        k = 0
+        for s, st in found:
+            got = fits[k : k + len(st)]
+            k += len(st)
+            if all(isinstance(f, Fitted) for f in got):
+                out[id(s)] = [
+                    selfcheck.Check(x, self.prep.requested(f.parsed, f, s.clip_n))
+                    for x, f in zip(st, got, strict=True) if isinstance(f, Fitted)
+                ]  # fmt: skip
+            else:
+                log.debug("self-check of item %d not fitted: %r", s.job.index, got)
+        ms = 1000.0 * (time.perf_counter() - t)
+        for s in todo:
+            add_time(s.job, "check", ms)
+        return out
 
     def _fit(self, items: list[Parsed]) -> list[Fitted | Exception]:
         if self.prep is None:
@@ -263,6 +318,7 @@ class Pipeline:
         self,
         items: list[Submitted],
         sized: list[Sized],
+        checks: Checks,
         generated: Generated,
         results: list[Result],
         on_result: Callable[[int, Result], None] | None,
@@ -270,13 +326,19 @@ class Pipeline:
         """Everything after the generator, up to each item's answer (or error), into
         ``results`` at the item's index."""
         made: list[Made] = stage("decode", [s for s in sized if not _generates(s)], each(self._slerp))
-        decoded = stage("decode", [s for s in sized if _generates(s)], lambda todo: self._decode(todo, generated))
+        stretches = _checked(checks)
+        decoded = stage("decode", [s for s in sized + stretches if _generates(s)], lambda todo: self._decode(todo, generated))
         stage("decode", [d for d in decoded if d.sized.parsed.cond is not None and d.sized.parsed.cond.has_path], each(self._follow_path))
         if self.inplace:
             stage("decode", decoded, self._gate)
         stage("ik", [d for d in decoded if d.sized.parsed.req.ik], self._ik)
         stage("output", decoded, each(self._to_clip))
-        done = sorted([*made, *decoded], key=lambda m: m.job.index)
+        of_stretch = {id(s) for s in stretches}
+        kept = [d for d in decoded if id(d.sized) not in of_stretch]
+        if checks:
+            by_sized = {id(d.sized): d for d in decoded if id(d.sized) in of_stretch}
+            kept = stage("check", kept, lambda todo: [self._choose(d, checks.get(id(d.sized)), by_sized) for d in todo])
+        done = sorted([*made, *kept], key=lambda m: m.job.index)
         answers = dict(stage("output", done, self._answers))
         for it in items:
             job = it.job
@@ -318,6 +380,24 @@ class Pipeline:
                 continue
             got.update((id(s), Decoded(s, lrot[k], lpos[k], legs=legs[k])) for k, s in enumerate(group))
         return [got[id(s)] for s in items]
+
+    def _choose(self, d: Decoded, checks: list[selfcheck.Check] | None, by_sized: dict[int, Decoded]) -> Made:
+        """service.selfcheck: ``d`` as it is, or the interpolation where it did better on the
+        item's stretches (``d`` unchecked where a stretch failed)."""
+        if not checks or any(id(c.sized) not in by_sized for c in checks):
+            return d
+        joints = selfcheck.body_joints(d.sized.model)
+        errs = []
+        for c in checks:
+            got, lerp = by_sized[id(c.sized)], self._slerp(_in_clip_frames(c.sized))
+            errs.append(selfcheck.errors([(got.lrot, got.lpos), (lerp.lrot, lerp.lpos)], c.stretch.truth, joints))
+        v = selfcheck.verdict([float(e[0]) for e in errs], [float(e[1]) for e in errs])
+        if v.method == "dmin":
+            d.check = v
+            return d
+        out = self._slerp(_in_clip_frames(d.sized))
+        out.check = v
+        return out
 
     def _slerp(self, s: Sized) -> Made:
         b, a, cond = s.parsed.before.motion, s.parsed.after.motion, s.parsed.cond
@@ -425,6 +505,16 @@ def _ik_view(d: Decoded, layout: Layout) -> tuple[Array, Array, Array]:
 
 def _generates(s: Sized) -> bool:
     return s.parsed.req.method == "dmin"
+
+
+def _checked(checks: Checks) -> list[Sized]:
+    """The self-check's stretches, as transitions to make."""
+    return [c.sized for cs in checks.values() for c in cs]
+
+
+def _in_clip_frames(s: Sized) -> Sized:
+    """A generated transition's item as the interpolation makes it: in the clip's frames."""
+    return replace(s, n=s.clip_n)
 
 
 def _outputs(

@@ -18,6 +18,7 @@ from dmin.service.intake import Intake
 from dmin.service.prepare import Sized
 from dmin.service.runner import Job
 from dmin.service.schemas import Timing
+from dmin.service.selfcheck import Verdict
 from dmin.service.transition import group_by, moving_joints, response_arrays
 
 Array = np.ndarray
@@ -47,6 +48,7 @@ class Answer:
     joints: list[str]
     trajectory_joint: str
     ik_applied: bool
+    self_check: Verdict | None
     transition: Transition
     bvh: str | None
     timing_ms: dict[str, float] = field(default_factory=dict)
@@ -68,6 +70,7 @@ class Made:
     lrot: Array
     lpos: Array
     ik_applied: bool = False
+    check: Verdict | None = None  # the self-check's verdict, where it ran
 
     @property
     def job(self) -> Job:
@@ -127,11 +130,12 @@ class Respond:
         return Answer(
             frames=s.clip_n,
             frames_source=s.source,
-            method=p.req.method,
+            method=m.check.method if m.check is not None else p.req.method,
             fps=round(b.fps, 6),
             joints=list(names),
             trajectory_joint=names[root],
             ik_applied=m.ik_applied,
+            self_check=m.check,
             transition=Transition(
                 root_positions=np.ascontiguousarray(pos[:, 0]),
                 rotations=rot,

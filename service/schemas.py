@@ -155,6 +155,11 @@ class InterpolateRequest(BaseModel):
         None, description="known poses inside the transition (needs frames): the answer passes exactly through each"
     )
     root_path: RootPath | None = Field(None, description="a path for the trajectory joint to follow (needs frames)")
+    self_check: bool = Field(
+        True,
+        description="with method dmin: where both clips are long enough, fill two known gaps of the same length "
+        "inside them both ways and answer with slerp when it did better there (no keys or root path)",
+    )
 
 
 class Transition(BaseModel):
@@ -186,6 +191,14 @@ class Timing(BaseModel):
     total: float = 0.0
 
 
+class SelfCheck(BaseModel):
+    """What the self-check found on the two known gaps inside the clips (docs/service.md)."""
+
+    method: Literal["dmin", "slerp"] = Field(description="the method the answer used")
+    dmin_error: float = Field(description="the generator's mean joint-position error there, in the clip's units")
+    slerp_error: float = Field(description="the interpolation's, the same way")
+
+
 class InterpolateResponse(BaseModel):
     frames: int = Field(description="transition length n")
     frames_source: Literal["request", "ain"]
@@ -197,6 +210,9 @@ class InterpolateResponse(BaseModel):
         "(the first joint whose position channels move; Bandai: Hips)"
     )
     ik_applied: bool
+    self_check: SelfCheck | None = Field(
+        None, description="null: not run (method slerp, keys or a root path, clips too short, self_check false)"
+    )
     transition: Transition
     bvh: str | None = Field(None, description="with output bvh: the result in the before clip's skeleton")
     timing_ms: Timing

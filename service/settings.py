@@ -45,6 +45,10 @@ class Settings(BaseSettings):
     inplace_gate: bool = Field(
         True, description="transitions between two standing clips keep the legs on the interpolation (service.inplace)"
     )
+    self_check: bool = Field(
+        True,
+        description="method dmin checks the generator against slerp on known gaps inside long enough clips (service.selfcheck); false: never, whatever the request asks",
+    )
     batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")
     # Small enough that the two batcher workers alternate (one's Python work overlaps the other's
     # onnxruntime call), which serves more requests at concurrency 16 than larger batches do

@@ -59,6 +59,7 @@ class ServiceState:
             s.max_gap,
             on_stage=m.observe_stage,
             inplace=s.inplace_gate,
+            self_check=s.self_check,
         )
         self.batcher = Batcher(
             self.pipeline,

@@ -154,4 +154,7 @@ def engine(onnx_pair: tuple[Path, Path]) -> Iterator[Engine]:
 
 @pytest.fixture
 def pipeline(engine: Engine) -> Pipeline:
-    return Pipeline(engine)
+    """Without the self-check: the test exports' random weights lose every one of them, and the
+    tests of the generator's path would test the interpolation (tests/test_service_selfcheck.py
+    runs it with the shipped models)."""
+    return Pipeline(engine, self_check=False)

@@ -44,7 +44,8 @@ CMU = FIXTURES / "cmu" / "salsa_01_cut.bvh"
 @pytest.fixture(scope="module")
 def settings(onnx_pair: tuple[Path, Path]) -> Settings:
     """The service settings of the workers (one batch thread each, as ``dmin batch -j 2``)."""
-    return Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], batch_threads=1)
+    # The test exports' random weights lose every self-check: the rows are the generator's.
+    return Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], batch_threads=1, self_check=False)
 
 
 def _table(out: Path) -> list[dict[str, str]]:
@@ -264,7 +265,7 @@ def test_outputs_equal_post_interpolate(
     chunked = run_job(rows, tmp_path / "chunked", local_backend(settings, 1), chunk_size=4, progress=False)
     plain = run_job(no_ik, tmp_path / "no-ik", local_backend(settings, 1), chunk_size=4, progress=False)
     assert one.written == chunked.written == plain.written == 4
-    with TestClient(create_app(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1]))) as client:
+    with TestClient(create_app(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], self_check=False))) as client:
         wait_ready(client)
         for r in rows:
             assert r.before is not None and r.after is not None and r.frames is not None

@@ -212,7 +212,7 @@ def test_split_batch_is_the_same_batch(onnx_pair: tuple[Path, Path], request: py
     sizes: list[int] = []
     real = e._run_generator
     e._run_generator = lambda c, m: sizes.append(len(c)) or real(c, m)  # type: ignore[method-assign]
-    p = Pipeline(e)
+    p = Pipeline(e, self_check=False)  # the batches' sizes, without the stretches
     reqs = [_req(frames=n) for n in (5, 30, 45, 90)] * (SPLIT_BATCH // 4) + [_req(frames=7)]
     whole = p.interpolate_batch(reqs)
     assert sizes == [len(reqs)]
@@ -234,7 +234,7 @@ def test_pipelined_batch_is_the_same_batch(onnx_pair: tuple[Path, Path], request
     chunks: list[int] = []
     real = e.submit
     e.submit = lambda c, m: chunks.append(len(c)) or real(c, m)  # type: ignore[method-assign]
-    p = Pipeline(e)
+    p = Pipeline(e, self_check=False)  # the batches' sizes, without the stretches
     bad = BVHClip(bvh=WALK.replace("Frames:", "Frames: x", 1))
     kinds = [
         _req(frames=30, ik=False, output="bvh"),

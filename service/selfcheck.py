@@ -1,0 +1,101 @@
+"""The self-check: does the generator beat the interpolation on this pair of clips?
+
+A request usually sends more of each clip than the model reads. Where both clips are long
+enough, they hold two stretches of the request's gap length whose truth is known: one ending
+where the before clip's context begins (so that the request's before-context is its
+after-context), and one starting right after the after clip's context. The pipeline makes both
+exactly as it makes the request's own transition (the rig step, the generator, the still-pair
+blend, the IK, the way back onto the client's rig and rate) and interpolates them too. The
+request keeps the generator's transition unless the interpolation erred less on the two
+stretches together: on a kind of motion the network never learnt, the clips themselves say so
+(docs/benchmarks.md, "Held-out contents and data set").
+
+The error is the mean distance of the mapped joints' world positions to the truth on the
+client's skeleton (its units), over the stretch's frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from dmin.motion.clip import Motion
+from dmin.motion.fk_levels import joint_positions
+from dmin.service.intake import Clip
+from dmin.service.prepare import Fitted, Sized
+
+Array = np.ndarray
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """One known gap inside the clips: its own clips (each ``context`` frames) and its truth."""
+
+    before: Clip
+    after: Clip
+    truth: Motion
+
+
+@dataclass(eq=False)
+class Check:
+    """A stretch on its way through the pipeline: ``sized`` its transition."""
+
+    stretch: Stretch
+    sized: Sized
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The self-check's choice and the two methods' mean errors over the stretches (the
+    client's units)."""
+
+    method: str  # "dmin" or "slerp"
+    dmin_error: float
+    slerp_error: float
+
+
+def needed(context: int, n: int) -> int:
+    """Frames each clip must hold for stretches of ``n`` frames with contexts of ``context``."""
+    return 2 * context + n
+
+
+def stretches(before: Clip, after: Clip, context: int, n: int) -> list[Stretch] | None:
+    """The two stretches of ``n`` frames (clip frames, contexts of ``context`` frames), or None
+    when a clip is too short. ``before`` must hold its last :func:`needed` frames and ``after``
+    its first, as :meth:`Intake.extend` reads them."""
+    k = needed(context, n)
+    b, a = before.motion, after.motion
+    if b.num_frames < k or a.num_frames < k:
+        return None
+    e = b.num_frames
+    ending = Stretch(
+        _clip(b.slice(e - k, e - context - n)), _clip(b.slice(e - context, e)), b.slice(e - context - n, e - context)
+    )
+    starting = Stretch(_clip(a.slice(0, context)), _clip(a.slice(context + n, k)), a.slice(context, context + n))
+    return [ending, starting]
+
+
+def _clip(m: Motion) -> Clip:
+    return Clip(m, m.num_frames)
+
+
+def body_joints(f: Fitted) -> Array:
+    """The clip joints the model maps (the rest are carried and interpolated by both methods)."""
+    if f.rig is not None:
+        return np.flatnonzero(np.isin(np.arange(f.parsed.before.motion.num_joints), f.rig.plan.rig.clip_of))
+    return np.sort(np.asarray(f.match.order))
+
+
+def errors(candidates: list[tuple[Array, Array]], truth: Motion, joints: Array) -> Array:
+    """Mean world-position distance of ``joints`` to ``truth`` of each candidate transition
+    (n, J, 4), (n, J, 3), all on the truth's skeleton: (len(candidates),). One FK for all."""
+    lrot = np.stack([truth.lrot, *(r for r, _ in candidates)])
+    lpos = np.stack([truth.lpos, *(p for _, p in candidates)])
+    g = joint_positions(lrot, lpos, truth.parents, [int(j) for j in joints])  # (1 + K, n, len(joints), 3)
+    return np.linalg.norm(g[1:] - g[0], axis=-1).mean(axis=(-1, -2))
+
+
+def verdict(dmin: list[float], slerp: list[float]) -> Verdict:
+    """The method with the smaller error over the stretches; the generator on a tie."""
+    d, s = float(np.mean(dmin)), float(np.mean(slerp))
+    return Verdict("slerp" if s < d else "dmin", d, s)

@@ -1,0 +1,178 @@
+"""service.selfcheck: the stretches, the errors, the verdict, and the pipeline's use of them."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dmin.motion import quat
+from dmin.motion.bvh import parse_bvh, read_bvh, write_bvh
+from dmin.motion.clip import Motion
+from dmin.motion.kinematics import fk
+from dmin.service import selfcheck
+from dmin.service.engine import Engine
+from dmin.service.intake import Clip
+from dmin.service.pipeline import Pipeline
+from dmin.service.schemas import BVHClip, InterpolateRequest, Key
+
+ROOT = Path(__file__).resolve().parents[1]
+BANDAI = ROOT / "tests" / "fixtures" / "bandai"
+WALK, RUN = BANDAI / "dataset-2_walk_normal_010.bvh", BANDAI / "dataset-2_run_active_048.bvh"
+SALSA = ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh"
+SHIPPED = ROOT / "service" / "models"
+
+
+@pytest.fixture(scope="module")
+def pipeline() -> Iterator[Pipeline]:
+    """The shipped models: what the check finds depends on what the generator can do, which the
+    test exports' random weights cannot."""
+    with Engine(SHIPPED / "dmin-generator.onnx", SHIPPED / "dmin-ain.onnx") as e:
+        yield Pipeline(e)
+
+
+def _numbered(frames: int) -> Motion:
+    """A two-joint clip whose root x position is its frame number."""
+    lpos = np.zeros((frames, 2, 3))
+    lpos[:, 0, 0] = np.arange(frames)
+    lpos[:, 1] = [0.0, 1.0, 0.0]
+    lrot = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), (frames, 2, 4)).copy()
+    return Motion(["a", "b"], np.array([-1, 0]), np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), lrot, lpos, 1 / 30)
+
+
+def _frames(m: Motion) -> list[int]:
+    return [int(x) for x in m.lpos[:, 0, 0]]
+
+
+def test_stretches_end_at_the_before_context_and_start_after_the_after_context() -> None:
+    b, a = _numbered(40), _numbered(30)
+    a.lpos[:, 0, 0] += 100  # the after clip's frames are 100, 101, ...
+    ending, starting = selfcheck.stretches(Clip(b, 40), Clip(a, 30), 5, 7)  # type: ignore[misc]
+    # the before clip's last 5 frames (35-39) are the stretch's after-context, its gap 28-34
+    assert _frames(ending.before.motion) == list(range(23, 28))
+    assert _frames(ending.truth) == list(range(28, 35))
+    assert _frames(ending.after.motion) == list(range(35, 40))
+    # the after clip's first 5 frames are the stretch's before-context
+    assert _frames(starting.before.motion) == list(range(100, 105))
+    assert _frames(starting.truth) == list(range(105, 112))
+    assert _frames(starting.after.motion) == list(range(112, 117))
+    assert selfcheck.needed(5, 7) == 17
+
+
+def test_clips_too_short_for_the_stretches_have_none() -> None:
+    assert selfcheck.stretches(Clip(_numbered(16), 16), Clip(_numbered(40), 40), 5, 7) is None
+    assert selfcheck.stretches(Clip(_numbered(40), 40), Clip(_numbered(16), 16), 5, 7) is None
+    assert selfcheck.stretches(Clip(_numbered(17), 17), Clip(_numbered(17), 17), 5, 7) is not None
+
+
+def test_errors_batched_equal_one_fk_each() -> None:
+    m = read_bvh(WALK)
+    truth = m.slice(10, 25)
+    rng = np.random.default_rng(0)
+    cands = []
+    for k in range(3):
+        r = quat.normalize(truth.lrot + 0.05 * (k + 1) * rng.standard_normal(truth.lrot.shape))
+        cands.append((r, truth.lpos + k))
+    joints = np.array([0, 3, 7, 12])
+    got = selfcheck.errors(cands, truth, joints)
+    _, want = fk(truth.lrot, truth.lpos, truth.parents)
+    for k, (r, p) in enumerate(cands):
+        _, g = fk(r, p, truth.parents)
+        assert got[k] == pytest.approx(np.linalg.norm(g[:, joints] - want[:, joints], axis=-1).mean(), rel=1e-9)
+    assert selfcheck.errors([(truth.lrot, truth.lpos)], truth, joints)[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_verdict_takes_the_smaller_error_and_the_generator_on_a_tie() -> None:
+    assert selfcheck.verdict([1.0, 3.0], [2.0, 1.0]).method == "slerp"  # 2.0 against 1.5
+    assert selfcheck.verdict([1.0, 1.0], [2.0, 0.5]).method == "dmin"
+    v = selfcheck.verdict([1.0, 2.0], [1.0, 2.0])
+    assert (v.method, v.dmin_error, v.slerp_error) == ("dmin", 1.5, 1.5)
+
+
+def _geodesic(m: Motion, frames: int) -> Motion:
+    """A clip that turns every joint at a constant speed along the arc from ``m``'s first pose
+    through its 30th (three times that arc in all), its root moving 3 m in a straight line:
+    every gap inside it is exactly the interpolation of its ends."""
+    t = np.linspace(0.0, 3.0, frames)[:, None, None]
+    a, b = m.lrot[0], m.lrot[30]
+    lrot = quat.slerp(np.broadcast_to(a, (frames, *a.shape)), np.broadcast_to(b, (frames, *b.shape)), t)
+    lpos = m.lpos[0] + t * (m.lpos[30] - m.lpos[0])
+    lpos[:, 0, 2] += np.linspace(0.0, 300.0, frames)
+    return m.with_frames(lrot, lpos)
+
+
+def _same_rotations(a: object, b: object) -> None:
+    """The same rotations, each quaternion up to its sign (the clips were read for spans of
+    other lengths, whose quaternions are made continuous from another first frame)."""
+    dot = np.abs(np.sum(np.asarray(a) * np.asarray(b), axis=-1))
+    np.testing.assert_allclose(dot, 1.0, atol=1e-5)
+
+
+def _req(before: Motion | str, after: Motion | str, **kw: object) -> InterpolateRequest:
+    def clip(x: Motion | str) -> BVHClip:
+        return BVHClip(bvh=x if isinstance(x, str) else write_bvh(x))
+
+    return InterpolateRequest(before=clip(before), after=clip(after), **kw)  # type: ignore[arg-type]
+
+
+def test_a_pair_that_the_interpolation_fills_exactly_gets_the_interpolation(pipeline: Pipeline) -> None:
+    """Without the still-pair blend: its base fills a constant-speed motion exactly too."""
+    g = _geodesic(read_bvh(WALK), 200)
+    before, after = g.slice(0, 90), g.slice(120, 200)
+    assert pipeline.engine is not None
+    network = Pipeline(pipeline.engine, inplace=False)
+    resp = network.interpolate(_req(before, after, frames=30))
+    plain = network.interpolate(_req(before, after, frames=30, method="slerp"))
+    assert resp.self_check is not None
+    assert resp.method == "slerp" == resp.self_check.method
+    assert resp.self_check.slerp_error < 1e-3 < resp.self_check.dmin_error
+    assert not resp.ik_applied
+    _same_rotations(resp.transition.rotations, plain.transition.rotations)
+    np.testing.assert_array_equal(resp.transition.root_positions, plain.transition.root_positions)
+
+
+def test_where_the_generator_does_better_its_answer_is_unchanged(pipeline: Pipeline) -> None:
+    """Walk -> run: the network beats the interpolation on both stretches; the answer is the
+    unchecked request's, to onnxruntime's batch-size rounding."""
+    before, after = WALK.read_text(), RUN.read_text()
+    resp = pipeline.interpolate(_req(before, after, frames=30))
+    plain = pipeline.interpolate(_req(before, after, frames=30, self_check=False))
+    assert resp.self_check is not None and plain.self_check is None
+    assert resp.method == "dmin" and resp.self_check.dmin_error < resp.self_check.slerp_error
+    assert resp.ik_applied == plain.ik_applied
+    np.testing.assert_allclose(resp.transition.rotations, plain.transition.rotations, atol=1e-4)
+    assert "check" in resp.timing_ms
+
+
+def test_the_self_check_does_not_run_where_it_cannot_or_is_not_asked(pipeline: Pipeline) -> None:
+    walk, run = WALK.read_text(), RUN.read_text()
+    short = parse_bvh(walk).slice(0, 40)  # fewer than two contexts and the gap
+    assert pipeline.interpolate(_req(short, run, frames=30)).self_check is None
+    assert pipeline.interpolate(_req(walk, run, frames=30, method="slerp")).self_check is None
+    assert pipeline.interpolate(_req(walk, run, frames=30, self_check=False)).self_check is None
+    key = parse_bvh(walk)
+    keys = [Key(frame=10, rotations=key.lrot[5].tolist(), root_position=key.lpos[5, 0].tolist())]
+    assert pipeline.interpolate(_req(walk, run, frames=30, keys=keys)).self_check is None
+    off = Pipeline(pipeline.engine, self_check=False)
+    assert off.interpolate(_req(walk, run, frames=30)).self_check is None
+
+
+def test_the_ain_chosen_length_is_checked_too(pipeline: Pipeline) -> None:
+    resp = pipeline.interpolate(_req(WALK.read_text(), RUN.read_text()))
+    assert resp.frames_source == "ain"
+    shortest = min(read_bvh(WALK).num_frames, read_bvh(RUN).num_frames)
+    assert (resp.self_check is not None) == (selfcheck.needed(pipeline.context, resp.frames) <= shortest)
+
+
+def test_a_foreign_rig_at_60_fps_is_checked_in_its_own_frames(pipeline: Pipeline) -> None:
+    m = read_bvh(SALSA)
+    before, after = m.slice(0, 60), m.slice(80, 150)
+    resp = pipeline.interpolate(_req(before, after, frames=20))
+    assert resp.self_check is not None
+    assert resp.frames == 20 and np.asarray(resp.transition.rotations).shape == (20, m.num_joints, 4)
+    if resp.method == "slerp":
+        plain = pipeline.interpolate(_req(before, after, frames=20, method="slerp"))
+        _same_rotations(resp.transition.rotations, plain.transition.rotations)
+    # one frame short of the stretches (two contexts of 19 frames at 60 fps and the gap)
+    assert pipeline.interpolate(_req(m.slice(0, 57), after, frames=20)).self_check is None
