@@ -201,7 +201,7 @@ def unsupported_media_type(mt: str, allowed: str) -> APIError:
     return APIError(415, "unsupported_media_type", f"send {allowed}, {got}", {"allowed": allowed.split(" or ")})
 
 
-_FORM_FIELDS = ("frames", "method", "ik", "output", "include_context", "joint_map")
+_FORM_FIELDS = ("frames", "method", "ik", "output", "include_context", "joint_map", "self_check")
 _ASCII_COUNT = re.compile(r"[0-9]{1,12}\Z")
 MAX_FORM_FILES = 4
 MAX_FORM_FIELDS = 32

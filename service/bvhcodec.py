@@ -50,9 +50,10 @@ _MOTION = re.compile(r"^[ \t]*MOTION[ \t]*$", re.MULTILINE)
 _HEAD = re.compile(r"\n[ \t]*Frames[ \t]*:[ \t]*([0-9]+)[ \t]*\n[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S+)[ \t]*\n")
 
 
-# Which frames a request needs: None for all, ("last", k) or ("first", k) for k frames, and
-# ("last", k, fps) for as many frames as k frames at ``fps`` span (more for a faster clip).
-Keep = tuple[str, int] | tuple[str, int, float]
+# Which frames a request needs: None for all, ("last", k) or ("first", k) for k frames,
+# ("last", k, fps) for as many frames as k frames at ``fps`` span (more for a faster clip), and
+# ("last", k, fps, s) for the span of s such frames where the clip holds all of it, else k's.
+Keep = tuple[str, int] | tuple[str, int, float] | tuple[str, int, float, int]
 
 
 @dataclass(frozen=True)
@@ -279,17 +280,25 @@ class BVHCodec:
         )
 
 
-def keep_frames(keep: Keep, frame_time: float) -> int:
-    """How many of a clip's frames ``keep`` asks for (before the clip's length bounds it)."""
-    _, k, *rate = keep
-    if rate and frame_time > 0 and 1.0 / frame_time > rate[0]:
+def keep_frames(keep: Keep, frame_time: float, total: int | None = None) -> int:
+    """How many of a clip's frames ``keep`` asks for (before the clip's length bounds it);
+    ``total``: the clip's frames, which a keep with a longer span checks."""
+    k = _frames_at(keep[1], keep[2] if len(keep) > 2 else None, frame_time)  # type: ignore[misc]
+    if len(keep) > 3 and total is not None:
+        longer = _frames_at(keep[3], keep[2], frame_time)  # type: ignore[misc]
+        k = longer if total >= longer else k
+    return k
+
+
+def _frames_at(k: int, rate: float | None, frame_time: float) -> int:
+    if rate is not None and frame_time > 0 and 1.0 / frame_time > rate:
         # k frames at that rate span (k - 1) / rate seconds: as many of this clip's frames.
-        k = int(np.ceil((k - 1) / (rate[0] * frame_time) - 1e-3)) + 1
+        k = int(np.ceil((k - 1) / (rate * frame_time) - 1e-3)) + 1
     return max(k, 1)
 
 
 def _span(total: int, keep: Keep | None, frame_time: float) -> tuple[int, int]:
     if keep is None:
         return 0, total
-    k = min(keep_frames(keep, frame_time), total)
+    k = min(keep_frames(keep, frame_time, total), total)
     return (total - k, total) if keep[0] == "last" else (0, k)

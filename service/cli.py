@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from dmin.service.pipeline import Pipeline
+    from dmin.service.selfcheck import Verdict
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="transition length (default: the AIN chooses)")
     p.add_argument("--method", choices=("dmin", "slerp"), default="dmin")
     p.add_argument("--no-ik", dest="ik", action="store_false", help="skip the CCD leg fix")
+    p.add_argument("--no-self-check", dest="self_check", action="store_false",
+                   help="the generator's answer even where slerp did better on known gaps inside the clips")  # fmt: skip
     p.add_argument(
         "--include-context", action="store_true", help="write before + transition + after as one clip"
     )
@@ -307,6 +310,13 @@ def _fail(exc: Exception) -> int:
     raise exc
 
 
+def _checked(v: Verdict | None) -> str:
+    """What the self-check found, for the summary line."""
+    if v is None:
+        return ""
+    return f", self-check: dmin {v.dmin_error:.3g}, slerp {v.slerp_error:.3g}"
+
+
 def _interpolate(args: argparse.Namespace) -> int:
     from dmin.service.errors import APIError
     from dmin.service.schemas import BVHClip, InterpolateRequest
@@ -327,6 +337,7 @@ def _interpolate(args: argparse.Namespace) -> int:
                 joint_map=_joint_map(args.joint_map),
                 keys=_keys(args.keys, before_text),
                 root_path=_root_path(args.root_path),
+                self_check=args.self_check,
             )
         except ValidationError as exc:
             sys.stderr.write(f"dmin: {_validation_message(exc)}\n")
@@ -340,7 +351,7 @@ def _interpolate(args: argparse.Namespace) -> int:
         t = resp.timing_ms
         sys.stdout.write(
             f"{args.out}: {resp.frames} transition frames ({resp.frames_source}, {resp.method}"
-            f"{', IK' if resp.ik_applied else ''}) in {t['total']:.1f} ms\n"
+            f"{', IK' if resp.ik_applied else ''}{_checked(resp.self_check)}) in {t['total']:.1f} ms\n"
         )
         return 0
 

@@ -80,11 +80,13 @@ class Intake:
         # include_context repeats are the client's own frame lines (service.respond), and
         # converting every frame of two long clips would cost several times the whole request.
         # The context's span in seconds, at any frame rate; for a checked request the
-        # self-check's stretches too (reading the text again would cost more than converting them).
-        k = self.context
+        # self-check's stretches too where the clip holds the longest (reading a text again,
+        # :meth:`extend`, costs more than converting them; a clip too short for any is not).
+        c, fps = self.context, self.model_fps
         if req is not None and self.self_check and req.method == "dmin" and req.self_check and req.keys is None and req.root_path is None:
-            k = stretch_span(self.context, self.max_gap)
-        return ("last", k, self.model_fps), ("first", k, self.model_fps)
+            span = stretch_span(c, self.max_gap)
+            return ("last", c, fps, span), ("first", c, fps, span)
+        return ("last", c, fps), ("first", c, fps)
 
     def parse(
         self,

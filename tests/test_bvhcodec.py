@@ -5,6 +5,7 @@ new or cached), writing equals write_bvh's frames, and the service's BVH output 
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -97,3 +98,21 @@ def test_slerp_bvh_output_in_every_rotation_order(order: str) -> None:
     got = np.asarray(resp.transition.rotations)
     got = got / np.linalg.norm(got, axis=-1, keepdims=True)
     np.testing.assert_allclose(np.abs(np.sum(out.lrot[12:19] * got, axis=-1)), 1.0, atol=1e-9)
+
+
+def test_a_longer_keep_where_the_clip_holds_it() -> None:
+    """("last", k, fps, s): the span of s frames at fps where the clip has all of it, else k's."""
+    from dmin.service.bvhcodec import keep_frames
+
+    assert keep_frames(("last", 10, 30.0), 1 / 60) == 19  # 9 frames at 30 fps span 18 at 60
+    assert keep_frames(("last", 10, 30.0, 112), 1 / 60, total=300) == 223
+    assert keep_frames(("last", 10, 30.0, 112), 1 / 60, total=222) == 19
+    assert keep_frames(("first", 10, 30.0, 112), 1 / 24, total=112) == 112  # a slower clip: frames as they are
+    text = (Path(__file__).resolve().parents[1] / "service" / "examples" / "walk.bvh").read_text()  # 41 frames
+    codec = BVHCodec()
+    full = codec.read(text, BVHLimits())
+    for keep, want in ((("last", 10, 30.0, 30), 30), (("last", 10, 30.0, 42), 10), (("first", 5, 30.0, 41), 41)):
+        got = codec.read(text, BVHLimits(), keep).motion  # type: ignore[arg-type]
+        assert got.num_frames == want
+        lo = 0 if keep[0] == "first" else full.motion.num_frames - want
+        np.testing.assert_array_equal(got.lrot, full.motion.lrot[lo : lo + want])

@@ -193,6 +193,22 @@ def test_interpolate_clip_form(client: TestClient) -> None:
     assert "root_positions" in e["message"] or "rotations" in e["message"]
 
 
+def test_interpolate_reports_the_self_check(client: TestClient) -> None:
+    """A pair long enough to check says what the check found, in JSON and multipart; the
+    bundled 41-frame clips are too short for a 30-frame gap."""
+    walk = (ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_walk_normal_010.bvh").read_text()
+    run = (ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_run_active_048.bvh").read_text()
+    d = client.post("/interpolate", json={"before": {"bvh": walk}, "after": {"bvh": run}, "frames": 30}).json()
+    check = d["self_check"]
+    assert set(check) == {"method", "dmin_error", "slerp_error"} and check["method"] == d["method"]
+    assert (check["method"] == "slerp") == (check["slerp_error"] < check["dmin_error"])
+    assert d["ik_applied"] is (check["method"] == "dmin") and d["timing_ms"]["check"] > 0
+    assert client.post("/interpolate", json=BODY).json()["self_check"] is None
+    files = {"before": ("walk.bvh", walk), "after": ("run.bvh", run)}
+    off = client.post("/interpolate", files=files, data={"frames": "30", "self_check": "false"}).json()
+    assert off["self_check"] is None and off["method"] == "dmin"
+
+
 def test_interpolate_multipart(client: TestClient) -> None:
     files = {"before": ("walk.bvh", WALK), "after": ("wave.bvh", WAVE)}
     r = client.post("/interpolate", files=files, data={"frames": "15", "output": "bvh", "ik": "false"})

@@ -35,6 +35,12 @@ def test_interpolate(models: None, tmp_path: Path, capsys: pytest.CaptureFixture
     j, a = read_bvh(joined), read_bvh(WALK)
     assert j.num_frames > 82
     np.testing.assert_allclose(j.lpos[: a.num_frames], a.lpos, atol=1e-4)
+    # clips long enough for the self-check: the summary says what it found, unless it is off
+    walk, run = (ROOT / "tests" / "fixtures" / "bandai" / f for f in ("dataset-2_walk_normal_010.bvh", "dataset-2_run_active_048.bvh"))
+    assert main(["interpolate", str(walk), str(run), "-o", str(out), "--frames", "30"]) == 0
+    assert "self-check: dmin " in capsys.readouterr().out
+    assert main(["interpolate", str(walk), str(run), "-o", str(out), "--frames", "30", "--no-self-check"]) == 0
+    assert "self-check" not in capsys.readouterr().out
 
 
 def test_slerp_needs_no_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -176,3 +176,31 @@ def test_a_foreign_rig_at_60_fps_is_checked_in_its_own_frames(pipeline: Pipeline
         _same_rotations(resp.transition.rotations, plain.transition.rotations)
     # one frame short of the stretches (two contexts of 19 frames at 60 fps and the gap)
     assert pipeline.interpolate(_req(m.slice(0, 57), after, frames=20)).self_check is None
+
+
+def test_a_batch_checks_each_item_as_alone(pipeline: Pipeline) -> None:
+    """Items of one /interpolate/batch body (pipelined in chunks from 16 items) are checked and
+    answered as each would be alone."""
+    from dmin.service.pipeline import PIPELINE_MIN
+
+    walk, run = WALK.read_text(), RUN.read_text()
+    g = _geodesic(read_bvh(WALK), 200)
+    kinds = [
+        _req(walk, run, frames=30),
+        _req(run, walk, frames=15, ik=False),
+        _req(g.slice(0, 90), g.slice(120, 200), frames=20),
+        _req(parse_bvh(walk).slice(0, 40), run, frames=30),  # too short to check
+        _req(walk, run, frames=12, method="slerp"),
+    ]
+    reqs = (kinds * PIPELINE_MIN)[: PIPELINE_MIN + 2]
+    batch = pipeline.interpolate_batch(reqs, batch_request=True)
+    for req, got in zip(reqs, batch, strict=True):
+        alone = pipeline.interpolate(req)
+        assert not isinstance(got, Exception)
+        assert got.method == alone.method
+        assert (got.self_check is None) == (alone.self_check is None)
+        if got.self_check is not None and alone.self_check is not None:
+            assert got.self_check.method == alone.self_check.method
+            assert got.self_check.dmin_error == pytest.approx(alone.self_check.dmin_error, rel=1e-3)
+            assert got.self_check.slerp_error == pytest.approx(alone.self_check.slerp_error, rel=1e-6)
+        _same_rotations(got.transition.rotations, alone.transition.rotations)

@@ -46,6 +46,7 @@ _FORM_SCHEMA = {
         "output": {"type": "string", "enum": ["json", "bvh"], "default": "json"},
         "include_context": {"type": "boolean", "default": False},
         "joint_map": {"type": "string", "description": "JSON object {clip joint name: model joint name}"},
+        "self_check": {"type": "boolean", "default": True},
     },
 }
 
