@@ -33,12 +33,14 @@ def stats(values: list[float]) -> dict[str, float]:
 def run_benchmark(
     pipeline: Pipeline, runs: int, frames: list[int], ik: bool = True
 ) -> dict[str, dict[str, dict[str, float]]]:
-    """Per gap length: stats (ms) of each pipeline stage and of the whole call, BVH in and out."""
+    """Per gap length: stats (ms) of each pipeline stage and of the whole call, BVH in and out,
+    without the self-check (the bundled clips hold its stretches for short gaps only, which would
+    make one gap cost three transitions and the next one)."""
     before, after = example_pair()
     out: dict[str, dict[str, dict[str, float]]] = {}
     for n in frames:
         req = InterpolateRequest(
-            before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=n, ik=ik, output="bvh"
+            before=BVHClip(bvh=before), after=BVHClip(bvh=after), frames=n, ik=ik, output="bvh", self_check=False
         )
         pipeline.interpolate(req)  # not timed: first call at this gap length
         per_stage: dict[str, list[float]] = {}
