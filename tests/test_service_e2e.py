@@ -72,6 +72,17 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     assert r.status_code == 200, r.text
     d = r.json()
     rot = _check_transition(d, 30)
+    # The self-check ran where both clips hold two 10-frame contexts and the gap; the answer is
+    # the method it chose
+    assert (d["self_check"] is not None) == (min(a.num_frames, b.num_frames) >= 2 * 10 + 30)
+    run = (Path(__file__).resolve().parent / "fixtures" / "bandai" / "dataset-2_run_active_048.bvh").read_text()
+    checked = httpx.post(
+        server["base"] + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": run}, "frames": 30}, timeout=30
+    ).json()
+    for x in (d, checked):
+        if x["self_check"] is not None:
+            assert x["method"] == x["self_check"]["method"] and x["ik_applied"] == (x["method"] == "dmin")
+    assert checked["self_check"] is not None  # 240 and 60 frames
     # The keys are not repeated: the transition's first and last frames are new poses.
     assert _same_rotation(rot[0], a.lrot[-1]) > 1e-6 and _same_rotation(rot[-1], b.lrot[0]) > 1e-6
     out = parse_bvh(d["bvh"])
