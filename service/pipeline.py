@@ -227,15 +227,13 @@ class Pipeline:
             try:
                 ctx = self.intake.context_frames(p.before.motion.fps)
                 k = selfcheck.needed(ctx, s.clip_n)
-                if p.before.total < k or p.after.total < k:
-                    continue
-                b = self.intake.extend(p.before, p.req.before, "before", k)
-                a = self.intake.extend(p.after, p.req.after, "after", k)
+                b = self.intake.extend(p.before, p.req.before, "before", k) if p.before.total >= k else p.before
+                a = self.intake.extend(p.after, p.req.after, "after", k) if p.after.total >= k else p.after
                 st = selfcheck.stretches(b, a, ctx, s.clip_n)
             except Exception:  # the item goes unchecked, not failed
                 log.exception("self-check stretches of item %d", s.job.index)
                 continue
-            if st is not None:
+            if st:
                 found.append((s, st))
         req_of = {id(s): s.parsed.req.model_copy(update={"output": "json", "include_context": False}) for s, _ in found}
         parsed = [

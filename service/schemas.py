@@ -157,8 +157,8 @@ class InterpolateRequest(BaseModel):
     root_path: RootPath | None = Field(None, description="a path for the trajectory joint to follow (needs frames)")
     self_check: bool = Field(
         True,
-        description="with method dmin: where both clips are long enough, fill two known gaps of the same length "
-        "inside them both ways and answer with slerp when it did better there (no keys or root path)",
+        description="with method dmin: where a clip is long enough, fill a known gap of the same length "
+        "inside it both ways and answer with slerp when it did better there (no keys or root path)",
     )
 
 
@@ -192,11 +192,12 @@ class Timing(BaseModel):
 
 
 class SelfCheck(BaseModel):
-    """What the self-check found on the two known gaps inside the clips (docs/service.md)."""
+    """What the self-check found on the known gaps inside the clips (docs/service.md)."""
 
     method: Literal["dmin", "slerp"] = Field(description="the method the answer used")
     dmin_error: float = Field(description="the generator's mean joint-position error there, in the clip's units")
     slerp_error: float = Field(description="the interpolation's, the same way")
+    stretches: int = Field(description="the known gaps it was measured on: 2, or 1 where only one clip was long enough")
 
 
 class InterpolateResponse(BaseModel):
@@ -211,7 +212,7 @@ class InterpolateResponse(BaseModel):
     )
     ik_applied: bool
     self_check: SelfCheck | None = Field(
-        None, description="null: not run (method slerp, keys or a root path, clips too short, self_check false)"
+        None, description="null: not run (method slerp, keys or a root path, both clips too short, self_check false)"
     )
     transition: Transition
     bvh: str | None = Field(None, description="with output bvh: the result in the before clip's skeleton")

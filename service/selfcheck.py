@@ -1,13 +1,13 @@
 """The self-check: does the generator beat the interpolation on this pair of clips?
 
-A request usually sends more of each clip than the model reads. Where both clips are long
-enough, they hold two stretches of the request's gap length whose truth is known: one ending
-where the before clip's context begins (so that the request's before-context is its
-after-context), and one starting right after the after clip's context. The pipeline makes both
+A request usually sends more of each clip than the model reads. Where a clip is long enough, it
+holds a stretch of the request's gap length whose truth is known: in the before clip one ending
+where its context begins (so that the request's before-context is the stretch's
+after-context), in the after clip one starting right after its context. The pipeline makes both
 exactly as it makes the request's own transition (the rig step, the generator, the still-pair
 blend, the IK, the way back onto the client's rig and rate) and interpolates them too. The
-request keeps the generator's transition unless the interpolation erred less on the two
-stretches together: on a kind of motion the network never learnt, the clips themselves say so
+request keeps the generator's transition unless the interpolation erred less on the
+stretches (one or two) together: on a kind of motion the network never learnt, the clips themselves say so
 (docs/benchmarks.md, "Held-out contents and data set").
 
 The error is the mean distance of the mapped joints' world positions to the truth on the
@@ -52,6 +52,7 @@ class Verdict:
     method: str  # "dmin" or "slerp"
     dmin_error: float
     slerp_error: float
+    stretches: int
 
 
 def needed(context: int, n: int) -> int:
@@ -59,20 +60,20 @@ def needed(context: int, n: int) -> int:
     return 2 * context + n
 
 
-def stretches(before: Clip, after: Clip, context: int, n: int) -> list[Stretch] | None:
-    """The two stretches of ``n`` frames (clip frames, contexts of ``context`` frames), or None
-    when a clip is too short. ``before`` must hold its last :func:`needed` frames and ``after``
-    its first, as :meth:`Intake.extend` reads them."""
+def stretches(before: Clip, after: Clip, context: int, n: int) -> list[Stretch]:
+    """The stretches of ``n`` frames (clip frames, contexts of ``context`` frames) that the clips
+    hold: the one ending at the before clip's context where ``before`` has :func:`needed`
+    frames (its last, as :meth:`Intake.extend` reads them), the one starting after the after
+    clip's context where ``after`` has them (its first); none, one or both."""
     k = needed(context, n)
     b, a = before.motion, after.motion
-    if b.num_frames < k or a.num_frames < k:
-        return None
-    e = b.num_frames
-    ending = Stretch(
-        _clip(b.slice(e - k, e - context - n)), _clip(b.slice(e - context, e)), b.slice(e - context - n, e - context)
-    )
-    starting = Stretch(_clip(a.slice(0, context)), _clip(a.slice(context + n, k)), a.slice(context, context + n))
-    return [ending, starting]
+    out = []
+    if b.num_frames >= k:
+        e = b.num_frames
+        out.append(Stretch(_clip(b.slice(e - k, e - context - n)), _clip(b.slice(e - context, e)), b.slice(e - context - n, e - context)))
+    if a.num_frames >= k:
+        out.append(Stretch(_clip(a.slice(0, context)), _clip(a.slice(context + n, k)), a.slice(context, context + n)))
+    return out
 
 
 def _clip(m: Motion) -> Clip:
@@ -96,6 +97,6 @@ def errors(candidates: list[tuple[Array, Array]], truth: Motion, joints: Array) 
 
 
 def verdict(dmin: list[float], slerp: list[float]) -> Verdict:
-    """The method with the smaller error over the stretches; the generator on a tie."""
+    """The method with the smaller mean error over the stretches; the generator on a tie."""
     d, s = float(np.mean(dmin)), float(np.mean(slerp))
-    return Verdict("slerp" if s < d else "dmin", d, s)
+    return Verdict("slerp" if s < d else "dmin", d, s, len(dmin))

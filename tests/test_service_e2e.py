@@ -72,9 +72,9 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
     assert r.status_code == 200, r.text
     d = r.json()
     rot = _check_transition(d, 30)
-    # The self-check ran where both clips hold two 10-frame contexts and the gap; the answer is
-    # the method it chose
-    assert (d["self_check"] is not None) == (min(a.num_frames, b.num_frames) >= 2 * 10 + 30)
+    # The self-check ran where a clip holds two 10-frame contexts and the gap; the answer is the
+    # method it chose
+    assert (d["self_check"] is not None) == (max(a.num_frames, b.num_frames) >= 2 * 10 + 30)
     run = (Path(__file__).resolve().parent / "fixtures" / "bandai" / "dataset-2_run_active_048.bvh").read_text()
     checked = httpx.post(
         server["base"] + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": run}, "frames": 30}, timeout=30

@@ -48,7 +48,7 @@ def _frames(m: Motion) -> list[int]:
 def test_stretches_end_at_the_before_context_and_start_after_the_after_context() -> None:
     b, a = _numbered(40), _numbered(30)
     a.lpos[:, 0, 0] += 100  # the after clip's frames are 100, 101, ...
-    ending, starting = selfcheck.stretches(Clip(b, 40), Clip(a, 30), 5, 7)  # type: ignore[misc]
+    ending, starting = selfcheck.stretches(Clip(b, 40), Clip(a, 30), 5, 7)
     # the before clip's last 5 frames (35-39) are the stretch's after-context, its gap 28-34
     assert _frames(ending.before.motion) == list(range(23, 28))
     assert _frames(ending.truth) == list(range(28, 35))
@@ -60,10 +60,14 @@ def test_stretches_end_at_the_before_context_and_start_after_the_after_context()
     assert selfcheck.needed(5, 7) == 17
 
 
-def test_clips_too_short_for_the_stretches_have_none() -> None:
-    assert selfcheck.stretches(Clip(_numbered(16), 16), Clip(_numbered(40), 40), 5, 7) is None
-    assert selfcheck.stretches(Clip(_numbered(40), 40), Clip(_numbered(16), 16), 5, 7) is None
-    assert selfcheck.stretches(Clip(_numbered(17), 17), Clip(_numbered(17), 17), 5, 7) is not None
+def test_a_clip_too_short_has_no_stretch() -> None:
+    short, long = _numbered(16), _numbered(40)
+    (only,) = selfcheck.stretches(Clip(short, 16), Clip(long, 40), 5, 7)
+    assert _frames(only.truth) == list(range(5, 12))  # the after clip's
+    (only,) = selfcheck.stretches(Clip(long, 40), Clip(short, 16), 5, 7)
+    assert _frames(only.truth) == list(range(28, 35))  # the before clip's
+    assert selfcheck.stretches(Clip(short, 16), Clip(short, 16), 5, 7) == []
+    assert len(selfcheck.stretches(Clip(_numbered(17), 17), Clip(_numbered(17), 17), 5, 7)) == 2
 
 
 def test_errors_batched_equal_one_fk_each() -> None:
@@ -87,7 +91,8 @@ def test_verdict_takes_the_smaller_error_and_the_generator_on_a_tie() -> None:
     assert selfcheck.verdict([1.0, 3.0], [2.0, 1.0]).method == "slerp"  # 2.0 against 1.5
     assert selfcheck.verdict([1.0, 1.0], [2.0, 0.5]).method == "dmin"
     v = selfcheck.verdict([1.0, 2.0], [1.0, 2.0])
-    assert (v.method, v.dmin_error, v.slerp_error) == ("dmin", 1.5, 1.5)
+    assert (v.method, v.dmin_error, v.slerp_error, v.stretches) == ("dmin", 1.5, 1.5, 2)
+    assert selfcheck.verdict([3.0], [2.0]) == selfcheck.Verdict("slerp", 3.0, 2.0, 1)
 
 
 def _geodesic(m: Motion, frames: int) -> Motion:
@@ -148,7 +153,7 @@ def test_where_the_generator_does_better_its_answer_is_unchanged(pipeline: Pipel
 def test_the_self_check_does_not_run_where_it_cannot_or_is_not_asked(pipeline: Pipeline) -> None:
     walk, run = WALK.read_text(), RUN.read_text()
     short = parse_bvh(walk).slice(0, 40)  # fewer than two contexts and the gap
-    assert pipeline.interpolate(_req(short, run, frames=30)).self_check is None
+    assert pipeline.interpolate(_req(short, parse_bvh(run).slice(0, 49), frames=30)).self_check is None
     assert pipeline.interpolate(_req(walk, run, frames=30, method="slerp")).self_check is None
     assert pipeline.interpolate(_req(walk, run, frames=30, self_check=False)).self_check is None
     key = parse_bvh(walk)
@@ -158,11 +163,19 @@ def test_the_self_check_does_not_run_where_it_cannot_or_is_not_asked(pipeline: P
     assert off.interpolate(_req(walk, run, frames=30)).self_check is None
 
 
+def test_one_long_clip_is_checked_on_its_own_stretch(pipeline: Pipeline) -> None:
+    walk, run = WALK.read_text(), RUN.read_text()
+    short = parse_bvh(run).slice(0, 40)  # the after clip: fewer than two contexts and the gap
+    resp = pipeline.interpolate(_req(walk, short, frames=30))
+    assert resp.self_check is not None and resp.self_check.stretches == 1
+    assert resp.method == resp.self_check.method
+
+
 def test_the_ain_chosen_length_is_checked_too(pipeline: Pipeline) -> None:
     resp = pipeline.interpolate(_req(WALK.read_text(), RUN.read_text()))
     assert resp.frames_source == "ain"
-    shortest = min(read_bvh(WALK).num_frames, read_bvh(RUN).num_frames)
-    assert (resp.self_check is not None) == (selfcheck.needed(pipeline.context, resp.frames) <= shortest)
+    longest = max(read_bvh(WALK).num_frames, read_bvh(RUN).num_frames)
+    assert (resp.self_check is not None) == (selfcheck.needed(pipeline.context, resp.frames) <= longest)
 
 
 def test_a_foreign_rig_at_60_fps_is_checked_in_its_own_frames(pipeline: Pipeline) -> None:
@@ -174,8 +187,12 @@ def test_a_foreign_rig_at_60_fps_is_checked_in_its_own_frames(pipeline: Pipeline
     if resp.method == "slerp":
         plain = pipeline.interpolate(_req(before, after, frames=20, method="slerp"))
         _same_rotations(resp.transition.rotations, plain.transition.rotations)
-    # one frame short of the stretches (two contexts of 19 frames at 60 fps and the gap)
-    assert pipeline.interpolate(_req(m.slice(0, 57), after, frames=20)).self_check is None
+    assert resp.self_check.stretches == 2
+    # one frame short of a stretch (two contexts of 19 frames at 60 fps and the gap): the after
+    # clip's alone, then none
+    one = pipeline.interpolate(_req(m.slice(0, 57), after, frames=20)).self_check
+    assert one is not None and one.stretches == 1
+    assert pipeline.interpolate(_req(m.slice(0, 57), m.slice(80, 137), frames=20)).self_check is None
 
 
 def test_a_batch_checks_each_item_as_alone(pipeline: Pipeline) -> None:
