@@ -71,6 +71,9 @@ class Metrics:
         self.transitions = Counter(
             "dmin_transitions", "transitions generated", ["method", "frames_source"], registry=r
         )
+        self.self_checks = Counter(
+            "dmin_self_checks", "self-checked transitions by the method they answered with", ["method"], registry=r
+        )
         self.errors = Counter("dmin_errors", "error responses by code", ["code"], registry=r)
         self.micro_batch = Histogram(
             "dmin_micro_batch_size",

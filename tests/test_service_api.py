@@ -340,6 +340,21 @@ def test_metrics(client: TestClient) -> None:
     assert "dmin_http_request_duration_seconds_bucket" in text
     assert "dmin_generator_forward_seconds_bucket" in text
     assert 'route="/nope"' not in text  # unmatched paths share one label
+    walk = (ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_walk_normal_010.bvh").read_text()
+    before = _self_checks(text)
+    d = client.post("/interpolate", json={"before": {"bvh": walk}, "after": {"bvh": WAVE}, "frames": 30}).json()
+    after = _self_checks(client.get("/metrics").text)
+    assert d["self_check"] is not None
+    assert after[d["self_check"]["method"]] == before.get(d["self_check"]["method"], 0.0) + 1
+
+
+def _self_checks(text: str) -> dict[str, float]:
+    """dmin_self_checks_total by method, from the Prometheus text."""
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("dmin_self_checks_total{"):
+            out[line.split('"')[1]] = float(line.rsplit(" ", 1)[1])
+    return out
 
 
 def test_benchmark(client: TestClient) -> None:

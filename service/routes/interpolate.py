@@ -53,6 +53,8 @@ _FORM_SCHEMA = {
 
 def _count(state: Any, resp: Answer) -> None:
     state.metrics.transitions.labels(resp.method, resp.frames_source).inc()
+    if resp.self_check is not None:
+        state.metrics.self_checks.labels(resp.self_check.method).inc()
 
 
 @router.post(
