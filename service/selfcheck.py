@@ -3,12 +3,12 @@
 A request usually sends more of each clip than the model reads. Where a clip is long enough, it
 holds a stretch of the request's gap length whose truth is known: in the before clip one ending
 where its context begins (so that the request's before-context is the stretch's
-after-context), in the after clip one starting right after its context. The pipeline makes both
-exactly as it makes the request's own transition (the rig step, the generator, the still-pair
-blend, the IK, the way back onto the client's rig and rate) and interpolates them too. The
-request keeps the generator's transition unless the interpolation erred less on the
-stretches (one or two) together: on a kind of motion the network never learnt, the clips themselves say so
-(docs/benchmarks.md, "Held-out contents and data set").
+after-context), in the after clip one starting right after its context. The pipeline makes
+them exactly as it makes the request's own transition (the rig step, the generator, the
+still-pair blend, the IK, the way back onto the client's rig and rate) and interpolates them
+too. The request keeps the generator's transition unless the interpolation erred less on the
+stretches (one or two) together: on a kind of motion the network never learnt, the clips
+themselves say so (docs/benchmarks.md, "Held-out contents and data set").
 
 The error is the mean distance of the mapped joints' world positions to the truth on the
 client's skeleton (its units), over the stretch's frames.
@@ -56,7 +56,7 @@ class Verdict:
 
 
 def needed(context: int, n: int) -> int:
-    """Frames each clip must hold for stretches of ``n`` frames with contexts of ``context``."""
+    """Frames a clip must hold for its stretch of ``n`` frames with contexts of ``context``."""
     return 2 * context + n
 
 
