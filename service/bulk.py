@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 # The request fields a row may set in ``options`` (frames has its own column; the output is
 # always BVH, in the before clip's skeleton).
-OPTION_KEYS = frozenset({"method", "ik", "include_context", "joint_map"})
+OPTION_KEYS = frozenset({"method", "ik", "include_context", "joint_map", "self_check"})
 COLUMNS = ("before", "after", "frames", "options", "name")
 Pairs = Literal["all", "consecutive"]
 
@@ -80,6 +80,7 @@ class Outcome:
     ms: float = 0.0
     error: str | None = None
     worker: str = ""
+    self_check: str = ""  # the method the self-check chose, "" where it did not run
 
 
 def worker_settings(settings: Settings, batch_threads: int = 1) -> Settings:
@@ -343,6 +344,9 @@ class Worker:
                 out.append(Outcome(t.index, ms=ms, error=_error(r), worker=me))
             else:
                 out.append(
-                    Outcome(t.index, r.bvh, r.frames, r.frames_source, r.method, r.ik_applied, ms, worker=me)
+                    Outcome(
+                        t.index, r.bvh, r.frames, r.frames_source, r.method, r.ik_applied, ms, worker=me,
+                        self_check=r.self_check.method if r.self_check is not None else "",
+                    )  # fmt: skip
                 )
         return out

@@ -53,6 +53,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="write before + transition + after (rows without it)",
     )
     p.add_argument(
+        "--no-self-check",
+        dest="self_check",
+        action="store_false",
+        default=None,
+        help="the generator's answer even where slerp did better inside the clips (rows without self_check)",
+    )
+    p.add_argument(
         "-j",
         "--workers",
         dest="bulk_workers",
@@ -111,7 +118,9 @@ def _batch(args: argparse.Namespace) -> int:
         return 2
     defaults = {
         k: v
-        for k, v in (("method", args.method), ("ik", args.ik), ("include_context", args.include_context))
+        for k, v in (
+            ("method", args.method), ("ik", args.ik), ("include_context", args.include_context), ("self_check", args.self_check),
+        )  # fmt: skip
         if v is not None
     }
     rows = with_defaults(rows, args.frames, defaults)

@@ -45,6 +45,7 @@ FIELDS = (
     "frames_source",
     "method",
     "ik_applied",
+    "self_check",
     "ms",
     "worker",
     "error",
@@ -172,7 +173,7 @@ def _record(row: Row, status: str, out: Outcome | None = None, error: str | None
     )
     if out is not None and out.error is None:
         o = asdict(out)
-        rec.update({k: o[k] for k in ("frames", "frames_source", "method", "ik_applied")})
+        rec.update({k: o[k] for k in ("frames", "frames_source", "method", "ik_applied", "self_check")})
     if out is not None:
         rec["ms"] = round(out.ms, 3)
         rec["worker"] = out.worker or None

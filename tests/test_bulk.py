@@ -366,3 +366,21 @@ def test_ray_local_instance(tmp_path: Path, settings: Settings, local_ray: Any) 
     assert t[-1]["status"] == "error" and t[-1]["error"].startswith("skeleton_mismatch:")
     workers = _check_against(tmp_path / "out", rows[:-1], want)
     assert 1 <= len(workers) <= 2 and not any(w.endswith(f":{os.getpid()}") for w in workers)
+
+
+def test_the_self_check_column(tmp_path: Path, settings: Settings) -> None:
+    """With the self-check on (the service's default), results.csv says what it chose where it
+    ran; a row can turn it off."""
+    on = settings.model_copy(update={"self_check": True})
+    long_walk = FIXTURES / "bandai" / "dataset-2_walk_normal_010.bvh"  # 240 frames
+    rows = [
+        Row(0, long_walk, WAVE, 30, {}, "checked.bvh"),
+        Row(1, long_walk, WAVE, 30, {"self_check": False}, "off.bvh"),
+        Row(2, WALK, WAVE, 30, {}, "short.bvh"),  # 41 frames each: too short for a 30-frame gap
+    ]
+    s = run_job(rows, tmp_path / "out", local_backend(on, 1), chunk_size=4, progress=False)
+    assert s.written == 3
+    t = _table(tmp_path / "out")
+    assert t[0]["self_check"] in ("dmin", "slerp") and t[0]["method"] == t[0]["self_check"]
+    assert t[1]["self_check"] == "" and t[1]["method"] == "dmin"
+    assert t[2]["self_check"] == "" and t[2]["method"] == "dmin"
