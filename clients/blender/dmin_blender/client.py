@@ -10,6 +10,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import logging
+import math
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -18,6 +19,17 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 DEFAULT_URL = "http://127.0.0.1:8000"
+
+# How much of each clip a transition sends (without a BVH to write, which sends both whole): the
+# service reads the context around the gap (10 frames at 30 fps for the Bandai model) and, where
+# a clip holds them, the stretches of its self-check, two contexts and the gap (at most 3 s).
+SENT_SECONDS = 3.8
+MIN_SENT_FRAMES = 30
+
+
+def sent_frames(fps: float) -> int:
+    """Frames of each clip a transition sends, at ``fps``: enough for the self-check at every gap."""
+    return max(MIN_SENT_FRAMES, int(math.ceil(SENT_SECONDS * fps - 1e-3)) + 1)  # a BVH's 30.00003 fps is 30
 
 
 class ServiceError(Exception):

@@ -18,8 +18,7 @@ from .rig import Rig, RigError, Sampled
 
 log = logging.getLogger(__name__)
 
-# Without a BVH to write, the service reads only the context around the gap (10 frames for the
-# Bandai model); 30 leaves room for models with a longer context and keeps requests small.
+# The end of the Before action shown to POST /rig (a mapping is fitted on its last frame).
 CONTEXT_FRAMES = 30
 
 
@@ -200,8 +199,9 @@ class DMIN_OT_interpolate(bpy.types.Operator):
         bvh_path = bpy.path.abspath(props.bvh_path) if props.bvh_path.strip() else ""
         positions = [a or b for a, b in zip(before.sampled.has_loc, after.sampled.has_loc, strict=True)]
         nb = len(before.sampled.frames)
-        # A stitched BVH repeats both clips whole; otherwise the context around the gap is enough.
-        first, last = (0, None) if bvh_path else (max(0, nb - CONTEXT_FRAMES), CONTEXT_FRAMES)
+        # A stitched BVH repeats both clips whole; otherwise the frames the service reads are enough.
+        k = client.sent_frames(fps)
+        first, last = (0, None) if bvh_path else (max(0, nb - k), k)
         body = {
             "before": rig.to_clip(before.rig, before.sampled, fps, first, None, positions),
             "after": rig.to_clip(after.rig, after.sampled, fps, 0, last, positions),
