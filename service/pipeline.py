@@ -5,7 +5,9 @@ Stages, each timed in milliseconds (service.runner): ``parse`` (clips -> checked
 service.intake), ``prepare`` (skeleton match and the canonical context windows, batched,
 service.prepare), ``ain`` (gap length, when the request leaves it open), ``generator`` (one
 forward pass for all items), ``decode`` (canvas -> clip frame, service.transition), ``ik`` (CCD
-on the legs), ``output`` (the answer's arrays and BVH text, service.respond). The numpy stages
+on the legs), ``check`` (service.selfcheck: the stretches inside long clips, made beside the
+items in the same stages, and the choice between the generator and the interpolation),
+``output`` (the answer's arrays and BVH text, service.respond). The numpy stages
 run on the whole batch at once, grouped where shapes must agree: the per-call overhead of numpy
 on small arrays, not arithmetic, is what a single transition costs, so batching concurrent
 requests is what buys throughput. Results are those of :func:`motion.image.make_window` and
