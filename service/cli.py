@@ -314,7 +314,8 @@ def _checked(v: Verdict | None) -> str:
     """What the self-check found, for the summary line."""
     if v is None:
         return ""
-    return f", self-check: dmin {v.dmin_error:.3g}, slerp {v.slerp_error:.3g}"
+    base = f", base {v.base_error:.3g}" if v.base_error is not None else ""
+    return f", self-check: {v.method} (dmin {v.dmin_error:.3g}, slerp {v.slerp_error:.3g}{base})"
 
 
 def _interpolate(args: argparse.Namespace) -> int:

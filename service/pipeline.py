@@ -28,6 +28,7 @@ import numpy as np
 from dmin.motion.canonical import Rigid
 from dmin.motion.fk_levels import joint_positions
 from dmin.motion.image import CONTEXT, MAX_GAP, Layout
+from dmin.motion.interp import hermite
 from dmin.service import conditions, inplace, rigs, selfcheck
 from dmin.service.bvhcodec import BVHCodec
 from dmin.service.clips import BatchLedger, ClipLimits
@@ -332,12 +333,13 @@ class Pipeline:
         if self.inplace:
             stage("decode", decoded, self._gate)
         stage("ik", [d for d in decoded if d.sized.parsed.req.ik], self._ik)
-        stage("output", decoded, each(self._to_clip))
+        bases = self._bases(decoded, checks)
+        stage("output", decoded + list(bases.values()), each(self._to_clip))
         of_stretch = {id(s) for s in stretches}
         kept = [d for d in decoded if id(d.sized) not in of_stretch]
         if checks:
             by_sized = {id(d.sized): d for d in decoded if id(d.sized) in of_stretch}
-            kept = stage("check", kept, lambda todo: [self._choose(d, checks.get(id(d.sized)), by_sized) for d in todo])
+            kept = stage("check", kept, lambda todo: [self._choose(d, checks.get(id(d.sized)), by_sized, bases) for d in todo])
         done = sorted([*made, *kept], key=lambda m: m.job.index)
         answers = dict(stage("output", done, self._answers))
         for it in items:
@@ -381,21 +383,51 @@ class Pipeline:
             got.update((id(s), Decoded(s, lrot[k], lpos[k], legs=legs[k])) for k, s in enumerate(group))
         return [got[id(s)] for s in items]
 
-    def _choose(self, d: Decoded, checks: list[selfcheck.Check] | None, by_sized: dict[int, Decoded]) -> Made:
-        """service.selfcheck: ``d`` as it is, or the interpolation where it did better on the
-        item's stretches (``d`` unchecked where a stretch failed)."""
+    def _bases(self, decoded: list[Decoded], checks: Checks) -> dict[int, Decoded]:
+        """The generator's base between the keys (service.inplace's target, no IK), by id of
+        the Sized, for the checked still pairs (``leg_weight`` below 1 after ``_gate``) and
+        their stretches: the self-check's third candidate there."""
+        if not checks or self.engine is None:
+            return {}
+        still = [d for d in decoded if d.leg_weight < 1.0 and id(d.sized) in checks]
+        want = [d.sized for d in still] + [c.sized for d in still for c in checks[id(d.sized)]]
+        of = {id(d.sized): d for d in decoded}
+        out: dict[int, Decoded] = {}
+        for s in want:
+            d = of.get(id(s))
+            if d is None:  # a stretch that failed
+                continue
+            lrot, lpos = hermite(s.model.window.edges, s.n, self.engine.tangent_frames)
+            out[id(s)] = Decoded(s, lrot, lpos, legs=d.legs, leg_weight=0.0)
+        return out
+
+    def _choose(
+        self, d: Decoded, checks: list[selfcheck.Check] | None, by_sized: dict[int, Decoded], bases: dict[int, Decoded]
+    ) -> Made:
+        """service.selfcheck: ``d`` as it is, the interpolation or (a still pair) the base,
+        whichever did best on the item's stretches (``d`` unchecked where a stretch failed)."""
         if not checks or any(id(c.sized) not in by_sized for c in checks):
             return d
         joints = selfcheck.body_joints(d.sized.model)
+        base = bases.get(id(d.sized))
+        if base is not None and any(id(c.sized) not in bases for c in checks):
+            base = None
         errs = []
         for c in checks:
             got, lerp = by_sized[id(c.sized)], self._slerp(_in_clip_frames(c.sized))
-            errs.append(selfcheck.errors([(got.lrot, got.lpos), (lerp.lrot, lerp.lpos)], c.stretch.truth, joints))
-        v = selfcheck.verdict([float(e[0]) for e in errs], [float(e[1]) for e in errs])
-        if v.method == "dmin":
-            d.check = v
-            return d
-        out = self._slerp(_in_clip_frames(d.sized))
+            cands = [(got.lrot, got.lpos), (lerp.lrot, lerp.lpos)]
+            if base is not None:
+                b = bases[id(c.sized)]
+                cands.append((b.lrot, b.lpos))
+            errs.append(selfcheck.errors(cands, c.stretch.truth, joints))
+        v = selfcheck.verdict(
+            [float(e[0]) for e in errs], [float(e[1]) for e in errs], [float(e[2]) for e in errs] if base is not None else None
+        )
+        out: Made = d
+        if v.method == "slerp":
+            out = self._slerp(_in_clip_frames(d.sized))
+        elif v.method == "base" and base is not None:
+            out = base
         out.check = v
         return out
 

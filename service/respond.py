@@ -130,7 +130,7 @@ class Respond:
         return Answer(
             frames=s.clip_n,
             frames_source=s.source,
-            method=m.check.method if m.check is not None else p.req.method,
+            method="slerp" if m.check is not None and m.check.method == "slerp" else p.req.method,
             fps=round(b.fps, 6),
             joints=list(names),
             trajectory_joint=names[root],

@@ -194,9 +194,14 @@ class Timing(BaseModel):
 class SelfCheck(BaseModel):
     """What the self-check found on the known gaps inside the clips (docs/service.md)."""
 
-    method: Literal["dmin", "slerp"] = Field(description="the method the answer used")
+    method: Literal["dmin", "slerp", "base"] = Field(
+        description="what the answer is: the generator's, the interpolation's, or (a still pair) the generator's base"
+    )
     dmin_error: float = Field(description="the generator's mean joint-position error there, in the clip's units")
     slerp_error: float = Field(description="the interpolation's, the same way")
+    base_error: float | None = Field(
+        description="the base's, the same way; null where it was no candidate (a pair that moves)"
+    )
     stretches: int = Field(description="the known gaps it was measured on: 2, or 1 where only one clip was long enough")
 
 

@@ -10,6 +10,11 @@ too. The request keeps the generator's transition unless the interpolation erred
 stretches (one or two) together: on a kind of motion the network never learnt, the clips
 themselves say so (docs/benchmarks.md, "Held-out contents and data set").
 
+For a still pair (one whose legs the still-pair blend gave a share of the base,
+service.inplace), the generator's base between the keys is a third candidate: on standing idle
+it is what the network's answer was blended towards, and the interpolation is further from the
+capture than either.
+
 The error is the mean distance of the mapped joints' world positions to the truth on the
 client's skeleton (its units), over the stretch's frames.
 """
@@ -49,9 +54,10 @@ class Verdict:
     """The self-check's choice and the two methods' mean errors over the stretches (the
     client's units)."""
 
-    method: str  # "dmin" or "slerp"
+    method: str  # "dmin", "slerp" or "base"
     dmin_error: float
     slerp_error: float
+    base_error: float | None  # None: not a candidate (a pair that moves)
     stretches: int
 
 
@@ -96,7 +102,11 @@ def errors(candidates: list[tuple[Array, Array]], truth: Motion, joints: Array) 
     return np.linalg.norm(g[1:] - g[0], axis=-1).mean(axis=(-1, -2))
 
 
-def verdict(dmin: list[float], slerp: list[float]) -> Verdict:
-    """The method with the smaller mean error over the stretches; the generator on a tie."""
+def verdict(dmin: list[float], slerp: list[float], base: list[float] | None = None) -> Verdict:
+    """The candidate with the smallest mean error over the stretches; on a tie the generator,
+    then its base."""
     d, s = float(np.mean(dmin)), float(np.mean(slerp))
-    return Verdict("slerp" if s < d else "dmin", d, s, len(dmin))
+    b = float(np.mean(base)) if base is not None else None
+    errs = [("dmin", d), ("base", b if b is not None else np.inf), ("slerp", s)]
+    method = min(errs, key=lambda e: e[1])[0]  # min keeps the first of equal ones
+    return Verdict(method, d, s, b, len(dmin))

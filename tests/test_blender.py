@@ -299,12 +299,14 @@ def test_blender_nla_strips(blender_python: str, service: str, tmp_path: Path) -
     # Installed from its zip as an extension (Blender's own build tool validated the manifest).
     assert res["addon_module"] == "bl_ext.user_default.dmin_blender"
     ans = res["answer"]
-    assert ans["frames"] == 30 and ans["ik_applied"] == (ans["method"] == "dmin")
+    assert ans["frames"] == 30
     # The add-on sends 3.8 s of each clip (115 frames at 30 fps; the walk has 240, the wave 19),
     # enough for the service to check itself inside the walk at every gap.
     assert len(res["request"]["before"]["rotations"]) == _load("client").sent_frames(30.0) == 115
     assert len(res["request"]["after"]["rotations"]) == 19
     assert ans["self_check"] is not None and ans["self_check"]["stretches"] == 1
+    assert ans["method"] == ("slerp" if ans["self_check"]["method"] == "slerp" else "dmin")
+    assert ans["self_check"]["method"] == "dmin" or not ans["ik_applied"]
     _check(res, BEFORE, AFTER)
     # The panel draws every setting and both operators.
     for name in ("url", "dmin_token", "before_action", "after_action", "auto_gap", "frames", "method", "ik", "result",

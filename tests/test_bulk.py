@@ -381,6 +381,7 @@ def test_the_self_check_column(tmp_path: Path, settings: Settings) -> None:
     s = run_job(rows, tmp_path / "out", local_backend(on, 1), chunk_size=4, progress=False)
     assert s.written == 3
     t = _table(tmp_path / "out")
-    assert t[0]["self_check"] in ("dmin", "slerp") and t[0]["method"] == t[0]["self_check"]
+    assert t[0]["self_check"] in ("dmin", "slerp", "base")
+    assert t[0]["method"] == ("slerp" if t[0]["self_check"] == "slerp" else "dmin")
     assert t[1]["self_check"] == "" and t[1]["method"] == "dmin"
     assert t[2]["self_check"] == "" and t[2]["method"] == "dmin"

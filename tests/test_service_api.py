@@ -200,8 +200,8 @@ def test_interpolate_reports_the_self_check(client: TestClient) -> None:
     run = (ROOT / "tests" / "fixtures" / "bandai" / "dataset-2_run_active_048.bvh").read_text()
     d = client.post("/interpolate", json={"before": {"bvh": walk}, "after": {"bvh": run}, "frames": 30}).json()
     check = d["self_check"]
-    assert set(check) == {"method", "dmin_error", "slerp_error", "stretches"} and check["method"] == d["method"]
-    assert check["stretches"] == 2
+    assert set(check) == {"method", "dmin_error", "slerp_error", "base_error", "stretches"} and check["method"] == d["method"]
+    assert check["stretches"] == 2 and check["base_error"] is None  # a pair that moves
     assert (check["method"] == "slerp") == (check["slerp_error"] < check["dmin_error"])
     assert d["ik_applied"] is (check["method"] == "dmin") and d["timing_ms"]["check"] > 0
     assert client.post("/interpolate", json=BODY).json()["self_check"] is None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import re
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ def test_interpolate(models: None, tmp_path: Path, capsys: pytest.CaptureFixture
     # clips long enough for the self-check: the summary says what it found, unless it is off
     walk, run = (ROOT / "tests" / "fixtures" / "bandai" / f for f in ("dataset-2_walk_normal_010.bvh", "dataset-2_run_active_048.bvh"))
     assert main(["interpolate", str(walk), str(run), "-o", str(out), "--frames", "30"]) == 0
-    assert "self-check: dmin " in capsys.readouterr().out
+    assert re.search(r"self-check: (dmin|slerp) \(dmin [0-9.e+-]+, slerp [0-9.e+-]+\)", capsys.readouterr().out)
     assert main(["interpolate", str(walk), str(run), "-o", str(out), "--frames", "30", "--no-self-check"]) == 0
     assert "self-check" not in capsys.readouterr().out
 

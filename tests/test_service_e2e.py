@@ -80,8 +80,10 @@ def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
         server["base"] + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": run}, "frames": 30}, timeout=30
     ).json()
     for x in (d, checked):
-        if x["self_check"] is not None:
-            assert x["method"] == x["self_check"]["method"] and x["ik_applied"] == (x["method"] == "dmin")
+        c = x["self_check"]
+        if c is not None:  # the base of a still pair is the generator's method, without IK
+            assert x["method"] == ("slerp" if c["method"] == "slerp" else "dmin")
+            assert c["method"] == "dmin" or not x["ik_applied"]
     assert checked["self_check"] is not None  # 240 and 60 frames
     # The keys are not repeated: the transition's first and last frames are new poses.
     assert _same_rotation(rot[0], a.lrot[-1]) > 1e-6 and _same_rotation(rot[-1], b.lrot[0]) > 1e-6

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -91,8 +92,13 @@ def test_verdict_takes_the_smaller_error_and_the_generator_on_a_tie() -> None:
     assert selfcheck.verdict([1.0, 3.0], [2.0, 1.0]).method == "slerp"  # 2.0 against 1.5
     assert selfcheck.verdict([1.0, 1.0], [2.0, 0.5]).method == "dmin"
     v = selfcheck.verdict([1.0, 2.0], [1.0, 2.0])
-    assert (v.method, v.dmin_error, v.slerp_error, v.stretches) == ("dmin", 1.5, 1.5, 2)
-    assert selfcheck.verdict([3.0], [2.0]) == selfcheck.Verdict("slerp", 3.0, 2.0, 1)
+    assert (v.method, v.dmin_error, v.slerp_error, v.base_error, v.stretches) == ("dmin", 1.5, 1.5, None, 2)
+    assert selfcheck.verdict([3.0], [2.0]) == selfcheck.Verdict("slerp", 3.0, 2.0, None, 1)
+    # a still pair's base: a third candidate, preferred to the interpolation on a tie
+    assert selfcheck.verdict([3.0], [2.0], [1.0]) == selfcheck.Verdict("base", 3.0, 2.0, 1.0, 1)
+    assert selfcheck.verdict([3.0], [2.0], [2.0]).method == "base"
+    assert selfcheck.verdict([2.0], [2.0], [2.0]).method == "dmin"
+    assert selfcheck.verdict([1.0], [2.0], [0.5, 0.5][:1]).method == "base"
 
 
 def _geodesic(m: Motion, frames: int) -> Motion:
@@ -169,6 +175,38 @@ def test_one_long_clip_is_checked_on_its_own_stretch(pipeline: Pipeline) -> None
     resp = pipeline.interpolate(_req(walk, short, frames=30))
     assert resp.self_check is not None and resp.self_check.stretches == 1
     assert resp.method == resp.self_check.method
+
+
+IDLE = ROOT / "tests" / "fixtures" / "reactidle" / "001_acted_cut.bvh"
+
+
+def test_a_still_pair_has_the_base_as_a_third_candidate(pipeline: Pipeline) -> None:
+    m = read_bvh(IDLE)  # standing idle, 24 fps: the still-pair blend gives its legs to the base
+    resp = pipeline.interpolate(_req(m.slice(0, 40), m.slice(52, 96), frames=12))
+    assert resp.self_check is not None and resp.self_check.base_error is not None
+    assert resp.self_check.stretches == 2
+    moving = pipeline.interpolate(_req(WALK.read_text(), RUN.read_text(), frames=30)).self_check
+    assert moving is not None and moving.base_error is None
+
+
+def test_an_answer_of_the_base_is_the_still_pair_blend_s_base(pipeline: Pipeline, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the check takes the base, the answer is what the still-pair blend gives when it
+    gives the pair wholly to the base (without IK, as there): the same frames."""
+    import dmin.service.pipeline as pl
+
+    m = read_bvh(IDLE)
+    req = _req(m.slice(0, 40), m.slice(52, 96), frames=12)
+    real = selfcheck.verdict
+    monkeypatch.setattr(selfcheck, "verdict", lambda d, s, b=None: replace(real(d, s, b), method="base"))
+    got = pipeline.interpolate(req)
+    assert got.self_check is not None and got.self_check.method == "base"
+    assert got.method == "dmin" and not got.ik_applied
+    monkeypatch.undo()
+    monkeypatch.setattr(pl, "gate_weights", lambda ctx, n, lay, fps: (np.zeros(len(n)), np.zeros(len(n))))
+    want = Pipeline(pipeline.engine, self_check=False).interpolate(req)
+    assert not want.ik_applied
+    _same_rotations(got.transition.rotations, want.transition.rotations)
+    np.testing.assert_allclose(got.transition.root_positions, want.transition.root_positions, atol=1e-6)
 
 
 def test_the_ain_chosen_length_is_checked_too(pipeline: Pipeline) -> None:
