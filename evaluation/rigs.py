@@ -97,10 +97,11 @@ def evaluate_folder(
     batch: int = 16,
     context_s: float = CONTEXT_SECONDS,
 ) -> dict[str, dict[str, dict[str, float]]]:
-    """{gap seconds: {method: {l2p, skate, windows, checked, slerp}}} over the clips of
-    ``files``, for the service pipeline's 'dmin' (with IK as given) and 'slerp'; ``checked`` and
-    ``slerp``: how many of the windows the self-check ran on and how many it answered with the
-    interpolation (service.selfcheck: with contexts longer than the gap and two model contexts)."""
+    """{gap seconds: {method: {l2p, skate, windows, checked, slerp, base}}} over the clips of
+    ``files``, for the service pipeline's 'dmin' (with IK as given) and 'slerp'; ``checked``,
+    ``slerp`` and ``base``: how many of the windows the self-check ran on, and how many it
+    answered with the interpolation and with the base (service.selfcheck: with contexts longer
+    than the gap and two model contexts)."""
     from dmin.motion import rig
     from dmin.service import rigs
     from dmin.service.schemas import InterpolateRequest
@@ -115,7 +116,7 @@ def evaluate_folder(
         ws = [w for name, m in clips for w in windows(m, name, gap, context_s=context_s)]
         row: dict[str, dict[str, float]] = {}
         for method in ("dmin", "slerp"):
-            l2p, skate, steps, checked, fell_back = [], 0.0, 0.0, 0, 0
+            l2p, skate, steps, checked, fell_back, based = [], 0.0, 0.0, 0, 0, 0
             for k in tqdm(range(0, len(ws), batch), desc=f"{gap:g} s {method}", leave=False):
                 chunk = ws[k : k + batch]
                 reqs = [
@@ -141,6 +142,7 @@ def evaluate_folder(
                     if resp.self_check is not None:
                         checked += 1
                         fell_back += resp.self_check.method == "slerp"
+                        based += resp.self_check.method == "base"
                     l2p.append(e)
                     skate += s
                     steps += c
@@ -150,6 +152,7 @@ def evaluate_folder(
                 "windows": float(len(l2p)),
                 "checked": float(checked),
                 "slerp": float(fell_back),
+                "base": float(based),
             }
         row["ratio"] = {k: row["dmin"][k] / max(row["slerp"][k], 1e-12) for k in ("l2p", "skate")}
         out[f"{gap:g}"] = row
@@ -158,12 +161,12 @@ def evaluate_folder(
 
 
 def markdown(results: dict[str, dict[str, dict[str, float]]]) -> str:
-    lines = ["| gap (s) | windows | checked (slerp) | L2P Interp | L2P DMIN+IK | ratio | skate Interp | skate DMIN+IK |",
+    lines = ["| gap (s) | windows | checked (slerp, base) | L2P Interp | L2P DMIN+IK | ratio | skate Interp | skate DMIN+IK |",
              "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
     for gap, row in results.items():
         d, s = row["dmin"], row["slerp"]
         lines.append(
-            f"| {gap} | {int(d['windows'])} | {int(d.get('checked', 0))} ({int(d.get('slerp', 0))}) | {s['l2p']:.3f} | "
+            f"| {gap} | {int(d['windows'])} | {int(d.get('checked', 0))} ({int(d.get('slerp', 0))}, {int(d.get('base', 0))}) | {s['l2p']:.3f} | "
             f"{d['l2p']:.3f} | {row['ratio']['l2p']:.3f} | {s['skate']:.3f} | {d['skate']:.3f} |"
         )
     return "\n".join(lines)
