@@ -250,7 +250,9 @@ async function interpolate() {
     const how = resp.frames_source === "ain" ? "chosen by the AIN" : "requested";
     const nk = state.dmin.keys.length;
     const through = nk ? `, through ${nk} key${nk > 1 ? "s" : ""}` : "";
-    const check = resp.self_check && resp.self_check.method === "slerp" ? " (the self-check found it better than dmin in these clips)" : "";
+    const chose = resp.self_check ? resp.self_check.method : "dmin";
+    const check = chose === "slerp" ? " (the self-check found it better than dmin in these clips)"
+      : chose === "base" ? " (its base curve: the self-check found it better in these clips)" : "";
     status(`${resp.frames} transition frames (${how}), ${resp.method}${check}${resp.ik_applied ? " + IK" : ""}${through}, ` +
       `${resp.timing_ms.total.toFixed(0)} ms on the server.`, "ok");
     setupView(nBefore + Math.floor(resp.frames / 2));

@@ -283,8 +283,11 @@ class DMIN_OT_interpolate(bpy.types.Operator):
                 f.write(resp.get("bvh") or "")
         ms = 1000.0 * (time.perf_counter() - t0)
         extra = " + IK" if resp.get("ik_applied") else ""
-        if (resp.get("self_check") or {}).get("method") == "slerp":
+        chose = (resp.get("self_check") or {}).get("method")
+        if chose == "slerp":
             extra += " (the self-check found slerp better in these clips)"
+        elif chose == "base":
+            extra += " (its base curve: the self-check found it better in these clips)"
         if inner:
             extra += f", through {len(inner)} key{'s' if len(inner) > 1 else ''}"
         if path is not None:
