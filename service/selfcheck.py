@@ -51,7 +51,7 @@ class Check:
 
 @dataclass(frozen=True)
 class Verdict:
-    """The self-check's choice and the two methods' mean errors over the stretches (the
+    """The self-check's choice and each candidate's mean error over the stretches (the
     client's units)."""
 
     method: str  # "dmin", "slerp" or "base"
