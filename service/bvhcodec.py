@@ -283,11 +283,13 @@ class BVHCodec:
 def keep_frames(keep: Keep, frame_time: float, total: int | None = None) -> int:
     """How many of a clip's frames ``keep`` asks for (before the clip's length bounds it);
     ``total``: the clip's frames, which a keep with a longer span checks."""
-    k = _frames_at(keep[1], keep[2] if len(keep) > 2 else None, frame_time)  # type: ignore[misc]
-    if len(keep) > 3 and total is not None:
-        longer = _frames_at(keep[3], keep[2], frame_time)  # type: ignore[misc]
-        k = longer if total >= longer else k
-    return k
+    _, k, *more = keep
+    rate = float(more[0]) if more else None
+    frames = _frames_at(k, rate, frame_time)
+    if len(more) > 1 and total is not None:
+        longer = _frames_at(int(more[1]), rate, frame_time)
+        frames = longer if total >= longer else frames
+    return frames
 
 
 def _frames_at(k: int, rate: float | None, frame_time: float) -> int:

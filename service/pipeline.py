@@ -238,11 +238,9 @@ class Pipeline:
                 continue
             if st:
                 found.append((s, st))
-        req_of = {id(s): s.parsed.req.model_copy(update={"output": "json", "include_context": False}) for s, _ in found}
-        parsed = [
-            Parsed(Job(-1, t), req_of[id(s)].model_copy(update={"frames": s.clip_n}), x.before, x.after, None)
-            for s, st in found for x in st
-        ]  # fmt: skip
+        # A stretch is its own request: the item's options, its length, a plain JSON answer.
+        reqs = [s.parsed.req.model_copy(update={"frames": s.clip_n, "output": "json", "include_context": False}) for s, _ in found]
+        parsed = [Parsed(Job(-1, t), r, x.before, x.after, None) for r, (_, st) in zip(reqs, found, strict=True) for x in st]
         fits = self._fit(parsed) if parsed else []
         out: Checks = {}
         k = 0

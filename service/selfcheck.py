@@ -88,9 +88,8 @@ def _clip(m: Motion) -> Clip:
 
 def body_joints(f: Fitted) -> Array:
     """The clip joints the model maps (the rest are carried and interpolated by both methods)."""
-    if f.rig is not None:
-        return np.flatnonzero(np.isin(np.arange(f.parsed.before.motion.num_joints), f.rig.plan.rig.clip_of))
-    return np.sort(np.asarray(f.match.order))
+    clip_of = np.asarray(f.rig.plan.rig.clip_of if f.rig is not None else f.match.order)
+    return np.unique(clip_of[clip_of >= 0])
 
 
 def errors(candidates: list[tuple[Array, Array]], truth: Motion, joints: Array) -> Array:
