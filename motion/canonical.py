@@ -41,15 +41,15 @@ class Rigid:
         return quat.mul_vec(self.rot, points) + self.pos
 
 
-def facing(root: Array, hip_l: Array, hip_r: Array, yaw: float = 0.0) -> Rigid:
+def facing(root: Array, hip_l: Array, hip_r: Array, yaw: float | Array = 0.0) -> Rigid:
     """The transform to the canonical frame from world positions (..., 3) of the trajectory
     joint and the hips at the reference frame -> Rigid with rot (..., 4), pos (..., 3).
-    ``yaw`` (radians) turns the canonical frame further about the up axis."""
+    ``yaw`` (radians, scalar or (...,)) turns the canonical frame further about the up axis."""
     forward = np.cross(hip_l - hip_r, UP)
     forward[..., 1] = 0.0
     # Angle that takes forward onto +X about +Y: rotating (x, z) by +a about Y maps x->x cos a + z sin a.
     angle = np.arctan2(forward[..., 2], forward[..., 0])
-    if yaw:
+    if np.any(yaw):
         angle = angle + yaw
     rot = quat.from_angle_axis(angle, np.broadcast_to(UP, forward.shape))
     ground = root.copy()

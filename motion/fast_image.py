@@ -29,7 +29,7 @@ def _turn(lrot: Array, gpos: Array, xf: Rigid) -> tuple[Array, Array]:
 
 
 def canonical_rows(
-    lrot: Array, gpos: Array, layout: Layout, ref: int, gap: tuple[int, int] | None = None, yaw: float = 0.0
+    lrot: Array, gpos: Array, layout: Layout, ref: int, gap: tuple[int, int | Array] | None = None, yaw: float | Array = 0.0
 ) -> tuple[Array, Rigid]:
     """Frames of a window -> image rows in the canonical frame of frame ``ref``.
 
@@ -39,8 +39,8 @@ def canonical_rows(
     with w >= 0 at frame ``ref``, as :func:`dmin.motion.image.encode` makes them. ``gap``
     (start, stop): frames of a gap between the contexts (training's ground truth); the frames
     after it keep the signs that ``make_window`` gives them, unrolled straight from frame
-    start - 1 (it never sees the gap). ``yaw`` (radians) turns the canonical frame about the up
-    axis (training's heading jitter).
+    start - 1 (it never sees the gap); stop may be one per window (...,). ``yaw`` (radians,
+    scalar or (...,)) turns the canonical frame about the up axis (training's heading jitter).
     """
     cols = layout.image_joints
     g = gpos[..., ref, :, :]
@@ -49,8 +49,10 @@ def canonical_rows(
     q = quat.unroll(q, axis=-3)
     if gap is not None:
         s, e = gap
-        flip = np.sum(q[..., e, :, :] * q[..., s - 1, :, :], axis=-1) < 0.0  # (..., J)
-        q[..., e:, :, :] *= np.where(flip, -1.0, 1.0)[..., None, :, None]
+        stop = np.broadcast_to(np.asarray(e), q.shape[:-3])[..., None, None, None]
+        flip = np.sum(np.take_along_axis(q, stop, axis=-3) * q[..., s - 1 : s, :, :], axis=-1) < 0.0  # (..., 1, J)
+        after = np.arange(q.shape[-3])[:, None] >= stop[..., 0]  # (..., F, 1)
+        q = q * np.where(after & flip, -1.0, 1.0)[..., None]
     q = q * np.where(q[..., ref : ref + 1, :, :1] < 0.0, -1.0, 1.0)
     return rows(q, pos), xf
 

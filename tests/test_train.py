@@ -237,6 +237,90 @@ def test_losses_skip_absent_joints(cache):
         torch.testing.assert_close(full[k], masked_all[k], rtol=1e-5, atol=1e-6)
 
 
+def test_sampler_batch_is_its_windows_one_by_one(cache):
+    """WindowSampler.sample cuts its windows as one batch (cut_windows); the same seed drawing
+    them one at a time (window, each a batch of one) gives the same arrays, bit for bit, with
+    every augmentation on (speed, mirror, heading) and gaps of many lengths in one batch."""
+    from dmin.motion.dataset import load_cache
+    from dmin.training.data import Augment, WindowSampler
+
+    c = load_cache(cache)
+    layout = Layout.from_skeleton(c.names, c.parents, c.offsets)
+    for aug in (Augment(), Augment(mirror=True, speed_min=0.8, speed_max=1.25, yaw_deg=30.0)):
+        a, b = (WindowSampler(c.lrot, c.lpos, c.clip_start, c.clip_len, layout, seed=5, augment=aug) for _ in range(2))
+        gaps = np.array([1, 45, 7, a.max_gap, 30, 2])
+        batch = a.sample(len(gaps), gaps=gaps, plain=True)
+        ones = [b.window(int(n)) for n in gaps]
+        for k, name in enumerate(("motion", "target", "mask", "ref_lpos")):
+            np.testing.assert_array_equal(getattr(batch, name), np.stack([w[k] for w in ones]), err_msg=name)
+        np.testing.assert_array_equal(batch.present, np.stack([w[4] for w in ones]).astype(np.float32))
+
+
+def test_sampler_draws_are_generator_choice(multi_cache):
+    """The sampler's clip draw (a cumulative table per window length) is Generator.choice with
+    the plain probabilities: the same clips and start frames from the same seed, with source
+    weights, for lengths the clips hold and one that only the long ones do."""
+    from dmin.motion.dataset import load_cache
+    from dmin.training.train import _sampler
+
+    c = load_cache(multi_cache)
+    layout = Layout.from_skeleton(c.names, c.parents, c.offsets)
+    weights = {"a": 0.3, "b": 0.7}
+    s = _sampler(c, c.split >= 0, layout, seed=11, weights=weights)
+    rng = np.random.default_rng(11)
+    w = np.array([weights[n] for n in c.sources])
+    for length in (21, 60, 21, int(c.clip_len.max()), 60):
+        room = np.maximum(s.lengths - length + 1, 0)
+        per = np.bincount(s.source, weights=room, minlength=len(w))
+        ws = np.where(per > 0, w, 0.0)
+        p = room / np.maximum(per[s.source], 1.0) * (ws / ws.sum())[s.source]
+        for _ in range(20):
+            i = rng.choice(len(room), p=p / p.sum())
+            assert s._pick(length) == (int(i), int(s.starts[i] + rng.integers(0, room[i])))
+    with pytest.raises(ValueError, match="long enough"):
+        s._pick(int(c.clip_len.max()) + 1)
+
+
+def test_losses_fk_of_the_gap_rows_is_the_whole_canvas(cache):
+    """reconstruction_losses runs its FK on the gap rows only; the global-rotation and
+    position terms, and their gradients, are those of FK over every canvas row (the plain
+    version, written out here), with and without absent joints."""
+    from dmin.motion.dataset import load_cache
+    from dmin.training.data import WindowSampler
+    from dmin.training.losses import LossWeights, fk_image, reconstruction_losses
+
+    c = load_cache(cache)
+    layout = Layout.from_skeleton(c.names, c.parents, c.offsets)
+    present = np.ones((4, 22), dtype=bool)
+    present[1, [c.names.index("Toes_L"), c.names.index("Hand_R")]] = False
+    s = WindowSampler(c.lrot, c.lpos, c.clip_start, c.clip_len, layout, seed=2, present=present)
+    b = s.sample(5, gaps=np.array([1, 30, 12, 5, 44]))
+    gen = torch.Generator().manual_seed(1)
+    target = torch.from_numpy(b.target).double()
+    gap = torch.from_numpy(b.mask[..., 0]).double()
+    ref = torch.from_numpy(b.ref_lpos).double()
+    pos_std = torch.rand(22, 3, generator=gen, dtype=torch.float64) * 10 + 1
+    for pres in (None, torch.from_numpy(b.present).double()):
+        cols = None if pres is None else torch.from_numpy(b.cols).double()
+        out = (target + 0.05 * torch.randn(target.shape, generator=gen, dtype=torch.float64)).requires_grad_(True)
+        terms = reconstruction_losses(out, out, target, target, gap, ref, layout.parents, layout.root, pos_std, LossWeights(), pres, cols)
+        grot_p, gpos_p = fk_image(out, ref, layout.parents, layout.root)
+        grot_t, gpos_t = fk_image(target, ref, layout.parents, layout.root)
+        gj = gap[:, :, None] * (torch.ones(5, 22, dtype=torch.float64) if pres is None else pres)[:, None, :]
+        plain = {
+            "grot": ((grot_p - grot_t).abs() * gj[..., None, None]).sum() / (gj.sum() * 9),
+            "pos": (((gpos_p - gpos_t) / pos_std).abs() * gj[..., None]).sum() / (gj.sum() * 3),
+        }
+        for k, v in plain.items():
+            torch.testing.assert_close(terms[k], v, rtol=1e-12, atol=1e-12)
+            (g_fast,) = torch.autograd.grad(terms[k], out, retain_graph=True)
+            (g_plain,) = torch.autograd.grad(v, out, retain_graph=True)
+            torch.testing.assert_close(g_fast, g_plain, rtol=1e-10, atol=1e-12)
+    # A batch without gap rows (every row a key) gives zero terms, not an error.
+    none = reconstruction_losses(target, target, target, target, torch.zeros_like(gap), ref, layout.parents, layout.root, pos_std, LossWeights())
+    assert float(none["grot"]) == 0.0 and float(none["pos"]) == 0.0
+
+
 def test_train_several_sources_weights_augment_heldout(multi_cache, tmp_path):
     from dmin.training.data import Augment
 

@@ -1,7 +1,7 @@
 """Training windows cut from the dataset cache, built by the service's window builder.
 
 A window is ``context`` frames, a gap of n frames and ``context`` frames, canonicalised at the
-last frame before the gap (:func:`cut_window`). The sampler draws clips in proportion to the
+last frame before the gap (:func:`cut_windows`). The sampler draws clips in proportion to the
 number of windows they hold, so long takes are not under-sampled; with source weights, it first
 draws a source with its given probability, then a clip of that source in proportion to its
 windows. Each window carries its clip's ``present`` mask (which joints are real,
@@ -116,29 +116,46 @@ def gap_lengths(rng: np.random.Generator, size: int, max_gap: int, short: int = 
     return np.where(rng.random(size) < p_short, n_short, n_long)
 
 
+def cut_windows(
+    lrot: Array, lpos: Array, gpos: Array, ns: Array, layout: Layout, yaws: Array | None = None
+) -> tuple[Array, Array, Array, Array]:
+    """A batch of windows at once: window i is frames [0, 2C + ns[i]) of row i.
+
+    lrot (B, F, J, 4), lpos (B, F, J, 3), gpos (B, F, J, 3): local rotations, local and world
+    positions, F >= 2C + max(ns) (frames past a window's end are ignored); ns (B,) the gaps;
+    yaws (B,) radians (the heading jitter; default none) -> (motion canvases (B, T, D), target
+    canvases (B, T, D), masks (B, T, 3), ref_lpos (B, J, 3)). Each canvas is the service's
+    (:func:`dmin.motion.fast_image.canonical_rows`, equal to
+    :func:`dmin.motion.image.make_window`); the target's gap rows are the real frames in that
+    window's frame. One canonicalisation for the batch: window by window, it was most of a
+    training step's sampling.
+    """
+    c = layout.context
+    ns = np.asarray(ns, dtype=np.int64)
+    g = gpos[:, :, layout.image_joints].astype(np.float64)
+    yaw = 0.0 if yaws is None else np.asarray(yaws, dtype=np.float64)
+    img, xf = canonical_rows(lrot, g, layout, c - 1, gap=(c, c + ns), yaw=yaw)
+    B = len(ns)
+    canvas = np.empty((B, layout.canvas, img.shape[-1]), dtype=np.float32)
+    mask = np.empty((B, layout.canvas, 3), dtype=np.float32)
+    target = np.empty_like(canvas)
+    for i, n in enumerate(ns):
+        canvas[i], mask[i], (s, e) = place(img[i, :c], img[i, c + n : 2 * c + n], int(n), layout.canvas)
+        target[i] = canvas[i]
+        target[i, s:e] = img[i, c : c + n]
+    ref_lpos = apply(lrot[:, c - 1 : c], lpos[:, c - 1 : c].astype(np.float64), xf)[1][:, 0]
+    return canvas, target, mask, ref_lpos
+
+
 def cut_window(
     lrot: Array, lpos: Array, gpos: Array, start: int, n: int, layout: Layout, yaw: float = 0.0
 ) -> tuple[Array, Array, Array, Array]:
-    """Frames [start, start + 2C + n) -> (motion canvas (T, D), target canvas (T, D), mask
-    (T, 3), ref_lpos (J, 3)).
-
-    lrot (N, J, 4), lpos (N, J, 3), gpos (N, J, 3): local rotations, local and world positions
-    of all frames (the sampler's FK, done once). The canvas is the service's
-    (:func:`dmin.motion.fast_image.canonical_rows`, equal to
-    :func:`dmin.motion.image.make_window`); the target's gap rows are the real frames in that
-    window's frame. ``yaw`` (radians) turns the canonical window about the up axis (the
-    heading-jitter augmentation).
-    """
-    c = layout.context
-    stop = start + 2 * c + n
-    g = gpos[start:stop][:, layout.image_joints].astype(np.float64)
-    img, xf = canonical_rows(lrot[start:stop], g, layout, c - 1, gap=(c, c + n), yaw=yaw)
-    canvas, mask, (s, e) = place(img[:c], img[c + n :], n, layout.canvas)
-    target = canvas.copy()
-    target[s:e] = img[c : c + n]
-    r = start + c - 1
-    ref_lpos = apply(lrot[r : r + 1], lpos[r : r + 1].astype(np.float64), xf)[1][0]
-    return canvas, target, mask, ref_lpos
+    """One window, frames [start, start + 2C + n) of lrot (N, J, 4), lpos (N, J, 3), gpos
+    (N, J, 3) -> (motion canvas (T, D), target canvas (T, D), mask (T, 3), ref_lpos (J, 3)):
+    :func:`cut_windows` of one."""
+    stop = start + 2 * layout.context + n
+    out = cut_windows(lrot[None, start:stop], lpos[None, start:stop], gpos[None, start:stop], np.array([n]), layout, np.array([yaw]))
+    return out[0][0], out[1][0], out[2][0], out[3][0]
 
 
 class WindowSampler:
@@ -175,6 +192,7 @@ class WindowSampler:
         self.source = np.zeros(C, dtype=np.int64) if source is None else np.asarray(source, dtype=np.int64)
         self.source_weights = None if source_weights is None else np.asarray(source_weights, dtype=np.float64)
         self.augment = augment or Augment()
+        self._cdfs: dict[int, tuple[Array, Array]] = {}
         self.gpos = np.empty(lpos.shape, dtype=np.float32)
         for a in range(0, len(lrot), 65536):
             self.gpos[a : a + 65536] = fk(lrot[a : a + 65536].astype(np.float64), lpos[a : a + 65536].astype(np.float64), layout.parents)[1]
@@ -184,8 +202,12 @@ class WindowSampler:
             sample = frames[:: max(1, len(frames) // 4096)]
             self.mirror = Mirror.fit(layout.names, layout.parents, np.asarray(layout.offsets), sample, layout.root)
 
-    def _pick(self, length: int) -> tuple[int, int]:
-        """(clip index, absolute start frame) of ``length`` frames of a random clip."""
+    def _cdf(self, length: int) -> tuple[Array, Array]:
+        """(room (C,): start frames of each clip for ``length`` frames, the cumulative
+        probability (C,) of drawing each clip), memoised per length."""
+        hit = self._cdfs.get(length)
+        if hit is not None:
+            return hit
         room = np.maximum(self.lengths - length + 1, 0)
         if room.sum() == 0:
             raise ValueError(f"no clip is long enough for {length} frames")
@@ -198,8 +220,18 @@ class WindowSampler:
                 raise ValueError(f"no weighted source has a clip of {length} frames")
             p = room / np.maximum(per[self.source], 1.0) * (w / w.sum())[self.source]
             p = p / p.sum()
-        i = self.rng.choice(len(room), p=p)
-        return int(i), int(self.starts[i] + self.rng.integers(0, room[i]))
+        # What Generator.choice(C, p=p) computes on every call; the draw below is its own.
+        cdf = p.cumsum()
+        cdf /= cdf[-1]
+        self._cdfs[length] = (room, cdf)
+        return room, cdf
+
+    def _pick(self, length: int) -> tuple[int, int]:
+        """(clip index, absolute start frame) of ``length`` frames of a random clip."""
+        room, cdf = self._cdf(length)
+        # The same draw as self.rng.choice(len(room), p=p), without re-checking p every time.
+        i = int(cdf.searchsorted(self.rng.random(), side="right"))
+        return i, int(self.starts[i] + self.rng.integers(0, room[i]))
 
     def draw(self, n: int) -> tuple[int, int]:
         """A clip start frame (absolute) for a window of gap n (no augmentation)."""
@@ -240,12 +272,32 @@ class WindowSampler:
             present = present[self.mirror.swap]
         return lrot, lpos, gpos, start, present
 
+    def windows(self, gaps: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """Training windows of gaps (B,): (canvases (B, T, D), targets (B, T, D), masks
+        (B, T, 3), ref_lpos (B, J, 3), present (B, J)). The random draws are made window by
+        window (its frames, then its heading); the windows are then cut as one batch."""
+        aug, c = self.augment, self.layout.context
+        B, J = len(gaps), self.layout.num_joints
+        F = 2 * c + int(np.max(gaps))
+        lrot = np.empty((B, F, J, 4), dtype=np.float64)
+        lpos = np.empty((B, F, J, 3), dtype=np.float64)
+        gpos = np.empty((B, F, J, 3), dtype=np.float64)
+        present = np.empty((B, J), dtype=bool)
+        yaws = np.zeros(B)
+        for i, n in enumerate(gaps):
+            r, p, g, start, present[i] = self.frames(int(n))
+            need = 2 * c + int(n)
+            for dst, src in ((lrot, r), (lpos, p), (gpos, g)):
+                dst[i, :need] = src[start : start + need]
+                dst[i, need:] = src[start + need - 1]  # past the window: ignored, kept finite
+            if aug.yaw_deg > 0:
+                yaws[i] = np.deg2rad(self.rng.uniform(-aug.yaw_deg, aug.yaw_deg))
+        return (*cut_windows(lrot, lpos, gpos, np.asarray(gaps), self.layout, yaws), present)
+
     def window(self, n: int) -> tuple[Array, Array, Array, Array, Array]:
         """One training window of gap n: (canvas, target, mask, ref_lpos, present (J,))."""
-        lrot, lpos, gpos, start, present = self.frames(n)
-        aug = self.augment
-        yaw = float(np.deg2rad(self.rng.uniform(-aug.yaw_deg, aug.yaw_deg))) if aug.yaw_deg > 0 else 0.0
-        return (*cut_window(lrot, lpos, gpos, start, n, self.layout, yaw), present)
+        canvas, target, mask, ref_lpos, present = self.windows(np.array([n]))
+        return canvas[0], target[0], mask[0], ref_lpos[0], present[0]
 
     def sample(self, batch: int, gaps: Array | None = None, plain: bool = False) -> Batch:
         """``batch`` windows (gaps drawn unless given), conditioned (:class:`Conditioning`)
@@ -253,8 +305,7 @@ class WindowSampler:
         if gaps is None:
             top = self.max_gap
             gaps = gap_lengths(self.rng, batch, top, short=min(45, top))
-        items = [self.window(int(n)) for n in gaps]
-        motion, target, mask, ref, present = (np.stack(x) for x in zip(*items, strict=True))
+        motion, target, mask, ref, present = self.windows(np.asarray(gaps))
         cond = self.conditioning
         if cond is not None and cond.on and not plain:
             for i, n in enumerate(gaps):

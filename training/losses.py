@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from dmin.training.boxfilter import box_mean
 from torch import Tensor
 
 
@@ -117,7 +118,7 @@ def ssim_loss(
     (B, D) (default all). a, b (B, T, D) normalised images; c1, c2 play SSIM's (K L)^2 for
     z-scored data."""
     x, y = a.transpose(1, 2), b.transpose(1, 2)  # (B, D, T)
-    pool = lambda t: F.avg_pool1d(t, window, stride=1, padding=window // 2, count_include_pad=False)  # noqa: E731
+    pool = lambda t: box_mean(t, window)  # noqa: E731
     mx, my = pool(x), pool(y)
     vx = pool(x * x) - mx * mx
     vy = pool(y * y) - my * my
@@ -167,16 +168,19 @@ def reconstruction_losses(
     rows = seam[:, 1:] * seam[:, :-1]
     terms["smooth"] = (dq * rows).sum() / rows.sum().clamp_min(1.0)
     terms["ssim"] = ssim_loss(out_z, target_z, gap, cols=cols)
-    grot_p, gpos_p = fk_image(out, ref_lpos, parents, root)
+    # FK of the gap rows alone: the terms below read no other row, and most of a batch's
+    # canvas rows are context and padding. Each row is a batch item of one frame.
+    B, T, D = out.shape
+    flat = torch.nonzero(gap.reshape(-1)).squeeze(1)  # (N,) the gap rows of the flattened batch
+    item = torch.div(flat, T, rounding_mode="floor")
+    g_rows = gap.reshape(-1).index_select(0, flat)  # (N,)
+    ref_rows = ref_lpos.index_select(0, item)  # (N, J, 3)
+    grot_p, gpos_p = fk_image(out.reshape(B * T, D).index_select(0, flat)[:, None], ref_rows, parents, root)
     with torch.no_grad():
-        grot_t, gpos_t = fk_image(target, ref_lpos, parents, root)
-    g4 = gap[..., None, None]
-    if present is None:
-        terms["grot"] = ((grot_p - grot_t).abs() * gap[..., None, None, None]).sum() / (g4.sum() * J * 9).clamp_min(1.0)
-        terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * g4).sum() / (g4.sum() * J * 3).clamp_min(1.0)
-    else:
-        gj = gap[:, :, None] * present[:, None, :]  # (B, T, J): gap rows x real joints
-        terms["grot"] = ((grot_p - grot_t).abs() * gj[..., None, None]).sum() / (gj.sum() * 9).clamp_min(1.0)
-        terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * gj[..., None]).sum() / (gj.sum() * 3).clamp_min(1.0)
+        grot_t, gpos_t = fk_image(target.reshape(B * T, D).index_select(0, flat)[:, None], ref_rows, parents, root)
+    # (N, 1, J): gap rows x real joints
+    gj = (g_rows[:, None] if present is None else g_rows[:, None] * present.index_select(0, item))[:, None].expand(-1, 1, J)
+    terms["grot"] = ((grot_p - grot_t).abs() * gj[..., None, None]).sum() / (gj.sum() * 9).clamp_min(1.0)
+    terms["pos"] = (((gpos_p - gpos_t) / pos_std).abs() * gj[..., None]).sum() / (gj.sum() * 3).clamp_min(1.0)
     terms["total"] = sum((getattr(w, k) * terms[k] for k in ("mask", "overlap", "bpe", "smooth", "ssim", "grot", "pos")), torch.zeros(()))
     return terms

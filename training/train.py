@@ -438,11 +438,9 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
 def ain_batch(sampler: WindowSampler, classes: tuple[int, ...], size: int) -> tuple[np.ndarray, np.ndarray]:
     """Real gaps cut from the data: context (B, 2C, D) and the class index (B,) of the gap."""
     labels = sampler.rng.integers(0, len(classes), size=size)
-    ctx = []
-    for k in labels:
-        canvas, _, mask, _, _ = sampler.window(classes[int(k)])
-        ctx.append(canvas[mask[:, 1] > 0.5])
-    return np.stack(ctx).astype(np.float32), labels
+    canvas, _, mask, _, _ = sampler.windows(np.asarray(classes)[labels])
+    known = mask[..., 1] > 0.5  # (B, T): 2C rows in every window
+    return canvas[known].reshape(size, -1, canvas.shape[-1]).astype(np.float32), labels
 
 
 def load_ain(path: str | Path, map_location: str = "cpu") -> tuple[AIN, Layout, dict]:
