@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from dmin.motion.canonical import apply
 from dmin.motion.fast_image import canonical_rows
-from dmin.motion.image import Layout, add_keys, add_root_path, place
+from dmin.motion.image import MASK_CHANNELS, Layout, add_keys, add_root_path, place
 from dmin.motion.kinematics import fk
 from dmin.training.augment import Mirror, span, speed_window
 
@@ -137,7 +137,7 @@ def cut_windows(
     img, xf = canonical_rows(lrot, g, layout, c - 1, gap=(c, c + ns), yaw=yaw)
     B = len(ns)
     canvas = np.empty((B, layout.canvas, img.shape[-1]), dtype=np.float32)
-    mask = np.empty((B, layout.canvas, 3), dtype=np.float32)
+    mask = np.empty((B, layout.canvas, MASK_CHANNELS), dtype=np.float32)
     target = np.empty_like(canvas)
     for i, n in enumerate(ns):
         canvas[i], mask[i], (s, e) = place(img[i, :c], img[i, c + n : 2 * c + n], int(n), layout.canvas)
