@@ -104,8 +104,8 @@ def main() -> None:
         if k >= args.warmup:
             clock("ain_batch", t)
     med = {k: round(float(np.median(v)), 2) for k, v in times.items()}
-    for k, v in med.items():
-        print(f"{k:14s} {v:8.2f} ms")
+    for stage, ms in med.items():
+        print(f"{stage:14s} {ms:8.2f} ms")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"args": vars(args), "median_ms": med}, f, indent=1)
