@@ -239,21 +239,25 @@ def test_losses_skip_absent_joints(cache):
 
 def test_sampler_batch_is_its_windows_one_by_one(cache):
     """WindowSampler.sample cuts its windows as one batch (cut_windows); the same seed drawing
-    them one at a time (window, each a batch of one) gives the same arrays, bit for bit, with
-    every augmentation on (speed, mirror, heading) and gaps of many lengths in one batch."""
+    them one at a time (window, each a batch of one), or in chunks, gives the same arrays, bit
+    for bit, with every augmentation on (speed, mirror, heading) and gaps of many lengths in
+    one batch."""
     from dmin.motion.dataset import load_cache
     from dmin.training.data import Augment, WindowSampler
 
     c = load_cache(cache)
     layout = Layout.from_skeleton(c.names, c.parents, c.offsets)
     for aug in (Augment(), Augment(mirror=True, speed_min=0.8, speed_max=1.25, yaw_deg=30.0)):
-        a, b = (WindowSampler(c.lrot, c.lpos, c.clip_start, c.clip_len, layout, seed=5, augment=aug) for _ in range(2))
+        a, b, d = (WindowSampler(c.lrot, c.lpos, c.clip_start, c.clip_len, layout, seed=5, augment=aug) for _ in range(3))
         gaps = np.array([1, 45, 7, a.max_gap, 30, 2])
         batch = a.sample(len(gaps), gaps=gaps, plain=True)
         ones = [b.window(int(n)) for n in gaps]
+        chunked = d.windows(gaps, chunk=4)  # two cuts: 4 windows, then 2
         for k, name in enumerate(("motion", "target", "mask", "ref_lpos")):
             np.testing.assert_array_equal(getattr(batch, name), np.stack([w[k] for w in ones]), err_msg=name)
+            np.testing.assert_array_equal(getattr(batch, name), chunked[k], err_msg=name)
         np.testing.assert_array_equal(batch.present, np.stack([w[4] for w in ones]).astype(np.float32))
+        np.testing.assert_array_equal(batch.present, chunked[4].astype(np.float32))
 
 
 def test_sampler_draws_are_generator_choice(multi_cache):

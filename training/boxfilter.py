@@ -1,9 +1,8 @@
 """A box filter along time by running sums: the speed trick behind the SSIM loss's windows.
 
 ``avg_pool1d`` with ``count_include_pad=False`` is the plain version (tests/test_boxfilter.py
-compares them). On CPU its backward pass is the slowest kernel of a training step; a cumulative
-sum and one difference give the same means, and their backward passes are a cumulative sum
-and a difference too.
+compares them). On CPU its backward pass is slow; a cumulative sum and one difference give the
+same means, and their backward passes are a cumulative sum and a difference too.
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ def box_mean(x: Tensor, window: int) -> Tensor:
         raise ValueError(f"window must be odd, not {window}")
     T = x.shape[-1]
     h = window // 2
-    # c[..., i] = sum of x[..., :i - h - 1]; the window's sum is one difference of it.
+    # c[..., i] = sum of x[..., : i - h]; the window at t sums to c[..., t + window] - c[..., t].
     c = F.pad(x, (h + 1, h)).cumsum(-1)
     total = c[..., window:] - c[..., :-window]
     t = torch.arange(T, device=x.device)

@@ -127,8 +127,8 @@ def cut_windows(
     canvases (B, T, D), masks (B, T, 3), ref_lpos (B, J, 3)). Each canvas is the service's
     (:func:`dmin.motion.fast_image.canonical_rows`, equal to
     :func:`dmin.motion.image.make_window`); the target's gap rows are the real frames in that
-    window's frame. One canonicalisation for the batch: window by window, it was most of a
-    training step's sampling.
+    window's frame. The batch is canonicalised in one call: per window, the calls' overhead
+    is most of the sampler's work.
     """
     c = layout.context
     ns = np.asarray(ns, dtype=np.int64)
@@ -272,10 +272,20 @@ class WindowSampler:
             present = present[self.mirror.swap]
         return lrot, lpos, gpos, start, present
 
-    def windows(self, gaps: Array) -> tuple[Array, Array, Array, Array, Array]:
+    def windows(self, gaps: Array, chunk: int = 256) -> tuple[Array, Array, Array, Array, Array]:
         """Training windows of gaps (B,): (canvases (B, T, D), targets (B, T, D), masks
         (B, T, 3), ref_lpos (B, J, 3), present (B, J)). The random draws are made window by
-        window (its frames, then its heading); the windows are then cut as one batch."""
+        window (its frames, then its heading); the windows are then cut ``chunk`` at a time,
+        which bounds the memory of the normalisation's thousands of windows."""
+        gaps = np.asarray(gaps)
+        parts = [self._cut(gaps[a : a + chunk]) for a in range(0, len(gaps), chunk)]
+        if len(parts) == 1:
+            return parts[0]
+        canvas, target, mask, ref_lpos, present = (np.concatenate(x) for x in zip(*parts, strict=True))
+        return canvas, target, mask, ref_lpos, present
+
+    def _cut(self, gaps: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """:meth:`windows` of one chunk: the draws, then one :func:`cut_windows`."""
         aug, c = self.augment, self.layout.context
         B, J = len(gaps), self.layout.num_joints
         F = 2 * c + int(np.max(gaps))
