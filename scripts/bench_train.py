@@ -82,12 +82,7 @@ def main() -> None:
         torch.nn.utils.clip_grad_norm_(g.parameters(), 1.0)
         opt_g.step()
         t = clock("optimiser", t)
-        logits_d = disc(torch.cat([tz, fake_z.detach()]), torch.cat([gap, gap]))
-        labels = torch.cat([torch.ones_like(logits_d[: len(tz)]), torch.zeros_like(logits_d[len(tz) :])])
-        d_loss = w.disc * F.binary_cross_entropy_with_logits(logits_d, labels)
-        opt_d.zero_grad(set_to_none=True)
-        d_loss.backward()
-        opt_d.step()
+        T.discriminator_step(disc, opt_d, tz, fake_z, gap, w.disc)
         t = clock("discriminator", t)
         times["step"].append(1000.0 * (t - t0))
         if k < args.warmup:

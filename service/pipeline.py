@@ -407,9 +407,7 @@ class Pipeline:
         if not checks or any(id(c.sized) not in by_sized for c in checks):
             return d
         joints = selfcheck.body_joints(d.sized.model)
-        base = bases.get(id(d.sized))
-        if base is not None and any(id(c.sized) not in bases for c in checks):
-            base = None
+        base = bases.get(id(d.sized))  # with it, every stretch's: _bases makes both for a still pair
         errs = []
         for c in checks:
             got, lerp = by_sized[id(c.sized)], self._slerp(_in_clip_frames(c.sized))

@@ -172,7 +172,7 @@ def reconstruction_losses(
     # canvas rows are context and padding. Each row is a batch item of one frame.
     B, T, D = out.shape
     flat = torch.nonzero(gap.reshape(-1)).squeeze(1)  # (N,) the gap rows of the flattened batch
-    item = torch.div(flat, T, rounding_mode="floor")
+    item = flat // T
     g_rows = gap.reshape(-1).index_select(0, flat)  # (N,)
     ref_rows = ref_lpos.index_select(0, item)  # (N, J, 3)
     grot_p, gpos_p = fk_image(out.reshape(B * T, D).index_select(0, flat)[:, None], ref_rows, parents, root)

@@ -285,6 +285,19 @@ def validate(g: Generator, val: tuple[torch.Tensor, ...], layout: Layout, pos_st
     return res
 
 
+def discriminator_step(dm: nn.Module, opt: torch.optim.Optimizer, real_z: torch.Tensor, fake_z: torch.Tensor, gap: torch.Tensor, weight: float) -> torch.Tensor:
+    """One update of the discriminator on normalised real and generated images (B, T, D), gap
+    (B, T); returns its weighted loss."""
+    # One pass over real and fake together: DDP allows one forward per backward.
+    logits = dm(torch.cat([real_z, fake_z.detach()]), torch.cat([gap, gap]))
+    labels = torch.cat([torch.ones_like(logits[: len(real_z)]), torch.zeros_like(logits[len(real_z) :])])
+    loss = weight * F.binary_cross_entropy_with_logits(logits, labels)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss
+
+
 def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
     d = setup(cfg.device, cfg.threads)
     torch.manual_seed(cfg.seed + d.rank)
@@ -383,14 +396,7 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
         torch.nn.utils.clip_grad_norm_(g.parameters(), 1.0)
         opt_g.step()
         if cfg.gan:
-            # One pass over real and fake together: DDP allows one forward per backward.
-            logits_d = dm(torch.cat([tz, fake_z.detach()]), torch.cat([gap, gap]))
-            labels = torch.cat([torch.ones_like(logits_d[: len(tz)]), torch.zeros_like(logits_d[len(tz) :])])
-            d_loss = w.disc * F.binary_cross_entropy_with_logits(logits_d, labels)
-            opt_d.zero_grad(set_to_none=True)
-            d_loss.backward()
-            opt_d.step()
-            terms["disc"] = d_loss
+            terms["disc"] = discriminator_step(dm, opt_d, tz, fake_z, gap, w.disc)
         step += 1
         bar.update(1)
         if d.main and step % 20 == 0:
