@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 from dmin.motion.bvh import BVHError, BVHLimits, parse_bvh
-from dmin.motion.clip import FPS_RTOL, POSITION_CHANNELS, Motion
+from dmin.motion.clip import POSITION_CHANNELS, Motion
 from dmin.motion.image import Layout
 from dmin.motion.skeleton import leg_length
 from dmin.service.errors import APIError
@@ -22,7 +22,7 @@ Array = np.ndarray
 # Coordinates beyond this (in any unit: 10,000 km in centimetres) are no motion capture, and
 # their sums overflow in the interpolation.
 MAX_COORDINATE = 1e9
-# Tolerance for "the same skeleton" (the frame rate's is motion.clip.FPS_RTOL).
+# Tolerance for "the same skeleton".
 _OFFSET_ATOL = 1e-3
 
 
@@ -153,7 +153,8 @@ def _fixed_offsets(m: Motion) -> Array:
 
 
 def check_pair(before: Motion, after: Motion) -> None:
-    """``before`` and ``after`` must share one skeleton and one frame rate."""
+    """``before`` and ``after`` must share one skeleton (their frame rates may differ: the
+    after clip is resampled to the before clip's, service.intake)."""
     if before.names != after.names or not np.array_equal(before.parents, after.parents):
         b, a = set(before.names), set(after.names)
         details: dict[str, Any] = {
@@ -186,13 +187,6 @@ def check_pair(before: Motion, after: Motion) -> None:
                 "before and after have the same joints but different bone offsets",
                 {"joints": [before.names[j] for j in bad]},
             )
-    if abs(before.frame_time - after.frame_time) > FPS_RTOL * abs(after.frame_time):
-        raise APIError(
-            422,
-            "frame_rate_mismatch",
-            f"before is {before.fps:.4g} fps and after is {after.fps:.4g} fps; they must match",
-            {"before_fps": before.fps, "after_fps": after.fps},
-        )
 
 
 @dataclass(frozen=True)

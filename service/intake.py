@@ -1,14 +1,17 @@
 """Request clips -> checked clips: parsing (with a memo for batch bodies), the pair and frame-rate
-checks, the gap limit, the work budget and the inner keys or root path."""
+checks, the after clip at the before clip's rate, the gap limit, the work budget and the inner
+keys or root path."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
+import numpy as np
 from dmin.motion.bvh import BVHError
-from dmin.motion.clip import Motion
+from dmin.motion.clip import FPS_RTOL, Motion
+from dmin.motion.resample import resample
 from dmin.service import conditions, rigs
 from dmin.service.bvhcodec import BVHCodec, Keep, ParsedBVH, keep_frames
 from dmin.service.clips import BatchLedger, ClipLimits, bvh_error, check_pair, parse_clip, too_much_work
@@ -30,12 +33,37 @@ def stretch_span(context: int, max_gap: int) -> int:
 
 @dataclass
 class Clip:
-    """A parsed request clip: ``motion`` holds frames [start, start + F) of ``total``."""
+    """A parsed request clip: ``motion`` holds frames [start, start + F) of ``total``.
+    ``own_frame_time``: set where the frames were resampled to another clip's rate (an after
+    clip at the before clip's: :func:`at_rate`); ``total`` and ``motion`` then count frames
+    at that rate, ``bvh`` is the text as sent."""
 
     motion: Motion
     total: int
     start: int = 0
     bvh: ParsedBVH | None = None
+    own_frame_time: float | None = None
+
+
+def retimed_frames(frames: int, frame_time: float, to: float) -> int:
+    """How many frames ``to`` seconds apart the span of ``frames`` frames ``frame_time`` apart
+    holds, from its first frame. Frame times are written with few digits (1/120 s as 0.0083333),
+    so a frame within FPS_RTOL of the span's end counts (it is the clip's last frame)."""
+    return int(np.floor((frames - 1) * frame_time / to * (1.0 + FPS_RTOL))) + 1 if frames > 0 else 0
+
+
+def at_rate(m: Motion, frame_time: float) -> Motion:
+    """``m`` resampled (motion.resample: SLERP, LERP) to frames ``frame_time`` apart from its
+    first frame, which stays exact, over as much of its span as they fit."""
+    n = retimed_frames(m.num_frames, m.frame_time, frame_time)
+    lrot, lpos = resample(m.lrot, m.lpos, np.arange(n) * (frame_time / m.frame_time))
+    return replace(m, lrot=lrot, lpos=lpos, frame_time=frame_time)
+
+
+def _retimed(clip: Clip, frame_time: float) -> Clip:
+    """An after clip (its first frames: ``start`` 0) at the before clip's frame time."""
+    own = clip.motion.frame_time
+    return Clip(at_rate(clip.motion, frame_time), retimed_frames(clip.total, own, frame_time), 0, clip.bvh, own)
 
 
 @dataclass(eq=False)
@@ -141,8 +169,12 @@ class Intake:
         if clip.motion.num_frames >= min(frames, clip.total):
             return clip
         assert isinstance(sent, BVHClip)  # the JSON clip form is always read whole
+        own = clip.own_frame_time
+        if own is not None:  # a resampled after clip: its own frames that span as long
+            frames = int(np.ceil((frames - 1) * clip.motion.frame_time / own - 1e-9)) + 1
         r = self.codec.read(sent.bvh, self.limits.bvh(), ("last" if which == "before" else "first", frames))
-        return Clip(r.motion, r.total, r.start, r)
+        read = Clip(r.motion, r.total, r.start, r)
+        return read if own is None else _retimed(read, clip.motion.frame_time)
 
     def whole(self, clip: Clip, sent: Any) -> Motion:
         """Every frame of a clip that was parsed for its context window only (:meth:`keeps`):
@@ -151,7 +183,8 @@ class Intake:
         if clip.start == 0 and clip.motion.num_frames == clip.total:
             return clip.motion
         assert isinstance(sent, BVHClip)  # the JSON clip form is always read whole
-        return self.codec.read(sent.bvh, self.limits.bvh(), None).motion
+        m = self.codec.read(sent.bvh, self.limits.bvh(), None).motion
+        return m if clip.own_frame_time is None else at_rate(m, clip.motion.frame_time)
 
     def _clip(self, r: ParsedBVH | BVHError, which: str) -> Clip | APIError:
         try:
@@ -178,6 +211,14 @@ class Intake:
         before, after = clips
         check_pair(before.motion, after.motion)
         fps = before.motion.fps
+        retime = not rigs.same_rate(after.motion.fps, fps)
+        if retime:
+            # The after clip at the before clip's rate: one clip's frames from here on, and the
+            # answer in the before clip's rate. Its frames are resampled after the work budget
+            # is charged for them (its total, counted at that rate).
+            rigs.check_rates(fps, after.motion.fps)
+            own = after.motion.frame_time
+            after = replace(after, total=retimed_frames(after.total, own, before.motion.frame_time), own_frame_time=own)
         if (req.method == "dmin" or req.frames is None) and not rigs.same_rate(fps, self.model_fps):
             rigs.check_fps(fps)  # the model's resampling covers this range
         if req.frames is not None:
@@ -191,6 +232,8 @@ class Intake:
                     {"frames": req.frames, "max": limit, "max_seconds": self.max_gap / self.model_fps},
                 )
         self._check_work(req, before, after)
+        if retime:
+            after = replace(after, motion=at_rate(after.motion, before.motion.frame_time))
         bvh = before.bvh
         cond = conditions.read(req, before.motion, bvh.skeleton if bvh is not None else None, req.frames)
         return Parsed(it.job, req, before, after, cond)

@@ -154,7 +154,7 @@ class Respond:
             skel = b.bvh.skeleton
             if ctx:
                 # The clips' own frame lines, verbatim: the seams reproduce the input exactly.
-                if a.bvh is not None and a.bvh.skeleton.header == skel.header:
+                if a.bvh is not None and a.own_frame_time is None and a.bvh.skeleton.header == skel.header:
                     after = a.bvh.frame_lines()
                 else:
                     full = self.intake.whole(a, p.req.after)

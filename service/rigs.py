@@ -154,6 +154,20 @@ def check_fps(fps: float) -> None:
         )
 
 
+def check_rates(before_fps: float, after_fps: float) -> None:
+    """Clips at two frame rates: both within the range, since the after clip is resampled to
+    the before clip's rate (service.intake) whatever the method."""
+    for which, fps in (("before", before_fps), ("after", after_fps)):
+        if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+            raise APIError(
+                422,
+                "unsupported_frame_rate",
+                f"before is {before_fps:.4g} fps and after {after_fps:.4g} fps; clips at two rates "
+                f"are resampled to the before clip's, which needs both within {MIN_FPS:g} to {MAX_FPS:g} fps",
+                {"clip": which, "fps": float(fps) if np.isfinite(fps) else None, "min": MIN_FPS, "max": MAX_FPS},
+            )
+
+
 def same_rate(fps: float, model_fps: float) -> bool:
     return abs(fps - model_fps) <= FPS_RTOL * model_fps
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import glob
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -488,9 +489,7 @@ def test_pair_checks() -> None:
     a = parse_bvh(WALK)
     b = a.with_frames(a.lrot, a.lpos)
     b.frame_time = 1 / 60
-    with pytest.raises(APIError) as e:
-        check_pair(a, b)
-    assert (e.value.status, e.value.code) == (422, "frame_rate_mismatch")
+    check_pair(a, b)  # another rate is no mismatch: the intake resamples the after clip
     c = a.with_frames(a.lrot[:, :-1], a.lpos[:, :-1])
     c.names, c.parents, c.offsets, c.channels = a.names[:-1], a.parents[:-1], a.offsets[:-1], a.channels[:-1]
     with pytest.raises(APIError) as e:
@@ -506,8 +505,31 @@ def test_pair_checks() -> None:
     with pytest.raises(APIError) as e:
         check_pair(a2, d)
     assert (e.value.status, e.value.code) == (422, "skeleton_mismatch") and e.value.details == {"joints": [a.names[3]]}
-    b.frame_time = a.frame_time * (1 + 0.5e-3)  # within the tolerance: the same rate
-    check_pair(a, b)
+
+
+def test_a_resampled_after_clip_reads_more_frames_at_its_new_rate() -> None:
+    """An after clip resampled to the before clip's rate (service.intake.at_rate): reading more
+    of it (the self-check's stretches) or all of it (an echo) reads its own text and resamples
+    again, so that its frames stay the ones of the other rate."""
+    from dmin.motion.resample import resample
+    from dmin.service.intake import Clip, Intake, _retimed, retimed_frames
+
+    a = parse_bvh(WAVE)
+    r, p = resample(a.lrot, a.lpos, np.arange(0.0, 2 * (a.num_frames - 1) + 1e-9) / 2)
+    text = write_bvh(replace(a, lrot=r, lpos=p, frame_time=a.frame_time / 2))
+    codec = BVHCodec()
+    intake = Intake(codec, ClipLimits(), 10, 30.0, 90)
+    got = codec.read(text, BVHLimits(), ("first", 9))
+    clip = _retimed(Clip(got.motion, got.total, got.start, got), a.frame_time)
+    assert clip.motion.num_frames == 5 and clip.total == retimed_frames(got.total, got.motion.frame_time, a.frame_time)
+    assert clip.total == a.num_frames and clip.own_frame_time == got.motion.frame_time
+    more = intake.extend(clip, BVHClip(bvh=text), "after", 20)
+    assert more.motion.num_frames >= 20 and more.motion.frame_time == a.frame_time and more.total == clip.total
+    np.testing.assert_allclose(more.motion.lpos, a.lpos[: more.motion.num_frames], atol=1e-9)
+    assert _same_rotation(more.motion.lrot, a.lrot[: more.motion.num_frames]) < 1e-12
+    whole = intake.whole(clip, BVHClip(bvh=text))
+    assert whole.num_frames == a.num_frames and whole.frame_time == a.frame_time
+    assert _same_rotation(whole.lrot, a.lrot) < 1e-12
 
 
 def test_hierarchy_mismatch(engine: Engine) -> None:

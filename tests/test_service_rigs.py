@@ -115,6 +115,84 @@ def test_faster_clips_give_the_30_fps_transition_at_shared_instants(pipeline: Pi
     )
 
 
+def _at_rate(m: Motion, fps: float) -> Motion:
+    """``m`` resampled to ``fps`` from its first frame (motion.resample)."""
+    at = np.arange(0.0, (m.num_frames - 1) * fps / m.fps * (1 + 1e-3)) * (m.fps / fps)  # frame times in text are rounded
+    r, p = resample(m.lrot, m.lpos, at)
+    return replace(m, lrot=r, lpos=p, frame_time=1.0 / fps)
+
+
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Degrees between rotations given as rounded quaternions (normalised first: a rounded
+    quaternion is 0.1-0.2 degrees from itself by the arccos of its squared norm)."""
+    a, b = quat.normalize(np.asarray(a, dtype=np.float64)), quat.normalize(np.asarray(b, dtype=np.float64))
+    return np.degrees(2 * np.arccos(np.clip(np.abs((a * b).sum(-1)), 0, 1)))
+
+
+@pytest.mark.parametrize("frames", [20, None])
+def test_an_after_clip_at_another_rate_is_read_at_the_before_clips(pipeline: Pipeline, frames: int | None) -> None:
+    """A 30 fps walk and the wave at 60 fps, whose every second frame is the 30 fps wave's:
+    the answer of the 30 fps pair, the gap, the AIN's choice and the echoed after clip counted
+    in the before clip's frames."""
+    b, a = read_bvh(WALK), read_bvh(WAVE)
+    a60 = _at_rate(a, 2 * a.fps)
+    reqs = [InterpolateRequest(before=_bvh(b), after=_bvh(x), frames=frames, output="bvh", include_context=True) for x in (a, a60)]
+    same, mixed = (pipeline.interpolate(r) for r in reqs)
+    assert (mixed.frames, mixed.frames_source, mixed.fps) == (same.frames, same.frames_source, same.fps)
+    np.testing.assert_allclose(np.asarray(mixed.transition.rotations), np.asarray(same.transition.rotations), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(mixed.transition.trajectory), np.asarray(same.transition.trajectory), atol=1e-9)
+    # The echoed after clip: the 60 fps clip's frames at 30 fps (written from numbers, the
+    # 30 fps pair's are its own lines verbatim).
+    got, want = parse_bvh(mixed.bvh or ""), parse_bvh(same.bvh or "")
+    assert got.num_frames == want.num_frames == b.num_frames + same.frames + a.num_frames
+    assert got.frame_time == want.frame_time
+    np.testing.assert_allclose(got.lpos, want.lpos, atol=1e-5)
+    assert _angles(got.lrot, want.lrot).max() < 1e-3
+    length = pipeline.predict_length(_bvh(b), _bvh(a60))
+    assert length == pipeline.predict_length(_bvh(b), _bvh(a))
+
+
+def test_an_after_clip_at_an_uneven_rate(pipeline: Pipeline) -> None:
+    """A 60 fps walk and the wave at 24 fps (every resampled frame between two of the 30 fps
+    clip's): the transition in the walk's 60 fps frames, close to the all-60 fps pair's; the
+    echoed wave at 60 fps, its first frame (the key) exact."""
+    b, a = _at_rate(read_bvh(WALK), 60.0), read_bvh(WAVE)
+    a24 = _at_rate(a, 24.0)
+    ref = pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(_at_rate(a, 60.0)), frames=40))
+    got = pipeline.interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(a24), frames=40, output="bvh", include_context=True))
+    assert got.frames == 40 and got.fps == pytest.approx(60.0, rel=1e-4)
+    assert _angles(np.asarray(got.transition.rotations), np.asarray(ref.transition.rotations)).max() < 2.0
+    echo = parse_bvh(got.bvh or "")
+    after = echo.slice(b.num_frames + 40, echo.num_frames)
+    assert after.num_frames == int(np.floor((a24.num_frames - 1) * 60.0 / 24.0 * (1 + 1e-3))) + 1
+    assert echo.frame_time == pytest.approx(1 / 60, rel=1e-4)
+    key = parse_bvh(write_bvh(a24))
+    assert _angles(after.lrot[0], key.lrot[0]).max() < 1e-3
+
+
+def test_clips_at_two_rates_need_both_in_range_and_a_budget(engine: Engine) -> None:
+    """The after clip is resampled to the before clip's rate: both rates must be supported
+    (whatever the method), and the budget counts its frames at that rate before any is made."""
+    from dmin.service.clips import ClipLimits, WorkBudget
+
+    b, a = read_bvh(WALK), read_bvh(WAVE)
+    slow = replace(a, frame_time=0.25)  # 4 fps
+    with pytest.raises(APIError) as e:
+        Pipeline(engine).interpolate(InterpolateRequest(before=_bvh(b), after=_bvh(slow), frames=10, method="slerp"))
+    assert e.value.code == "unsupported_frame_rate" and e.value.details["clip"] == "after"
+    assert e.value.details["fps"] == pytest.approx(4.0)
+    fast = _at_rate(b, 240.0)
+    ten = replace(a, frame_time=0.1)  # the wave's frames 0.1 s apart: 24 times as many at 240 fps
+    joints, ft = b.num_joints, parse_bvh(write_bvh(fast)).frame_time  # the text's frame time
+    at240 = int(np.floor((a.num_frames - 1) * 0.1 / ft * (1 + 1e-3))) + 1
+    cost = joints * (fast.num_frames + at240 + 60)
+    req = InterpolateRequest(before=_bvh(fast), after=_bvh(ten), frames=60, method="slerp")
+    ok = Pipeline(engine, ClipLimits(work=WorkBudget(max_work=cost))).interpolate(req)
+    assert ok.frames == 60
+    over = Pipeline(engine, ClipLimits(work=WorkBudget(max_work=cost - 1))).interpolate_batch([req])[0]
+    assert isinstance(over, APIError) and over.code == "too_much_work" and over.details["work"] == cost
+
+
 def test_foreign_variants_of_one_motion_agree(pipeline: Pipeline) -> None:
     """The same motion as a Mixamo rig with a pelvis and a finger inserted, other joint frames,
     Z up, in metres: the transition's world positions are those of the plain (re-oriented)

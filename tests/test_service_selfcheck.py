@@ -12,6 +12,7 @@ from dmin.motion import quat
 from dmin.motion.bvh import parse_bvh, read_bvh, write_bvh
 from dmin.motion.clip import Motion
 from dmin.motion.kinematics import fk
+from dmin.motion.resample import resample
 from dmin.service import selfcheck
 from dmin.service.engine import Engine
 from dmin.service.intake import Clip
@@ -231,6 +232,20 @@ def test_a_foreign_rig_at_60_fps_is_checked_in_its_own_frames(pipeline: Pipeline
     one = pipeline.interpolate(_req(m.slice(0, 57), after, frames=20)).self_check
     assert one is not None and one.stretches == 1
     assert pipeline.interpolate(_req(m.slice(0, 57), m.slice(80, 137), frames=20)).self_check is None
+
+
+def test_an_after_clip_at_another_rate_is_checked_at_the_before_clips(pipeline: Pipeline) -> None:
+    """Walk -> run with the run at 60 fps (every second frame the 30 fps run's): its stretch is
+    read at 30 fps from the 60 fps text, so the check and the answer are the 30 fps pair's."""
+    run = read_bvh(RUN)
+    at = np.arange(0.0, 2 * (run.num_frames - 1) + 1e-9) / 2
+    r, p = resample(run.lrot, run.lpos, at)
+    run60 = write_bvh(replace(run, lrot=r, lpos=p, frame_time=run.frame_time / 2))
+    same = pipeline.interpolate(_req(WALK.read_text(), write_bvh(run), frames=30))
+    mixed = pipeline.interpolate(_req(WALK.read_text(), run60, frames=30))
+    assert same.self_check is not None and same.self_check.stretches == 2
+    assert mixed.self_check == same.self_check and mixed.method == same.method
+    np.testing.assert_allclose(mixed.transition.rotations, same.transition.rotations, atol=1e-9)
 
 
 def test_a_batch_checks_each_item_as_alone(pipeline: Pipeline) -> None:
