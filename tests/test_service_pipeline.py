@@ -507,6 +507,17 @@ def test_pair_checks() -> None:
     assert (e.value.status, e.value.code) == (422, "skeleton_mismatch") and e.value.details == {"joints": [a.names[3]]}
 
 
+def test_retimed_frames_counts_the_span_with_rounded_frame_times() -> None:
+    from dmin.service.intake import retimed_frames
+
+    assert retimed_frames(161, 1 / 120, 1 / 30) == 41  # 160 steps of 1/120 s: 40 of 1/30 s
+    assert retimed_frames(161, 0.0083333, 0.0333333) == 41  # as BVH headers write them
+    assert retimed_frames(161, 0.0083, 0.0333333) == 40  # 0.4 % short: the last one does not fit
+    assert retimed_frames(41, 1 / 30, 1 / 120) == 161
+    assert retimed_frames(10, 1 / 24, 1 / 30) == 12  # 9 / 24 s = 0.375 s: 11 steps of 1/30 s
+    assert (retimed_frames(1, 0.1, 0.01), retimed_frames(0, 0.1, 0.01)) == (1, 0)
+
+
 def test_a_resampled_after_clip_reads_more_frames_at_its_new_rate() -> None:
     """An after clip resampled to the before clip's rate (service.intake.at_rate): reading more
     of it (the self-check's stretches) or all of it (an echo) reads its own text and resamples
