@@ -131,7 +131,7 @@ def evaluate_folder(
                         raise resp
                     m = w.truth
                     rm = maps[w.clip]
-                    pos_ok = np.array([m.has_positions(j) for j in range(m.num_joints)])
+                    pos_ok = m.position_mask()
                     key = w.before
                     rt = rig.Retarget.fit(rm, model, m.parents, key.lrot[-1], key.lpos[-1], m.end_sites, pos_ok)
                     body = [int(c) for c in rm.clip_of if c >= 0]

@@ -9,6 +9,7 @@ Bandai data), Y up.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -60,6 +61,11 @@ class Motion:
     def has_positions(self, j: int) -> bool:
         return any(c in POSITION_CHANNELS for c in self.channels[j]) if self.channels else j == 0
 
+    def position_mask(self) -> Array:
+        """(J,) bool, read-only: :meth:`has_positions` of every joint (memoised per channel
+        layout: a request's clips share their skeleton's)."""
+        return _position_mask(tuple(self.channels), self.num_joints)
+
     def slice(self, start: int, stop: int) -> Motion:
         """Frames [start, stop) as a new Motion sharing the skeleton."""
         return replace(self, lrot=self.lrot[start:stop].copy(), lpos=self.lpos[start:stop].copy())
@@ -67,3 +73,13 @@ class Motion:
     def with_frames(self, lrot: Array, lpos: Array) -> Motion:
         """The same skeleton and layout with other frames."""
         return replace(self, lrot=np.asarray(lrot, dtype=np.float64), lpos=np.asarray(lpos, dtype=np.float64))
+
+
+@lru_cache(maxsize=256)
+def _position_mask(channels: tuple[tuple[str, ...], ...], joints: int) -> Array:
+    if channels:
+        mask = np.array([any(c in POSITION_CHANNELS for c in ch) for ch in channels], dtype=bool)
+    else:
+        mask = np.arange(joints) == 0
+    mask.setflags(write=False)
+    return mask

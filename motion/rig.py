@@ -31,7 +31,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 from dmin.motion import fast_rig, jit, quat, rotmat
 from dmin.motion.clip import FPS_RTOL, Motion
-from dmin.motion.fk_levels import fk, levels, roots
+from dmin.motion.fk_levels import fk, joint_positions, levels, roots
 from dmin.motion.image import Layout
 from dmin.motion.interp import interpolate_keys
 from dmin.motion.kinematics import ancestors, subset_parents, with_ancestors
@@ -319,6 +319,8 @@ class RigMap:
     clip_of: Array
     roles: dict[str, int]
     carried: tuple[int, ...]
+    # Retarget.fit's index sets, per clip skeleton (_fit_tables): the same for every key frame
+    _tables: dict[tuple, _FitTables] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def present(self) -> Array:
@@ -411,6 +413,7 @@ class Retarget:
     up_axis: str = "y"
     _keep: list[int] = field(default_factory=list)
     _sub_parents: Array = field(default_factory=lambda: np.zeros(0, np.int64))
+    _tables: _FitTables | None = field(default=None, repr=False)
 
     # ------------------------------------------------------------------ fit
     @classmethod
@@ -430,10 +433,10 @@ class Retarget:
         can carry the body (default: the root only). ``up``: 'y', 'z', ... or None (found)."""
         parents = np.asarray(parents)
         roles = rig.roles
-        keep = with_ancestors(parents, [j for j in rig.clip_of if j >= 0])
-        sub = subset_parents(parents, keep)
-        col = {j: k for k, j in enumerate(keep)}
-        g, p = fk(key_lrot[keep], key_lpos[keep], sub)
+        pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
+        t = _fit_tables(rig, model, parents, end_sites, pos_ok)
+        keep, col = t.keep, t.col
+        g, p = fk(key_lrot[keep], key_lpos[keep], t.sub)
         gpos = {r: p[col[j]] for r, j in roles.items() if j in col}
 
         if up is None:
@@ -451,7 +454,7 @@ class Retarget:
         names = list(gpos)
         turned = quat.mul_vec(u, np.stack([gpos[r] for r in names]))
         wpos = dict(zip(names, turned, strict=True))
-        ends = [(r, j) for r, j in roles.items() if end_sites and j in end_sites and j in col]
+        ends = t.ends
         end = {}
         if ends:
             k = [col[j] for _, j in ends]
@@ -459,14 +462,8 @@ class Retarget:
             end = dict(zip([r for r, _ in ends], quat.mul_vec(u, tips), strict=True))
         gm = _fit_pose_fast(model, wpos, end, leg * _SHORT)
         offset = quat.eye((len(model.names),))
-        on = np.flatnonzero(rig.clip_of >= 0)
-        cols = [col[int(c)] for c in rig.clip_of[on]]
-        offset[on] = quat.normalize(quat.inv_mul(quat.mul(u, g[cols]), gm[on]))
-
-        hips = roles["hips"]
-        pos_ok = has_positions if has_positions is not None else np.arange(len(parents)) == 0
-        carrier = next((a for a in ancestors(parents, hips) if pos_ok[a]), 0)
-        return cls(rig, model, parents, u, float(scale), 0.0, offset, int(carrier), up, keep, sub)
+        offset[t.on] = quat.normalize(quat.inv_mul(quat.mul(u, g[t.cols]), gm[t.on]))
+        return cls(rig, model, parents, u, float(scale), 0.0, offset, t.carrier, up, keep, t.sub, t)
 
     def ground(self, lrot: Array, lpos: Array) -> Array:
         """Fix the floor from model frames (..., F, Jm, 4), (..., F, Jm, 3) made with
@@ -474,9 +471,7 @@ class Retarget:
         height. Returns lpos moved accordingly; later frames of either direction use it."""
         model = self.model
         feet = [model.joint("foot_l"), model.joint("foot_r")]
-        need = with_ancestors(model.parents, feet)
-        _, p = fk(lrot[..., need, :], lpos[..., need, :], subset_parents(model.parents, need))
-        low = float(np.min(p[..., [need.index(f) for f in feet], 1]))
+        low = float(np.min(joint_positions(lrot, lpos, model.parents, feet)[..., 1]))
         shift = ANKLE_HEIGHT * model.leg_length - low
         self.floor += shift
         out = lpos.copy()
@@ -515,7 +510,9 @@ class Retarget:
 
     @cached_property
     def _cols(self) -> _Columns:
-        """The index sets of the compiled transfers (:class:`_Columns`)."""
+        """The index sets of the compiled transfers (:class:`_Columns`), the skeleton's."""
+        if self._tables is not None:
+            return self._tables.columns
         return _columns(self.rig, self.model, self.parents, self._keep, self.carrier)
 
     @property
@@ -673,7 +670,7 @@ def retarget_clip(m: Motion, layout: Layout, fps: float = 30.0, joint_map: dict[
     if abs(m.fps - fps) > FPS_RTOL * fps:
         at = np.arange(0.0, m.num_frames - 1 + 1e-9, m.fps / fps)
         lrot, lpos = resample(lrot, lpos, at)
-    pos_ok = np.array([m.has_positions(j) for j in range(m.num_joints)])
+    pos_ok = m.position_mask()
     rt = Retarget.fit(rig, model, m.parents, lrot[0], lpos[0], m.end_sites, pos_ok)
     r, p = rt.to_model(lrot, lpos)
     return quat.unroll(r, axis=0), rt.ground(r, p), rig.present
@@ -700,6 +697,46 @@ class _Columns:
     chain: Array
     carrier: int
     carrier_parent: int
+
+
+@dataclass(frozen=True)
+class _FitTables:
+    """What :meth:`Retarget.fit` reads of a clip skeleton, whatever its key frame: keep (the
+    mapped joints with their ancestors), sub (their parents array), col (clip joint -> kept
+    column), ends (role, joint) of the mapped joints with End Sites, on (the mapped model
+    joints) with cols (their kept columns), carrier (the joint whose position channels carry
+    the hips) and the transfers' columns (:class:`_Columns`)."""
+
+    model: ModelRig
+    keep: list[int]
+    sub: Array
+    col: dict[int, int]
+    ends: list[tuple[str, int]]
+    on: Array
+    cols: list[int]
+    carrier: int
+    columns: _Columns
+
+
+def _fit_tables(rig: RigMap, model: ModelRig, parents: Array, end_sites: dict[int, Array] | None, pos_ok: Array) -> _FitTables:
+    """:class:`_FitTables`, memoised on ``rig`` per hierarchy, End Site joints and position
+    channels (a rig map is made for one model: a table of another model is made again)."""
+    key = (parents.tobytes(), tuple(sorted(end_sites)) if end_sites else (), np.asarray(pos_ok, dtype=bool).tobytes())
+    got = rig._tables.get(key)
+    if got is not None and got.model is model:
+        return got
+    keep = with_ancestors(parents, [j for j in rig.clip_of if j >= 0])
+    col = {j: k for k, j in enumerate(keep)}
+    ends = [(r, j) for r, j in rig.roles.items() if end_sites and j in end_sites and j in col]
+    on = np.flatnonzero(rig.clip_of >= 0)
+    cols = [col[int(c)] for c in rig.clip_of[on]]
+    carrier = int(next((a for a in ancestors(parents, rig.roles["hips"]) if pos_ok[a]), 0))
+    got = _FitTables(model, keep, subset_parents(parents, keep), col, ends, on, cols, carrier,
+                     _columns(rig, model, parents, keep, carrier))  # fmt: skip
+    if len(rig._tables) >= 16:  # a map serves one skeleton: a few layouts of channels at most
+        rig._tables.clear()
+    rig._tables[key] = got
+    return got
 
 
 def _columns(rig: RigMap, model: ModelRig, parents: Array, keep: list[int], carrier: int) -> _Columns:

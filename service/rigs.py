@@ -210,7 +210,7 @@ def context(p: RigPlan, b: Motion, a: Motion, c: int, model_fps: float) -> Conte
         lrot = np.concatenate([br[:, o], ar[:, o]])
         lpos = np.concatenate([bp[:, o], ap[:, o]]) * p.scale
         return Context(lrot, lpos, None, p.scale, key0, key1)
-    has_positions = np.array([b.has_positions(j) for j in range(b.num_joints)])
+    has_positions = b.position_mask()
     try:
         rt = Retarget.fit(p.rig, p.model, b.parents, key0[0], key0[1], b.end_sites, has_positions, p.up)
     except RigError as err:

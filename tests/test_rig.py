@@ -289,3 +289,44 @@ def test_resample_matches_scipy_slerp_and_keeps_integer_frames() -> None:
 @pytest.mark.parametrize("n, src, dst, want", [(30, 30.0, 30.0, 30), (59, 60.0, 30.0, 29), (119, 120.0, 30.0, 29), (9, 30.0, 120.0, 39), (1, 120.0, 30.0, 1)])
 def test_frame_count_keeps_the_duration(n: int, src: float, dst: float, want: int) -> None:
     assert frame_count(n, src, dst) == want
+
+
+# ---------------------------------------------------------------- the fit's memo
+
+
+def test_the_fits_skeleton_tables_are_memoised_and_change_nothing(model: rig.ModelRig) -> None:
+    """Retarget.fit keeps a rig map's index sets per skeleton (rig._fit_tables): a second fit on
+    the same map, from the memo, equals a fit on a fresh map to the bit, and other position
+    channels or End Sites get tables of their own."""
+    m = insert_joint(renamed(read_bvh(WALK), CONVENTIONS["mixamo"]), "mixamorig:Hips", "Pelvis", ["mixamorig:LeftUpLeg", "mixamorig:RightUpLeg"])
+    rm = rig.map_rig(m.names, m.parents, model)
+    pos_ok = m.position_mask()
+    fits = [rig.Retarget.fit(r, model, m.parents, m.lrot[k], m.lpos[k], m.end_sites, pos_ok)
+            for r, k in ((rm, 0), (rm, -1), (rig.map_rig(m.names, m.parents, model), -1))]  # fmt: skip
+    assert len(rm._tables) == 1
+    memo, fresh = fits[1], fits[2]
+    for f in ("up", "offset", "scale", "carrier", "_keep", "_sub_parents"):
+        np.testing.assert_array_equal(getattr(memo, f), getattr(fresh, f))
+    for f in ("mcol", "above", "plays", "chain"):
+        np.testing.assert_array_equal(getattr(memo._cols, f), getattr(fresh._cols, f))
+    r0, p0 = memo.to_model(m.lrot, m.lpos)
+    r1, p1 = fresh.to_model(m.lrot, m.lpos)
+    np.testing.assert_array_equal(r0, r1)
+    np.testing.assert_array_equal(p0, p1)
+    # position channels on the root alone: the root carries the hips, in tables of their own
+    root_only = np.arange(m.num_joints) == 0
+    other = rig.Retarget.fit(rm, model, m.parents, m.lrot[-1], m.lpos[-1], m.end_sites, root_only)
+    assert memo.carrier == m.names.index("mixamorig:Hips")
+    assert len(rm._tables) == 2 and other.carrier == 0 and other._cols.carrier == 0
+    rig.Retarget.fit(rm, model, m.parents, m.lrot[-1], m.lpos[-1], {}, pos_ok)
+    assert len(rm._tables) == 3
+
+
+def test_position_mask_is_has_positions_of_every_joint() -> None:
+    for path in (WALK, REACTIDLE, SALSA):
+        m = read_bvh(path)
+        mask = m.position_mask()
+        assert mask.tolist() == [m.has_positions(j) for j in range(m.num_joints)]
+        assert not mask.flags.writeable and m.position_mask() is mask
+    bare = Motion(["a", "b"], np.array([-1, 0]), np.zeros((2, 3)), np.zeros((1, 2, 4)), np.zeros((1, 2, 3)), 1 / 30)
+    assert bare.position_mask().tolist() == [True, False]
