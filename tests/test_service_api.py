@@ -210,6 +210,30 @@ def test_interpolate_reports_the_self_check(client: TestClient) -> None:
     assert off["self_check"] is None and off["method"] == "dmin"
 
 
+def test_clips_at_two_frame_rates_over_every_route(client: TestClient) -> None:
+    """A 30 fps walk and the wave at 60 fps (every second frame the 30 fps wave's), as JSON, as
+    uploaded files and as a batch item: answered in the walk's rate, as the 30 fps pair is."""
+    from dataclasses import replace
+
+    from dmin.motion.bvh import write_bvh
+    from dmin.motion.resample import resample
+
+    wave = parse_bvh(WAVE)
+    r, p = resample(wave.lrot, wave.lpos, np.arange(0.0, 2 * (wave.num_frames - 1) + 1e-9) / 2)
+    wave60 = write_bvh(replace(wave, lrot=r, lpos=p, frame_time=wave.frame_time / 2))
+    same = client.post("/interpolate", json={**BODY, "after": {"bvh": write_bvh(wave)}}).json()
+    answers = [
+        client.post("/interpolate", json={**BODY, "after": {"bvh": wave60}}).json(),
+        client.post("/interpolate", files={"before": ("walk.bvh", WALK), "after": ("wave.bvh", wave60)}, data={"frames": "30"}).json(),
+        client.post("/interpolate/batch", json={"items": [{**BODY, "after": {"bvh": wave60}}]}).json()["results"][0],
+    ]
+    for got in answers:
+        assert (got["frames"], got["fps"]) == (30, same["fps"])
+        np.testing.assert_allclose(got["transition"]["rotations"], same["transition"]["rotations"], atol=1e-9)
+    length = client.post("/predict-length", json={"before": {"bvh": WALK}, "after": {"bvh": wave60}}).json()
+    assert length == client.post("/predict-length", json={"before": {"bvh": WALK}, "after": {"bvh": write_bvh(wave)}}).json()
+
+
 def test_interpolate_multipart(client: TestClient) -> None:
     files = {"before": ("walk.bvh", WALK), "after": ("wave.bvh", WAVE)}
     r = client.post("/interpolate", files=files, data={"frames": "15", "output": "bvh", "ik": "false"})
