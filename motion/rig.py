@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from functools import cached_property, lru_cache
+from functools import lru_cache
 
 import numpy as np
 from dmin.motion import fast_rig, jit, quat, rotmat
@@ -400,7 +400,9 @@ class Retarget:
     up: (4,) rotation clip world -> Y-up world; scale: clip units -> model units; floor: the
     vertical shift (model units) that puts the lowest ankle of the model's view where the
     model's data has it (:meth:`ground`);
-    offset: (Jm, 4) per model joint, model world rotation = up * clip world rotation * offset."""
+    offset: (Jm, 4) per model joint, model world rotation = up * clip world rotation * offset;
+    the skeleton's index sets (the kept joints, the carrier of the hips, ...) are its rig map's
+    (:func:`_fit_tables`)."""
 
     rig: RigMap
     model: ModelRig
@@ -409,11 +411,8 @@ class Retarget:
     scale: float
     floor: float
     offset: Array
-    carrier: int
+    _tables: _FitTables = field(repr=False)
     up_axis: str = "y"
-    _keep: list[int] = field(default_factory=list)
-    _sub_parents: Array = field(default_factory=lambda: np.zeros(0, np.int64))
-    _tables: _FitTables | None = field(default=None, repr=False)
 
     # ------------------------------------------------------------------ fit
     @classmethod
@@ -463,7 +462,7 @@ class Retarget:
         gm = _fit_pose_fast(model, wpos, end, leg * _SHORT)
         offset = quat.eye((len(model.names),))
         offset[t.on] = quat.normalize(quat.inv_mul(quat.mul(u, g[t.cols]), gm[t.on]))
-        return cls(rig, model, parents, u, float(scale), 0.0, offset, t.carrier, up, keep, t.sub, t)
+        return cls(rig, model, parents, u, float(scale), 0.0, offset, t, up)
 
     def ground(self, lrot: Array, lpos: Array) -> Array:
         """Fix the floor from model frames (..., F, Jm, 4), (..., F, Jm, 3) made with
@@ -494,8 +493,7 @@ class Retarget:
         :meth:`to_model` with these offsets put the mapped joints where the clip has them in
         every frame (as long as the clip joints carried between them hold their key pose):
         what a leg solve on the model skeleton must see to keep the client's feet still."""
-        model, clip_of, keep = self.model, self.rig.clip_of, self._keep
-        col = {j: k for k, j in enumerate(keep)}
+        model, clip_of, keep, col = self.model, self.rig.clip_of, self._keep, self._tables.col
         _, p = fk(key_lrot[keep], key_lpos[keep], self._sub_parents)
         at = self.point_to_model(p)  # (K, 3)
         r, q = self.kept_to_model(key_lrot[keep], key_lpos[keep])
@@ -508,12 +506,23 @@ class Retarget:
             off[on] = quat.inv_mul_vec(g[par[on]], bone)
         return off
 
-    @cached_property
+    @property
+    def carrier(self) -> int:
+        """The clip joint whose position channels carry the hips."""
+        return self._tables.carrier
+
+    @property
+    def _keep(self) -> list[int]:
+        return self._tables.keep
+
+    @property
+    def _sub_parents(self) -> Array:
+        return self._tables.sub
+
+    @property
     def _cols(self) -> _Columns:
-        """The index sets of the compiled transfers (:class:`_Columns`), the skeleton's."""
-        if self._tables is not None:
-            return self._tables.columns
-        return _columns(self.rig, self.model, self.parents, self._keep, self.carrier)
+        """The index sets of the compiled transfers (:class:`_Columns`)."""
+        return self._tables.columns
 
     @property
     def keep(self) -> list[int]:
@@ -534,14 +543,12 @@ class Retarget:
                                      model.parents, model.neutral, model.offsets, model.root, c.above, c.hips,
                                      self.scale, self.floor)  # fmt: skip
             return r.reshape(*shape, jm, 4), p.reshape(*shape, jm, 3)
-        col = {j: k for k, j in enumerate(self._keep)}
-        g, p = fk(lrot, lpos, self._sub_parents)
+        t = self._tables
+        g, p = fk(lrot, lpos, t.sub)
         jm = len(model.names)
         shape = lrot.shape[:-2]
-        mapped = np.flatnonzero(clip_of >= 0)
         grot = np.empty((*shape, jm, 4))
-        cols = [col[int(c)] for c in clip_of[mapped]]
-        grot[..., mapped, :] = quat.mul(quat.mul(self.up, g[..., cols, :]), self.offset[mapped])
+        grot[..., t.on, :] = quat.mul(quat.mul(self.up, g[..., t.cols, :]), self.offset[t.on])
         # Joints the clip lacks hang from their parents in the neutral pose.
         for idx, par in levels(model.parents):
             free = clip_of[idx] < 0
@@ -556,7 +563,7 @@ class Retarget:
         out_rot = quat.normalize(out_rot)
         out_pos = np.broadcast_to(model.offsets, (*shape, jm, 3)).copy()
         root = model.root
-        hips = quat.mul_vec(self.up, p[..., col[self.rig.roles["hips"]], :]) * self.scale
+        hips = quat.mul_vec(self.up, p[..., t.columns.hips, :]) * self.scale
         hips[..., 1] += self.floor
         # The model's joints above its root stay at their offsets with identity rotations.
         above = ancestors(model.parents, root)[1:]
@@ -576,9 +583,9 @@ class Retarget:
     def to_clip_kept(self, lrot: Array, lpos: Array, key0: tuple[Array, Array], key1: tuple[Array, Array], u: Array) -> tuple[Array, Array]:
         """:meth:`to_clip` of the :attr:`keep` joints only: (F, K, 4), (F, K, 3). The other
         clip joints are :func:`interpolate_keys` of the key frames."""
-        model, clip_of, parents = self.model, self.rig.clip_of, self.parents
+        model, c = self.model, self._cols
         if jit.ENABLED:
-            c, k = self._cols, self._keep
+            k = self._keep
             keys = (np.ascontiguousarray(a[k], dtype=np.float64) for a in (*key0, *key1))
             return fast_rig.to_clip(_f64(lrot, 4), _f64(lpos, 3), model.parents, *keys, np.ascontiguousarray(u, dtype=np.float64),
                                     c.plays, self._sub_parents, self.up, self.offset, model.root, self.floor, self.scale,
@@ -586,11 +593,7 @@ class Retarget:
         mg, mp = fk(lrot, lpos, model.parents)
         keep, sub = self._keep, self._sub_parents
         local, out_pos = interpolate_keys((key0[0][keep], key0[1][keep]), (key1[0][keep], key1[1][keep]), u)
-        col = {j: k for k, j in enumerate(keep)}
-        # For each kept clip joint, the model joint it plays (-1: none, it keeps its local).
-        plays = np.full(len(keep), -1, dtype=np.int64)
-        on_model = np.flatnonzero(clip_of >= 0)
-        plays[[col[int(c)] for c in clip_of[on_model]]] = on_model
+        plays = c.plays  # for each kept clip joint, the model joint it plays (-1: none, it keeps its local)
         on = np.flatnonzero(plays >= 0)
         want = np.empty((len(lrot), len(keep), 4))
         want[:, on] = quat.mul(quat.mul(quat.inv(self.up), mg[:, plays[on]]), quat.inv(self.offset[plays[on]]))
@@ -610,19 +613,16 @@ class Retarget:
         local = rotmat.to_quat(lm)
         # The hips' world position, through the joint whose position channels carry it: down
         # the chain from the root with the world rotations the loop found.
-        hips = col[self.rig.roles["hips"]]
         target = mp[:, model.root].copy()
         target[:, 1] -= self.floor
         target = quat.mul_vec(quat.inv(self.up), target / self.scale)
-        chain = ancestors(sub, hips)[::-1]
-        at = out_pos[:, chain[0]]
-        for a, k in zip(chain, chain[1:], strict=False):
+        at = out_pos[:, c.chain[0]]
+        for a, k in zip(c.chain, c.chain[1:], strict=False):
             at = at + rotmat.apply(g[:, a], out_pos[:, k])
         delta = target - at
-        par = int(parents[self.carrier])
-        if par >= 0:
-            delta = rotmat.apply_t(g[:, col[par]], delta)
-        out_pos[:, col[self.carrier]] += delta
+        if c.carrier_parent >= 0:
+            delta = rotmat.apply_t(g[:, c.carrier_parent], delta)
+        out_pos[:, c.carrier] += delta
         return local, out_pos
 
 
@@ -731,24 +731,23 @@ def _fit_tables(rig: RigMap, model: ModelRig, parents: Array, end_sites: dict[in
     on = np.flatnonzero(rig.clip_of >= 0)
     cols = [col[int(c)] for c in rig.clip_of[on]]
     carrier = int(next((a for a in ancestors(parents, rig.roles["hips"]) if pos_ok[a]), 0))
-    got = _FitTables(model, keep, subset_parents(parents, keep), col, ends, on, cols, carrier,
-                     _columns(rig, model, parents, keep, carrier))  # fmt: skip
+    sub = subset_parents(parents, keep)
+    got = _FitTables(model, keep, sub, col, ends, on, cols, carrier, _columns(rig, model, parents, sub, col, carrier))
     if len(rig._tables) >= 16:  # a map serves one skeleton: a few layouts of channels at most
         rig._tables.clear()
     rig._tables[key] = got
     return got
 
 
-def _columns(rig: RigMap, model: ModelRig, parents: Array, keep: list[int], carrier: int) -> _Columns:
-    col = {j: k for k, j in enumerate(keep)}
+def _columns(rig: RigMap, model: ModelRig, parents: Array, sub: Array, col: dict[int, int], carrier: int) -> _Columns:
     mcol = np.array([col[int(c)] if c >= 0 else -1 for c in rig.clip_of], dtype=np.int64)
-    plays = np.full(len(keep), -1, dtype=np.int64)
+    plays = np.full(len(col), -1, dtype=np.int64)
     on = np.flatnonzero(mcol >= 0)
     plays[mcol[on]] = on
     above = np.zeros(len(model.names), dtype=np.bool_)
     above[ancestors(model.parents, model.root)[1:]] = True
     hips = col[rig.roles["hips"]]
-    chain = np.array(ancestors(subset_parents(parents, keep), hips)[::-1], dtype=np.int64)
+    chain = np.array(ancestors(sub, hips)[::-1], dtype=np.int64)
     par = int(parents[carrier])
     return _Columns(mcol, above, hips, plays, chain, col[carrier], col[par] if par >= 0 else -1)
 

@@ -19,7 +19,6 @@ from collections import defaultdict
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from dmin.motion.image import AIN_CLASSES
 from dmin.training import train as T
 from dmin.training.data import Augment
@@ -70,11 +69,8 @@ def main() -> None:
         t = clock("forward", t)
         tz = (target - g.mean) / g.std
         terms = reconstruction_losses(out, raw_z, target, tz, gap, ref, layout.parents, layout.root, pos_std, w, present, cols)
-        fake_z = torch.where(cols[:, None, :] > 0.5, (out - g.mean) / g.std, tz)
-        disc.requires_grad_(False)
-        logits = disc(fake_z, gap)
-        disc.requires_grad_(True)
-        loss = terms["total"] + w.adv * F.binary_cross_entropy_with_logits(logits, torch.ones_like(logits))
+        fake_z = T.fake_image(out, tz, cols, g.mean, g.std)
+        loss = terms["total"] + w.adv * T.generator_adversarial(disc, fake_z, gap)
         t = clock("losses", t)
         opt_g.zero_grad(set_to_none=True)
         loss.backward()

@@ -1,11 +1,11 @@
 """Clips at two frame rates: how far the answer moves when the after clip comes at another rate.
 
 The bundled walk -> wave pair, the walk resampled to the before rate and the wave to the after
-rate (motion.resample, from the 30 fps clips), against the same request with the wave at the
-walk's own rate: the service resamples the after clip to the before clip's rate
-(service.intake.at_rate), so only the interpolation of a resampled context differs. Prints one
-line per pair of rates: the largest and the mean angle between the two transitions' local
-rotations, and the largest difference of their trajectories.
+rate from the 30 fps clips (service.intake.at_rate, the resampling the service applies to an
+after clip), against the same request with the wave at the walk's own rate: only the
+interpolation of a resampled context differs. Prints one line per pair of rates: the largest
+and the mean angle between the two transitions' local rotations, and the largest difference
+of their trajectories.
 
     python -m scripts.rates                      # the shipped models, gap 1 s
     python -m scripts.rates --pairs 60:24,30:120
@@ -16,25 +16,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from dmin.motion import quat
 from dmin.motion.bvh import read_bvh, write_bvh
-from dmin.motion.clip import Motion
-from dmin.motion.resample import resample
 from dmin.service.engine import Engine
+from dmin.service.intake import at_rate
 from dmin.service.pipeline import Pipeline
 from dmin.service.schemas import BVHClip, InterpolateRequest
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def at_rate(m: Motion, fps: float) -> Motion:
-    at = np.arange(0.0, (m.num_frames - 1) * fps / m.fps * (1 + 1e-3)) * (m.fps / fps)  # frame times in text are rounded
-    r, p = resample(m.lrot, m.lpos, at)
-    return replace(m, lrot=r, lpos=p, frame_time=1.0 / fps)
 
 
 def main() -> int:
@@ -48,10 +40,10 @@ def main() -> int:
         pipe = Pipeline(engine)
         for pair in args.pairs.split(","):
             fb, fa = (float(x) for x in pair.split(":"))
-            b = BVHClip(bvh=write_bvh(at_rate(walk, fb)))
+            b = BVHClip(bvh=write_bvh(at_rate(walk, 1.0 / fb)))
             frames = int(round(fb))  # a 1 s gap
-            ref = pipe.interpolate(InterpolateRequest(before=b, after=BVHClip(bvh=write_bvh(at_rate(wave, fb))), frames=frames))
-            got = pipe.interpolate(InterpolateRequest(before=b, after=BVHClip(bvh=write_bvh(at_rate(wave, fa))), frames=frames))
+            ref = pipe.interpolate(InterpolateRequest(before=b, after=BVHClip(bvh=write_bvh(at_rate(wave, 1.0 / fb))), frames=frames))
+            got = pipe.interpolate(InterpolateRequest(before=b, after=BVHClip(bvh=write_bvh(at_rate(wave, 1.0 / fa))), frames=frames))
             # the answer's rotations are rounded: unit length first, else a rotation is 0.1-0.2
             # degrees from itself
             r0, r1 = (quat.normalize(np.asarray(r.transition.rotations, dtype=np.float64)) for r in (ref, got))

@@ -216,7 +216,8 @@ class Intake:
             # The after clip at the before clip's rate: one clip's frames from here on, and the
             # answer in the before clip's rate. Its frames are resampled after the work budget
             # is charged for them (its total, counted at that rate).
-            rigs.check_rates(fps, after.motion.fps)
+            rigs.check_fps(fps, "before")
+            rigs.check_fps(after.motion.fps, "after")
             own = after.motion.frame_time
             after = replace(after, total=retimed_frames(after.total, own, before.motion.frame_time), own_frame_time=own)
         if (req.method == "dmin" or req.frames is None) and not rigs.same_rate(fps, self.model_fps):

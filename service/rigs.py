@@ -144,28 +144,18 @@ def _same_skeleton(rig: RigMap, parents: Array, model: ModelRig) -> Array | None
     return order
 
 
-def check_fps(fps: float) -> None:
-    if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
-        raise APIError(
-            422,
-            "unsupported_frame_rate",
-            f"the clips are {fps:.4g} fps; the supported range is {MIN_FPS:g} to {MAX_FPS:g} fps",
-            {"fps": float(fps) if np.isfinite(fps) else None, "min": MIN_FPS, "max": MAX_FPS},
-        )
-
-
-def check_rates(before_fps: float, after_fps: float) -> None:
-    """Clips at two frame rates: both within the range, since the after clip is resampled to
-    the before clip's rate (service.intake) whatever the method."""
-    for which, fps in (("before", before_fps), ("after", after_fps)):
-        if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
-            raise APIError(
-                422,
-                "unsupported_frame_rate",
-                f"before is {before_fps:.4g} fps and after {after_fps:.4g} fps; clips at two rates "
-                f"are resampled to the before clip's, which needs both within {MIN_FPS:g} to {MAX_FPS:g} fps",
-                {"clip": which, "fps": float(fps) if np.isfinite(fps) else None, "min": MIN_FPS, "max": MAX_FPS},
-            )
+def check_fps(fps: float, clip: str | None = None) -> None:
+    """A frame rate the resampling covers; ``clip``: which of two clips at different rates
+    (both are checked: the after clip is resampled to the before clip's, service.intake)."""
+    if np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS:
+        return
+    what = "the clips are" if clip is None else f"{clip} is"
+    why = "" if clip is None else " (clips at two rates are resampled to the before clip's, whatever the method)"
+    details: dict[str, object] = {"fps": float(fps) if np.isfinite(fps) else None, "min": MIN_FPS, "max": MAX_FPS}
+    if clip is not None:
+        details["clip"] = clip
+    raise APIError(422, "unsupported_frame_rate",
+                   f"{what} {fps:.4g} fps; the supported range is {MIN_FPS:g} to {MAX_FPS:g} fps{why}", details)  # fmt: skip
 
 
 def same_rate(fps: float, model_fps: float) -> bool:

@@ -285,6 +285,22 @@ def validate(g: Generator, val: tuple[torch.Tensor, ...], layout: Layout, pos_st
     return res
 
 
+def fake_image(out: torch.Tensor, tz: torch.Tensor, cols: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """The generated images (B, T, D) normalised as the discriminator sees them: the ground
+    truth ``tz`` in the columns (B, D) a clip does not really have, since their stand-in values
+    would tell real from fake, and no gradient should reach them."""
+    return torch.where(cols[:, None, :] > 0.5, (out - mean) / std, tz)
+
+
+def generator_adversarial(disc: nn.Module, fake_z: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
+    """The generator's adversarial term on its normalised images: the discriminator, frozen
+    for this pass so that only the generator collects gradients, is to call them real."""
+    disc.requires_grad_(False)
+    logits = disc(fake_z, gap)
+    disc.requires_grad_(True)
+    return F.binary_cross_entropy_with_logits(logits, torch.ones_like(logits))
+
+
 def discriminator_step(dm: nn.Module, opt: torch.optim.Optimizer, real_z: torch.Tensor, fake_z: torch.Tensor, gap: torch.Tensor, weight: float) -> torch.Tensor:
     """One update of the discriminator on normalised real and generated images (B, T, D), gap
     (B, T); returns its weighted loss."""
@@ -380,15 +396,9 @@ def train_generator(cfg: TrainConfig, model_cfg: GeneratorConfig) -> Path:
         tz = (target - g.mean) / g.std
         terms = reconstruction_losses(out_img, raw_z, target, tz, gap, ref, layout.parents, layout.root, pos_std, w, present, cols)
         loss = terms["total"]
-        # The discriminator sees the ground truth in the columns a clip does not really have:
-        # their stand-in values would tell real from fake, and no gradient should reach them.
-        fake_z = torch.where(cols[:, None, :] > 0.5, (out_img - g.mean) / g.std, tz)
+        fake_z = fake_image(out_img, tz, cols, g.mean, g.std)
         if cfg.gan:
-            # D is frozen for the generator's pass so that only G collects gradients here.
-            disc.requires_grad_(False)
-            logits = disc(fake_z, gap)
-            disc.requires_grad_(True)
-            adv = F.binary_cross_entropy_with_logits(logits, torch.ones_like(logits))
+            adv = generator_adversarial(disc, fake_z, gap)
             loss = loss + w.adv * adv
             terms["adv"] = adv
         opt_g.zero_grad(set_to_none=True)
