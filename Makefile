@@ -23,7 +23,7 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# The base install is the service (numpy, scipy, onnxruntime, FastAPI; no torch).
+# The base install is the service (numpy, onnxruntime, FastAPI; no torch, no scipy).
 $(VENV)/.serve: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e .
 	@touch $@

@@ -245,15 +245,15 @@ def _compiled(
         targets[:, :, s] = tgt[s].reshape(n, n_chains, 3)
     is_hinge = np.zeros(n_slots, dtype=np.bool_)
     is_hinge[sorted(hinge_slots)] = True
-    q = np.ascontiguousarray(lrot.reshape(n, nj, 4))
+    q = jit.arg(lrot.reshape(n, nj, 4))
     out = q.copy()
     err0, err1 = np.empty((n, n_chains, len(eff_slots))), np.empty((n, n_chains, len(eff_slots)))
     used = np.zeros(len(eff_slots), dtype=np.int64)
     fast_ccd.solve(
-        q, np.ascontiguousarray(lpos.reshape(n, nj, 3)), lead[-1] if lead else 1, np.asarray(need, dtype=np.int64),
+        q, jit.arg(lpos.reshape(n, nj, 3)), lead[-1] if lead else 1, np.asarray(need, dtype=np.int64),
         np.array([col.get(int(parents[j]), -1) for j in need], dtype=np.int64),
         np.array([col.get(b, -1) for b in bases], dtype=np.int64), chains, targets, np.asarray(eff_slots, dtype=np.int64),
-        np.asarray(w, dtype=np.float64), is_hinge, float(_HINGE_PRIOR), np.broadcast_to(tol[..., 0], lead).reshape(n),
+        np.asarray(w, dtype=np.float64), is_hinge, float(_HINGE_PRIOR), jit.arg(np.broadcast_to(tol[..., 0], lead).reshape(n)),
         int(iterations), float(max_bend), _STALL, out, err0, err1, used,
     )  # fmt: skip
     shape = lead + (n_chains,)

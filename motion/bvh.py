@@ -681,7 +681,7 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
         q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
     if jit.ENABLED:
         out = np.empty(rows * (cols * (precision + 22) + 1), dtype=np.uint8)
-        n = fast_digits.spell(q, np.signbit(v), precision, out)
+        n = fast_digits.spell(jit.arg(q), jit.arg(np.signbit(v), np.bool_), precision, out)
         return out[:n].tobytes().decode("ascii").split("\n")[:rows]
     # Integer digits: numpy divides integer arrays by a scalar with multiply-shift (libdivide),
     # cheaper than float floor division, and cheaper still on int32 (docs/benchmarks.md).

@@ -46,9 +46,9 @@ def fk(lrot: Array, lpos: Array, parents: Array | Sequence[int]) -> tuple[Array,
     gpos (..., J, 3). With the compiled kernels on (:mod:`dmin.motion.jit`), one loop over
     frames and joints (:func:`dmin.motion.fast_rig.fk`)."""
     if jit.ENABLED:
-        r = np.ascontiguousarray(np.asarray(lrot, dtype=np.float64).reshape(-1, *lrot.shape[-2:]))
-        p = np.ascontiguousarray(np.asarray(lpos, dtype=np.float64).reshape(-1, *lpos.shape[-2:]))
-        grot, gpos = fast_rig.fk(r, p, np.asarray(parents, dtype=np.int64))
+        r = jit.arg(np.asarray(lrot).reshape(-1, *lrot.shape[-2:]))
+        p = jit.arg(np.asarray(lpos).reshape(-1, *lpos.shape[-2:]))
+        grot, gpos = fast_rig.fk(r, p, jit.arg(parents, np.int64))
         return grot.reshape(lrot.shape), gpos.reshape(lpos.shape)
     gm, gpos = fk_matrices(lrot, lpos, parents)
     return rotmat.to_quat(gm), gpos

@@ -12,12 +12,22 @@ loaded from ``__pycache__``, ``~/.cache/numba`` or ``NUMBA_CACHE_DIR``; ``nogil=
 lets other threads run) and turns :data:`ENABLED` on; callers then take the kernels, and the
 plain numpy functions otherwise. numba costs the process about 115 MB of resident memory, which
 is why it is an extra (docs/service.md, "The rig step's speed").
+
+A cache made in advance (an image's build step, with ``NUMBA_CPU_NAME=generic`` so that it fits
+any x86-64 host) is read-only there, and numba only uses a writable cache folder:
+:func:`seed_cache` copies it into ``NUMBA_CACHE_DIR`` first, so that a fresh container loads the
+kernels instead of compiling them.
 """
 
 from __future__ import annotations
 
 import importlib
 import logging
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +61,33 @@ def enable() -> bool:
         log.info("compiled kernels ready (%s)", ", ".join(MODULES))
     ENABLED = True
     return True
+
+
+def arg(a: object, dtype: type = np.float64) -> np.ndarray:
+    """``a`` as a writable C-ordered array of ``dtype``, copied only where it is not one: a
+    kernel compiles one machine-code version per argument type, and a read-only or strided
+    view is another type than what :func:`warm` compiled, which a request would then compile."""
+    return np.require(a, dtype=dtype, requirements=("C", "W"))
+
+
+def seed_cache(src: str | os.PathLike[str]) -> int:
+    """Copy the files of the cache folder ``src`` that ``NUMBA_CACHE_DIR`` lacks into it (the
+    same relative paths); returns how many. Nothing is copied without ``NUMBA_CACHE_DIR`` or
+    ``src``, and no file there is overwritten (one numba wrote is newer)."""
+    dst = os.environ.get("NUMBA_CACHE_DIR")
+    root = Path(src)
+    if not dst or not root.is_dir():
+        log.warning("no kernel cache copied: NUMBA_CACHE_DIR=%r, seed %s %s", dst, root, "found" if root.is_dir() else "missing")
+        return 0
+    copied = 0
+    for f in sorted(root.rglob("*")):
+        to = Path(dst) / f.relative_to(root)
+        if f.is_file() and not to.exists():
+            to.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, to)
+            copied += 1
+    log.info("kernel cache: %d files copied from %s into %s", copied, root, dst)
+    return copied
 
 
 def disable() -> None:

@@ -4,15 +4,16 @@ Every quaternion array has shape (..., 4) with components in (w, x, y, z) order;
 come first and broadcast. Vectors have shape (..., 3). Rotations are active: ``mul_vec(q, v)``
 rotates ``v`` by ``q``, and ``mul(a, b)`` applies ``b`` first, then ``a``.
 
-Euler angles go through :class:`scipy.spatial.transform.Rotation` so that every rotation order
-is handled the same, tested way.
+Euler angles are intrinsic (the BVH convention) and match
+:class:`scipy.spatial.transform.Rotation` to rounding, its ranges and gimbal-lock choices
+included (tests/test_quat.py); scipy itself is a test dependency only, so that the service does
+not load it (about 40 MB of resident memory).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from dmin.motion import fast_euler, jit
-from scipy.spatial.transform import Rotation
+from dmin.motion import fast_euler, jit, rotmat
 
 Array = np.ndarray
 
@@ -173,14 +174,6 @@ def between(v0: Array, v1: Array, eps: float = _EPS) -> Array:
     return normalize(q, eps=eps)
 
 
-def _to_scipy(q: Array) -> Array:
-    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
-
-
-def _from_scipy(xyzw: Array) -> Array:
-    return np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1)
-
-
 _AXES = {"X": 1, "Y": 2, "Z": 3}
 
 
@@ -235,27 +228,56 @@ def _mul_axis(q: list[Array], c: Array, s: Array, axis: str) -> list[Array]:
     return [w * c - z * s, x * c + y * s, y * c - x * s, w * s + z * c]
 
 
+_GIMBAL = 1e-7  # scipy's: a middle angle this close to 0 or pi leaves the other two open
+
+
 def to_euler(q: Array, order: str, degrees: bool = True) -> Array:
-    """(..., 4) -> intrinsic Euler angles (..., 3) in ``order``."""
+    """(..., 4) -> intrinsic Euler angles (..., 3) in ``order`` (three letters of X, Y, Z; a
+    repeated first and last letter, as in "ZXZ", works too).
+
+    Bernardes and Viollet's direct method, as ``Rotation.as_euler``: every angle in [-180, 180]
+    (+180 kept), the middle one in [-90, 90] (or [0, 180] for a repeated axis), and at gimbal
+    lock the last angle zero, which still encodes the same rotation.
+    """
     q = np.asarray(q, dtype=np.float64)
     shape = q.shape[:-1]
     seq = order.upper()
-    if jit.ENABLED and len(seq) == 3 and len(set(seq)) == 3 and set(seq) <= set(_AXES):
+    if len(seq) != 3 or any(c not in _AXES for c in seq) or seq[0] == seq[1] or seq[1] == seq[2]:
+        raise ValueError(f"bad Euler order {order!r}")
+    if jit.ENABLED and len(set(seq)) == 3:
         out = np.empty((int(np.prod(shape)), 3))
         fast_euler.to_euler(np.ascontiguousarray(q.reshape(-1, 4)), np.array([_AXES[a] - 1 for a in seq], dtype=np.int64), degrees, out)
         return out.reshape(*shape, 3)
-    r = Rotation.from_quat(_to_scipy(normalize(q)).reshape(-1, 4))
-    return r.as_euler(seq, degrees=degrees).reshape(*shape, 3)
+    # An intrinsic sequence is the extrinsic one reversed; i, j, k index the vector part.
+    i, j = _AXES[seq[2]] - 1, _AXES[seq[1]] - 1
+    proper = seq[0] == seq[2]
+    k = 3 - i - j if proper else _AXES[seq[0]] - 1
+    sign = (i - j) * (j - k) * (k - i) // 2
+    u = normalize(q)
+    w, v = u[..., 0], u[..., 1:]
+    if proper:
+        a, b, c, d = w, v[..., i], v[..., j], v[..., k] * sign
+    else:
+        a, b, c, d = w - v[..., j], v[..., i] + v[..., k] * sign, v[..., j] + w, v[..., k] * sign - v[..., i]
+    mid = 2.0 * np.arctan2(np.hypot(c, d), np.hypot(a, b))
+    half_sum, half_diff = np.arctan2(b, a), np.arctan2(d, c)
+    at_zero, at_pi = np.abs(mid) <= _GIMBAL, np.abs(mid - np.pi) <= _GIMBAL
+    locked = at_zero | at_pi
+    first = np.where(locked, 0.0, half_sum - half_diff)
+    third = np.where(at_zero, 2.0 * half_sum, np.where(at_pi, 2.0 * half_diff, half_sum + half_diff))
+    if not proper:
+        third, mid = third * sign, mid - np.pi / 2
+    angles = np.stack([third, mid, first], axis=-1)
+    # into [-pi, pi] as scipy does it (pi stays pi)
+    angles = np.where(angles < -np.pi, angles + 2.0 * np.pi, np.where(angles > np.pi, angles - 2.0 * np.pi, angles))
+    return np.degrees(angles) if degrees else angles
 
 
 def to_matrix(q: Array) -> Array:
     """(..., 4) -> rotation matrices (..., 3, 3)."""
-    q = np.asarray(q, dtype=np.float64)
-    shape = q.shape[:-1]
-    return Rotation.from_quat(_to_scipy(normalize(q)).reshape(-1, 4)).as_matrix().reshape(*shape, 3, 3)
+    return rotmat.from_quat(normalize(np.asarray(q, dtype=np.float64)))
 
 
 def from_matrix(m: Array) -> Array:
-    m = np.asarray(m, dtype=np.float64)
-    shape = m.shape[:-2]
-    return _from_scipy(Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()).reshape(*shape, 4)
+    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4), w >= 0."""
+    return rotmat.to_quat(np.asarray(m, dtype=np.float64))

@@ -42,6 +42,10 @@ class Settings(BaseSettings):
         True,
         description="compile the rig step's kernels with numba where it is installed (the jit extra; about 115 MB more resident memory); false: numpy",
     )
+    jit_cache_seed: Path | None = Field(
+        None,
+        description="a folder of compiled kernels (numba's cache, made in advance) copied into NUMBA_CACHE_DIR before they load, so that a fresh container does not compile them (the Docker image sets it)",
+    )
     inplace_gate: bool = Field(
         True, description="transitions between two standing clips keep the legs on the interpolation (service.inplace)"
     )

@@ -41,6 +41,8 @@ class ServiceState:
         step's kernels where numba is installed and ``jit`` is on."""
         s = self.settings
         m = self.metrics
+        if s.jit and s.jit_cache_seed is not None:
+            jit.seed_cache(s.jit_cache_seed)
         self.jit = jit.enable() if s.jit else False
         if not self.jit:
             jit.disable()

@@ -263,7 +263,26 @@ def test_compiled_to_euler_is_scipys(order: str, compiled: None, monkeypatch: py
         warnings.simplefilter("ignore", UserWarning)
         want = quat.to_euler(q, order)
     np.testing.assert_allclose(got, want, atol=1e-9)
-    assert quat.to_euler(q[:3], "ZXZ").shape == (3, 3)  # a repeated axis: scipy's own path
+    assert quat.to_euler(q[:3], "ZXZ").shape == (3, 3)  # a repeated axis: the numpy path
+
+
+@pytest.mark.parametrize("order", ["ZXY", "XYZ", "YZX", "ZYX", "YXZ", "XZY", "zxy", "ZXZ", "XYX", "YZY", "XZX", "YXY", "ZYZ"])
+def test_to_euler_is_scipys(order: str) -> None:
+    """The numpy to_euler (the service's: scipy is a test dependency only) gives
+    Rotation.as_euler's angles to rounding, gimbal lock, half turns and +180 included."""
+    q = _special_quats()
+    q = np.concatenate([q, quat.from_euler(np.array([[30.0, 0.0, 10.0], [30.0, 180.0, 10.0], [0.0, 90.0, 0.0]]), order)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # scipy warns at gimbal lock
+        want = to_scipy(q).as_euler(order.upper(), degrees=True)
+    np.testing.assert_allclose(quat.to_euler(q, order), want, atol=1e-10)
+    np.testing.assert_allclose(quat.to_euler(q, order, degrees=False), np.radians(want), atol=1e-12)
+
+
+@pytest.mark.parametrize("order", ["ZX", "ZXYZ", "ZZX", "XYY", "ABC"])
+def test_to_euler_refuses_other_orders(order: str) -> None:
+    with pytest.raises(ValueError, match="bad Euler order"):
+        quat.to_euler(np.array([1.0, 0.0, 0.0, 0.0]), order)
 
 
 @pytest.mark.parametrize("order", ["ZXY", "XY", "Z", "ZXZ", "yxz"])

@@ -703,6 +703,33 @@ def test_jit_is_a_setting(onnx_pair: tuple[Path, Path]) -> None:
             jit.enable()
 
 
+def test_jit_cache_seed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, onnx_pair: tuple[Path, Path]) -> None:
+    """DMIN_JIT_CACHE_SEED: the seed's files that NUMBA_CACHE_DIR lacks are copied there before
+    the kernels load (same relative paths); a file already there is kept; without
+    NUMBA_CACHE_DIR, or without the seed folder, nothing is copied."""
+    from dmin.motion import jit
+    from dmin.service.state import ServiceState
+
+    seed, cache = tmp_path / "seed", tmp_path / "cache"
+    (seed / "work" / "motion").mkdir(parents=True)
+    (seed / "work" / "motion" / "fast_rig.fit_pose-1.py311.nbi").write_bytes(b"index")
+    (seed / "work" / "motion" / "fast_rig.fit_pose-1.py311.1.nbc").write_bytes(b"code")
+    (cache / "work" / "motion").mkdir(parents=True)
+    (cache / "work" / "motion" / "fast_rig.fit_pose-1.py311.nbi").write_bytes(b"newer")
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    assert jit.seed_cache(seed) == 0 and not (cache / "work" / "motion" / "fast_rig.fit_pose-1.py311.1.nbc").exists()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(cache))
+    assert jit.seed_cache(tmp_path / "absent") == 0
+    state = ServiceState(Settings(generator_path=onnx_pair[0], ain_path=onnx_pair[1], jit=False, jit_cache_seed=seed, warmup=False))
+    state.load()  # DMIN_JIT=false: the seed is not read
+    state.close()
+    assert not (cache / "work" / "motion" / "fast_rig.fit_pose-1.py311.1.nbc").exists()
+    assert jit.seed_cache(seed) == 1
+    assert (cache / "work" / "motion" / "fast_rig.fit_pose-1.py311.1.nbc").read_bytes() == b"code"
+    assert (cache / "work" / "motion" / "fast_rig.fit_pose-1.py311.nbi").read_bytes() == b"newer"
+    assert jit.seed_cache(seed) == 0
+
+
 def test_batch_size_limit_and_timing(onnx_pair: tuple[Path, Path]) -> None:
     """DMIN_MAX_BATCH_ITEMS items are served, one more is 422; the batch's total time is the
     pipeline's own, within the call's wall time."""

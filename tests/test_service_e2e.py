@@ -58,7 +58,9 @@ def test_starts_fast_and_small(server: dict) -> None:
     # RSS <= 250 MB after warm-up is a property of the process, so it is asserted; ready <= 3 s
     # is a speed, measured by scripts/bench_service.py (a shared CI machine can take far longer).
     assert rss_mb(server["pid"]) <= 250, rss_mb(server["pid"])
-    assert "llvmlite" not in Path(f"/proc/{server['pid']}/maps").read_text()  # numba never loaded
+    maps = Path(f"/proc/{server['pid']}/maps").read_text()
+    assert "llvmlite" not in maps  # numba never loaded
+    assert "/scipy/" not in maps  # a test dependency only (numpy's own BLAS is libscipy_openblas)
 
 
 def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:

@@ -24,8 +24,8 @@ WALK = ROOT / "service" / "examples" / "walk.bvh"
 WAVE = ROOT / "service" / "examples" / "wave.bvh"
 
 
-def _instructions() -> list[tuple[str, str]]:
-    text = re.sub(r"\\\n\s*", " ", DOCKERFILE)  # line continuations
+def _instructions(dockerfile: str = DOCKERFILE) -> list[tuple[str, str]]:
+    text = re.sub(r"\\\n\s*", " ", dockerfile)  # line continuations
     out = []
     for line in text.splitlines():
         line = line.strip()
@@ -114,19 +114,14 @@ def test_dockerfile_shape() -> None:
     cmd = [a for op, a in final if op == "CMD"][-1]
     assert cmd.replace(" ", "") == '["dmin","serve","--host","0.0.0.0"]'
     installs = [a for op, a in final if op == "RUN" and "pip install" in a]
-    assert installs and "[" not in installs[0]  # base install only: no extras, so no torch
+    assert installs and "[" not in installs[0]  # base install only: no extras, so no torch, no numba
 
 
-@pytest.mark.slow
-def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Path, Path]) -> None:
-    ins = _instructions()
+def _build_wheel(tmp_path: Path, build: list[tuple[str, str]]) -> Path:
+    """The build stage: COPY into a context, then its pip wheel line; the one wheel."""
     ctx = tmp_path / "src"
     ctx.mkdir()
     wheels = tmp_path / "wheels"
-    first_from = [i for i, (op, _) in enumerate(ins) if op == "FROM"]
-    build = ins[first_from[0] : first_from[1]]
-    final = ins[first_from[1] :]
-    # The build stage: COPY into the context, then its pip wheel line.
     for op, arg in build:
         if op == "COPY":
             *srcs, _dst = shlex.split(arg)
@@ -142,55 +137,34 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
             subprocess.run(cmd, shell=True, cwd=ctx, check=True, timeout=600)
     whl = sorted(wheels.glob("*.whl"))
     assert len(whl) == 1
-    names = zipfile.ZipFile(whl[0]).namelist()
-    assert "dmin/service/examples/walk.bvh" in names and "dmin/service/examples/LICENSE.md" in names
-    shipped = [n for n in names if n.startswith("dmin/service/models/") and n.endswith(".onnx")]
-    # One import namespace: nothing but dmin/ (and the dist-info) at the wheel's top level.
-    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
-    assert tops == {"dmin"}, tops
-    # No torch code in the service's wheel (training and export are dmin-train), nor test harness.
-    with zipfile.ZipFile(whl[0]) as z:
-        torch_modules = [n for n in names if n.endswith(".py") and _imports_torch(z.read(n).decode())]
-    assert not torch_modules, torch_modules
-    assert not [n for n in names if n.startswith(("dmin/training/", "dmin/export/")) or "localserver" in n]
+    return whl[0]
 
-    # The final stage's install line, in a fresh venv.
+
+def _install(tmp_path: Path, whl: Path, final: list[tuple[str, str]]) -> Path:
+    """The final stage's install line in a fresh venv (no system site-packages); its python."""
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
-    vpy, vbin = venv / "bin" / "python", venv / "bin"
+    vpy = venv / "bin" / "python"
     for op, arg in final:
         if op == "RUN" and "pip install" in arg:
-            cmd = arg.replace("/wheels/*.whl", " ".join(shlex.quote(str(w)) for w in whl))
+            cmd = arg.replace("/wheels/*.whl", shlex.quote(str(whl)))
             cmd = cmd.split("&&")[0]  # the rest only removes the wheels folder
             cmd = re.sub(r"^pip ", f"{shlex.quote(str(vpy))} -m pip ", cmd.strip())
             subprocess.run(cmd, shell=True, check=True, timeout=1200)
-    probe = subprocess.run([str(vpy), "-c", "import torch"], capture_output=True)
-    assert probe.returncode != 0, "the base install must not bring torch"
-    imports = subprocess.run(
-        [str(vpy), "-c", "import dmin.service.app, dmin.evaluation.cli, dmin.cli; dmin.cli.build_parser()"],
-        cwd=tmp_path, capture_output=True, text=True,
-    )
-    assert imports.returncode == 0, imports.stderr
-    train = subprocess.run(
-        [str(vbin / "dmin"), "train", "--help"], cwd=tmp_path, capture_output=True, text=True
-    )
-    assert train.returncode == 2 and "pip install -e '.[train]' -e ./train" in train.stderr, train.stderr
+    return vpy
 
-    # CMD, bound to loopback instead of 0.0.0.0 (tests talk to 127.0.0.1 only).
+
+def _serve_one(tmp_path: Path, vpy: Path, env: dict[str, str], final: list[tuple[str, str]]) -> str:
+    """CMD on loopback, the HEALTHCHECK until it passes, one walk -> wave transition in BVH;
+    the server's log."""
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("DMIN_")}
-    env["DMIN_PORT"] = str(port)
-    if len(shipped) < 2:  # the lead ships service/models/*.onnx; until then the test pair
-        env["DMIN_GENERATOR_PATH"], env["DMIN_AIN_PATH"] = str(onnx_pair[0]), str(onnx_pair[1])
+    env = {**env, "DMIN_PORT": str(port)}
     run_dir = tmp_path / "run"  # not the repository: the installed package must be used
     run_dir.mkdir()
-    log = open(tmp_path / "serve.log", "wb")
+    log_path = tmp_path / "serve.log"
+    log = open(log_path, "wb")
     proc = subprocess.Popen(
-        [str(vbin / "dmin"), "serve", "--host", "127.0.0.1"],
-        cwd=run_dir,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
+        [str(vpy.parent / "dmin"), "serve", "--host", "127.0.0.1"], cwd=run_dir, env=env, stdout=log, stderr=subprocess.STDOUT
     )
     try:
         health = [a for op, a in final if op == "HEALTHCHECK"][0]
@@ -203,7 +177,7 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
                 ok = True
                 break
             time.sleep(0.2)
-        assert ok, (tmp_path / "serve.log").read_text()
+        assert ok, log_path.read_text()
         client = (
             "import json, sys, time, urllib.request as u\n"
             f"base = 'http://127.0.0.1:{port}'\n"
@@ -218,12 +192,8 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
             "assert d['frames'] == 10 and d['bvh'].startswith('HIERARCHY'), d\n"
             "print('ok')\n"
         )
-        out = subprocess.run(
-            [str(vpy), "-c", client], cwd=run_dir, capture_output=True, text=True, timeout=120
-        )
-        assert out.returncode == 0 and out.stdout.strip() == "ok", (
-            out.stderr + (tmp_path / "serve.log").read_text()
-        )
+        out = subprocess.run([str(vpy), "-c", client], cwd=run_dir, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr + log_path.read_text()
     finally:
         proc.terminate()
         try:
@@ -232,3 +202,86 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
             proc.kill()
             proc.wait()
         log.close()
+    return log_path.read_text()
+
+
+def _stages() -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+    ins = _instructions()
+    first_from = [i for i, (op, _) in enumerate(ins) if op == "FROM"]
+    return ins[first_from[0] : first_from[1]], ins[first_from[1] :]
+
+
+def _server_env(onnx_pair: tuple[Path, Path], whl: Path) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("DMIN_", "NUMBA_"))}
+    shipped = [n for n in zipfile.ZipFile(whl).namelist() if n.startswith("dmin/service/models/") and n.endswith(".onnx")]
+    if len(shipped) < 2:  # the lead ships service/models/*.onnx; until then the test pair
+        env["DMIN_GENERATOR_PATH"], env["DMIN_AIN_PATH"] = str(onnx_pair[0]), str(onnx_pair[1])
+    return env
+
+
+@pytest.mark.slow
+def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Path, Path]) -> None:
+    build, final = _stages()
+    whl = _build_wheel(tmp_path, build)
+    names = zipfile.ZipFile(whl).namelist()
+    assert "dmin/service/examples/walk.bvh" in names and "dmin/service/examples/LICENSE.md" in names
+    # One import namespace: nothing but dmin/ (and the dist-info) at the wheel's top level.
+    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert tops == {"dmin"}, tops
+    # No torch code in the service's wheel (training and export are dmin-train), nor test harness.
+    with zipfile.ZipFile(whl) as z:
+        torch_modules = [n for n in names if n.endswith(".py") and _imports_torch(z.read(n).decode())]
+    assert not torch_modules, torch_modules
+    assert not [n for n in names if n.startswith(("dmin/training/", "dmin/export/")) or "localserver" in n]
+
+    vpy = _install(tmp_path, whl, final)
+    for heavy in ("torch", "scipy", "numba"):  # the base install: none of them
+        assert subprocess.run([str(vpy), "-c", f"import {heavy}"], capture_output=True).returncode != 0, heavy
+    imports = subprocess.run(
+        [str(vpy), "-c", "import dmin.service.app, dmin.evaluation.cli, dmin.cli; dmin.cli.build_parser()"],
+        cwd=tmp_path, capture_output=True, text=True,
+    )
+    assert imports.returncode == 0, imports.stderr
+    train = subprocess.run([str(vpy.parent / "dmin"), "train", "--help"], cwd=tmp_path, capture_output=True, text=True)
+    assert train.returncode == 2 and "pip install -e '.[train]' -e ./train" in train.stderr, train.stderr
+    _serve_one(tmp_path, vpy, _server_env(onnx_pair, whl), final)
+
+
+def test_jit_dockerfile_shape() -> None:
+    """Dockerfile.jit builds on the base image, installs the jit extra's numba, and ends as the
+    unprivileged user."""
+    import tomllib
+
+    ins = _instructions((ROOT / "Dockerfile.jit").read_text())
+    assert ins[0] == ("ARG", "BASE=dmin-serve") and ins[1] == ("FROM", "${BASE}")
+    assert [a for op, a in ins if op == "USER"][-1] == "dmin"
+    jit_extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["jit"]
+    (install,) = [a for op, a in ins if op == "RUN" and "pip install" in a]
+    assert shlex.split(install.split("&&")[0])[-1:] == jit_extra
+
+
+@pytest.mark.slow
+def test_jit_image_loads_its_kernels_without_compiling(tmp_path: Path, onnx_pair: tuple[Path, Path]) -> None:
+    """The base image's install, then Dockerfile.jit's lines: the kernels compiled into the
+    image's folder, copied at start into NUMBA_CACHE_DIR and loaded from there (numba writes
+    nothing new: the folder equals the image's afterwards), and a transition served."""
+    build, final = _stages()
+    whl = _build_wheel(tmp_path, build)
+    vpy = _install(tmp_path, whl, final)
+    paths = {"/opt/dmin/numba": str(tmp_path / "image-numba"), "/tmp/numba": str(tmp_path / "numba")}
+    env = _server_env(onnx_pair, whl)
+    for op, arg in _instructions((ROOT / "Dockerfile.jit").read_text()):
+        for a, b in paths.items():
+            arg = arg.replace(a, b)
+        if op == "ENV":
+            env.update(kv.split("=", 1) for kv in shlex.split(arg))
+        elif op == "RUN":
+            cmd = re.sub(r"^pip ", f"{shlex.quote(str(vpy))} -m pip ", arg)
+            cmd = cmd.replace("&& NUMBA_CACHE_DIR", "&& env NUMBA_CACHE_DIR").replace(" python -c", f" {shlex.quote(str(vpy))} -c")
+            subprocess.run(cmd, shell=True, check=True, timeout=1200, env=env, cwd=tmp_path)  # not the repository's dmin/
+    image = {p.relative_to(paths["/opt/dmin/numba"]): p.read_bytes() for p in Path(paths["/opt/dmin/numba"]).rglob("*") if p.is_file()}
+    assert any(str(p).endswith(".nbc") for p in image), "no compiled kernel in the image's folder"
+    log = _serve_one(tmp_path, vpy, env, final)
+    assert "compiled kernels ready" in log and f"{len(image)} files copied" in log, log
+    after = {p.relative_to(paths["/tmp/numba"]): p.read_bytes() for p in Path(paths["/tmp/numba"]).rglob("*") if p.is_file()}
+    assert after == image
