@@ -253,24 +253,33 @@ def to_euler(q: Array, order: str, degrees: bool = True) -> Array:
     proper = seq[0] == seq[2]
     k = 3 - i - j if proper else _AXES[seq[0]] - 1
     sign = (i - j) * (j - k) * (k - i) // 2
-    u = normalize(q)
-    w, v = u[..., 0], u[..., 1:]
+    # One contiguous row per component: strided views would cost each operation twice. No
+    # normalisation: every angle below is a ratio of components, the same for any length.
+    u = np.ascontiguousarray(q.reshape(-1, 4).T)
+    w, v = u[0], u[1:]
     if proper:
-        a, b, c, d = w, v[..., i], v[..., j], v[..., k] * sign
+        a, b, c, d = w, v[i], v[j], v[k] * sign
     else:
-        a, b, c, d = w - v[..., j], v[..., i] + v[..., k] * sign, v[..., j] + w, v[..., k] * sign - v[..., i]
-    mid = 2.0 * np.arctan2(np.hypot(c, d), np.hypot(a, b))
+        a, b, c, d = w - v[j], v[i] + v[k] * sign, v[j] + w, v[k] * sign - v[i]
+    # sqrt, not hypot: the components of a unit quaternion cannot overflow
+    mid = 2.0 * np.arctan2(np.sqrt(c * c + d * d), np.sqrt(a * a + b * b))
     half_sum, half_diff = np.arctan2(b, a), np.arctan2(d, c)
     at_zero, at_pi = np.abs(mid) <= _GIMBAL, np.abs(mid - np.pi) <= _GIMBAL
-    locked = at_zero | at_pi
-    first = np.where(locked, 0.0, half_sum - half_diff)
-    third = np.where(at_zero, 2.0 * half_sum, np.where(at_pi, 2.0 * half_diff, half_sum + half_diff))
+    first = half_sum - half_diff
+    first[at_zero | at_pi] = 0.0
+    third = half_sum + half_diff
+    third[at_zero] = 2.0 * half_sum[at_zero]
+    third[at_pi] = 2.0 * half_diff[at_pi]
     if not proper:
-        third, mid = third * sign, mid - np.pi / 2
+        third *= sign
+        mid -= np.pi / 2
     angles = np.stack([third, mid, first], axis=-1)
     # into [-pi, pi] as scipy does it (pi stays pi)
-    angles = np.where(angles < -np.pi, angles + 2.0 * np.pi, np.where(angles > np.pi, angles - 2.0 * np.pi, angles))
-    return np.degrees(angles) if degrees else angles
+    angles[angles < -np.pi] += 2.0 * np.pi
+    angles[angles > np.pi] -= 2.0 * np.pi
+    if degrees:
+        angles *= 180.0 / np.pi
+    return angles.reshape(*shape, 3)
 
 
 def to_matrix(q: Array) -> Array:
