@@ -277,7 +277,8 @@ def test_to_euler_is_scipys(order: str) -> None:
         want = to_scipy(q).as_euler(order.upper(), degrees=True)
     np.testing.assert_allclose(quat.to_euler(q, order), want, atol=1e-10)
     np.testing.assert_allclose(quat.to_euler(q, order, degrees=False), np.radians(want), atol=1e-12)
-    np.testing.assert_allclose(quat.to_euler(2.5 * q, order), want, atol=1e-10)  # any length, as scipy
+    # any length, as scipy (modulo 360: at +-180 the rounding of 2.5 q may pick the other end)
+    np.testing.assert_allclose((quat.to_euler(2.5 * q, order) - want + 180.0) % 360.0 - 180.0, 0.0, atol=1e-10)
 
 
 @pytest.mark.parametrize("order", ["ZX", "ZXYZ", "ZZX", "XYY", "ABC"])
