@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows", "dmin.motion.fast_digits", "dmin.motion.fast_euler", "dmin.ik.fast_ccd")
 ENABLED = False
 _compiled = False
+# numba's compiler, LLVM: the shared library of llvmlite, mapped by every process that imports numba
+COMPILER_LIBRARY = "libllvmlite"
 
 
 def enable() -> bool:

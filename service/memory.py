@@ -12,6 +12,10 @@ memory at its top once that reaches the trim threshold, at the free that makes i
 its own after a request that moved a lot of bytes (service.middleware). Where there is no glibc
 (macOS, Windows, musl without these symbols) every function here does nothing and says so by
 returning False.
+
+:func:`page_out` is about a library's pages rather than malloc's: numba's compiler (LLVM, the
+largest shared library of the process) is needed to compile the kernels and to load them from
+the cache, and not once they run, so its code pages can leave the resident set after start.
 """
 
 from __future__ import annotations
@@ -46,6 +50,11 @@ def _libc() -> Any:
 
 _LIBC = _libc()
 _TRIM = getattr(_LIBC, "malloc_trim", None)
+_MADVISE = getattr(_LIBC, "madvise", None)
+if _MADVISE is not None:
+    _MADVISE.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    _MADVISE.restype = ctypes.c_int
+_MADV_PAGEOUT = 21  # Linux >= 5.4: reclaim the range's pages now (clean file pages are dropped)
 _wanted = threading.Event()
 _started = threading.Lock()
 _thread: threading.Thread | None = None
@@ -108,3 +117,28 @@ def release_soon() -> bool:
                 _thread = threading.Thread(target=_trimmer, name="dmin-malloc-trim", daemon=True)
                 _thread.start()
     return True
+
+
+def page_out(name: str, maps: str = "/proc/self/maps") -> int:
+    """Ask the kernel to reclaim the pages of every mapping of a file whose path contains
+    ``name`` (``madvise(MADV_PAGEOUT)``): clean file-backed pages leave the resident set and are
+    read back from the file if they are touched again. -> the bytes of the mappings advised; 0
+    where there is no such mapping, no madvise, or the kernel refused (before Linux 5.4)."""
+    if _MADVISE is None:
+        return 0
+    try:
+        lines = open(maps).read().splitlines()
+    except OSError:  # not Linux
+        return 0
+    done = 0
+    for line in lines:
+        parts = line.split(maxsplit=5)
+        if len(parts) < 6 or name not in parts[5]:
+            continue
+        lo, hi = (int(x, 16) for x in parts[0].split("-"))
+        if _MADVISE(lo, hi - lo, _MADV_PAGEOUT) == 0:
+            done += hi - lo
+        else:
+            log.info("madvise(MADV_PAGEOUT) refused for %s", parts[5])
+            return done
+    return done

@@ -8,6 +8,7 @@ import threading
 from dataclasses import dataclass, field
 
 from dmin.motion import jit
+from dmin.service import memory
 from dmin.service.batcher import Batcher
 from dmin.service.clips import ClipLimits, WorkBudget
 from dmin.service.engine import Engine
@@ -44,7 +45,12 @@ class ServiceState:
         if s.jit and s.jit_cache_seed is not None:
             jit.seed_cache(s.jit_cache_seed)
         self.jit = jit.enable() if s.jit else False
-        if not self.jit:
+        if self.jit:
+            # The kernels are loaded and no request compiles (tests/test_jit.py): the compiler's
+            # code can leave the resident set (about 65 MB; docs/benchmarks.md, "The rig step's cost").
+            mb = memory.page_out(jit.COMPILER_LIBRARY) / 2**20
+            log.info("compiler library paged out: %.0f MB of mappings", mb)
+        else:
             jit.disable()
         self.engine = Engine(
             s.generator_path,

@@ -26,7 +26,8 @@ def server(onnx_pair: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactor
         "DMIN_GENERATOR_PATH": str(onnx_pair[0]),
         "DMIN_AIN_PATH": str(onnx_pair[1]),
         "DMIN_API_TOKEN": "",
-        # The base install (make serve): no numba, so the footprint test measures what it ships.
+        # The numpy functions: numba is not loaded (the footprint test checks it); the compiled
+        # kernels' server is test_starts_small_with_the_kernels'.
         "DMIN_JIT": "false",
     }
     log = tmp_path_factory.mktemp("server") / "server.log"
@@ -61,6 +62,27 @@ def test_starts_fast_and_small(server: dict) -> None:
     maps = Path(f"/proc/{server['pid']}/maps").read_text()
     assert "llvmlite" not in maps  # numba never loaded
     assert "/scipy/" not in maps  # a test dependency only (numpy's own BLAS is libscipy_openblas)
+
+
+def test_starts_small_with_the_kernels(onnx_pair: tuple[Path, Path], tmp_path: Path, pair: tuple[str, str]) -> None:
+    """DMIN_JIT=true (what the Docker image runs): numba loaded, the compiler library's pages
+    handed back (service.memory.page_out), the process within the same 250 MB after start and
+    after a request on a foreign rig at another rate."""
+    from dmin.motion import jit
+
+    if not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    env = {**os.environ, "DMIN_GENERATOR_PATH": str(onnx_pair[0]), "DMIN_AIN_PATH": str(onnx_pair[1]), "DMIN_API_TOKEN": "", "DMIN_JIT": "true"}
+    salsa = (ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh").read_text()
+    with local_server(env, tmp_path / "server.log") as srv:
+        pid = srv.proc.pid
+        assert "llvmlite" in Path(f"/proc/{pid}/maps").read_text()
+        assert rss_mb(pid) <= 250, rss_mb(pid)
+        for before, after, n in ((salsa, salsa, 60), (*pair, 30)):
+            r = httpx.post(srv.base + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": n, "output": "bvh"}, timeout=60)
+            assert r.status_code == 200, r.text
+        assert rss_mb(pid) <= 250, rss_mb(pid)
+    assert "compiler library paged out" in (tmp_path / "server.log").read_text()
 
 
 def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:

@@ -62,3 +62,57 @@ def test_thresholds_without_glibc(monkeypatch: pytest.MonkeyPatch) -> None:
         assert memory.fix_thresholds(8 << 20) is True
     monkeypatch.setattr(memory, "_LIBC", None)
     assert memory.fix_thresholds(8 << 20) is False
+
+
+def _resident_kb(path: str) -> int:
+    """Rss of this process's mappings of ``path`` (kB, /proc/self/smaps)."""
+    total, inside = 0, False
+    for line in open("/proc/self/smaps"):
+        first = line.split(maxsplit=1)[0]
+        if "-" in first and not first.endswith(":"):  # a mapping's header line
+            inside = line.rstrip().endswith(path)
+        elif inside and first == "Rss:":
+            total += int(line.split()[1])
+    return total
+
+
+@pytest.mark.skipif(platform.system() != "Linux", reason="madvise(MADV_PAGEOUT) is Linux's")
+def test_page_out_drops_a_files_pages_and_keeps_its_contents(tmp_path) -> None:
+    """The pages of a mapped file leave the resident set, and read back the same afterwards."""
+    import mmap
+
+    path = tmp_path / "library.bin"
+    data = bytes(range(256)) * (4 << 12)  # 4 MiB
+    path.write_bytes(data)
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+        assert sum(m[k] for k in range(0, len(m), 4096)) >= 0  # touch every page
+        before = _resident_kb(str(path))
+        assert before >= 4000
+        done = memory.page_out("library.bin")
+        if done == 0:
+            pytest.skip("the kernel refused MADV_PAGEOUT (Linux before 5.4)")
+        assert done == len(data)
+        assert _resident_kb(str(path)) < before / 4
+        assert m[:] == data
+    assert memory.page_out("no-such-library") == 0
+
+
+def test_the_service_pages_out_the_compiler_and_its_kernels_still_run() -> None:
+    """With the kernels on, the service hands the compiler library's pages back after start
+    (service.state); the compiled kernels keep giving the numpy functions' answers."""
+    import numpy as np
+    from dmin.motion import fk_levels, jit, quat
+
+    if not jit.enable():
+        pytest.skip("numba is not installed (the jit extra)")
+    rng = np.random.default_rng(3)
+    lrot, lpos = quat.normalize(rng.normal(size=(5, 6, 4))), rng.normal(size=(5, 6, 3))
+    parents = np.array([-1, 0, 1, 2, 1, 4])
+    want = fk_levels.fk(lrot, lpos, parents)
+    (lib,) = {ln.split()[-1] for ln in open("/proc/self/maps") if jit.COMPILER_LIBRARY in ln}
+    assert memory.page_out(jit.COMPILER_LIBRARY) > 0
+    assert _resident_kb(lib) < 8 << 10  # of about 70 MB resident after a compile or a load
+    got = fk_levels.fk(lrot, lpos, parents)
+    assert _resident_kb(lib) < 8 << 10  # a kernel's call does not read the compiler back
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -114,7 +115,10 @@ def test_dockerfile_shape() -> None:
     cmd = [a for op, a in final if op == "CMD"][-1]
     assert cmd.replace(" ", "") == '["dmin","serve","--host","0.0.0.0"]'
     installs = [a for op, a in final if op == "RUN" and "pip install" in a]
-    assert installs and "[" not in installs[0]  # base install only: no extras, so no torch, no numba
+    # the service and the jit extra (numba), nothing else: no torch
+    assert len(installs) == 1 and re.findall(r"\[([^\]]*)\]", installs[0]) == ["jit"]
+    extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["jit"]
+    assert [re.split(r"[<>=!~ ;]", r)[0] for r in extra] == ["numba"]
 
 
 def _build_wheel(tmp_path: Path, build: list[tuple[str, str]]) -> Path:
@@ -219,8 +223,27 @@ def _server_env(onnx_pair: tuple[Path, Path], whl: Path) -> dict[str, str]:
     return env
 
 
+# The image's paths, for the emulation: its kernels' folder, and the writable cache at /tmp.
+_IMAGE_PATHS = ("/opt/dmin/numba", "/tmp/numba")
+
+
+def _image_env(final: list[tuple[str, str]], paths: dict[str, str]) -> dict[str, str]:
+    """The final stage's ENV, its paths mapped into the test's folder."""
+    env: dict[str, str] = {}
+    for op, arg in final:
+        if op == "ENV":
+            for a, b in paths.items():
+                arg = arg.replace(a, b)
+            env.update(kv.split("=", 1) for kv in shlex.split(arg))
+    return env
+
+
 @pytest.mark.slow
 def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Path, Path]) -> None:
+    """The Dockerfile's build stage, then its final stage in a fresh venv: the install, the
+    kernels compiled into the image's folder, and CMD with the image's environment. The server
+    copies the kernels into NUMBA_CACHE_DIR and loads them: numba writes nothing new there (the
+    folder equals the image's afterwards), so a new container compiles nothing."""
     build, final = _stages()
     whl = _build_wheel(tmp_path, build)
     names = zipfile.ZipFile(whl).namelist()
@@ -235,53 +258,29 @@ def test_build_install_start_in_a_fresh_venv(tmp_path: Path, onnx_pair: tuple[Pa
     assert not [n for n in names if n.startswith(("dmin/training/", "dmin/export/")) or "localserver" in n]
 
     vpy = _install(tmp_path, whl, final)
-    for heavy in ("torch", "scipy", "numba"):  # the base install: none of them
-        assert subprocess.run([str(vpy), "-c", f"import {heavy}"], capture_output=True).returncode != 0, heavy
+    for absent in ("torch", "scipy"):
+        assert subprocess.run([str(vpy), "-c", f"import {absent}"], capture_output=True).returncode != 0, absent
     imports = subprocess.run(
-        [str(vpy), "-c", "import dmin.service.app, dmin.evaluation.cli, dmin.cli; dmin.cli.build_parser()"],
+        [str(vpy), "-c", "import dmin.service.app, dmin.evaluation.cli, dmin.cli, numba; dmin.cli.build_parser()"],
         cwd=tmp_path, capture_output=True, text=True,
     )
     assert imports.returncode == 0, imports.stderr
     train = subprocess.run([str(vpy.parent / "dmin"), "train", "--help"], cwd=tmp_path, capture_output=True, text=True)
     assert train.returncode == 2 and "pip install -e '.[train]' -e ./train" in train.stderr, train.stderr
-    _serve_one(tmp_path, vpy, _server_env(onnx_pair, whl), final)
 
-
-def test_jit_dockerfile_shape() -> None:
-    """Dockerfile.jit builds on the base image, installs the jit extra's numba, and ends as the
-    unprivileged user."""
-    import tomllib
-
-    ins = _instructions((ROOT / "Dockerfile.jit").read_text())
-    assert ins[0] == ("ARG", "BASE=dmin-serve") and ins[1] == ("FROM", "${BASE}")
-    assert [a for op, a in ins if op == "USER"][-1] == "dmin"
-    jit_extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["jit"]
-    (install,) = [a for op, a in ins if op == "RUN" and "pip install" in a]
-    assert shlex.split(install.split("&&")[0])[-1:] == jit_extra
-
-
-@pytest.mark.slow
-def test_jit_image_loads_its_kernels_without_compiling(tmp_path: Path, onnx_pair: tuple[Path, Path]) -> None:
-    """The base image's install, then Dockerfile.jit's lines: the kernels compiled into the
-    image's folder, copied at start into NUMBA_CACHE_DIR and loaded from there (numba writes
-    nothing new: the folder equals the image's afterwards), and a transition served."""
-    build, final = _stages()
-    whl = _build_wheel(tmp_path, build)
-    vpy = _install(tmp_path, whl, final)
-    paths = {"/opt/dmin/numba": str(tmp_path / "image-numba"), "/tmp/numba": str(tmp_path / "numba")}
-    env = _server_env(onnx_pair, whl)
-    for op, arg in _instructions((ROOT / "Dockerfile.jit").read_text()):
-        for a, b in paths.items():
-            arg = arg.replace(a, b)
-        if op == "ENV":
-            env.update(kv.split("=", 1) for kv in shlex.split(arg))
-        elif op == "RUN":
-            cmd = re.sub(r"^pip ", f"{shlex.quote(str(vpy))} -m pip ", arg)
-            cmd = cmd.replace("&& NUMBA_CACHE_DIR", "&& env NUMBA_CACHE_DIR").replace(" python -c", f" {shlex.quote(str(vpy))} -c")
-            subprocess.run(cmd, shell=True, check=True, timeout=1200, env=env, cwd=tmp_path)  # not the repository's dmin/
-    image = {p.relative_to(paths["/opt/dmin/numba"]): p.read_bytes() for p in Path(paths["/opt/dmin/numba"]).rglob("*") if p.is_file()}
+    paths = {p: str(tmp_path / p.strip("/").replace("/", "-")) for p in _IMAGE_PATHS}
+    image_env = _image_env(final, paths)
+    env = {**_server_env(onnx_pair, whl), **image_env}
+    for op, arg in final:  # the RUN lines after the install (not the user's creation: root's)
+        if op == "RUN" and "pip install" not in arg and not arg.startswith("useradd"):
+            for a, b in paths.items():
+                arg = arg.replace(a, b)
+            cmd = arg.replace(" python -c", f" {shlex.quote(str(vpy))} -c")
+            subprocess.run(f"env {cmd}", shell=True, check=True, timeout=1200, env=env, cwd=tmp_path)  # not the repository's dmin/
+    seed, cache = Path(image_env["DMIN_JIT_CACHE_SEED"]), Path(image_env["NUMBA_CACHE_DIR"])
+    image = {p.relative_to(seed): p.read_bytes() for p in seed.rglob("*") if p.is_file()}
     assert any(str(p).endswith(".nbc") for p in image), "no compiled kernel in the image's folder"
     log = _serve_one(tmp_path, vpy, env, final)
     assert "compiled kernels ready" in log and f"{len(image)} files copied" in log, log
-    after = {p.relative_to(paths["/tmp/numba"]): p.read_bytes() for p in Path(paths["/tmp/numba"]).rglob("*") if p.is_file()}
+    after = {p.relative_to(cache): p.read_bytes() for p in cache.rglob("*") if p.is_file()}
     assert after == image
