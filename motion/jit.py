@@ -10,8 +10,9 @@ globals) and has a ``warm()`` that calls each once; a compiled function's ``py_f
 Python one. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
 loaded from ``__pycache__``, ``~/.cache/numba`` or ``NUMBA_CACHE_DIR``; ``nogil=True``: a kernel
 lets other threads run) and turns :data:`ENABLED` on; callers then take the kernels, and the
-plain numpy functions otherwise. numba costs the process about 115 MB of resident memory, which
-is why it is an extra (docs/service.md, "The rig step's speed").
+plain numpy functions otherwise. numba and its compiler add to the process's resident memory,
+which is why it is an extra; the service hands the compiler's pages back once the kernels are
+loaded (:func:`dmin.service.memory.page_out`; docs/service.md, "The rig step's speed").
 
 A cache made in advance (an image's build step, with ``NUMBA_CPU_NAME=generic`` so that it fits
 any x86-64 host) is read-only there, and numba only uses a writable cache folder:

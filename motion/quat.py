@@ -7,7 +7,7 @@ rotates ``v`` by ``q``, and ``mul(a, b)`` applies ``b`` first, then ``a``.
 Euler angles are intrinsic (the BVH convention) and match
 :class:`scipy.spatial.transform.Rotation` to rounding, its ranges and gimbal-lock choices
 included (tests/test_quat.py); scipy itself is a test dependency only, so that the service does
-not load it (about 40 MB of resident memory).
+not load it.
 """
 
 from __future__ import annotations

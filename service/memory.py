@@ -127,7 +127,8 @@ def page_out(name: str, maps: str = "/proc/self/maps") -> int:
     if _MADVISE is None:
         return 0
     try:
-        lines = open(maps).read().splitlines()
+        with open(maps) as f:
+            lines = f.read().splitlines()
     except OSError:  # not Linux
         return 0
     done = 0

@@ -40,7 +40,7 @@ class Settings(BaseSettings):
     warmup: bool = Field(True, description="run one inference at start-up; /ready waits for it")
     jit: bool = Field(
         True,
-        description="compile the rig step's kernels with numba where it is installed (the jit extra; about 115 MB more resident memory); false: numpy",
+        description="compile (or load) the kernels with numba where it is installed (the jit extra, which the Docker image has); false: numpy, and numba is not loaded",
     )
     jit_cache_seed: Path | None = Field(
         None,

@@ -47,7 +47,7 @@ class ServiceState:
         self.jit = jit.enable() if s.jit else False
         if self.jit:
             # The kernels are loaded and no request compiles (tests/test_jit.py): the compiler's
-            # code can leave the resident set (about 65 MB; docs/benchmarks.md, "The rig step's cost").
+            # code can leave the resident set (docs/benchmarks.md, "The rig step's cost").
             mb = memory.page_out(jit.COMPILER_LIBRARY) / 2**20
             log.info("compiler library paged out: %.0f MB of mappings", mb)
         else:
