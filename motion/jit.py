@@ -49,6 +49,7 @@ def enable() -> bool:
             from numba import njit
         except ImportError:
             return False
+        log.info("loading the compiled kernels (a machine's first start compiles them, which takes tens of seconds)")
         for name in MODULES:
             mod = importlib.import_module(name)
             for fn in mod.JIT:
