@@ -74,15 +74,18 @@ def test_starts_small_with_the_kernels(onnx_pair: tuple[Path, Path], tmp_path: P
         pytest.skip("numba is not installed (the jit extra)")
     env = {**os.environ, "DMIN_GENERATOR_PATH": str(onnx_pair[0]), "DMIN_AIN_PATH": str(onnx_pair[1]), "DMIN_API_TOKEN": "", "DMIN_JIT": "true"}
     salsa = (ROOT / "tests" / "fixtures" / "cmu" / "salsa_01_cut.bvh").read_text()
-    with local_server(env, tmp_path / "server.log") as srv:
+    log = tmp_path / "server.log"
+    with local_server(env, log) as srv:
         pid = srv.proc.pid
         assert "llvmlite" in Path(f"/proc/{pid}/maps").read_text()
+        if "compiler library paged out: 0 MB" in log.read_text():
+            pytest.skip("this kernel refuses MADV_PAGEOUT (Linux before 5.4): the compiler stays resident")
         assert rss_mb(pid) <= 250, rss_mb(pid)
         for before, after, n in ((salsa, salsa, 60), (*pair, 30)):
             r = httpx.post(srv.base + "/interpolate", json={"before": {"bvh": before}, "after": {"bvh": after}, "frames": n, "output": "bvh"}, timeout=60)
             assert r.status_code == 200, r.text
         assert rss_mb(pid) <= 250, rss_mb(pid)
-    assert "compiler library paged out" in (tmp_path / "server.log").read_text()
+    assert "compiler library paged out" in log.read_text()
 
 
 def test_bvh_pair(server: dict, pair: tuple[str, str]) -> None:
