@@ -77,19 +77,24 @@ def arg(a: object, dtype: type = np.float64) -> np.ndarray:
 def seed_cache(src: str | os.PathLike[str]) -> int:
     """Copy the files of the cache folder ``src`` that ``NUMBA_CACHE_DIR`` lacks into it (the
     same relative paths); returns how many. Nothing is copied without ``NUMBA_CACHE_DIR`` or
-    ``src``, and no file there is overwritten (one numba wrote is newer)."""
+    ``src``, and no file there is overwritten (one numba wrote is newer); a folder that cannot be
+    written is logged, not raised (the kernels then compile, as without a seed)."""
     dst = os.environ.get("NUMBA_CACHE_DIR")
     root = Path(src)
     if not dst or not root.is_dir():
         log.warning("no kernel cache copied: NUMBA_CACHE_DIR=%r, seed %s %s", dst, root, "found" if root.is_dir() else "missing")
         return 0
     copied = 0
-    for f in sorted(root.rglob("*")):
-        to = Path(dst) / f.relative_to(root)
-        if f.is_file() and not to.exists():
-            to.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(f, to)
-            copied += 1
+    try:
+        for f in sorted(root.rglob("*")):
+            to = Path(dst) / f.relative_to(root)
+            if f.is_file() and not to.exists():
+                to.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(f, to)
+                copied += 1
+    except OSError as exc:  # a read-only or full NUMBA_CACHE_DIR: the kernels compile instead
+        log.warning("kernel cache: copying %s into %s failed after %d files: %s", root, dst, copied, exc)
+        return copied
     log.info("kernel cache: %d files copied from %s into %s", copied, root, dst)
     return copied
 

@@ -728,6 +728,10 @@ def test_jit_cache_seed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, onnx_pa
     assert (cache / "work" / "motion" / "fast_rig.fit_pose-1.py311.1.nbc").read_bytes() == b"code"
     assert (cache / "work" / "motion" / "fast_rig.fit_pose-1.py311.nbi").read_bytes() == b"newer"
     assert jit.seed_cache(seed) == 0
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(blocked / "cache"))  # cannot be made: a file's child
+    assert jit.seed_cache(seed) == 0
 
 
 def test_batch_size_limit_and_timing(onnx_pair: tuple[Path, Path]) -> None:
