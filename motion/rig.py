@@ -461,7 +461,8 @@ class Retarget:
             end = dict(zip([r for r, _ in ends], quat.mul_vec(u, tips), strict=True))
         gm = _fit_pose_fast(model, wpos, end, leg * _SHORT)
         offset = quat.eye((len(model.names),))
-        offset[t.on] = quat.normalize(quat.inv_mul(quat.mul(u, g[t.cols]), gm[t.on]))
+        c = t.columns
+        offset[c.on] = quat.normalize(quat.inv_mul(quat.mul(u, g[c.cols]), gm[c.on]))
         return cls(rig, model, parents, u, float(scale), 0.0, offset, t, up)
 
     def ground(self, lrot: Array, lpos: Array) -> Array:
@@ -536,19 +537,18 @@ class Retarget:
 
     def kept_to_model(self, lrot: Array, lpos: Array) -> tuple[Array, Array]:
         """:meth:`to_model` of the :attr:`keep` joints only: lrot (..., F, K, 4), lpos (..., F, K, 3)."""
-        model, clip_of = self.model, self.rig.clip_of
+        model, clip_of, c = self.model, self.rig.clip_of, self._cols
         if jit.ENABLED:
-            c, shape, jm = self._cols, lrot.shape[:-2], len(model.names)
+            shape, jm = lrot.shape[:-2], len(model.names)
             r, p = fast_rig.to_model(_f64(lrot, 4), _f64(lpos, 3), self._sub_parents, self.up, self.offset, c.mcol,
                                      model.parents, model.neutral, model.offsets, model.root, c.above, c.hips,
                                      self.scale, self.floor)  # fmt: skip
             return r.reshape(*shape, jm, 4), p.reshape(*shape, jm, 3)
-        t = self._tables
-        g, p = fk(lrot, lpos, t.sub)
+        g, p = fk(lrot, lpos, self._sub_parents)
         jm = len(model.names)
         shape = lrot.shape[:-2]
         grot = np.empty((*shape, jm, 4))
-        grot[..., t.on, :] = quat.mul(quat.mul(self.up, g[..., t.cols, :]), self.offset[t.on])
+        grot[..., c.on, :] = quat.mul(quat.mul(self.up, g[..., c.cols, :]), self.offset[c.on])
         # Joints the clip lacks hang from their parents in the neutral pose.
         for idx, par in levels(model.parents):
             free = clip_of[idx] < 0
@@ -563,7 +563,7 @@ class Retarget:
         out_rot = quat.normalize(out_rot)
         out_pos = np.broadcast_to(model.offsets, (*shape, jm, 3)).copy()
         root = model.root
-        hips = quat.mul_vec(self.up, p[..., t.columns.hips, :]) * self.scale
+        hips = quat.mul_vec(self.up, p[..., c.hips, :]) * self.scale
         hips[..., 1] += self.floor
         # The model's joints above its root stay at their offsets with identity rotations.
         above = ancestors(model.parents, root)[1:]
@@ -688,7 +688,8 @@ class _Columns:
     the kept column of each model joint (-1: none); above (Jm,) the model's joints above its
     root; hips: the hips' kept column; plays (K,) the model joint each kept joint plays (-1:
     none); chain: kept columns from the root down to the hips; carrier: the column that carries
-    the hips, carrier_parent its parent's (-1: a root)."""
+    the hips, carrier_parent its parent's (-1: a root); on: the mapped model joints, cols: their
+    kept columns (mcol[on])."""
 
     mcol: Array
     above: Array
@@ -697,23 +698,22 @@ class _Columns:
     chain: Array
     carrier: int
     carrier_parent: int
+    on: Array
+    cols: Array
 
 
 @dataclass(frozen=True)
 class _FitTables:
     """What :meth:`Retarget.fit` reads of a clip skeleton, whatever its key frame: keep (the
     mapped joints with their ancestors), sub (their parents array), col (clip joint -> kept
-    column), ends (role, joint) of the mapped joints with End Sites, on (the mapped model
-    joints) with cols (their kept columns), carrier (the joint whose position channels carry
-    the hips) and the transfers' columns (:class:`_Columns`)."""
+    column), ends (role, joint) of the mapped joints with End Sites, carrier (the joint whose
+    position channels carry the hips) and the transfers' columns (:class:`_Columns`)."""
 
     model: ModelRig
     keep: list[int]
     sub: Array
     col: dict[int, int]
     ends: list[tuple[str, int]]
-    on: Array
-    cols: list[int]
     carrier: int
     columns: _Columns
 
@@ -728,11 +728,9 @@ def _fit_tables(rig: RigMap, model: ModelRig, parents: Array, end_sites: dict[in
     keep = with_ancestors(parents, [j for j in rig.clip_of if j >= 0])
     col = {j: k for k, j in enumerate(keep)}
     ends = [(r, j) for r, j in rig.roles.items() if end_sites and j in end_sites and j in col]
-    on = np.flatnonzero(rig.clip_of >= 0)
-    cols = [col[int(c)] for c in rig.clip_of[on]]
     carrier = int(next((a for a in ancestors(parents, rig.roles["hips"]) if pos_ok[a]), 0))
     sub = subset_parents(parents, keep)
-    got = _FitTables(model, keep, sub, col, ends, on, cols, carrier, _columns(rig, model, parents, sub, col, carrier))
+    got = _FitTables(model, keep, sub, col, ends, carrier, _columns(rig, model, parents, sub, col, carrier))
     if len(rig._tables) >= 16:  # a map serves one skeleton: a few layouts of channels at most
         rig._tables.clear()
     rig._tables[key] = got
@@ -749,7 +747,7 @@ def _columns(rig: RigMap, model: ModelRig, parents: Array, sub: Array, col: dict
     hips = col[rig.roles["hips"]]
     chain = np.array(ancestors(sub, hips)[::-1], dtype=np.int64)
     par = int(parents[carrier])
-    return _Columns(mcol, above, hips, plays, chain, col[carrier], col[par] if par >= 0 else -1)
+    return _Columns(mcol, above, hips, plays, chain, col[carrier], col[par] if par >= 0 else -1, on, mcol[on])
 
 
 @lru_cache(maxsize=256)
