@@ -325,3 +325,27 @@ def test_the_services_hermite_is_the_graphs_base(n):
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     np.testing.assert_allclose(np.abs((q * r).sum(-1)), 1.0, atol=1e-5)
     np.testing.assert_allclose(p.reshape(n, -1), base[:, 4 * J :], atol=1e-4)
+
+
+def test_base_gate_moves_the_fill_between_hermite_and_linear():
+    """``base_gate``: a zero head is the Hermite base; a head of 1 everywhere the linear one,
+    -1 twice the Hermite's lift; known rows stay exact either way, and it trains."""
+    cfg = GeneratorConfig(channels=16, max_channels=16, seam_frames=0, tangent_frames=30.0, base_gate=True)
+    g = Generator(cfg).eval()
+    x, m = _canvas(40, seed=3)
+    gap = m[0, :, 0] > 0.5
+    herm, lin = g.base(x, m[..., 0]), g.interpolate(x, m[..., 0])
+    pos = slice(4 * J, D)  # positions: not renormalised like the quaternions
+    with torch.no_grad():
+        torch.testing.assert_close(g(x, m)[0, gap, pos], herm[0, gap, pos], atol=1e-4, rtol=0)
+        for bias, want in ((1.0, lin), (-1.0, 2.0 * herm - lin), (3.0, lin)):
+            g.gate.bias.fill_(bias)  # type: ignore[union-attr]
+            y = g(x, m)
+            torch.testing.assert_close(y[0, gap, pos], want[0, gap, pos], atol=1e-4, rtol=1e-4)
+            assert torch.equal(y[0, ~gap], x[0, ~gap])
+    g.gate.bias.data.zero_()  # type: ignore[union-attr]
+    g.train()
+    _, raw_z = g(x, m, raw=True)
+    raw_z.abs().mean().backward()
+    assert g.gate is not None and g.gate.weight.grad is not None and g.gate.weight.grad.abs().sum() > 0
+    assert Generator(GeneratorConfig(channels=16, max_channels=16, base_gate=True)).gate is None  # linear base: nothing to gate

@@ -435,3 +435,39 @@ def test_init_from_an_older_export_starts_as_that_model(tmp_path):
     wide = Generator(GeneratorConfig(**{**vars(TINY), "channels": 16, "max_channels": 16}))
     with pytest.raises(ValueError, match="is"):
         init_generator(wide, path)
+
+
+def test_init_a_base_gate_from_an_export_without_one(tmp_path):
+    """--init --base-gate: the gate starts at zero, so the model starts as the export; the
+    gated model exports and its ONNX graph matches torch."""
+    import onnxruntime as ort
+    from dmin.export.onnx import export_generator
+    from dmin.motion.bvh import read_bvh
+    from dmin.motion.image import place
+    from dmin.training.model import Generator
+    from dmin.training.train import init_generator
+
+    m = read_bvh(Path(__file__).resolve().parent.parent / "service" / "examples" / "walk.bvh")
+    layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
+    torch.manual_seed(0)
+    herm = {**vars(TINY), "tangent_frames": 30.0}
+    old = Generator(GeneratorConfig(**herm)).eval()
+    for p in old.parameters():
+        torch.nn.init.normal_(p, std=1e-2)
+    path = export_generator(old, layout, tmp_path / "old.onnx", "old")
+    new = Generator(GeneratorConfig(**{**herm, "base_gate": True})).eval()
+    init_generator(new, path)
+    rng = np.random.default_rng(0)
+    img = rng.normal(size=(20, layout.width)).astype(np.float32)
+    c, mask, _ = place(img[:10], img[10:], 40, layout.canvas)
+    x, mk = torch.from_numpy(c)[None], torch.from_numpy(mask)[None]
+    with torch.no_grad():
+        torch.testing.assert_close(new(x, mk), old(x, mk), atol=1e-5, rtol=0)
+        assert new.gate is not None
+        torch.nn.init.normal_(new.gate.weight, std=0.2)
+        ref = new(x, mk).numpy()
+        assert np.abs(ref - old(x, mk).numpy()).max() > 1e-3
+    gated = export_generator(new, layout, tmp_path / "gated.onnx", "gated")
+    sess = ort.InferenceSession(str(gated), providers=["CPUExecutionProvider"])
+    (out,) = sess.run(None, {"motion": c[None], "mask": mask[None]})
+    assert np.abs(out - ref).max() <= 1e-4

@@ -38,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--init", default="", metavar="PT|ONNX", help="fine-tune: start from this generator's weights (a checkpoint or an export)")
     g.add_argument("--tangent-frames", type=float, default=30.0, metavar="K",
                    help="the base the network corrects: a Hermite fill with the known rows' velocities (GeneratorConfig.tangent_frames; 0: linear, as models before 4.0)")  # fmt: skip
+    g.add_argument("--base-gate", action="store_true", help="a second head that moves the fill between the Hermite and the linear base, per row and column (GeneratorConfig.base_gate)")
     g.add_argument("--plain", action="store_true", help="ablation: no inner keys or root paths (a two-channel mask, as models before 3.0)")
     for name in _LOSSES:
         g.add_argument(f"--w-{name}", type=float, default=None, help=f"weight of the {name} loss (0 disables it)")
@@ -109,7 +110,7 @@ def _run_generator(args: argparse.Namespace) -> int:
     widths = {k: getattr(args, k) for k in ("channels", "levels", "growth", "max_channels") if getattr(args, k) is not None}
     mc = GeneratorConfig(
         **widths, adain=not args.no_adain, swish=not args.relu, arch="unet" if args.unet else "hourglass",
-        mask_channels=2 if args.plain else 3, tangent_frames=args.tangent_frames,
+        mask_channels=2 if args.plain else 3, tangent_frames=args.tangent_frames, base_gate=args.base_gate,
     )  # fmt: skip
     train_generator(cfg, mc)
     return 0

@@ -51,6 +51,12 @@ class GeneratorConfig:
     # velocity across it. Off the training data the network's correction is small and the base
     # is what a client gets: the linear one throws away the motion's velocity at both keys.
     tangent_frames: float = 0.0
+    # With a Hermite base: a second output head, per row and column, that moves the fill
+    # between the Hermite curve (0) and the linear interpolation (1), beyond either up to one
+    # lift (-1 doubles the tangents' share). One tangent scale cannot serve every motion: fast
+    # locomotion wants short tangents at long gaps, idle and dance long ones (docs/model-card.md,
+    # 4.1.0); the network reads which from the context. Starts at 0: the plain Hermite base.
+    base_gate: bool = False
 
 
 @dataclass
@@ -157,11 +163,15 @@ class Generator(nn.Module):
         self.hourglass = Hourglass(cfg.levels, c, cfg)
         self.decoder = ResBlock(c, cfg.swish)
         self.adain = AdaINBranch(cin, cfg) if cfg.adain else None
-        self.out = nn.Conv1d(c + (cfg.adain_channels if cfg.adain else 0), d, 3, padding=1)
+        hid = c + (cfg.adain_channels if cfg.adain else 0)
+        self.out = nn.Conv1d(hid, d, 3, padding=1)
+        self.gate = nn.Conv1d(hid, d, 1) if cfg.base_gate and cfg.tangent_frames > 0 else None
         # Start as the interpolation baseline: the network only learns the correction.
-        nn.init.zeros_(self.out.weight)
-        assert self.out.bias is not None  # Conv1d(bias=True)
-        nn.init.zeros_(self.out.bias)
+        for head in (self.out, self.gate):
+            if head is not None:
+                nn.init.zeros_(head.weight)
+                assert head.bias is not None  # Conv1d(bias=True)
+                nn.init.zeros_(head.bias)
 
     def set_normalisation(self, mean: Tensor, std: Tensor) -> None:
         self.mean.copy_(mean)
@@ -181,11 +191,10 @@ class Generator(nn.Module):
         prev, nxt = _neighbours(gap)
         return _hermite_rows(motion, gap, prev, nxt, self.cfg.num_joints, self.cfg.tangent_frames)
 
-    def _fill(self, motion: Tensor, mask: Tensor) -> Tensor:
-        """:meth:`base`, with the given root path (mask channel 2) in place of the filled root
-        where there is one."""
+    def _fill(self, motion: Tensor, mask: Tensor, filled: Tensor) -> Tensor:
+        """A fill of the gap rows (:meth:`base` or :meth:`interpolate`), with the given root
+        path (mask channel 2) in place of the filled root where there is one."""
         gap = mask[..., 0]
-        filled = self.base(motion, gap)
         if self.cfg.mask_channels < 3:
             return filled
         j = self.cfg.num_joints
@@ -201,7 +210,7 @@ class Generator(nn.Module):
         m = self.cfg.mask_channels
         mask = mask[..., :m] if mask.shape[-1] >= m else F.pad(mask, (0, m - mask.shape[-1]))  # no root path given
         gap, known = mask[..., 0], mask[..., 1]
-        filled = self._fill(motion, mask)
+        filled = self._fill(motion, mask, self.base(motion, gap))
         z = (filled - self.mean) / self.std
         x = torch.cat([z, mask], dim=-1).transpose(1, 2)  # (B, D + M, T)
         h = self.decoder(self.hourglass(self.encoder(x)))  # (B, C, T)
@@ -211,6 +220,9 @@ class Generator(nn.Module):
             after = (known * started).unsqueeze(1)
             h = torch.cat([h, self.adain(x, before, after)], dim=1)
         raw_z = z + self.out(h).transpose(1, 2)  # (B, T, D)
+        if self.gate is not None:
+            lift_z = (filled - self._fill(motion, mask, self.interpolate(motion, gap))) / self.std  # (B, T, D)
+            raw_z = raw_z - torch.clamp(self.gate(h), -1.0, 1.0).transpose(1, 2) * lift_z
         raw = raw_z * self.std + self.mean
         q = raw[..., : 4 * j].reshape(B, T, j, 4)
         q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-6)

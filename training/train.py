@@ -243,7 +243,8 @@ def load_generator(path: str | Path, map_location: str = "cpu") -> tuple[Generat
 def init_generator(g: Generator, path: str | Path) -> None:
     """Load weights and normalisation into ``g`` from a checkpoint (.pt) or an exported ONNX
     (its initialisers carry the state dict's names). Input convolutions that read fewer mask
-    channels than ``g`` get zero weights for the new ones, so ``g`` starts as that model."""
+    channels than ``g`` get zero weights for the new ones, and a base gate the source lacks
+    stays at its zero start, so ``g`` starts as that model."""
     path = Path(path)
     if path.suffix == ".onnx":
         import onnx
@@ -254,10 +255,12 @@ def init_generator(g: Generator, path: str | Path) -> None:
     else:
         state = torch.load(path, map_location="cpu", weights_only=False)["model"]
     own = g.state_dict()
-    missing = [k for k in own if k not in state]
+    missing = [k for k in own if k not in state and not k.startswith("gate.")]
     if missing:
         raise ValueError(f"{path} lacks {len(missing)} of the generator's tensors (first: {missing[:3]}): other widths?")
     for k, v in own.items():
+        if k not in state:
+            continue  # the base gate's zero start
         w = state[k]
         if w.shape != v.shape and w.dim() == 3 and w.shape[0] == v.shape[0] and w.shape[1] < v.shape[1]:
             w = torch.cat([w, torch.zeros(w.shape[0], v.shape[1] - w.shape[1], w.shape[2])], dim=1)
