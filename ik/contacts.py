@@ -25,8 +25,11 @@ FOOT_HEIGHT = 14.0
 TOE_HEIGHT = 6.5
 """cm: toe (Toes_L/Toes_R) contact height threshold; the Bandai toe joint rests at 4.25 cm."""
 
-CONTACT_SPEED = 1.0
-"""cm/frame (at 30 fps, i.e. 30 cm/s): horizontal speed below which a low joint is in contact."""
+CONTACT_SPEED = 2.0
+"""cm/frame (at 30 fps, i.e. 60 cm/s): horizontal speed below which a low joint is in contact.
+Chosen on the Bandai validation clips with generator 5.0.0 (docs/benchmarks.md, "The IK's
+contacts"): a foot the generator draws gliding near the floor is planted, at little cost in
+L2P."""
 
 LEG_LENGTH = 80.0665
 """cm: hip -> knee -> foot (thigh plus shin bone) of the Bandai skeleton, the skeleton the
