@@ -64,14 +64,16 @@ def test_thresholds_without_glibc(monkeypatch: pytest.MonkeyPatch) -> None:
     assert memory.fix_thresholds(8 << 20) is False
 
 
-def _resident_kb(path: str) -> int:
-    """Rss of this process's mappings of ``path`` (kB, /proc/self/smaps)."""
+def _resident_kb(path: str, private: bool = False) -> int:
+    """Rss of this process's mappings of ``path`` (kB, /proc/self/smaps); with ``private``
+    only the pages no other process maps (MADV_PAGEOUT leaves shared pages where they are)."""
+    fields = ("Private_Clean:", "Private_Dirty:") if private else ("Rss:",)
     total, inside = 0, False
     for line in open("/proc/self/smaps"):
         first = line.split(maxsplit=1)[0]
         if "-" in first and not first.endswith(":"):  # a mapping's header line
             inside = line.rstrip().endswith(path)
-        elif inside and first == "Rss:":
+        elif inside and first in fields:
             total += int(line.split()[1])
     return total
 
@@ -111,8 +113,11 @@ def test_the_service_pages_out_the_compiler_and_its_kernels_still_run() -> None:
     want = fk_levels.fk(lrot, lpos, parents)
     (lib,) = {ln.split()[-1] for ln in open("/proc/self/maps") if jit.COMPILER_LIBRARY in ln}
     assert memory.page_out(jit.COMPILER_LIBRARY) > 0
-    assert _resident_kb(lib) < 8 << 10  # of about 70 MB resident after a compile or a load
+    # Of about 70 MB resident after a compile or a load. Counted over the pages only this
+    # process maps: another process with numba loaded (a training run) shares the library's
+    # pages, and those are not this process's to give back.
+    assert _resident_kb(lib, private=True) < 8 << 10
     got = fk_levels.fk(lrot, lpos, parents)
-    assert _resident_kb(lib) < 8 << 10  # a kernel's call does not read the compiler back
+    assert _resident_kb(lib, private=True) < 8 << 10  # a kernel's call does not read the compiler back
     for a, b in zip(got, want, strict=True):
         np.testing.assert_array_equal(a, b)
