@@ -408,9 +408,9 @@ def test_conditioning_adds_keys_and_root_paths_inside_the_gap():
     assert 80 < keys < 160 and 60 < paths < 140
 
 
-def test_init_from_an_older_export_starts_as_that_model(tmp_path):
-    """--init: a two-channel export's weights in a three-channel generator (the new channel's
-    input weights zero) give the same output; a checkpoint of other widths is refused."""
+def _init_from_export(tmp_path, old_cfg: dict, new_cfg: dict, n: int):
+    """An export of a trained-like generator ``old_cfg`` (walk.bvh's layout), a generator
+    ``new_cfg`` initialised from it, and one canvas of an n-frame gap as tensors."""
     from dmin.export.onnx import export_generator
     from dmin.motion.bvh import read_bvh
     from dmin.motion.image import place
@@ -420,16 +420,25 @@ def test_init_from_an_older_export_starts_as_that_model(tmp_path):
     m = read_bvh(Path(__file__).resolve().parent.parent / "service" / "examples" / "walk.bvh")
     layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
     torch.manual_seed(0)
-    old = Generator(GeneratorConfig(**{**vars(TINY), "mask_channels": 2})).eval()
+    old = Generator(GeneratorConfig(**old_cfg)).eval()
     for p in old.parameters():  # trained-like: an export folds tensors that are all equal
         torch.nn.init.normal_(p, std=1e-2)
     path = export_generator(old, layout, tmp_path / "old.onnx", "old")
-    new = Generator(GeneratorConfig(**vars(TINY))).eval()
+    new = Generator(GeneratorConfig(**new_cfg)).eval()
     init_generator(new, path)
     rng = np.random.default_rng(0)
     img = rng.normal(size=(20, layout.width)).astype(np.float32)
-    c, mask, _ = place(img[:10], img[10:], 25, layout.canvas)
-    x, mk = torch.from_numpy(c)[None], torch.from_numpy(mask)[None]
+    c, mask, _ = place(img[:10], img[10:], n, layout.canvas)
+    return layout, path, old, new, torch.from_numpy(c)[None], torch.from_numpy(mask)[None]
+
+
+def test_init_from_an_older_export_starts_as_that_model(tmp_path):
+    """--init: a two-channel export's weights in a three-channel generator (the new channel's
+    input weights zero) give the same output; a checkpoint of other widths is refused."""
+    from dmin.training.model import Generator
+    from dmin.training.train import init_generator
+
+    _, path, old, new, x, mk = _init_from_export(tmp_path, {**vars(TINY), "mask_channels": 2}, vars(TINY), 25)
     with torch.no_grad():
         torch.testing.assert_close(new(x, mk), old(x, mk[..., :2]), atol=1e-5, rtol=0)
     wide = Generator(GeneratorConfig(**{**vars(TINY), "channels": 16, "max_channels": 16}))
@@ -442,25 +451,9 @@ def test_init_a_base_gate_from_an_export_without_one(tmp_path):
     gated model exports and its ONNX graph matches torch."""
     import onnxruntime as ort
     from dmin.export.onnx import export_generator
-    from dmin.motion.bvh import read_bvh
-    from dmin.motion.image import place
-    from dmin.training.model import Generator
-    from dmin.training.train import init_generator
 
-    m = read_bvh(Path(__file__).resolve().parent.parent / "service" / "examples" / "walk.bvh")
-    layout = Layout.from_skeleton(m.names, m.parents, m.offsets)
-    torch.manual_seed(0)
     herm = {**vars(TINY), "tangent_frames": 30.0}
-    old = Generator(GeneratorConfig(**herm)).eval()
-    for p in old.parameters():
-        torch.nn.init.normal_(p, std=1e-2)
-    path = export_generator(old, layout, tmp_path / "old.onnx", "old")
-    new = Generator(GeneratorConfig(**{**herm, "base_gate": True})).eval()
-    init_generator(new, path)
-    rng = np.random.default_rng(0)
-    img = rng.normal(size=(20, layout.width)).astype(np.float32)
-    c, mask, _ = place(img[:10], img[10:], 40, layout.canvas)
-    x, mk = torch.from_numpy(c)[None], torch.from_numpy(mask)[None]
+    layout, _, old, new, x, mk = _init_from_export(tmp_path, herm, {**herm, "base_gate": True}, 40)
     with torch.no_grad():
         torch.testing.assert_close(new(x, mk), old(x, mk), atol=1e-5, rtol=0)
         assert new.gate is not None
@@ -469,5 +462,5 @@ def test_init_a_base_gate_from_an_export_without_one(tmp_path):
         assert np.abs(ref - old(x, mk).numpy()).max() > 1e-3
     gated = export_generator(new, layout, tmp_path / "gated.onnx", "gated")
     sess = ort.InferenceSession(str(gated), providers=["CPUExecutionProvider"])
-    (out,) = sess.run(None, {"motion": c[None], "mask": mask[None]})
+    (out,) = sess.run(None, {"motion": x.numpy(), "mask": mk.numpy()})
     assert np.abs(out - ref).max() <= 1e-4
