@@ -210,7 +210,14 @@ class Generator(nn.Module):
         m = self.cfg.mask_channels
         mask = mask[..., :m] if mask.shape[-1] >= m else F.pad(mask, (0, m - mask.shape[-1]))  # no root path given
         gap, known = mask[..., 0], mask[..., 1]
-        filled = self._fill(motion, mask, self.base(motion, gap))
+        if self.gate is None:
+            filled, line = self._fill(motion, mask, self.base(motion, gap)), None
+        else:  # both fills from one set of neighbours and gathers: the Hermite is the line plus a lift
+            prev, nxt = _neighbours(gap)
+            straight, lift = _hermite_parts(motion, gap, prev, nxt, j, self.cfg.tangent_frames)
+            ga = gap.unsqueeze(-1)
+            line = self._fill(motion, mask, motion * (1.0 - ga) + straight * ga)
+            filled = self._fill(motion, mask, motion * (1.0 - ga) + (straight + lift) * ga)
         z = (filled - self.mean) / self.std
         x = torch.cat([z, mask], dim=-1).transpose(1, 2)  # (B, D + M, T)
         h = self.decoder(self.hourglass(self.encoder(x)))  # (B, C, T)
@@ -220,8 +227,8 @@ class Generator(nn.Module):
             after = (known * started).unsqueeze(1)
             h = torch.cat([h, self.adain(x, before, after)], dim=1)
         raw_z = z + self.out(h).transpose(1, 2)  # (B, T, D)
-        if self.gate is not None:
-            lift_z = (filled - self._fill(motion, mask, self.interpolate(motion, gap))) / self.std  # (B, T, D)
+        if self.gate is not None and line is not None:
+            lift_z = (filled - line) / self.std  # (B, T, D)
             raw_z = raw_z - torch.clamp(self.gate(h), -1.0, 1.0).transpose(1, 2) * lift_z
         raw = raw_z * self.std + self.mean
         q = raw[..., : 4 * j].reshape(B, T, j, 4)
@@ -345,6 +352,14 @@ def _hermite_rows(motion: Tensor, gap: Tensor, prev: Tensor, nxt: Tensor, j: int
     each, with the velocity of the known row beyond each end as its tangent (the chord's where
     that row is generated: an inner key), that tangent's difference from the chord scaled by
     min(1, k / span). Equal tangents and chord give :func:`_lerp_rows`."""
+    line, lift = _hermite_parts(motion, gap, prev, nxt, j, k)
+    ga = gap.unsqueeze(-1)
+    return motion * (1.0 - ga) + (line + lift) * ga
+
+
+def _hermite_parts(motion: Tensor, gap: Tensor, prev: Tensor, nxt: Tensor, j: int, k: float) -> tuple[Tensor, Tensor]:
+    """:func:`_hermite_rows` as (the straight line between the keys, the tangents' lift above
+    it), each (B, T, D) and meaningful on the gap rows only."""
     xa, xb = _rows(motion, prev), _rows(motion, nxt)
     xb = _flip(xb, _hemisphere(xa, xb, j), j)
     xa2, xb2 = _rows(motion, prev - 1), _rows(motion, nxt + 1)
@@ -360,7 +375,7 @@ def _hermite_rows(motion: Tensor, gap: Tensor, prev: Tensor, nxt: Tensor, j: int
     db = (xb2 - xb - chord) * known_b
     u = 1.0 - s
     lift = torch.clamp(k / span, max=1.0) * span * (s * u * u * da - s * s * u * db)
-    return motion * (1.0 - ga) + (xa + (xb - xa) * s + lift) * ga
+    return xa + (xb - xa) * s, lift
 
 
 class Discriminator(nn.Module):
