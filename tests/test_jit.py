@@ -65,7 +65,10 @@ from dmin.motion import clipjson
 from dmin.motion.bvh import read_bvh
 clip = clipjson.motion_to_clip(read_bvh(ex / "walk.bvh"))
 bodies.append({"before": clip, "after": clip, "frames": 15, "output": "json"})
+sys.path.insert(0, str(root / "tests"))  # this interpreter is not pytest's: tests/readiness.py
+from readiness import wait_ready
 with TestClient(create_app(Settings(warmup=True, api_token=None))) as c:
+    wait_ready(c)  # the warm-up runs in a thread: a request before it ends gets 503 not_ready
     for body in bodies:
         r = c.post("/interpolate", json=body)
         assert r.status_code == 200, r.text
