@@ -647,8 +647,41 @@ def write_bvh(m: Motion, precision: int = 6) -> str:
     return "\n".join(out) + "\n"
 
 
-_FAST_ABS = 1e6  # below this, |x| * 10**precision is exact to ~1e-4 of a unit in the last digit
-_TIE = 1e-3  # closer than this to a rounding tie: let Python's correctly rounded printf decide
+_FAST_ABS = fast_digits._FAST_ABS  # below this, |x| * 10**precision is exact to ~1e-4 of a unit in the last digit
+_TIE = fast_digits._TIE  # closer than this to a rounding tie: let Python's correctly rounded printf decide
+
+
+def rounded_digits(values: Array, precision: int) -> tuple[Array, Array] | None:
+    """The digits printf's ``%.{precision}f`` writes for each number of ``values`` (any shape):
+    (the rounded magnitude times 10**precision as whole floats, the sign bits), or None where
+    the fast path does not apply (a non-finite value, a precision over 9, a number too large).
+
+    The product with 10**precision is rounded in numpy; the few numbers within ``_TIE`` of a
+    rounding tie, where that product could round the other way, or too large for it to be
+    exact, get Python's correctly rounded printf instead."""
+    v = np.asarray(values, dtype=np.float64)
+    if not 0 <= precision <= 9:
+        return None
+    fmt = f"%.{precision}f"
+    if jit.ENABLED:  # the same passes in one compiled loop
+        flat = jit.arg(v.reshape(-1))
+        q, neg, far = np.empty(flat.size), np.empty(flat.size, dtype=np.bool_), np.empty(flat.size, dtype=np.bool_)
+        count = fast_digits.round_digits(flat, precision, q, neg, far)
+        if count < 0:
+            return None
+        if count:
+            slow = np.flatnonzero(far)
+            q[slow] = [float((fmt % x).replace(".", "")) for x in np.abs(flat[slow]).tolist()]
+        return q.reshape(v.shape), neg.reshape(v.shape)
+    a = np.abs(v)
+    if not (np.isfinite(v).all() and (a.size == 0 or a.max() * 10**precision < 2.0**52)):
+        return None
+    s = a * 10**precision
+    q = np.rint(s)
+    slow = np.flatnonzero((np.abs(s - np.floor(s) - 0.5) < _TIE) | (a >= _FAST_ABS))
+    if slow.size:
+        q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
+    return q, np.signbit(v)
 
 
 def format_rows(values: Array, precision: int = 6) -> list[str]:
@@ -668,20 +701,15 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
         return []
     if cols == 0:
         return [""] * rows
-    fmt = f"%.{precision}f"
-    a = np.abs(v)
-    if not (0 <= precision <= 9 and np.isfinite(v).all() and a.max() * 10**precision < 2.0**52):
-        row = " ".join([fmt] * cols)
+    digits = rounded_digits(v, precision)
+    if digits is None:
+        row = " ".join([f"%.{precision}f"] * cols)
         return [row % tuple(r) for r in v.tolist()]
+    q, neg = digits
     scale = 10**precision
-    s = a * scale
-    q = np.rint(s)
-    slow = np.flatnonzero((np.abs(s - np.floor(s) - 0.5) < _TIE) | (a >= _FAST_ABS))
-    if slow.size:
-        q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
     if jit.ENABLED:
         out = np.empty(rows * (cols * (precision + 22) + 1), dtype=np.uint8)
-        n = fast_digits.spell(jit.arg(q), jit.arg(np.signbit(v), np.bool_), precision, out)
+        n = fast_digits.spell(jit.arg(q), jit.arg(neg, np.bool_), precision, out)
         return out[:n].tobytes().decode("ascii").split("\n")[:rows]
     # Integer digits: numpy divides integer arrays by a scalar with multiply-shift (libdivide),
     # cheaper than float floor division, and cheaper still on int32 (docs/benchmarks.md).

@@ -207,15 +207,16 @@ class Match:
         return inv
 
 
-_MATCHES: dict[tuple, Array] = {}
+_MATCHES: dict[tuple, Array | APIError] = {}
 _MAX_MATCHES = 256
 
 
 def match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) -> Match:
     """Match a clip to the model's joints by name (after ``joint_map``) and hierarchy.
 
-    Clients send the same skeleton again and again: successful matches are memoised by
-    skeleton, joint map and model."""
+    Clients send the same skeleton again and again: matches are memoised by skeleton, joint
+    map and model, and so are refusals (every request of a foreign rig asks here first, see
+    :func:`dmin.service.rigs.plan_clip`), each raised again as a new error."""
     key = (
         tuple(m.names),
         m.parents.tobytes(),
@@ -224,10 +225,15 @@ def match_skeleton(m: Motion, layout: Layout, joint_map: dict[str, str] | None) 
     )
     order = _MATCHES.get(key)
     if order is None:
-        order = _match_order(m, layout, joint_map)
+        try:
+            order = _match_order(m, layout, joint_map)
+        except APIError as exc:
+            order = exc
         if len(_MATCHES) >= _MAX_MATCHES:
             _MATCHES.clear()
         _MATCHES[key] = order
+    if isinstance(order, APIError):
+        raise APIError(order.status, order.code, order.message, order.details)
     return Match(order=order, scale=leg_scale(m, order, layout))
 
 
@@ -251,8 +257,9 @@ def _match_order(m: Motion, layout: Layout, joint_map: dict[str, str] | None) ->
                 {"duplicates": dup},
             )
     model = list(layout.names)
-    missing = [n for n in model if n not in set(names)]
-    extra = [n for n in names if n not in set(model)]
+    have, want = set(names), set(model)
+    missing = [n for n in model if n not in have]
+    extra = [n for n in names if n not in want]
     if missing or extra:
         raise APIError(
             422,

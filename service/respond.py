@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from dmin.motion.bvh import write_bvh
@@ -19,7 +20,7 @@ from dmin.service.prepare import Sized
 from dmin.service.runner import Job
 from dmin.service.schemas import Timing
 from dmin.service.selfcheck import Verdict
-from dmin.service.transition import group_by, moving_joints, response_arrays
+from dmin.service.transition import DECIMALS, group_by, moving_joints, response_arrays
 
 Array = np.ndarray
 
@@ -31,8 +32,10 @@ _TIMING_FIELDS = tuple(Timing.model_fields)
 @dataclass(slots=True)
 class Transition:
     """``root_positions`` (n, 3), ``rotations`` (n, J, 4), ``joint_positions`` {joint: (n, 3)},
-    ``trajectory`` (n, 3): C-contiguous, rounded, as the JSON carries them."""
+    ``trajectory`` (n, 3): C-contiguous, rounded to ``json_decimals``, as the JSON carries
+    them."""
 
+    json_decimals: ClassVar[int] = DECIMALS
     root_positions: Array
     rotations: Array
     joint_positions: dict[str, Array]

@@ -553,6 +553,33 @@ def test_hierarchy_mismatch(engine: Engine) -> None:
     assert e.value.code == "hierarchy_mismatch" and e.value.details["joints"] == ["Head"]
 
 
+def test_refused_match_is_memoised(engine: Engine, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A skeleton the model's names do not fit is refused from the memo the second time, with
+    the same error as a new exception (a raised instance would carry the first traceback)."""
+    from dmin.service import clips
+
+    monkeypatch.setattr(clips, "_MATCHES", {})
+    a = parse_bvh(WALK)
+    a.names = [n + "_x" if n == "Head" else n for n in a.names]
+    calls: list[int] = []
+    real = clips._match_order
+
+    def counted(*args):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(clips, "_match_order", counted)
+    errors = []
+    for _ in range(2):
+        with pytest.raises(APIError) as e:
+            match_skeleton(a, engine.layout, None)
+        errors.append(e.value)
+    assert len(calls) == 1 and errors[0] is not errors[1]
+    assert [(x.status, x.code, x.message, x.details) for x in errors] == [
+        (422, "skeleton_mismatch", errors[0].message, {"missing": ["Head"], "extra": ["Head_x"]})
+    ] * 2
+
+
 def test_frame_rate_out_of_range_refused(pipeline: Pipeline) -> None:
     for ft, fps in (("0.2", 5.0), ("0.003", 333.3)):
         before = WALK.replace("Frame Time:\t0.0333333", f"Frame Time:\t{ft}")
