@@ -1,10 +1,10 @@
 """The switch of the compiled speed tricks: numba kernels where the ``jit`` extra is installed.
 
-Five modules hold kernels written as plain Python over scalars and small arrays:
+Six modules hold kernels written as plain Python over scalars and small arrays:
 :mod:`dmin.motion.fast_rig` (the rig step), :mod:`dmin.motion.fast_rows` (a BVH motion block's
 numbers read), :mod:`dmin.motion.fast_digits` (numbers written),
-:mod:`dmin.motion.fast_euler` (Euler angles both ways) and :mod:`dmin.ik.fast_ccd` (the IK's
-sweeps). Each lists them in ``JIT`` (a kernel
+:mod:`dmin.motion.fast_euler` (Euler angles both ways), :mod:`dmin.ik.fast_ccd` (the IK's
+sweeps) and :mod:`dmin.service.fast_body` (a JSON body's nesting depth). Each lists them in ``JIT`` (a kernel
 compiles at its first call, against the compiled functions it then finds in its module's
 globals) and has a ``warm()`` that calls each once; a compiled function's ``py_func`` is the
 Python one. :func:`enable` compiles them with numba (``cache=True``: once per machine, then
@@ -32,7 +32,10 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-MODULES = ("dmin.motion.fast_rig", "dmin.motion.fast_rows", "dmin.motion.fast_digits", "dmin.motion.fast_euler", "dmin.ik.fast_ccd")
+MODULES = (
+    "dmin.motion.fast_rig", "dmin.motion.fast_rows", "dmin.motion.fast_digits", "dmin.motion.fast_euler", "dmin.ik.fast_ccd",
+    "dmin.service.fast_body",
+)  # fmt: skip
 ENABLED = False
 _compiled = False
 # numba's compiler, LLVM: the shared library of llvmlite, mapped by every process that imports numba

@@ -15,6 +15,8 @@ import re
 from typing import Any, TypeVar
 
 import numpy as np
+from dmin.motion import jit
+from dmin.service import fast_body
 from dmin.service.errors import APIError, from_validation_error
 from dmin.service.offload import HEAVY_FROM, run_cpu
 from fastapi import Request
@@ -47,7 +49,10 @@ def json_depth(body: bytes) -> int:
     ignored). Escapes are blanked first (``\\\\`` then ``\\"``, left to right as JSON reads
     them), so that every quote left opens or closes a string; then only brackets and quotes are
     kept (``bytes.translate``, C speed: a typical body keeps a few dozen bytes of its 100 kB),
-    and a bracket counts when an even number of quotes precede it."""
+    and a bracket counts when an even number of quotes precede it. With the compiled kernels on,
+    :func:`dmin.service.fast_body.depth` reads the bytes once instead, with the GIL released."""
+    if jit.ENABLED:
+        return int(fast_body.depth(np.frombuffer(body, dtype=np.uint8), fast_body.KINDS))
     if b"\\" in body and _hides_quotes(body):
         body = body.replace(b"\\\\", b"__").replace(b'\\"', b"__")
     # In slices: one translate of a whole large body would hold the GIL for its length.

@@ -632,11 +632,11 @@ def test_limits(engine: Engine) -> None:
         (b"\\", 0),
     ],
 )
-def test_json_depth(text: bytes, depth: int) -> None:
+def test_json_depth(text: bytes, depth: int, compiled: bool) -> None:
     assert json_depth(text) == depth
 
 
-def test_json_depth_matches_the_parsed_structure() -> None:
+def test_json_depth_matches_the_parsed_structure(compiled: bool) -> None:
     import json
     import random
 
