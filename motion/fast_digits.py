@@ -82,6 +82,8 @@ def spell_json(v: Array, precision: int, groups: Array, out: Array) -> int:
             if seen[j] == 0:
                 out[k] = 91
                 k += 1
+        # The sign and digits as in spell, written out again: as a shared compiled function they
+        # made both kernels a third slower (numba does not inline one kernel into another).
         qi = np.int64(np.rint(s))
         ip = qi // scale
         fp = qi - ip * scale
