@@ -5,7 +5,7 @@ it through :meth:`Pipeline.interpolate_batch` in a thread. No request waits on a
 concurrency 1 a request starts at once, and under load the requests that arrive while a batch
 runs form the next batch, so the numpy and onnxruntime calls are shared by many transitions.
 Two workers let one batch's Python work overlap the other's onnxruntime call (which releases
-the GIL).
+the GIL), where the process has two cores for them (:func:`default_workers`).
 """
 
 from __future__ import annotations
@@ -16,12 +16,21 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from dmin.service import offload
 from dmin.service.offload import run_cpu
 from dmin.service.pipeline import Pipeline
 from dmin.service.respond import Answer
 from dmin.service.schemas import InterpolateRequest
 
 log = logging.getLogger(__name__)
+
+
+def default_workers(processes: int) -> int:
+    """Batch workers for one of ``processes`` server processes: two where each has two cores or
+    more, else one. The second worker overlaps one batch's Python with the other's forward
+    pass, which takes a core of its own; without one it only splits the queue into smaller
+    batches, each paying its per-batch costs (docs/benchmarks.md, "Service speed")."""
+    return 2 if offload.cores() // max(1, processes) >= 2 else 1
 
 
 @dataclass

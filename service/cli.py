@@ -146,8 +146,9 @@ def _serve(args: argparse.Namespace) -> int:
 
         uvicorn.run(create_app(settings), **common)
         return 0
-    # Worker processes build their app from the environment: pass the command-line overrides on.
-    for key in ("generator_path", "ain_path", "host", "port"):
+    # Worker processes build their app from the environment: pass the command-line overrides on
+    # (the process count too: each sizes its micro-batcher by it).
+    for key in ("generator_path", "ain_path", "host", "port", "workers"):
         os.environ[f"DMIN_{key.upper()}"] = str(getattr(settings, key))
     uvicorn.run("dmin.service.app:create_app", factory=True, workers=settings.workers, **common)
     return 0

@@ -29,7 +29,8 @@ _lane: RunVar[anyio.Lock] = RunVar("dmin_heavy_lane")
 HEAVY_FROM = 1 << 20
 
 
-def _cores() -> int:
+def cores() -> int:
+    """The cores this process may run on."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
@@ -45,6 +46,6 @@ async def run_cpu(fn: Callable[..., T], *args: Any, heavy: bool = False) -> T:
     """``fn(*args)`` in a worker thread, one of at most as many as there are cores. ``heavy``
     work (a large request's) also waits for the one heavy lane: however many large requests
     arrive, they hold one thread, and the event loop competes for the GIL with one of them."""
-    limiter: anyio.CapacityLimiter = _of(_limiter, lambda: anyio.CapacityLimiter(max(1, _cores())))
+    limiter: anyio.CapacityLimiter = _of(_limiter, lambda: anyio.CapacityLimiter(max(1, cores())))
     async with _of(_lane, anyio.Lock) if heavy else contextlib.nullcontext():
         return await anyio.to_thread.run_sync(fn, *args, limiter=limiter)

@@ -53,7 +53,12 @@ class Settings(BaseSettings):
         True,
         description="method dmin checks the generator against slerp on known gaps inside long enough clips (service.selfcheck); false: never, whatever the request asks",
     )
-    batch_workers: int = Field(2, ge=1, le=16, description="micro-batching workers for POST /interpolate")
+    batch_workers: int = Field(
+        0,
+        ge=0,
+        le=16,
+        description="micro-batching workers per process for POST /interpolate (0: two where each server process has two cores or more, else one)",
+    )
     # Small enough that the two batcher workers alternate (one's Python work overlaps the other's
     # onnxruntime call), which serves more requests at concurrency 16 than larger batches do
     # (docs/benchmarks.md, "Service speed").

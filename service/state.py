@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from dmin.motion import jit
 from dmin.service import memory
-from dmin.service.batcher import Batcher
+from dmin.service.batcher import Batcher, default_workers
 from dmin.service.clips import ClipLimits, WorkBudget
 from dmin.service.engine import Engine
 from dmin.service.metrics import Metrics
@@ -72,7 +72,7 @@ class ServiceState:
         self.batcher = Batcher(
             self.pipeline,
             max_batch=s.max_micro_batch,
-            workers=s.batch_workers,
+            workers=s.batch_workers or default_workers(s.workers),
             on_batch=m.micro_batch.observe,
         )
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import threading
 from collections.abc import Iterator
@@ -606,13 +607,13 @@ def test_cpu_work_runs_on_at_most_one_thread_per_core() -> None:
             out.append(await offload.run_cpu(work, k))
 
         async with anyio.create_task_group() as tg:
-            for k in range(4 * offload._cores() + 2):
+            for k in range(4 * offload.cores() + 2):
                 tg.start_soon(one, k)
         return out
 
     done = anyio.run(main)
-    assert sorted(done) == list(range(4 * offload._cores() + 2))
-    assert 1 <= peak[0] <= offload._cores()
+    assert sorted(done) == list(range(4 * offload.cores() + 2))
+    assert 1 <= peak[0] <= offload.cores()
 
 
 def test_heavy_work_runs_one_request_at_a_time() -> None:
@@ -651,7 +652,7 @@ def test_heavy_work_runs_one_request_at_a_time() -> None:
     done = anyio.run(main)
     assert sorted(done) == ["heavy"] * 6 + ["light"] * 6
     assert peak["heavy"] == 1
-    assert peak["any"] <= offload._cores()
+    assert peak["any"] <= offload.cores()
 
 
 def test_large_requests_skip_the_micro_batcher(client: TestClient) -> None:
@@ -764,3 +765,47 @@ def test_benchmark_bounds_at_their_edges(onnx_pair: tuple[Path, Path]) -> None:
         top = c.get("/model").json()["limits"]["max_gap"]
         assert c.get(f"/benchmark?runs=1&frames=1,{top}").status_code == 200
         _error(c.get(f"/benchmark?runs=1&frames={top + 1}"), 422, "gap_too_long")
+
+
+@pytest.mark.parametrize(
+    "cores, processes, expected", [(2, 1, 2), (2, 2, 1), (1, 1, 1), (16, 1, 2), (16, 8, 2), (16, 16, 1), (3, 2, 1)]
+)
+def test_default_batch_workers(monkeypatch: pytest.MonkeyPatch, cores: int, processes: int, expected: int) -> None:
+    """Two batch workers where each server process has two cores, else one."""
+    from dmin.service import batcher, offload
+
+    monkeypatch.setattr(offload, "cores", lambda: cores)
+    assert batcher.default_workers(processes) == expected
+
+
+@pytest.mark.parametrize("setting, processes", [(0, 1), (0, 64), (3, 64)])
+def test_batcher_takes_its_workers_from_the_settings(
+    onnx_pair: tuple[Path, Path], setting: int, processes: int
+) -> None:
+    """DMIN_BATCH_WORKERS, or 0: the default for DMIN_WORKERS processes (each process builds its
+    app with the process count, which `dmin serve --workers` passes on)."""
+    from dmin.service.batcher import default_workers
+
+    with _client(onnx_pair, batch_workers=setting, workers=processes) as c:
+        wait_ready(c)
+        assert c.app.state.dmin.batcher.workers == (setting or default_workers(processes))
+        assert len(c.app.state.dmin.batcher._tasks) == c.app.state.dmin.batcher.workers
+
+
+def test_serve_passes_the_process_count_on(monkeypatch: pytest.MonkeyPatch, onnx_pair: tuple[Path, Path]) -> None:
+    """`dmin serve --workers 2` starts uvicorn's workers with DMIN_WORKERS=2 in their
+    environment, from which each builds its settings."""
+    import argparse
+
+    import uvicorn
+    from dmin.service import cli
+
+    seen: dict[str, object] = {}
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: seen.update(kw, env=dict(os.environ)))
+    monkeypatch.setattr(cli.signal, "signal", lambda *a: None)  # this process's SIGTERM stays
+    monkeypatch.delenv("DMIN_WORKERS", raising=False)
+    args = argparse.Namespace(generator=str(onnx_pair[0]), ain=str(onnx_pair[1]), host="127.0.0.1", port=0, workers=2)
+    with monkeypatch.context() as m:
+        m.setattr(os, "environ", dict(os.environ))  # _serve writes the workers' environment here
+        assert cli._serve(args) == 0
+    assert seen["workers"] == 2 and seen["env"]["DMIN_WORKERS"] == "2"  # type: ignore[index]
