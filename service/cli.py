@@ -150,7 +150,12 @@ def _serve(args: argparse.Namespace) -> int:
     # (the process count too: each sizes its micro-batcher by it).
     for key in ("generator_path", "ain_path", "host", "port", "workers"):
         os.environ[f"DMIN_{key.upper()}"] = str(getattr(settings, key))
-    uvicorn.run("dmin.service.app:create_app", factory=True, workers=settings.workers, **common)
+    from dmin.service import workers
+
+    if workers.supported():  # a listening socket per process: connections spread over them
+        rest = {k: v for k, v in common.items() if k not in ("host", "port")}
+        return workers.run(settings.host, settings.port, settings.workers, rest)
+    uvicorn.run(workers.APP, factory=True, workers=settings.workers, **common)
     return 0
 
 

@@ -793,19 +793,25 @@ def test_batcher_takes_its_workers_from_the_settings(
 
 
 def test_serve_passes_the_process_count_on(monkeypatch: pytest.MonkeyPatch, onnx_pair: tuple[Path, Path]) -> None:
-    """`dmin serve --workers 2` starts uvicorn's workers with DMIN_WORKERS=2 in their
-    environment, from which each builds its settings."""
+    """`dmin serve --workers 2` starts its workers with DMIN_WORKERS=2 in their environment, from
+    which each builds its settings."""
     import argparse
 
-    import uvicorn
-    from dmin.service import cli
+    from dmin.service import cli, workers
 
     seen: dict[str, object] = {}
-    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: seen.update(kw, env=dict(os.environ)))
+
+    def run(host: str, port: int, n: int, config: dict) -> int:
+        seen.update(n=n, env=dict(os.environ), config=config)
+        return 0
+
+    monkeypatch.setattr(workers, "run", run)
+    monkeypatch.setattr(workers, "supported", lambda: True)
     monkeypatch.setattr(cli.signal, "signal", lambda *a: None)  # this process's SIGTERM stays
     monkeypatch.delenv("DMIN_WORKERS", raising=False)
     args = argparse.Namespace(generator=str(onnx_pair[0]), ain=str(onnx_pair[1]), host="127.0.0.1", port=0, workers=2)
     with monkeypatch.context() as m:
         m.setattr(os, "environ", dict(os.environ))  # _serve writes the workers' environment here
         assert cli._serve(args) == 0
-    assert seen["workers"] == 2 and seen["env"]["DMIN_WORKERS"] == "2"  # type: ignore[index]
+    assert seen["n"] == 2 and seen["env"]["DMIN_WORKERS"] == "2"  # type: ignore[index]
+    assert "host" not in seen["config"] and seen["config"]["timeout_graceful_shutdown"] == 5  # type: ignore[operator,index]
