@@ -114,6 +114,65 @@ def test_dmin_serve_exits_non_zero_naming_the_file(
     assert "Uvicorn running" not in out  # it never listened
 
 
+def test_workers_that_cannot_start_stop_the_server(onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int) -> None:
+    """With several processes (service.workers), a model that fails inside each worker's start
+    stops the server with a non-zero status instead of starting workers again and again."""
+    gen, ain = onnx_pair
+    bad = _bad_file(gen, tmp_path, "garbage")
+    r = _dmin_serve(_env(bad, ain, DMIN_WORKERS="2"), free_port)
+    out = r.stdout + r.stderr
+    assert r.returncode == 1, out[-2000:]
+    assert str(bad) in out and "cannot load" in out and "while starting; stopping the server" in out, out[-2000:]
+
+
+def _connections_by_process(pids: list[int], port: int) -> dict[int, int]:
+    """Established TCP connections on local ``port`` held by each of ``pids`` (their socket
+    inodes in /proc/PID/fd matched with /proc/net/tcp and tcp6)."""
+    owned = {}
+    for pid in pids:
+        for fd in Path(f"/proc/{pid}/fd").glob("*"):
+            try:
+                link = os.readlink(fd)
+            except OSError:
+                continue
+            if link.startswith("socket:["):
+                owned[link[8:-1]] = pid
+    counts = dict.fromkeys(pids, 0)
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            local, state, inode = f[1], f[3], f[9]
+            if state == "01" and int(local.rsplit(":", 1)[1], 16) == port and inode in owned:
+                counts[owned[inode]] += 1
+    return counts
+
+
+def test_workers_share_a_connection_pool(onnx_pair: tuple[Path, Path], tmp_path: Path, free_port: int) -> None:
+    """16 keep-alive connections opened at once land on both of two worker processes (each has
+    a listening socket of its own; the kernel spreads connections by a hash of their addresses:
+    all 16 on one process has odds of 2 in 65,536)."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("a listening socket per worker is Linux's SO_REUSEPORT")
+    base = f"http://127.0.0.1:{free_port}"
+    log = tmp_path / "server.log"
+    with open(log, "wb") as out:
+        proc = start(free_port, _env(*onnx_pair, DMIN_WORKERS="2"), out)
+    try:
+        wait_ready(base, proc, 120, log, workers=2)
+        clients = [httpx.Client(base_url=base, timeout=30) for _ in range(16)]
+        try:
+            assert all(c.get("/health").status_code == 200 for c in clients)
+            counts = _connections_by_process(descendants(proc.pid)[1:], free_port)
+            served = sorted(v for v in counts.values() if v)
+            assert sum(served) == 16 and len(served) == 2, counts
+        finally:
+            for c in clients:
+                c.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0, log.read_text()[-3000:]
+
+
 @pytest.mark.parametrize(
     "which, fault, words",
     [
