@@ -7,7 +7,6 @@ processes or on Ray (``--ray``); the model is loaded inside the workers, never h
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -84,13 +83,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_batch)
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def _batch(args: argparse.Namespace) -> int:
     from dmin.service.bulk import ManifestError, folder_rows, read_manifest, with_defaults, worker_settings
     from dmin.service.bulk_job import local_backend, run_job
@@ -135,9 +127,11 @@ def _batch(args: argparse.Namespace) -> int:
 
         backend = ray_backend(args.ray, worker_settings(settings, batch_threads=1), args.bulk_workers)
     else:
-        n = args.bulk_workers or _cores()
+        from dmin.service.offload import cores
+
+        n = args.bulk_workers or cores()
         # The cores left over by the processes run the forward passes of each one's batches.
-        backend = local_backend(worker_settings(settings, batch_threads=max(1, _cores() // n)), n)
+        backend = local_backend(worker_settings(settings, batch_threads=max(1, cores() // n)), n)
     from dmin.service.engine import ModelLoadError
 
     try:
