@@ -35,12 +35,12 @@ def exported(tmp_path_factory):
     return layout, g.eval(), a, export_generator(g, layout, d / "g.onnx", "t1"), export_ain(a, layout, d / "a.onnx", "t1")
 
 
-@pytest.fixture(scope="module")
-def exported_hint(exported, tmp_path_factory):
+@pytest.fixture(scope="module", params=[False, True], ids=["hint", "hint+prior"])
+def exported_hint(exported, tmp_path_factory, request):
     layout = exported[0]
     torch.manual_seed(1)
     cols = layout.position_columns
-    a = AIN(AINConfig(width=layout.width, channels=8, hint=True, points=cols)).eval()
+    a = AIN(AINConfig(width=layout.width, channels=8, hint=True, points=cols, prior=request.param)).eval()
     return a, export_ain(a, layout, tmp_path_factory.mktemp("onnx-hint") / "a.onnx", "t1")
 
 

@@ -102,6 +102,29 @@ def test_ain_shapes():
     assert h(torch.randn(3, 20, D)).shape == (3, 5)
 
 
+def test_ain_prior_adds_the_hints_log_likelihood_by_a_learned_trust():
+    """``prior``: logits = the layer's + softplus(trust) * the estimate's log-likelihood. No
+    trust leaves the layer's logits; a large one makes the class nearest the estimate win."""
+    torch.manual_seed(0)
+    cfg = AINConfig(width=D, hint=True, points=(D - 27, D), prior=True)
+    a = AIN(cfg).eval()
+    x = torch.randn(4, 20, D)
+    x[..., D - 27 :] *= 30.0
+    with torch.no_grad():
+        plain = AIN(AINConfig(width=D, hint=True, points=(D - 27, D)))
+        plain.load_state_dict({k: v for k, v in a.state_dict().items() if not k.startswith("trust.")})
+        plain.eval()
+        a.trust.weight.zero_()
+        a.trust.bias.fill_(-60.0)
+        torch.testing.assert_close(a(x), plain(x))
+        a.trust.bias.fill_(1e4)
+        frames, _, _ = a.hint_frames(x)
+        nearest = torch.argmin((torch.log1p(frames)[:, None] - a.centres).abs(), dim=1)
+        assert torch.equal(a(x).argmax(1), nearest)
+    with pytest.raises(ValueError, match="hint"):
+        AIN(AINConfig(width=D, prior=True))
+
+
 @pytest.mark.parametrize("gap", [5, 30, 85])
 def test_ain_hint_is_exact_for_steady_motion(gap):
     """Points moving at one velocity through both contexts and the gap: distance over speed is

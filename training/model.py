@@ -72,6 +72,10 @@ class AINConfig:
     hint: bool = False
     points: tuple[int, int] = (0, 0)
     hint_width: float = 0.5  # of the estimate's likelihood over the classes, in log(1 + frames)
+    # With the hint: also add the estimate's log-likelihood of each class to the logits (a
+    # product of experts), weighted by a trust the network reads from the context (zero where
+    # it learns that distance over speed misleads, e.g. periodic motion).
+    prior: bool = False
 
 
 def _act(swish: bool) -> nn.Module:
@@ -420,6 +424,10 @@ class AIN(nn.Module):
         length = (length + 1) // 2
         extra = len(cfg.classes) + 2 if cfg.hint else 0
         self.fc = nn.Linear(2 * c * length + extra, len(cfg.classes))
+        if cfg.prior and not cfg.hint:
+            raise ValueError("the prior is the hint's likelihood: it needs hint=True")
+        if cfg.prior:
+            self.trust = nn.Linear(2 * c * length + extra, 1)
         if cfg.hint:
             lo, hi = cfg.points
             if hi - lo < 3 or (hi - lo) % 3:
@@ -452,8 +460,10 @@ class AIN(nn.Module):
         h = self.features(z).reshape(B, -1)
         if self.cfg.hint:
             frames, dist, speed = self.hint_frames(context)
-            rbf = torch.exp(-0.5 * ((torch.log1p(frames)[:, None] - self.centres) / self.cfg.hint_width) ** 2)  # (B, K)
-            h = torch.cat([h, rbf, torch.log1p(speed)[:, None], torch.log1p(dist)[:, None]], dim=1)
+            loglik = -0.5 * ((torch.log1p(frames)[:, None] - self.centres) / self.cfg.hint_width) ** 2  # (B, K)
+            h = torch.cat([h, torch.exp(loglik), torch.log1p(speed)[:, None], torch.log1p(dist)[:, None]], dim=1)
+            if self.cfg.prior:
+                return self.fc(h) + nn.functional.softplus(self.trust(h)) * loglik  # (B, K)
         return self.fc(h)
 
 
