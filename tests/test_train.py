@@ -375,6 +375,27 @@ def test_cli_training_options(multi_cache, tmp_path):
     assert tc["augment"] == {"mirror": True, "speed_min": 0.9, "speed_max": 1.1, "yaw_deg": 2.0}
 
 
+@pytest.mark.parametrize("extra, width, prior", [([], 0.5, False), (["--prior", "--hint-width", "0.2"], 0.2, True)])
+def test_cli_ain_options(multi_cache, tmp_path, extra, width, prior):
+    """`dmin train ain --hint [--prior] [--hint-width W]` reach the checkpoint's AINConfig (the
+    width's default is AINConfig's)."""
+    import argparse
+
+    from dmin.training.cli import register
+    from dmin.training.model import AINConfig
+
+    parser = argparse.ArgumentParser(prog="dmin")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args([
+        "train", "ain", "--cache", str(multi_cache), "--out", str(tmp_path / "a"), "--steps", "1", "--batch", "4",
+        "--val-every", "1", "--threads", "1", "--classes", "5,25", "--source-weights", "a=0.5,b=0.5", "--hint", *extra,
+    ])  # fmt: skip
+    assert args.func(args) == 0
+    model, _, _ = load_ain(tmp_path / "a" / "last.pt")
+    assert model.cfg.hint and model.cfg.prior == prior and model.cfg.hint_width == width
+    assert AINConfig.hint_width == 0.5
+
+
 def test_conditioning_adds_keys_and_root_paths_inside_the_gap():
     from dmin.motion.image import place
     from dmin.training.data import Conditioning, condition

@@ -50,6 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--val-every", type=int, default=500)
     a.add_argument("--classes", default="5,25,45,65,85", help="gap classes in frames")
     a.add_argument("--hint", action="store_true", help="give the network the distance/speed estimate of the gap as an input")
+    a.add_argument("--hint-width", type=float, default=None,
+                   help="width of the estimate's likelihood over the classes, in log(1 + frames) (default: AINConfig.hint_width)")  # fmt: skip
     a.add_argument("--prior", action="store_true",
                    help="with --hint: add the estimate's log-likelihood to the logits, weighted by a learned trust (AINConfig.prior)")  # fmt: skip
     a.set_defaults(func=_run_ain)
@@ -127,6 +129,7 @@ def _run_ain(args: argparse.Namespace) -> int:
         seed=args.seed, threads=args.threads, device=args.device, resume=not args.no_resume,
         source_weights=_weights(args.source_weights), augment=_augment(args),
     )  # fmt: skip
-    train_ain(cfg, AINConfig(classes=tuple(int(c) for c in args.classes.split(",")), hint=args.hint, prior=args.prior))
+    train_ain(cfg, AINConfig(classes=tuple(int(c) for c in args.classes.split(",")), hint=args.hint, prior=args.prior,
+                             **({} if args.hint_width is None else {"hint_width": args.hint_width})))
     return 0
 
