@@ -647,41 +647,39 @@ def write_bvh(m: Motion, precision: int = 6) -> str:
     return "\n".join(out) + "\n"
 
 
-_FAST_ABS = fast_digits._FAST_ABS  # below this, |x| * 10**precision is exact to ~1e-4 of a unit in the last digit
-_TIE = fast_digits._TIE  # closer than this to a rounding tie: let Python's correctly rounded printf decide
-
-
 def rounded_digits(values: Array, precision: int) -> tuple[Array, Array] | None:
     """The digits printf's ``%.{precision}f`` writes for each number of ``values`` (any shape):
     (the rounded magnitude times 10**precision as whole floats, the sign bits), or None where
     the fast path does not apply (a non-finite value, a precision over 9, a number too large).
 
-    The product with 10**precision is rounded in numpy; the few numbers within ``_TIE`` of a
-    rounding tie, where that product could round the other way, or too large for it to be
-    exact, get Python's correctly rounded printf instead."""
+    The product with 10**precision is rounded in numpy (or in one compiled pass,
+    :func:`dmin.motion.fast_digits.round_digits`); the few numbers within
+    ``fast_digits.TIE`` of a rounding tie, where that product could round the other way, or
+    too large for it to be exact (``fast_digits.FAST_ABS``), get Python's correctly rounded
+    printf instead."""
     v = np.asarray(values, dtype=np.float64)
     if not 0 <= precision <= 9:
         return None
-    fmt = f"%.{precision}f"
-    if jit.ENABLED:  # the same passes in one compiled loop
+    if jit.ENABLED:
         flat = jit.arg(v.reshape(-1))
         q, neg, far = np.empty(flat.size), np.empty(flat.size, dtype=np.bool_), np.empty(flat.size, dtype=np.bool_)
-        count = fast_digits.round_digits(flat, precision, q, neg, far)
-        if count < 0:
+        if fast_digits.round_digits(flat, precision, q, neg, far) < 0:
             return None
-        if count:
-            slow = np.flatnonzero(far)
-            q[slow] = [float((fmt % x).replace(".", "")) for x in np.abs(flat[slow]).tolist()]
-        return q.reshape(v.shape), neg.reshape(v.shape)
-    a = np.abs(v)
-    if not (np.isfinite(v).all() and (a.size == 0 or a.max() * 10**precision < 2.0**52)):
-        return None
-    s = a * 10**precision
-    q = np.rint(s)
-    slow = np.flatnonzero((np.abs(s - np.floor(s) - 0.5) < _TIE) | (a >= _FAST_ABS))
+        slow = np.flatnonzero(far)
+        mags = np.abs(flat[slow])
+        q, neg = q.reshape(v.shape), neg.reshape(v.shape)
+    else:
+        a = np.abs(v)
+        if not (np.isfinite(v).all() and (a.size == 0 or a.max() * 10**precision < 2.0**52)):
+            return None
+        s = a * 10**precision
+        q, neg = np.rint(s), np.signbit(v)
+        slow = np.flatnonzero((np.abs(s - np.floor(s) - 0.5) < fast_digits.TIE) | (a >= fast_digits.FAST_ABS))
+        mags = a.reshape(-1)[slow]
     if slow.size:
-        q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in a.reshape(-1)[slow].tolist()]
-    return q, np.signbit(v)
+        fmt = f"%.{precision}f"
+        q.reshape(-1)[slow] = [float((fmt % x).replace(".", "")) for x in mags.tolist()]
+    return q, neg
 
 
 def format_rows(values: Array, precision: int = 6) -> list[str]:
@@ -690,7 +688,7 @@ def format_rows(values: Array, precision: int = 6) -> list[str]:
 
     Writing frames is most of the cost of a BVH answer, and Python's % formatting of every
     number is slow (docs/benchmarks.md, "BVH parsing"). Here the digits are built with numpy integer arithmetic for a whole block at once;
-    the few numbers that fall within ``_TIE`` of a rounding tie (where the product with
+    the few numbers that fall within ``fast_digits.TIE`` of a rounding tie (where the product with
     10**precision could round the other way) or are too large for that product to be exact
     are formatted by Python instead, so the result is always printf's."""
     v = np.asarray(values, dtype=np.float64)

@@ -15,10 +15,10 @@ import numpy as np
 
 Array = np.ndarray
 
-# motion.bvh's: below _FAST_ABS, |x| * 10**precision is exact to ~1e-4 of a unit in the last
-# digit; closer than _TIE to a rounding tie, Python's correctly rounded printf decides.
-_FAST_ABS = 1e6
-_TIE = 1e-3
+# Below FAST_ABS, |x| * 10**precision is exact to ~1e-4 of a unit in the last digit; closer than
+# TIE to a rounding tie, Python's correctly rounded printf decides (motion.bvh.rounded_digits).
+FAST_ABS = 1e6
+TIE = 1e-3
 
 
 def spell(q: Array, neg: Array, precision: int, out: Array) -> int:
@@ -126,8 +126,9 @@ def spell_json(v: Array, precision: int, groups: Array, out: Array) -> int:
 def round_digits(v: Array, precision: int, q: Array, neg: Array, slow: Array) -> int:
     """:func:`dmin.motion.bvh.rounded_digits`'s numpy passes in one loop: for v (N,) writes q
     (N,) = rint(|v| * 10**precision), neg (N,) the sign bits, and slow (N,) the numbers within
-    ``tie`` of a rounding tie or from ``big`` on, which the caller formats with printf. -> how
-    many are slow, or -1 where a number is not finite or |v| * 10**precision reaches 2**52."""
+    :data:`TIE` of a rounding tie or from :data:`FAST_ABS` on, which the caller formats with
+    printf. -> how many are slow, or -1 where a number is not finite or |v| * 10**precision
+    reaches 2**52."""
     scale = 10.0**precision
     count = 0
     for i in range(v.shape[0]):
@@ -138,7 +139,7 @@ def round_digits(v: Array, precision: int, q: Array, neg: Array, slow: Array) ->
             return -1
         q[i] = np.rint(s)
         neg[i] = np.signbit(x)
-        far = abs(s - np.floor(s) - 0.5) < _TIE or a >= _FAST_ABS
+        far = abs(s - np.floor(s) - 0.5) < TIE or a >= FAST_ABS
         slow[i] = far
         count += far
     return count
