@@ -35,12 +35,12 @@ def exported(tmp_path_factory):
     return layout, g.eval(), a, export_generator(g, layout, d / "g.onnx", "t1"), export_ain(a, layout, d / "a.onnx", "t1")
 
 
-@pytest.fixture(scope="module", params=[False, True], ids=["hint", "hint+prior"])
+@pytest.fixture(scope="module", params=[(False, 0.0), (True, 0.0), (True, 0.15)], ids=["hint", "hint+prior", "hint+prior+sharp"])
 def exported_hint(exported, tmp_path_factory, request):
     layout = exported[0]
     torch.manual_seed(1)
     cols = layout.position_columns
-    a = AIN(AINConfig(width=layout.width, channels=8, hint=True, points=cols, prior=request.param)).eval()
+    a = AIN(AINConfig(width=layout.width, channels=8, hint=True, points=cols, prior=request.param[0], sharp_width=request.param[1])).eval()
     return a, export_ain(a, layout, tmp_path_factory.mktemp("onnx-hint") / "a.onnx", "t1")
 
 

@@ -125,6 +125,37 @@ def test_ain_prior_adds_the_hints_log_likelihood_by_a_learned_trust():
         AIN(AINConfig(width=D, prior=True))
 
 
+def test_ain_sharp_prior_is_a_second_likelihood_with_its_own_trust():
+    """``sharp_width``: the trust layer has a second output that weighs the estimate's
+    log-likelihood at the narrow width; off (bias -inf-like), the logits are the one-width
+    prior's; on, an estimate between two classes picks the nearer one even where the layer's
+    logits and the wide likelihood's trust favour the other."""
+    torch.manual_seed(0)
+    cfg = AINConfig(width=D, hint=True, points=(D - 27, D), prior=True, sharp_width=0.1)
+    a = AIN(cfg).eval()
+    assert a.trust.out_features == 2 and float(a.trust.bias[1]) == -4.0
+    x = torch.randn(6, 20, D)
+    x[..., D - 27 :] *= 30.0
+    with torch.no_grad():
+        a.trust.weight.zero_()
+        a.trust.bias.copy_(torch.tensor([2.0, -60.0]))
+        wide = AIN(AINConfig(width=D, hint=True, points=(D - 27, D), prior=True))
+        state = dict(a.state_dict())
+        state["trust.weight"], state["trust.bias"] = state["trust.weight"][:1], state["trust.bias"][:1]
+        wide.load_state_dict(state)
+        wide.eval()
+        torch.testing.assert_close(a(x), wide(x), rtol=1e-5, atol=1e-4)
+        # The layer favours the last class with a margin the wide prior cannot overturn.
+        a.fc.weight.zero_()
+        a.fc.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 0.0, 50.0]))
+        a.trust.bias.copy_(torch.tensor([2.0, 1e3]))
+        frames, _, _ = a.hint_frames(x)
+        nearest = torch.argmin((torch.log1p(frames)[:, None] - a.centres).abs(), dim=1)
+        assert torch.equal(a(x).argmax(1), nearest)
+    with pytest.raises(ValueError, match="prior"):
+        AIN(AINConfig(width=D, hint=True, points=(D - 27, D), sharp_width=0.1))
+
+
 @pytest.mark.parametrize("gap", [5, 30, 85])
 def test_ain_hint_is_exact_for_steady_motion(gap):
     """Points moving at one velocity through both contexts and the gap: distance over speed is

@@ -375,10 +375,13 @@ def test_cli_training_options(multi_cache, tmp_path):
     assert tc["augment"] == {"mirror": True, "speed_min": 0.9, "speed_max": 1.1, "yaw_deg": 2.0}
 
 
-@pytest.mark.parametrize("extra, width, prior", [([], 0.5, False), (["--prior", "--hint-width", "0.2"], 0.2, True)])
-def test_cli_ain_options(multi_cache, tmp_path, extra, width, prior):
-    """`dmin train ain --hint [--prior] [--hint-width W]` reach the checkpoint's AINConfig (the
-    width's default is AINConfig's)."""
+@pytest.mark.parametrize(
+    "extra, width, prior, sharp",
+    [([], 0.5, False, 0.0), (["--prior", "--hint-width", "0.2"], 0.2, True, 0.0), (["--prior", "--sharp-width", "0.15"], 0.5, True, 0.15)],
+)
+def test_cli_ain_options(multi_cache, tmp_path, extra, width, prior, sharp):
+    """`dmin train ain --hint [--prior] [--hint-width W] [--sharp-width S]` reach the
+    checkpoint's AINConfig (the widths' defaults are AINConfig's)."""
     import argparse
 
     from dmin.training.cli import register
@@ -393,7 +396,8 @@ def test_cli_ain_options(multi_cache, tmp_path, extra, width, prior):
     assert args.func(args) == 0
     model, _, _ = load_ain(tmp_path / "a" / "last.pt")
     assert model.cfg.hint and model.cfg.prior == prior and model.cfg.hint_width == width
-    assert AINConfig.hint_width == 0.5
+    assert model.cfg.sharp_width == sharp
+    assert AINConfig.hint_width == 0.5 and AINConfig.sharp_width == 0.0
 
 
 def test_conditioning_adds_keys_and_root_paths_inside_the_gap():

@@ -54,6 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="width of the estimate's likelihood over the classes, in log(1 + frames) (default: AINConfig.hint_width)")  # fmt: skip
     a.add_argument("--prior", action="store_true",
                    help="with --hint: add the estimate's log-likelihood to the logits, weighted by a learned trust (AINConfig.prior)")  # fmt: skip
+    a.add_argument("--sharp-width", type=float, default=0.0,
+                   help="with --prior: a second likelihood of the estimate at this narrower width, with its own trust (AINConfig.sharp_width)")  # fmt: skip
     a.set_defaults(func=_run_ain)
 
 
@@ -129,7 +131,7 @@ def _run_ain(args: argparse.Namespace) -> int:
         seed=args.seed, threads=args.threads, device=args.device, resume=not args.no_resume,
         source_weights=_weights(args.source_weights), augment=_augment(args),
     )  # fmt: skip
-    train_ain(cfg, AINConfig(classes=tuple(int(c) for c in args.classes.split(",")), hint=args.hint, prior=args.prior,
+    train_ain(cfg, AINConfig(classes=tuple(int(c) for c in args.classes.split(",")), hint=args.hint, prior=args.prior, sharp_width=args.sharp_width,
                              **({} if args.hint_width is None else {"hint_width": args.hint_width})))
     return 0
 

@@ -76,6 +76,11 @@ class AINConfig:
     # product of experts), weighted by a trust the network reads from the context (zero where
     # it learns that distance over speed misleads, e.g. periodic motion).
     prior: bool = False
+    # With the prior: a second log-likelihood of the same estimate at this narrower width (0: none),
+    # with a trust of its own. Distance over speed is exact to a few per cent for steady
+    # locomotion and off by half for periodic motion; one width cannot serve both, and with the
+    # wide one alone the network's own logits outvote an exact estimate between 65 and 85 frames.
+    sharp_width: float = 0.0
 
 
 def _act(swish: bool) -> nn.Module:
@@ -426,8 +431,15 @@ class AIN(nn.Module):
         self.fc = nn.Linear(2 * c * length + extra, len(cfg.classes))
         if cfg.prior and not cfg.hint:
             raise ValueError("the prior is the hint's likelihood: it needs hint=True")
+        if cfg.sharp_width > 0.0 and not cfg.prior:
+            raise ValueError("the sharp likelihood is a second prior: it needs prior=True")
         if cfg.prior:
-            self.trust = nn.Linear(2 * c * length + extra, 1)
+            self.trust = nn.Linear(2 * c * length + extra, 2 if cfg.sharp_width > 0.0 else 1)
+            if cfg.sharp_width > 0.0:
+                # The sharp trust starts near zero (softplus(-4) = 0.018): the network turns it
+                # on where the estimate proves exact rather than starting from it everywhere.
+                with torch.no_grad():
+                    self.trust.bias[1] = -4.0
         if cfg.hint:
             lo, hi = cfg.points
             if hi - lo < 3 or (hi - lo) % 3:
@@ -463,7 +475,12 @@ class AIN(nn.Module):
             loglik = -0.5 * ((torch.log1p(frames)[:, None] - self.centres) / self.cfg.hint_width) ** 2  # (B, K)
             h = torch.cat([h, torch.exp(loglik), torch.log1p(speed)[:, None], torch.log1p(dist)[:, None]], dim=1)
             if self.cfg.prior:
-                return self.fc(h) + nn.functional.softplus(self.trust(h)) * loglik  # (B, K)
+                trust = nn.functional.softplus(self.trust(h))  # (B, 1 | 2)
+                out = self.fc(h) + trust[:, :1] * loglik  # (B, K)
+                if self.cfg.sharp_width > 0.0:
+                    sharp = -0.5 * ((torch.log1p(frames)[:, None] - self.centres) / self.cfg.sharp_width) ** 2
+                    out = out + trust[:, 1:] * sharp
+                return out
         return self.fc(h)
 
 
