@@ -80,6 +80,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test", choices=("test", "validation", "train", "all"), help="which clips: with --rig any; with --cache test (default) or validation")
     p.add_argument("--max-clips", type=int, default=0, help="with --rig: at most N clips")
     p.add_argument("--no-gate", action="store_true", help="with --rig: without the still-pair blend (service.inplace)")
+    p.add_argument("--blend", action="store_true",
+                   help="with --cache --model --ik: also 'DMIN+IK+blend', the service's still-pair blend (service.inplace) before the IK, as a request gets it")  # fmt: skip
     p.add_argument("--no-self-check", action="store_true", help="with --rig: without the self-check (service.selfcheck)")
     p.add_argument("--context-seconds", type=float, default=1.0,
                    help="with --rig: each window's context on both sides (the self-check needs two model contexts and the gap)")  # fmt: skip
@@ -189,6 +191,10 @@ def run(args: argparse.Namespace) -> int:
                 ik_method = models.make_ik_method(sessions["model"], layout, prediction_weight=getattr(args, "ik_weight", None))
                 methods["DMIN+IK"] = ik_method
                 report["ik_prediction_weight"] = ik_method.prediction_weight  # type: ignore[attr-defined]
+                if args.blend:
+                    methods["DMIN+IK+blend"] = models.make_ik_method(
+                        sessions["model"], layout, prediction_weight=getattr(args, "ik_weight", None), blend_fps=1.0 / float(cache.frame_time)
+                    )
         stats = train_stats()
         main, groups = bm.eval_groups(cache, which)
         windows = bm.extract_windows(cache, bm.TEST, roles, max_windows=args.max_windows, select=main.select)

@@ -98,12 +98,20 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
 
 
 def make_ik_method(
-    session: Any, layout: Any, batch_size: int = 64, before_frames: int = 2, prediction_weight: float | None = None
+    session: Any,
+    layout: Any,
+    batch_size: int = 64,
+    before_frames: int = 2,
+    prediction_weight: float | None = None,
+    blend_fps: float | None = None,
 ) -> Method:
     """The "DMIN+IK" method: the generator, then ``ik.fix.fix_legs`` re-solving both legs (CCD)
     toward the generated foot and toe positions, with feet planted at a seam held where the
     context left them (``before_frames`` context frames on each side give the seams a speed).
-    ``prediction_weight``: fix_legs's (None: its default, as the service)."""
+    ``prediction_weight``: fix_legs's (None: its default, as the service). ``blend_fps``: the
+    clips' frame rate, to put the service's still-pair blend between the two (``service.inplace``,
+    as ``Pipeline._gate`` and ``_ik`` apply it: the blend towards the model's base, then the IK's
+    change in the legs' share); None: without it."""
     from dmin.ik import fix  # the CCD IK package; imported here so the benchmark runs without it
 
     _, run = _generator(session, layout, batch_size)
@@ -111,16 +119,24 @@ def make_ik_method(
     chains = fix.LegChains.coerce(layout.legs)
     errors: dict[int, list[tuple[float, float, int]]] = {}
     w = fix.PREDICTION_WEIGHT if prediction_weight is None else prediction_weight
+    base_frames = _tangent_frames(session) if blend_fps is not None else 0.0
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
         s, e = gap.start, gap.stop
         r, p, legs = run(lrot, lpos, gap)
+        share = None
+        if blend_fps is not None:
+            r, p, legs, share = _blend(lrot, lpos, gap, r, p, legs, layout, blend_fps, base_frames)
         k = before_frames
         before = fix.joint_positions(lrot[:, s - k : s], lpos[:, s - k : s], parents, chains.joints)
         after = fix.joint_positions(lrot[:, e : e + k], lpos[:, e : e + k], parents, chains.joints)
         # Batched: fix_legs takes any leading axes; legs are the image's leg columns, which are
         # in chains.joints order, in the windows' world frame (read_transition put them there).
         r_new, info = fix.fix_legs(r, p, parents, chains, legs, before, after, prediction_weight=w)
+        if share is not None:
+            from dmin.service import inplace
+
+            r_new = np.stack([inplace.partial(r[b], np.asarray(r_new[b]), float(share[b])) for b in range(len(r))])
         errors.setdefault(e - s, []).append(
             (info.get("mean_error_before", np.nan), info.get("mean_error", np.nan), len(r))
         )
@@ -134,6 +150,42 @@ def make_ik_method(
     method.ik_errors = errors  # type: ignore[attr-defined]  # per gap: (before, after, windows)
     method.prediction_weight = w  # type: ignore[attr-defined]
     return method
+
+
+def _tangent_frames(session: Any) -> float:
+    from dmin.service.engine import tangent_frames
+
+    raw = read_metadata(session).get("dmin.config")
+    return tangent_frames(json.loads(raw) if raw else None)
+
+
+def _blend(
+    lrot: Array, lpos: Array, gap: slice, r: Array, p: Array, legs: Array, layout: Any, fps: float, base_frames: float
+) -> tuple[Array, Array, Array, Array]:
+    """The service's still-pair blend of generated windows r (B, n, J, 4), p (B, n, J, 3), legs
+    (B, n, 8, 3) cut from lrot/lpos (B, F, J, 4|3) at ``gap``: the blended three and the legs'
+    share of the generator (B,), by which the IK's change is taken."""
+    from dmin.motion.image import context_image, make_window
+    from dmin.service import inplace
+    from dmin.service.transition import gate_weights
+
+    s, e, c = gap.start, gap.stop, layout.context
+    n = e - s
+    ctx = np.stack(
+        [
+            context_image(make_window(lrot[b, s - c : s], lpos[b, s - c : s], lrot[b, e : e + c], lpos[b, e : e + c], n, layout), layout)
+            for b in range(len(lrot))
+        ]
+    )
+    a, a_body = gate_weights(ctx, np.full(len(lrot), n), layout, fps)
+    r, p, legs = r.copy(), p.copy(), legs.copy()
+    edge = np.r_[s - 2 : s, e : e + 2]
+    for b in range(len(lrot)):
+        if min(a[b], a_body[b]) < 1.0:
+            r[b], p[b], legs[b] = inplace.blend(
+                r[b], p[b], legs[b], (lrot[b, edge], lpos[b, edge]), float(a[b]), layout, float(a_body[b]), base_frames
+            )
+    return r, p, legs, np.minimum(a, a_body)
 
 
 def ik_error_table(errors: dict[int, list[tuple[float, float, int]]]) -> dict[int, dict[str, float]]:

@@ -70,6 +70,13 @@ def _json_meta(meta: dict[str, str], key: str) -> Any:
         return raw
 
 
+def tangent_frames(config: Any) -> float:
+    """The Hermite base's tangent frames of a generator from its ``dmin.config`` metadata (its
+    ``GeneratorConfig.tangent_frames``; 0: the linear fill, also for a model without it)."""
+    model_cfg = config.get("model", {}) if isinstance(config, dict) else {}
+    return float(model_cfg.get("tangent_frames", 0.0) or 0.0)
+
+
 def _find_fps(*dicts: Any) -> float | None:
     """The training frame rate, wherever the export put it (fps or frame_time, maybe nested)."""
     for d in dicts:
@@ -140,10 +147,8 @@ class Engine:
         config = _json_meta(gmeta, "dmin.config")
         layout_d = _json_meta(gmeta, "dmin.layout")
         self.fps = _find_fps(layout_d, config, _json_meta(ameta, "dmin.config")) or DEFAULT_FPS
-        # The base the generator corrects (its config's tangent_frames; 0: the linear fill):
-        # what the still-pair blend falls back to (service.inplace).
-        model_cfg = config.get("model", {}) if isinstance(config, dict) else {}
-        self.tangent_frames = float(model_cfg.get("tangent_frames", 0.0) or 0.0)
+        # The base the generator corrects: what the still-pair blend falls back to (service.inplace).
+        self.tangent_frames = tangent_frames(config)
         self._gen_in = [i.name for i in self._gen.get_inputs()]
         self._gen_out = self._gen.get_outputs()[0].name
         # 3: the model reads inner keys and a root path (motion.image's mask); 2: an older model.

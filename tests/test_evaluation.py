@@ -430,6 +430,7 @@ def _args(**kw) -> argparse.Namespace:
         ain_baseline=False,
         split="test",
         ik_weight=None,
+        blend=False,
     )
     base.update(kw)
     return argparse.Namespace(**base)
@@ -610,6 +611,64 @@ def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:
     conf = np.array(a["results"]["AIN"]["confusion"])
     assert conf[:, :2].sum() == 0 and conf[:, 2].sum() == a["results"]["AIN"]["n"]
     assert "distance/speed heuristic" in a["results"]
+
+
+def test_blend_on_the_benchmark_path_is_the_services() -> None:
+    """``--blend`` (models._blend): a still pair's generated window becomes the model's base
+    between the keys (the Hermite curve of its tangent frames), its IK share 0; a moving pair's
+    stays as generated, to the bit, share 1."""
+    image = pytest.importorskip("dmin.motion.image")
+    from dmin.evaluation import models
+    from dmin.motion.fk_levels import joint_positions
+    from dmin.motion.interp import hermite
+
+    cache = _bandai_like_cache(1)
+    layout = image.Layout.from_skeleton(cache.names, cache.parents, cache.offsets)
+    rng = np.random.default_rng(0)
+    f, j, s, e = 40, 22, 15, 25
+    pose = quat.normalize(rng.normal(size=(j, 4)))
+    lrot = np.broadcast_to(pose, (2, f, j, 4)).copy()
+    lpos = np.broadcast_to(cache.offsets, (2, f, j, 3)).copy()
+    # Window 1 walks (3 cm a frame at 30 fps) and turns every joint quickly; window 0 stands.
+    t = np.arange(f, dtype=np.float64)
+    lpos[1, :, 1, 0] += 3.0 * t
+    lrot[1] = quat.mul(quat.from_angle_axis(0.05 * t[:, None] * np.ones((f, j)), np.broadcast_to([0.0, 1.0, 0.0], (f, j, 3))), pose)
+    n = e - s
+    r = quat.normalize(lrot[:, s:e] + 0.1 * rng.normal(size=(2, n, j, 4)))
+    p = lpos[:, s:e] + rng.normal(size=(2, n, j, 3))
+    legs = rng.normal(size=(2, n, 8, 3))
+    given = r.copy()
+    out_r, out_p, out_legs, share = models._blend(lrot, lpos, slice(s, e), r, p, legs, layout, 30.0, 30.0)
+    assert share[0] == 0.0 and share[1] == 1.0
+    edge = np.r_[s - 2 : s, e : e + 2]
+    base_r, base_p = hermite((lrot[0, edge], lpos[0, edge]), n, 30.0)
+    np.testing.assert_allclose(np.abs(quat.dot(out_r[0], base_r)), 1.0, atol=1e-9)
+    np.testing.assert_allclose(out_p[0], base_p, atol=1e-9)
+    np.testing.assert_allclose(out_legs[0], joint_positions(out_r[0], out_p[0], list(layout.parents), list(layout.leg_joints)), atol=1e-9)
+    assert np.array_equal(out_r[1], r[1]) and np.array_equal(out_p[1], p[1]) and np.array_equal(out_legs[1], legs[1])
+    assert np.array_equal(r, given)  # the inputs are not written to
+
+
+def test_cli_blend_adds_the_services_method(tmp_path, monkeypatch) -> None:
+    """`dmin evaluate --model M --ik --blend` scores "DMIN+IK+blend" beside "DMIN+IK"."""
+    pytest.importorskip("onnxruntime")
+    image = pytest.importorskip("dmin.motion.image")
+    from dmin.evaluation import cli
+
+    cache = _bandai_like_cache()
+    cache.frame_time = 1.0 / 30.0
+    layout = image.Layout.from_skeleton(cache.names, cache.parents, cache.offsets)
+    gen = tmp_path / "gen.onnx"
+    _identity_onnx(gen, layout, ["motion", "mask"], "motion_out", {"dmin.layout": layout.to_json()})
+    cache_file = tmp_path / "cache.npz"
+    cache_file.write_bytes(b"stand-in")
+    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    out = tmp_path / "out"
+    assert cli.run(_args(cache=str(cache_file), out=str(out), model=str(gen), ik=True, blend=True)) == 0
+    rep = json.loads((out / "benchmark.json").read_text())
+    for g in ("5", "15"):
+        assert np.isfinite(rep["results"]["DMIN+IK+blend"][g]["L2P"])
+        assert set(rep["results"]["DMIN+IK+blend"][g]) == set(rep["results"]["DMIN+IK"][g])
 
 
 def _multi_source_cache() -> SimpleNamespace:
