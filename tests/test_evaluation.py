@@ -540,6 +540,18 @@ def _identity_onnx(
     onnx.save(model, str(path))
 
 
+def _identity_generator_on(cache, tmp_path, monkeypatch, layout_cls, cli):
+    """The stand-in generator of ``cache``'s skeleton and a stand-in cache file that
+    ``cli._load_cache`` answers with ``cache``: -> (cache file, generator file)."""
+    layout = layout_cls.from_skeleton(cache.names, cache.parents, cache.offsets)
+    gen = tmp_path / "gen.onnx"
+    _identity_onnx(gen, layout, ["motion", "mask"], "motion_out", {"dmin.layout": layout.to_json()})
+    cache_file = tmp_path / "cache.npz"
+    cache_file.write_bytes(b"stand-in")
+    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    return cache_file, gen
+
+
 def test_cli_onnx_generator_and_ain(tmp_path, monkeypatch) -> None:
     pytest.importorskip("onnxruntime")
     image = pytest.importorskip("dmin.motion.image")
@@ -657,12 +669,7 @@ def test_cli_blend_adds_the_services_method(tmp_path, monkeypatch) -> None:
 
     cache = _bandai_like_cache()
     cache.frame_time = 1.0 / 30.0
-    layout = image.Layout.from_skeleton(cache.names, cache.parents, cache.offsets)
-    gen = tmp_path / "gen.onnx"
-    _identity_onnx(gen, layout, ["motion", "mask"], "motion_out", {"dmin.layout": layout.to_json()})
-    cache_file = tmp_path / "cache.npz"
-    cache_file.write_bytes(b"stand-in")
-    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    cache_file, gen = _identity_generator_on(cache, tmp_path, monkeypatch, image.Layout, cli)
     out = tmp_path / "out"
     assert cli.run(_args(cache=str(cache_file), out=str(out), model=str(gen), ik=True, blend=True)) == 0
     rep = json.loads((out / "benchmark.json").read_text())
@@ -734,12 +741,7 @@ def test_cli_reports_every_group(tmp_path, monkeypatch) -> None:
     from dmin.evaluation import cli
 
     cache = _multi_source_cache()
-    layout = image.Layout.from_skeleton(cache.names, cache.parents, cache.offsets)
-    gen = tmp_path / "gen.onnx"
-    _identity_onnx(gen, layout, ["motion", "mask"], "motion_out", {"dmin.layout": layout.to_json()})
-    cache_file = tmp_path / "cache.npz"
-    cache_file.write_bytes(b"stand-in")
-    monkeypatch.setattr(cli, "_load_cache", lambda path: cache)
+    cache_file, gen = _identity_generator_on(cache, tmp_path, monkeypatch, image.Layout, cli)
     out = tmp_path / "out"
     assert cli.run(_args(cache=str(cache_file), out=str(out), model=str(gen), ain_baseline=True)) == 0
     rep = json.loads((out / "benchmark.json").read_text())
