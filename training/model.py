@@ -77,9 +77,9 @@ class AINConfig:
     # it learns that distance over speed misleads, e.g. periodic motion).
     prior: bool = False
     # With the prior: a second log-likelihood of the same estimate at this narrower width (0: none),
-    # with a trust of its own. Distance over speed is exact to a few per cent for steady
-    # locomotion and off by half for periodic motion; one width cannot serve both, and with the
-    # wide one alone the network's own logits outvote an exact estimate between 65 and 85 frames.
+    # with a trust of its own. Distance over speed is nearly exact for steady locomotion and far
+    # off for periodic motion; one width cannot serve both, and with the wide one alone the
+    # network's own logits outvote an exact estimate between neighbouring long classes.
     sharp_width: float = 0.0
 
 
