@@ -68,7 +68,7 @@ def run_windows(session: Any, wins: list, layout: Any, last_before: Array, batch
 
 def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]:
     """The generator as a method, plus a variant that also returns the predicted world positions
-    of the leg joints (B, n, 8, 3), in the windows' frame (the IK targets).
+    of the leg joints (B, n, 8, 3), in the windows' frame (the IK targets), and the windows.
 
     Each window goes through ``motion.image.make_window`` and ``read_transition``, the very
     functions the service uses, so the benchmark scores what a request would get; only the
@@ -76,7 +76,7 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
     """
     from dmin.motion.image import make_window
 
-    def run(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array, Array]:
+    def run(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array, Array, list]:
         c = layout.context
         s, e = gap.start, gap.stop
         n = e - s
@@ -88,10 +88,10 @@ def _generator(session: Any, layout: Any, batch_size: int) -> tuple[Method, Any]
             )
             for b in range(len(lrot))
         ]
-        return run_windows(session, wins, layout, lrot[:, s - 1], batch_size)
+        return (*run_windows(session, wins, layout, lrot[:, s - 1], batch_size), wins)
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
-        r, p, _ = run(lrot, lpos, gap)
+        r, p, _, _ = run(lrot, lpos, gap)
         return r, p
 
     return method, run
@@ -123,10 +123,10 @@ def make_ik_method(
 
     def method(lrot: Array, lpos: Array, gap: slice) -> tuple[Array, Array]:
         s, e = gap.start, gap.stop
-        r, p, legs = run(lrot, lpos, gap)
+        r, p, legs, wins = run(lrot, lpos, gap)
         share = None
         if blend_fps is not None:
-            r, p, legs, share = _blend(lrot, lpos, gap, r, p, legs, layout, blend_fps, base_frames)
+            r, p, legs, share = _blend(lrot, lpos, gap, wins, r, p, legs, layout, blend_fps, base_frames)
         k = before_frames
         before = fix.joint_positions(lrot[:, s - k : s], lpos[:, s - k : s], parents, chains.joints)
         after = fix.joint_positions(lrot[:, e : e + k], lpos[:, e : e + k], parents, chains.joints)
@@ -160,23 +160,28 @@ def _tangent_frames(session: Any) -> float:
 
 
 def _blend(
-    lrot: Array, lpos: Array, gap: slice, r: Array, p: Array, legs: Array, layout: Any, fps: float, base_frames: float
+    lrot: Array,
+    lpos: Array,
+    gap: slice,
+    wins: list,
+    r: Array,
+    p: Array,
+    legs: Array,
+    layout: Any,
+    fps: float,
+    base_frames: float,
 ) -> tuple[Array, Array, Array, Array]:
     """The service's still-pair blend of generated windows r (B, n, J, 4), p (B, n, J, 3), legs
-    (B, n, 8, 3) cut from lrot/lpos (B, F, J, 4|3) at ``gap``: the blended three and the legs'
-    share of the generator (B,), by which the IK's change is taken."""
-    from dmin.motion.image import context_image, make_window
+    (B, n, 8, 3) cut from lrot/lpos (B, F, J, 4|3) at ``gap`` (``wins``: their
+    ``motion.image.Window``, whose contexts the blend's weights read): the blended three and the
+    legs' share of the generator (B,), by which the IK's change is taken."""
+    from dmin.motion.image import context_image
     from dmin.service import inplace
     from dmin.service.transition import gate_weights
 
-    s, e, c = gap.start, gap.stop, layout.context
+    s, e = gap.start, gap.stop
     n = e - s
-    ctx = np.stack(
-        [
-            context_image(make_window(lrot[b, s - c : s], lpos[b, s - c : s], lrot[b, e : e + c], lpos[b, e : e + c], n, layout), layout)
-            for b in range(len(lrot))
-        ]
-    )
+    ctx = np.stack([context_image(w, layout) for w in wins])
     a, a_body = gate_weights(ctx, np.full(len(lrot), n), layout, fps)
     r, p, legs = r.copy(), p.copy(), legs.copy()
     edge = np.r_[s - 2 : s, e : e + 2]

@@ -129,9 +129,10 @@ def _batch(args: argparse.Namespace) -> int:
     else:
         from dmin.service.offload import cores
 
-        n = args.bulk_workers or cores()
+        have = cores()
+        n = args.bulk_workers or have
         # The cores left over by the processes run the forward passes of each one's batches.
-        backend = local_backend(worker_settings(settings, batch_threads=max(1, cores() // n)), n)
+        backend = local_backend(worker_settings(settings, batch_threads=max(1, have // n)), n)
     from dmin.service.engine import ModelLoadError
 
     try:

@@ -650,7 +650,9 @@ def test_blend_on_the_benchmark_path_is_the_services() -> None:
     p = lpos[:, s:e] + rng.normal(size=(2, n, j, 3))
     legs = rng.normal(size=(2, n, 8, 3))
     given = r.copy()
-    out_r, out_p, out_legs, share = models._blend(lrot, lpos, slice(s, e), r, p, legs, layout, 30.0, 30.0)
+    c = layout.context
+    wins = [image.make_window(lrot[b, s - c : s], lpos[b, s - c : s], lrot[b, e : e + c], lpos[b, e : e + c], e - s, layout) for b in range(2)]
+    out_r, out_p, out_legs, share = models._blend(lrot, lpos, slice(s, e), wins, r, p, legs, layout, 30.0, 30.0)
     assert share[0] == 0.0 and share[1] == 1.0
     edge = np.r_[s - 2 : s, e : e + 2]
     base_r, base_p = hermite((lrot[0, edge], lpos[0, edge]), n, 30.0)

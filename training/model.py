@@ -472,14 +472,14 @@ class AIN(nn.Module):
         h = self.features(z).reshape(B, -1)
         if self.cfg.hint:
             frames, dist, speed = self.hint_frames(context)
-            loglik = -0.5 * ((torch.log1p(frames)[:, None] - self.centres) / self.cfg.hint_width) ** 2  # (B, K)
+            off = torch.log1p(frames)[:, None] - self.centres  # (B, K): the estimate from each class
+            loglik = -0.5 * (off / self.cfg.hint_width) ** 2  # (B, K)
             h = torch.cat([h, torch.exp(loglik), torch.log1p(speed)[:, None], torch.log1p(dist)[:, None]], dim=1)
             if self.cfg.prior:
                 trust = nn.functional.softplus(self.trust(h))  # (B, 1 | 2)
                 out = self.fc(h) + trust[:, :1] * loglik  # (B, K)
                 if self.cfg.sharp_width > 0.0:
-                    sharp = -0.5 * ((torch.log1p(frames)[:, None] - self.centres) / self.cfg.sharp_width) ** 2
-                    out = out + trust[:, 1:] * sharp
+                    out = out + trust[:, 1:] * (-0.5 * (off / self.cfg.sharp_width) ** 2)
                 return out
         return self.fc(h)
 
